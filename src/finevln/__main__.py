@@ -1,0 +1,3 @@
+from finevln.cli import main
+
+raise SystemExit(main())

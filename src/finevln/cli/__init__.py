@@ -1,0 +1,74 @@
+"""The ``finevln`` command. One explicit table, name -> module; each module defines
+``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only
+when their command runs, so ``finevln --help`` stays fast."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS: dict[str, str] = {
+    "demo": "finevln.cli.demo",
+    "generate": "finevln.cli.generate",
+    "show": "finevln.cli.show",
+    "pretrain-vision": "finevln.cli.pretrain_vision",
+    "prepare": "finevln.cli.prepare",
+    "train": "finevln.cli.train",
+    "eval": "finevln.cli.eval",
+    "reproduce": "finevln.cli.reproduce",
+    "report": "finevln.cli.report",
+}
+
+SUMMARIES: dict[str, str] = {
+    "demo": "run the whole chain on the embedded benchmark: data, vision tower, targets, baseline vs FINE, table and plots",
+    "generate": "generate procedural MiniWorld houses, episodes and expert demonstrations",
+    "show": "draw one episode: first-person frames with landmark boxes and a top-down map",
+    "pretrain-vision": "pretrain the frozen vision tower on random views of the training houses",
+    "prepare": "turn demonstrations into a prepared store of future supervision",
+    "train": "train a policy (baseline or FINE) from a YAML config; works under torchrun",
+    "eval": "evaluate a checkpoint on a split with the VLN-CE metrics",
+    "reproduce": "run the experiments behind one of the paper's tables",
+    "report": "turn runs into Markdown tables with confidence intervals and plots",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="finevln",
+        description="FINE: Future-Informed Navigation Encoding for vision-language navigation.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        sub.add_parser(name, help=SUMMARIES[name], add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not argv or argv[0] in ("-h", "--help"):
+        parser.print_help()
+        return 0
+    name = argv[0]
+    if name not in COMMANDS:
+        parser.error(f"unknown command {name!r}; known commands: {', '.join(COMMANDS)}")
+    try:
+        module = importlib.import_module(COMMANDS[name])
+    except ModuleNotFoundError as e:
+        if e.name == COMMANDS[name]:
+            print(f"finevln {name}: not available in this version", file=sys.stderr)
+            return 2
+        raise
+    sub = argparse.ArgumentParser(prog=f"finevln {name}", description=getattr(module, "HELP", SUMMARIES[name]))
+    module.add_arguments(sub)
+    args = sub.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted; finished work is kept, rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
