@@ -1,0 +1,124 @@
+"""FINE's configuration: one frozen dataclass holding every switch the paper ablates.
+
+Paper ablations (Table "Design choices") as config values:
+
+| ablation                               | setting                                       |
+| -------------------------------------- | --------------------------------------------- |
+| S = 2 / 10 / 18 slots                  | ``num_slots``                                 |
+| semantic only / geometric only         | ``geometric_target=False`` / ``semantic_target=False`` |
+| cross-episode negatives only           | ``world_model_negatives=False``               |
+| + world-model rollouts                 | ``world_model_negatives=True`` (default)      |
+| shuffled-future placebo                | ``shuffled_future=True`` (the loader swaps targets) |
+| w/o token-isolation mask               | ``isolation_mask=False``                      |
+| random explicit initialisation         | ``slot_init="random"``                        |
+| explicit only / implicit only          | ``implicit=False`` / ``explicit=False``       |
+| baseline                               | ``enabled=False``                             |
+| capacity-matched control               | ``aux_weights_zero=True`` (tokens, no aux loss) |
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from finevln.config import ConfigError
+
+SLOT_INITS = ("text_rank", "random")
+TARGET_PROJECTIONS = ("linear", "identity")
+
+
+@dataclass(frozen=True)
+class FineConfig:
+    """FINE (Future-Informed Navigation Encoding) settings.
+
+    Defaults follow the paper where it is exact (S = 10, k-independent parts, the two-phase
+    schedule at half of training, counterfactual negatives in phase 2); sizes of the small
+    modules (heads, SGAD depth/width) are chosen for the embedded CPU backbone and are
+    overridden for a VLM.
+    """
+
+    enabled: bool = True  # False = plain baseline: no tokens, no aux losses
+    num_slots: int = 10  # S, ordered landmark slots, Eq. (slots)
+    explicit: bool = True  # the S explicit landmark tokens E^exp_t and L_exp
+    implicit: bool = True  # the implicit future token e^imp_t and L_imp
+    semantic_target: bool = True  # ||s_hat - s||^2 term of Eq. (lexp)
+    geometric_target: bool = True  # beta ||g_hat - g||^2 term of Eq. (lexp)
+    beta: float = 1.0  # Eq. (lexp) weight of the geometric term
+    temperature: float = 0.07  # lambda, Eq. (infonce)
+    contrastive_dim: int = 128  # d_e, width of z_t = P_imp(e~imp_t)
+    # How the pooled teacher feature y (width Ds) reaches the d_e space of z for the cosine
+    # of Eq. (infonce): "linear" = a learned training-only projection of the detached target,
+    # "identity" = compare in the teacher space directly (needs contrastive_dim == Ds).
+    target_projection: str = "linear"
+    isolation_mask: bool = True  # Sec. Training and Inference: block exp <-> imp attention
+    slot_init: str = "text_rank"  # "text_rank" = Eq. (slots); "random" = learned free queries
+    world_model_negatives: bool = True  # H_cf of Eq. (negative_sets) in phase 2
+    shuffled_future: bool = False  # placebo: the loader draws targets from another episode
+    aux_weights_zero: bool = False  # capacity-matched control: tokens attached, w_e = w_i = 0
+    oae_heads: int = 4  # heads of the OAE cross-attention (must divide H)
+    qpool_heads: int = 4  # heads of the QPool cross-attention (must divide H)
+    mlp_ratio: float = 4.0  # hidden width / H of the OAE and QPool feed-forward blocks
+    sgad_depth: int = 2  # SGAD pre-norm decoder layers
+    sgad_width: int = 128  # SGAD model width
+    sgad_heads: int = 4  # SGAD attention heads (must divide sgad_width)
+    box_encoding_freqs: int = 8  # sinusoidal frequencies per box coordinate, PE(B)
+    # The paper discards Grounding DINO at inference, so by default the location token l_t is
+    # the learned "no box" token whenever the module is in eval mode / exported. Set True to
+    # keep feeding detected boxes at inference (a detector must then run at test time).
+    location_token_at_inference: bool = False
+    # Train-time probability of replacing l_t by the "no box" token per sample, to close the
+    # train/inference gap of the default above. 0 = faithful to the paper.
+    box_dropout: float = 0.0
+    phase_split: float = 0.5  # fraction of training in phase 1 (paper: first half)
+
+    def __post_init__(self) -> None:
+        def bad(field: str, msg: str) -> None:
+            raise ConfigError(f"fine.{field}: {msg}")
+
+        if self.num_slots < 1:
+            bad("num_slots", f"must be >= 1 (the paper uses 2, 10 or 18), got {self.num_slots}")
+        if self.enabled and not (self.explicit or self.implicit):
+            bad("explicit", "explicit and implicit are both off; set enabled=false for a baseline")
+        if self.explicit and not (self.semantic_target or self.geometric_target):
+            bad("semantic_target", "semantic_target and geometric_target are both off; "
+                "turn one on or set explicit=false")
+        if self.beta < 0:
+            bad("beta", f"must be >= 0, got {self.beta}")
+        if not self.temperature > 0:
+            bad("temperature", f"must be > 0 (paper: 0.07), got {self.temperature}")
+        if self.contrastive_dim < 1:
+            bad("contrastive_dim", f"must be >= 1, got {self.contrastive_dim}")
+        if self.target_projection not in TARGET_PROJECTIONS:
+            bad("target_projection", f"{self.target_projection!r} is not one of {list(TARGET_PROJECTIONS)}")
+        if self.slot_init not in SLOT_INITS:
+            bad("slot_init", f"{self.slot_init!r} is not one of {list(SLOT_INITS)}")
+        for name in ("oae_heads", "qpool_heads", "sgad_depth", "sgad_width", "sgad_heads",
+                     "box_encoding_freqs"):
+            if getattr(self, name) < 1:
+                bad(name, f"must be >= 1, got {getattr(self, name)}")
+        if self.sgad_width % self.sgad_heads:
+            bad("sgad_heads", f"sgad_width={self.sgad_width} is not divisible by "
+                f"sgad_heads={self.sgad_heads}")
+        if not self.mlp_ratio > 0:
+            bad("mlp_ratio", f"must be > 0, got {self.mlp_ratio}")
+        if not 0.0 <= self.box_dropout <= 1.0:
+            bad("box_dropout", f"is a probability in [0, 1], got {self.box_dropout}")
+        if not 0.0 <= self.phase_split <= 1.0:
+            bad("phase_split", f"is a fraction of training in [0, 1], got {self.phase_split}")
+
+    @property
+    def num_explicit(self) -> int:
+        return self.num_slots if (self.enabled and self.explicit) else 0
+
+    @property
+    def num_implicit(self) -> int:
+        return 1 if (self.enabled and self.implicit) else 0
+
+    @property
+    def num_tokens(self) -> int:
+        """Extra tokens appended to the backbone context: S + 1, S, 1 or 0."""
+        return self.num_explicit + self.num_implicit
+
+    @property
+    def trains_aux(self) -> bool:
+        """Whether the auxiliary heads (SGAD, P_imp) exist and their losses count."""
+        return self.enabled and not self.aux_weights_zero
