@@ -1,0 +1,180 @@
+"""Tables and plots from experiment rows (``results/<experiment>/summary.json``).
+
+A row is one trained-and-evaluated run: ``policy, budget, method, seed, episodes`` and the
+VLN-CE metrics. Statistics:
+- mean and 95% confidence interval over seeds (Student t, ``n - 1`` degrees of freedom);
+- the paired FINE-minus-baseline difference per budget and policy (pairs share a seed, so
+  both runs saw the same subset, initialisation seed and data order), with its own t interval;
+- the share of the 100 -> 70 SR loss that FINE recovers:
+  (SR_FINE(70) - SR_base(70)) / (SR_base(100) - SR_base(70)), the paper's "about a third".
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+REPORT_METRICS = ("NE", "OS", "SR", "SPL", "nDTW")
+PERCENT_METRICS = {"OS", "SR", "SPL", "nDTW", "sDTW"}
+BASELINE_METHODS = ("baseline", "control")
+
+
+def t_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float, float]:
+    """(mean, half-width) of a Student-t interval; half-width is nan for one value."""
+    from scipy import stats
+
+    arr = np.asarray(values, dtype=np.float64)
+    mean = float(arr.mean()) if arr.size else math.nan
+    if arr.size < 2:
+        return mean, math.nan
+    sem = float(arr.std(ddof=1) / math.sqrt(arr.size))
+    return mean, float(stats.t.ppf(0.5 + confidence / 2, arr.size - 1) * sem)
+
+
+def _scale(metric: str) -> float:
+    return 100.0 if metric in PERCENT_METRICS else 1.0
+
+
+def _fmt(mean: float, half: float, metric: str) -> str:
+    s = _scale(metric)
+    if math.isnan(mean):
+        return "-"
+    if math.isnan(half):
+        return f"{mean * s:.1f}" if s == 100 else f"{mean:.2f}"
+    return f"{mean * s:.1f} ± {half * s:.1f}" if s == 100 else f"{mean:.2f} ± {half:.2f}"
+
+
+def group_rows(rows: Iterable[dict[str, Any]], keys: Sequence[str]) -> dict[tuple, list[dict[str, Any]]]:
+    groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[tuple(r[k] for k in keys)].append(r)
+    return dict(groups)
+
+
+def summary_table(rows: list[dict[str, Any]], keys: Sequence[str] = ("policy", "budget", "method")) -> str:
+    """Markdown table: one line per (policy, budget, method), mean ± 95% CI over seeds."""
+    header = [*keys, "seeds", "episodes", *REPORT_METRICS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    groups = group_rows(rows, keys)
+    for key in sorted(groups, key=_sort_key):
+        g = groups[key]
+        cells = [str(k) for k in key] + [str(len({r["seed"] for r in g})), str(sum(int(r["episodes"]) for r in g))]
+        for m in REPORT_METRICS:
+            mean, half = t_interval([float(r[m]) for r in g])
+            cells.append(_fmt(mean, half, m))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _sort_key(key: tuple) -> tuple:
+    return tuple((-k if isinstance(k, (int, float)) else 0, str(k)) for k in key)
+
+
+def paired_differences(
+    rows: list[dict[str, Any]], method: str = "fine", baseline: str = "baseline", metrics: Sequence[str] = ("SR", "SPL")
+) -> list[dict[str, Any]]:
+    """FINE minus baseline per (policy, budget), paired by seed."""
+    out = []
+    by = group_rows(rows, ("policy", "budget"))
+    for (policy, budget), g in sorted(by.items(), key=lambda kv: (kv[0][0], -kv[0][1])):
+        base = {r["seed"]: r for r in g if r["method"] == baseline}
+        meth = {r["seed"]: r for r in g if r["method"] == method}
+        seeds = sorted(set(base) & set(meth))
+        if not seeds:
+            continue
+        entry: dict[str, Any] = {"policy": policy, "budget": budget, "method": method, "baseline": baseline, "seeds": len(seeds)}
+        for m in metrics:
+            mean, half = t_interval([float(meth[s][m]) - float(base[s][m]) for s in seeds])
+            entry[m] = mean
+            entry[f"{m}_ci95"] = half
+        out.append(entry)
+    return out
+
+
+def paired_table(diffs: list[dict[str, Any]], metrics: Sequence[str] = ("SR", "SPL")) -> str:
+    header = ["policy", "budget", "comparison", "seeds", *[f"Δ{m}" for m in metrics]]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for d in diffs:
+        cells = [d["policy"], str(d["budget"]), f"{d['method']} − {d['baseline']}", str(d["seeds"])]
+        cells += [_fmt(d[m], d[f"{m}_ci95"], m) for m in metrics]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def recovery_share(rows: list[dict[str, Any]], policy: str, high: int = 100, low: int = 70, method: str = "fine") -> float:
+    """Share of the baseline's SR lost from ``high`` to ``low`` budget that ``method`` recovers."""
+
+    def mean_sr(m: str, b: int) -> float:
+        vals = [float(r["SR"]) for r in rows if r["policy"] == policy and r["method"] == m and int(r["budget"]) == b]
+        return float(np.mean(vals)) if vals else math.nan
+
+    lost = mean_sr("baseline", high) - mean_sr("baseline", low)
+    gained = mean_sr(method, low) - mean_sr("baseline", low)
+    if math.isnan(lost) or math.isnan(gained) or lost <= 0:
+        return math.nan
+    return gained / lost
+
+
+def budget_curve(rows: list[dict[str, Any]], path: str | Path, methods: Sequence[str] = ("baseline", "fine")) -> Path:
+    """SR vs budget, one line per (policy, method), error bars = 95% CI over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    policies = sorted({r["policy"] for r in rows})
+    fig, axes = plt.subplots(1, len(policies), figsize=(4.5 * len(policies), 3.6), squeeze=False)
+    for ax, policy in zip(axes[0], policies):
+        for method in methods:
+            g = group_rows([r for r in rows if r["policy"] == policy and r["method"] == method], ("budget",))
+            budgets = sorted(b for (b,) in g)
+            if not budgets:
+                continue
+            stats = [t_interval([100 * float(r["SR"]) for r in g[(b,)]]) for b in budgets]
+            means = [s[0] for s in stats]
+            errs = [0 if math.isnan(s[1]) else s[1] for s in stats]
+            ax.errorbar(budgets, means, yerr=errs, marker="o", capsize=3, label=method)
+        ax.set_title(f"{policy} policy")
+        ax.set_xlabel("demonstration budget (%)")
+        ax.set_ylabel("SR (%) on val_unseen")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) -> Path:
+    """``report.md`` (+ ``budget_curve.png`` when there are several budgets) in ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = [f"# {title}", "", "Mean ± 95% CI over seeds (Student t). SR, OS, SPL, nDTW in %; NE in metres.", ""]
+    parts += [summary_table(rows), ""]
+    methods = sorted({r["method"] for r in rows} - set(BASELINE_METHODS))
+    for method in methods:
+        diffs = paired_differences(rows, method=method)
+        if diffs:
+            parts += [f"## Paired difference: {method} − baseline (same seed)", "", paired_table(diffs), ""]
+    budgets = sorted({int(r["budget"]) for r in rows})
+    if 100 in budgets and 70 in budgets:
+        parts += ["## Share of the 100% → 70% SR loss recovered", ""]
+        for policy in sorted({r["policy"] for r in rows}):
+            for method in methods:
+                share = recovery_share(rows, policy, method=method)
+                txt = "n/a (baseline lost no SR)" if math.isnan(share) else f"{100 * share:.0f}%"
+                parts.append(f"- {policy}, {method}: {txt}")
+        parts.append("")
+    if len(budgets) > 1:
+        budget_curve(rows, out / "budget_curve.png", methods=("baseline", *methods[:1]) if methods else ("baseline",))
+        parts += ["![SR vs budget](budget_curve.png)", ""]
+    from finevln.utils.io import atomic_write_text
+
+    atomic_write_text(out / "report.md", "\n".join(parts))
+    return out / "report.md"
