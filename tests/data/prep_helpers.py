@@ -1,0 +1,131 @@
+"""Small data for the preparation tests: a deterministic toy navigation env (pinhole
+projection of point landmarks, snapshot/restore), demonstrations recorded from it, and a
+tiny random-weight vision tower as the semantic teacher."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from finevln.data.episodes import Demonstration, Episode
+from finevln.envs.base import FORWARD_STEP_M, TURN_STEP_DEG, Action, Observation
+
+F, L, R, S = int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT), int(Action.STOP)
+
+ENTITIES = (  # (id, name, position x, z, colour)
+    (11, "red box", (0.0, -3.0), (220, 30, 30)),
+    (12, "blue ball", (-4.0, -2.5), (30, 30, 220)),
+    (13, "green key", (6.0, 6.0), (30, 200, 30)),  # behind the start: never visible on the route
+)
+ROUTE = [F] * 6 + [L] * 6 + [F] * 6 + [S]  # passes the red box, turns towards the blue ball
+
+
+class ToyEnv:
+    """A NavEnv whose frames are a deterministic function of the agent's pose."""
+
+    def __init__(self, hw: tuple[int, int] = (32, 32), fov_deg: float = 90.0) -> None:
+        self.h, self.w = hw
+        self.fx = (self.w / 2) / math.tan(math.radians(fov_deg) / 2)
+        self.K = np.array([[self.fx, 0, self.w / 2], [0, self.fx, self.h / 2], [0, 0, 1]], np.float64)
+        self.x = self.z = self.yaw = 0.0
+        self.steps = 0
+        self._done = False
+        self.ids = np.array([e[0] for e in ENTITIES], np.int64)
+
+    def reset(self, episode: Episode) -> Observation:
+        self.x, _, self.z = episode.start_position
+        self.yaw, self.steps, self._done = float(episode.start_yaw), 0, False
+        return self._obs()
+
+    def step(self, action: int) -> Observation:
+        if action == F:
+            self.x += FORWARD_STEP_M * math.cos(self.yaw)
+            self.z -= FORWARD_STEP_M * math.sin(self.yaw)
+        elif action == L:
+            self.yaw += math.radians(TURN_STEP_DEG)
+        elif action == R:
+            self.yaw -= math.radians(TURN_STEP_DEG)
+        else:
+            self._done = True
+        self.steps += 1
+        return self._obs()
+
+    def snapshot(self):
+        return (self.x, self.z, self.yaw, self.steps, self._done)
+
+    def restore(self, state) -> Observation:
+        self.x, self.z, self.yaw, self.steps, self._done = state
+        return self._obs()
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    def close(self) -> None:
+        pass
+
+    def _obs(self) -> Observation:
+        v = np.linspace(0, 1, self.h)[:, None]
+        u = np.linspace(0, 1, self.w)[None, :]
+        rgb = np.zeros((self.h, self.w, 3), np.uint8)
+        rgb[..., 0] = (127 + 120 * np.sin(6 * u + 3 * self.yaw + self.x)).astype(np.uint8)
+        rgb[..., 1] = (127 + 120 * np.cos(5 * v + 2 * self.z - self.yaw)).astype(np.uint8)
+        rgb[..., 2] = (127 + 120 * np.sin(3 * (u + v) + self.x * self.z)).astype(np.uint8)
+        depth = np.full((self.h, self.w), 5.0, np.float32)
+        fwd_vec = np.array([math.cos(self.yaw), -math.sin(self.yaw)])
+        left_vec = np.array([-math.sin(self.yaw), -math.cos(self.yaw)])
+        boxes = np.zeros((len(ENTITIES), 4), np.float32)
+        visible = np.zeros(len(ENTITIES), bool)
+        for i, (_, _, (ex, ez), colour) in enumerate(ENTITIES):
+            rel = np.array([ex - self.x, ez - self.z])
+            fwd, lft = float(rel @ fwd_vec), float(rel @ left_vec)
+            if fwd < 0.3:
+                continue
+            cu, half = self.w / 2 - self.fx * lft / fwd, self.fx * 0.4 / fwd
+            box = np.clip([cu - half, self.h / 2 - half, cu + half, self.h / 2 + half], 0, [self.w, self.h, self.w, self.h])
+            if box[2] - box[0] < 0.5 or box[3] - box[1] < 0.5:
+                continue
+            boxes[i], visible[i] = box, True
+            x0, y0, x1, y1 = (int(round(c)) for c in box)
+            rgb[y0:y1, x0:x1] = colour
+            depth[y0:y1, x0:x1] = fwd
+        pose = np.eye(4)
+        pose[:3, 3] = [self.x, 1.5, self.z]
+        return Observation(rgb=rgb, depth=depth, pose=pose, intrinsics=self.K, position=np.array([self.x, 0.0, self.z]),
+                           yaw=self.yaw, boxes=boxes, visible=visible, entity_ids=self.ids, step=self.steps)
+
+
+def make_episode(episode_id: str = "ep0", instruction: str = "walk past the red box to the blue ball",
+                 landmark_ids: tuple[int, ...] = (11, 12), start=(0.0, 0.0, 0.0), yaw=math.pi / 2) -> Episode:
+    names = {e[0]: e[1] for e in ENTITIES}
+    return Episode(episode_id=episode_id, trajectory_id=episode_id, scene_id="toy", split="train",
+                   instruction=instruction, start_position=start, start_yaw=yaw, goal_position=(-4.0, 0.0, -2.5),
+                   goal_radius=1.0, reference_path=(start,), geodesic_distance=5.0, landmark_ids=landmark_ids,
+                   landmark_names=tuple(names[i] for i in landmark_ids))
+
+
+def record_demo(env: ToyEnv, episode: Episode, actions: list[int] = ROUTE) -> Demonstration:
+    """Frame t is the observation before action t; the last action is STOP."""
+    obs = [env.reset(episode)]
+    for a in actions[:-1]:
+        obs.append(env.step(a))
+    return Demonstration(
+        episode=episode, actions=np.asarray(actions, np.int64),
+        positions=np.stack([o.position for o in obs]), yaws=np.array([o.yaw for o in obs]),
+        poses=np.stack([o.pose for o in obs]), intrinsics=env.K, entity_ids=env.ids,
+        entity_names=tuple(e[1] for e in ENTITIES), boxes=np.stack([o.boxes for o in obs]),
+        visible=np.stack([o.visible for o in obs]), _rgb=np.stack([o.rgb for o in obs]),
+        _depth=np.stack([o.depth for o in obs]))
+
+
+def tiny_tower(seed: int = 0, width: int = 16):
+    """A random-weight finevln.vision tower on 32 px frames, 8x8 grid, as f_enc."""
+    from finevln.data.teachers import VisionTowerTeacher
+    from finevln.vision.tower import VisionTower, VisionTowerConfig
+
+    torch.manual_seed(seed)
+    cfg = VisionTowerConfig(image_size=32, grid=8, width=width, depth=1, heads=2, stem_channels=(4, 8))
+    tower = VisionTower(cfg).eval().requires_grad_(False)
+    return VisionTowerTeacher(tower, identity=f"tiny-random-tower-{seed}")
