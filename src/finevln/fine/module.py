@@ -202,7 +202,8 @@ class FineModule(nn.Module):
         for p in self.parameters():
             if p.requires_grad:
                 zero = zero + p.view(-1)[0] * 0.0
-        return zero
+        # a baseline has no parameters: a leaf that requires grad still lets backward() run
+        return zero if zero.requires_grad else zero.requires_grad_()
 
     def aux_losses(
         self,

@@ -1,0 +1,221 @@
+"""FineModule: token counts per config, aux losses, phases, export equivalence, attachment to
+a tiny random-weight Hugging Face Llama."""
+
+import pytest
+import torch
+
+from finevln.data.batch import FineTargets
+from finevln.fine import FineConfig, FineInference, FineModule
+
+torch.set_num_threads(1)
+
+B, S, H, DT, DF, DS, DG, GRID = 4, 3, 32, 12, 10, 10, 6, (3, 3)
+NP = GRID[0] * GRID[1]
+SMALL = dict(num_slots=S, sgad_width=32, sgad_depth=1, sgad_heads=2, contrastive_dim=8)
+
+
+def make(seed=0, **kw):
+    torch.manual_seed(seed)
+    cfg = FineConfig(**{**SMALL, **kw})
+    return FineModule(cfg, H, DT, DF, DS, DG, grid_hw=GRID)
+
+
+def inputs(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    boxes = torch.rand(B, S, 4, generator=g).sort(-1).values  # x0 < y0 < x1 < y1: a valid xyxy
+    return dict(
+        landmark_text=torch.randn(B, S, DT, generator=g),
+        landmark_valid=torch.tensor([[1, 1, 0], [1, 0, 0], [1, 1, 1], [0, 0, 0]], dtype=torch.bool),
+        visual_tokens=torch.randn(B, 5, H, generator=g),
+        frozen_features=torch.randn(B, NP, DF, generator=g),
+        current_boxes=boxes,
+        current_boxes_valid=torch.tensor([[1, 0, 0], [0, 0, 0], [1, 1, 0], [0, 0, 0]], dtype=torch.bool),
+    )
+
+
+def targets(seed=0, k=2):
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.rand(B, S, NP, generator=g) > 0.5
+    mask[1, 1:] = False
+    return FineTargets(
+        future_patch_mask=mask,
+        future_semantic=torch.randn(B, S, NP, DS, generator=g),
+        future_geometric=torch.randn(B, S, NP, DG, generator=g),
+        future_box=torch.rand(B, S, 4, generator=g),
+        positive=torch.randn(B, DS, generator=g),
+        positive_valid=torch.tensor([True, True, True, False]),
+        episode_index=torch.tensor([0, 0, 1, 2]),
+        counterfactual=torch.randn(B, k, DS, generator=g),
+        counterfactual_valid=torch.ones(B, k, dtype=torch.bool),
+    )
+
+
+@pytest.mark.parametrize("kw,n", [({}, S + 1), ({"implicit": False}, S), ({"explicit": False}, 1),
+                                  ({"enabled": False}, 0), ({"aux_weights_zero": True}, S + 1)])
+def test_num_tokens_and_shapes(kw, n):
+    m = make(**kw)
+    assert m.num_tokens == n
+    tok = m.make_tokens(**inputs())
+    assert tok.shape == (B, n, H)
+    mask = m.extend_attention_mask(torch.ones(B, 7, dtype=torch.bool), causal=True)
+    assert mask.shape == (B, 1, 7 + n, 7 + n)
+    losses = m.aux_losses(tok, targets(), phase=1)
+    assert set(losses) == {"exp", "imp"}
+    for v in losses.values():
+        assert v.ndim == 0 and torch.isfinite(v)
+
+
+def test_branches_off_give_zero_with_graph():
+    for kw, zero_keys in [({"implicit": False}, {"imp"}), ({"explicit": False}, {"exp"}),
+                          ({"aux_weights_zero": True}, {"exp", "imp"}), ({"enabled": False}, {"exp", "imp"})]:
+        m = make(**kw)
+        tok = m.make_tokens(**inputs())
+        losses = m.aux_losses(tok, targets(), phase=2)
+        for key in zero_keys:
+            assert losses[key].item() == 0.0 and losses[key].requires_grad, (kw, key)
+        sum(losses.values()).backward()
+        if kw.get("aux_weights_zero") or kw.get("enabled") is False:
+            assert m.sgad is None and m.p_imp is None  # the control has no aux heads
+        if {"exp", "imp"} - zero_keys:
+            live = ({"exp", "imp"} - zero_keys).pop()
+            assert losses[live].item() > 0
+
+
+def test_no_valid_slot_still_backpropagates_to_every_parameter():
+    m = make()
+    tok = m.make_tokens(**inputs())
+    t = targets()
+    t.future_patch_mask[:] = False
+    t.positive_valid[:] = False
+    losses = m.aux_losses(tok, t, phase=1)
+    assert losses["exp"].item() == 0.0 and losses["imp"].item() == 0.0
+    sum(losses.values()).backward()
+    assert all(p.grad is not None for p in m.parameters())  # DDP needs every parameter used
+
+
+def test_landmark_valid_excludes_empty_slots():
+    m = make()
+    tok = m.make_tokens(**inputs())
+    t = targets()
+    full = m.aux_losses(tok, t, 1)["exp"]
+    lv = torch.ones(B, S, dtype=torch.bool)
+    lv[:, 2] = False
+    t2 = targets()
+    t2.future_patch_mask[:, 2] = False
+    torch.testing.assert_close(m.aux_losses(tok, t, 1, landmark_valid=lv)["exp"],
+                               m.aux_losses(tok, t2, 1)["exp"])
+    assert full.item() != pytest.approx(m.aux_losses(tok, t2, 1)["exp"].item())
+
+
+def test_counterfactuals_only_in_phase_two_and_only_when_configured():
+    m = make()
+    tok = m.make_tokens(**inputs())
+    t = targets()
+    p1, p2 = m.aux_losses(tok, t, 1)["imp"], m.aux_losses(tok, t, 2)["imp"]
+    assert p2.item() > p1.item()  # more negatives
+    t_none = targets()
+    t_none.counterfactual_valid[:] = False
+    torch.testing.assert_close(m.aux_losses(tok, t_none, 2)["imp"], p1)
+    off = make(world_model_negatives=False)
+    tok_off = off.make_tokens(**inputs())
+    torch.testing.assert_close(off.aux_losses(tok_off, t, 2)["imp"], off.aux_losses(tok_off, t, 1)["imp"])
+    t_empty = targets(k=0)
+    assert torch.isfinite(m.aux_losses(tok, t_empty, 2)["imp"])
+
+
+def test_isolation_switch_reaches_the_mask():
+    pad = torch.ones(B, 4, dtype=torch.bool)
+    on = make().extend_attention_mask(pad)[0, 0]
+    off = make(isolation_mask=False).extend_attention_mask(pad)[0, 0]
+    assert on[4, 4 + S] < -1e30 and off[4, 4 + S] == 0
+
+
+def test_export_strips_training_parts_and_matches_eval_tokens():
+    m = make()
+    exported = m.export_for_inference()
+    assert isinstance(exported, FineInference) and not exported.training
+    names = [n for n, _ in exported.named_parameters()]
+    assert names and not any(k in n for n in names for k in ("sgad", "p_imp", "target_proj"))
+    counts = m.count_parameters()
+    assert sum(p.numel() for p in exported.parameters()) == counts["inference_total"]
+    assert counts["training_total"] == counts["inference_total"] + counts["sgad"] + counts["p_imp"]
+    assert counts["inference_total"] == counts["slots_oae"] + counts["qpool"]
+    m.eval()
+    x = inputs()
+    with torch.no_grad():
+        torch.testing.assert_close(exported.make_tokens(**x), m.make_tokens(**x), rtol=0, atol=0)
+        # paper default: no detector at inference, so boxes are ignored and l_t is "no box"
+        no_boxes = {k: v for k, v in x.items() if not k.startswith("current_boxes")}
+        torch.testing.assert_close(exported.make_tokens(**no_boxes), m.make_tokens(**x), rtol=0, atol=0)
+    pad = torch.ones(B, 6, dtype=torch.bool)
+    assert torch.equal(exported.extend_attention_mask(pad, causal=True), m.extend_attention_mask(pad, causal=True))
+    # the weights round-trip through a fresh FineInference
+    fresh = FineInference(m.cfg, H, DT, DF).eval()
+    fresh.load_state_dict(m.inference_state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(fresh.make_tokens(**x), m.make_tokens(**x), rtol=0, atol=0)
+
+
+def test_location_token_train_vs_inference():
+    m = make()
+    x = inputs()
+    no_boxes = dict(x, current_boxes_valid=torch.zeros(B, S, dtype=torch.bool))
+    with torch.no_grad():
+        train_with, train_without = m.make_tokens(**x), m.make_tokens(**no_boxes)
+    assert not torch.allclose(train_with[0, :S], train_without[0, :S])  # boxes used in training
+    torch.testing.assert_close(train_with[:, S:], train_without[:, S:])  # implicit token never sees boxes
+    m.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(m.make_tokens(**x), train_without)
+    keep = make(location_token_at_inference=True)
+    exported = keep.export_for_inference()
+    keep.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(exported.make_tokens(**x), keep.make_tokens(**x))
+        assert not torch.allclose(exported.make_tokens(**x), exported.make_tokens(**no_boxes))
+    with pytest.raises(ValueError, match="location_token_at_inference"):
+        exported.make_tokens(x["landmark_text"], x["landmark_valid"], x["visual_tokens"], x["frozen_features"])
+    dropped = make(box_dropout=1.0)
+    with torch.no_grad():
+        torch.testing.assert_close(dropped.make_tokens(**x), dropped.make_tokens(**no_boxes))
+
+
+def test_bad_shapes_name_the_input():
+    m = make()
+    x = inputs()
+    with pytest.raises(ValueError, match="landmark_text"):
+        m.make_tokens(**dict(x, landmark_text=torch.randn(B, S + 1, DT)))
+    with pytest.raises(ValueError, match="frozen_features"):
+        m.make_tokens(**dict(x, frozen_features=torch.randn(B, NP, DF + 1)))
+    tok = m.make_tokens(**x)
+    t = targets()
+    t.future_semantic = torch.randn(B, S, NP + 1, DS)
+    with pytest.raises(ValueError, match="future_semantic"):
+        m.aux_losses(tok, t, 1)
+    with pytest.raises(ValueError, match="processed_tokens"):
+        m.aux_losses(tok[:, :-1], targets(), 1)
+    with pytest.raises(ValueError, match="oae_heads"):
+        FineModule(FineConfig(oae_heads=5), H, DT, DF, DS, DG)
+
+
+def test_attach_to_tiny_llama_and_backpropagate():
+    transformers = pytest.importorskip("transformers")
+    torch.manual_seed(0)
+    llama = transformers.LlamaModel(transformers.LlamaConfig(
+        hidden_size=H, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
+        num_key_value_heads=2, vocab_size=64, max_position_embeddings=64))
+    m = make()
+    x = inputs()
+    context = torch.randn(B, 8, H)
+    pad = torch.ones(B, 8, dtype=torch.bool)
+    pad[0, -3:] = False
+    tok = m.make_tokens(**x)
+    hidden = llama(inputs_embeds=torch.cat([context, tok], 1),
+                   attention_mask=m.extend_attention_mask(pad, causal=True), use_cache=False).last_hidden_state
+    ctx_h, exp_h, imp_h = m.split_outputs(hidden)
+    assert ctx_h.shape == (B, 8, H) and exp_h.shape == (B, S, H) and imp_h.shape == (B, 1, H)
+    losses = m.aux_losses(hidden[:, -m.num_tokens:], targets(), phase=2, landmark_valid=x["landmark_valid"])
+    (losses["exp"] + losses["imp"]).backward()
+    for part in (m.core.oae, m.core.qpool, m.sgad, m.p_imp):
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in part.parameters())
+    assert llama.layers[0].self_attn.q_proj.weight.grad.abs().sum() > 0
