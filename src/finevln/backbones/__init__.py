@@ -1,0 +1,46 @@
+"""The ``Backbone`` protocol and the embedded policies that satisfy it.
+
+``BACKBONES`` is the one table of backbones (name -> class); ``build_policy`` composes a
+backbone with FINE (or without it) from the configs.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from finevln.backbones.base import Backbone, Context
+from finevln.backbones.continuous import ContinuousPolicy
+from finevln.backbones.discrete import DiscretePolicy
+from finevln.backbones.policy import FinePolicy, PolicyOutput
+
+if TYPE_CHECKING:
+    from finevln.backbones.config import BackboneConfig
+
+BACKBONES: dict[str, type] = {
+    "discrete": DiscretePolicy,  # NaVILA class: STOP / FORWARD / LEFT / RIGHT
+    "continuous": ContinuousPolicy,  # InternVLA-N1 DualVLN class: flow-matching waypoints
+}
+
+
+def build_backbone(cfg: "BackboneConfig", feature_dim: int, grid_hw: tuple[int, int]):
+    if cfg.name not in BACKBONES:
+        raise ValueError(f"unknown backbone {cfg.name!r}; known backbones: {', '.join(BACKBONES)}")
+    return BACKBONES[cfg.name](cfg, feature_dim, tuple(grid_hw))
+
+
+def build_policy(cfg: "BackboneConfig", fine_cfg, *, feature_dim: int, grid_hw: tuple[int, int],
+                 text_dim: int, semantic_dim: int, geometric_dim: int) -> FinePolicy:
+    """Backbone first, then FINE: the backbone's initial weights are the same with FINE on or off
+    at the same seed (FINE only appends parameters)."""
+    backbone = build_backbone(cfg, feature_dim, grid_hw)
+    fine = None
+    if fine_cfg is not None and fine_cfg.enabled and fine_cfg.num_tokens > 0:
+        from finevln.fine import FineModule
+
+        fine = FineModule(fine_cfg, hidden_size=backbone.hidden_size, text_dim=text_dim, feature_dim=feature_dim,
+                          semantic_dim=semantic_dim, geometric_dim=geometric_dim, grid_hw=tuple(grid_hw))
+    return FinePolicy(backbone, fine)
+
+
+__all__ = ["BACKBONES", "Backbone", "Context", "ContinuousPolicy", "DiscretePolicy", "FinePolicy",
+           "PolicyOutput", "build_backbone", "build_policy"]

@@ -1,0 +1,180 @@
+"""Continuous-trajectory policy of the InternVLA-N1 DualVLN class.
+
+System 2 is the same small VLM with ``num_queries`` learned latent query tokens appended to
+the sequence; their hidden states h_t (B, Q, H) go through an MLP to conditioning tokens for
+System 1, a small flow-matching trajectory head that generates a chunk of C future
+(dx, dy, dyaw) waypoints in the current agent frame (x forward, y left, yaw counter-clockwise)
+plus a stop logit. Training: rectified-flow velocity regression with a masked MSE, and BCE
+on stop. Sampling: a few Euler steps. ``waypoint_to_motion`` is the controller that turns the
+first waypoint into ``NavEnv.move(forward_m, turn_rad)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from finevln.backbones.base import Context
+from finevln.backbones.config import BackboneConfig, TrajectoryHeadConfig
+from finevln.backbones.vlm import FineReadout, SmallVLM, condition_on_fine
+from finevln.data.batch import NavBatch
+
+
+def timestep_embedding(tau: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of the flow time tau in [0, 1]: (B,) -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=tau.device, dtype=torch.float32) / half)
+    angles = tau.float()[:, None] * 1000.0 * freqs[None]
+    emb = torch.cat([angles.sin(), angles.cos()], dim=-1)
+    return nn.functional.pad(emb, (0, dim - emb.shape[1]))
+
+
+class FlowTrajectoryHead(nn.Module):
+    """v_theta(x_tau, tau | cond): pre-norm transformer decoder over C waypoint tokens that
+    cross-attends to the conditioning tokens; also a stop logit from the conditioning."""
+
+    def __init__(self, cfg: TrajectoryHeadConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        self.in_proj = nn.Linear(3, w)
+        self.pos = nn.Parameter(torch.randn(cfg.chunk, w) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, w))
+        self.cond_proj = nn.Linear(cfg.cond_dim, w)
+        layer = nn.TransformerDecoderLayer(w, cfg.heads, 2 * w, dropout=0.0, activation="gelu",
+                                           batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(layer, cfg.layers)
+        self.out = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, 3))
+        self.stop = nn.Sequential(nn.LayerNorm(cfg.cond_dim), nn.Linear(cfg.cond_dim, 1))
+
+    def velocity(self, x: torch.Tensor, tau: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x (B, C, 3) normalised waypoints at flow time tau (B,), cond (B, Q, Dc) -> (B, C, 3)."""
+        t = self.time_mlp(timestep_embedding(tau, self.cfg.width))[:, None]
+        tokens = self.in_proj(x) + self.pos[None] + t
+        return self.out(self.decoder(tokens, self.cond_proj(cond)))
+
+    def stop_logit(self, cond: torch.Tensor) -> torch.Tensor:
+        return self.stop(cond.mean(1)).squeeze(-1)  # (B,)
+
+
+class ContinuousPolicy(nn.Module):
+    """Satisfies ``Backbone``; h_t are the hidden states of the latent queries (B, Q, H)."""
+
+    kind = "continuous"
+
+    def __init__(self, cfg: BackboneConfig, feature_dim: int, grid_hw: tuple[int, int]) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.head_cfg = cfg.continuous
+        h = cfg.vlm.hidden_size
+        self.vlm = SmallVLM(cfg.vlm, feature_dim, grid_hw, num_queries=cfg.continuous.num_queries)
+        # The InternVLA-N1 MLP from latent hidden states to System 1's conditioning (3584 -> 768 there).
+        self.latent_mlp = nn.Sequential(nn.LayerNorm(h), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.continuous.cond_dim))
+        self.head = FlowTrajectoryHead(cfg.continuous)
+        self.register_buffer("trajectory_scale", torch.tensor(cfg.continuous.trajectory_scale, dtype=torch.float32))
+        self.fine_readout: FineReadout | None = None
+
+    @property
+    def hidden_size(self) -> int:
+        return self.vlm.hidden_size
+
+    def encode_context(self, batch: NavBatch) -> Context:
+        return self.vlm.encode_context(batch)
+
+    def run_lm(self, inputs_embeds, mask4d, position_ids=None):
+        return self.vlm.run_lm(inputs_embeds, mask4d, position_ids)
+
+    def query_states(self, hidden: torch.Tensor, ctx: Context) -> torch.Tensor:
+        return self.vlm.query_states(hidden, ctx)
+
+    def attach_fine(self, num_tokens: int) -> None:
+        if num_tokens > 0 and self.fine_readout is None:
+            self.fine_readout = FineReadout(self.hidden_size, self.cfg.fine_readout_heads).to(self.trajectory_scale.device)
+
+    def set_action_frequencies(self, counts: torch.Tensor) -> None:
+        """The trajectory head balances stops with ``stop_pos_weight``; action counts are unused."""
+
+    def condition(self, h_t: torch.Tensor, fine_tokens: torch.Tensor | None) -> torch.Tensor:
+        return self.latent_mlp(condition_on_fine(self.fine_readout, h_t, fine_tokens))  # (B, Q, Dc)
+
+    def action_loss(self, h_t, fine_tokens, batch):
+        """Masked MSE on the rectified-flow velocity (per sample over its real waypoints) plus
+        ``stop_weight`` * BCE on stop; per-sample means averaged over the batch."""
+        c = self.head_cfg.chunk
+        if batch.trajectory.shape[1:] != (c, 3) or batch.trajectory_mask.shape[1] != c:
+            raise ValueError(f"batch.trajectory has shape {tuple(batch.trajectory.shape)}, expected (B, {c}, 3) "
+                             f"(backbone.continuous.chunk={c})")
+        cond = self.condition(h_t, fine_tokens)
+        x1 = batch.trajectory.float() / self.trajectory_scale
+        x0 = torch.randn_like(x1)
+        tau = torch.rand(x1.shape[0], device=x1.device)
+        x_tau = (1 - tau[:, None, None]) * x0 + tau[:, None, None] * x1
+        v_pred = self.head.velocity(x_tau, tau, cond).float()
+        mask = batch.trajectory_mask.float()
+        sq = ((v_pred - (x1 - x0)) ** 2).mean(-1) * mask  # (B, C)
+        mse = (sq.sum(1) / mask.sum(1).clamp(min=1)).mean()
+        logit = self.head.stop_logit(cond).float()
+        pos_weight = torch.tensor(self.head_cfg.stop_pos_weight, device=logit.device)
+        bce = nn.functional.binary_cross_entropy_with_logits(logit, batch.stop.float(), pos_weight=pos_weight)
+        loss = mse + self.head_cfg.stop_weight * bce
+        stop_acc = ((logit > 0).float() == batch.stop.float()).float().mean()
+        return loss, {"flow_mse": mse.detach(), "stop_bce": bce.detach(), "stop_acc": stop_acc.detach()}
+
+    @torch.no_grad()
+    def sample_trajectory(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Euler integration of the learned flow from x0 (zeros, or noise) to a trajectory (B, C, 3)."""
+        b = cond.shape[0]
+        shape = (b, self.head_cfg.chunk, 3)
+        if self.head_cfg.sample_noise:
+            x = torch.randn(shape, generator=generator, device="cpu").to(cond.device)
+        else:
+            x = torch.zeros(shape, device=cond.device)
+        steps = self.head_cfg.flow_steps
+        for k in range(steps):
+            tau = torch.full((b,), k / steps, device=cond.device)
+            x = x + self.head.velocity(x, tau, cond).float() / steps
+        return x * self.trajectory_scale
+
+    @torch.no_grad()
+    def act(self, h_t, fine_tokens, generator: torch.Generator | None = None):
+        """(trajectory (B, C, 3) in metres / radians, stop probability (B,))."""
+        cond = self.condition(h_t, fine_tokens)
+        return self.sample_trajectory(cond, generator), torch.sigmoid(self.head.stop_logit(cond).float())
+
+
+def waypoint_to_motion(trajectory: torch.Tensor, min_forward_m: float = 0.05) -> tuple[float, float]:
+    """The waypoint controller: the first waypoint (dx, dy, dyaw) of a (C, 3) chunk becomes
+    ``(forward_m, turn_rad)`` for ``NavEnv.move`` (turn first, then drive). A waypoint closer
+    than ``min_forward_m`` is a turn in place by its dyaw; otherwise turn to face it and drive
+    the straight-line distance. Replanning every step makes this a receding-horizon controller."""
+    dx, dy, dyaw = (float(v) for v in trajectory[0])
+    dist = math.hypot(dx, dy)
+    if dist < min_forward_m:
+        return 0.0, dyaw
+    return dist, math.atan2(dy, dx)
+
+
+def relative_waypoints(positions, yaws, t: int, chunk: int):
+    """Expert waypoints after frame t in frame t's agent frame: (C, 3) (dx fwd, dy left, dyaw)
+    and a (C,) bool mask (False past the end). Positions (T+1, 3) [x, y, z], yaw about +y with
+    heading (cos yaw, 0, -sin yaw), as in ``finevln.envs.base``."""
+    import numpy as np
+
+    positions = np.asarray(positions, dtype=np.float64)
+    yaws = np.asarray(yaws, dtype=np.float64)
+    out = np.zeros((chunk, 3), dtype=np.float32)
+    mask = np.zeros(chunk, dtype=bool)
+    c, s = math.cos(yaws[t]), math.sin(yaws[t])
+    forward = np.array([c, -s])  # (x, z) components
+    left = np.array([-s, -c])
+    for i in range(chunk):
+        j = t + 1 + i
+        if j >= len(positions):
+            break
+        d = positions[j, [0, 2]] - positions[t, [0, 2]]
+        dyaw = math.atan2(math.sin(yaws[j] - yaws[t]), math.cos(yaws[j] - yaws[t]))
+        out[i] = (float(d @ forward), float(d @ left), dyaw)
+        mask[i] = True
+    return out, mask

@@ -1,0 +1,208 @@
+"""The small causal VLM shared by both embedded policies.
+
+Context layout (Lc tokens): [instruction tokens (Li); history frames (Th x P, each frame's
+patch grid average-pooled to P tokens); current frame patch tokens V_t (Np); head queries (Q)].
+The head queries are learned tokens at the end of the context: one "action query" for the
+discrete policy, the latent query tokens of InternVLA-N1 for the continuous one. Their hidden
+states are h_t. FINE's tokens, when attached, are appended after the queries, so the
+context's own reading (queries included) is unchanged by them (the mask keeps context rows
+blind to FINE tokens) and the head receives them through its FINE readout.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+from torch import nn
+
+from finevln.backbones.base import Context, causal_context_mask, real_positions
+from finevln.backbones.config import VLMConfig
+from finevln.data.batch import NavBatch
+
+TOKEN_TYPES = {"instruction": 0, "history": 1, "current": 2, "query": 3}
+
+
+@functools.lru_cache(maxsize=1)
+def _minilm_word_embeddings() -> torch.Tensor:
+    from finevln.data.text import load_word_embeddings
+
+    return load_word_embeddings()
+
+
+def build_language_model(cfg: VLMConfig) -> nn.Module:
+    """A randomly initialised transformers ``LlamaModel`` or ``Qwen2Model`` (decoder stack only;
+    its token embedding table is unused because the context arrives as ``inputs_embeds``)."""
+    common = dict(
+        vocab_size=1,  # unused embedding table, kept minimal
+        hidden_size=cfg.hidden_size,
+        num_hidden_layers=cfg.num_layers,
+        num_attention_heads=cfg.num_heads,
+        num_key_value_heads=cfg.num_kv_heads or cfg.num_heads,
+        intermediate_size=cfg.ffn_size,
+        max_position_embeddings=cfg.max_positions,
+        rope_theta=cfg.rope_theta,
+        attention_dropout=0.0,
+        bos_token_id=None,
+        eos_token_id=None,
+        pad_token_id=None,
+        tie_word_embeddings=False,
+        use_cache=False,
+    )
+    if cfg.lm == "llama":
+        from transformers import LlamaConfig, LlamaModel
+
+        lm_cfg, cls = LlamaConfig(**common), LlamaModel
+    else:
+        from transformers import Qwen2Config, Qwen2Model
+
+        lm_cfg, cls = Qwen2Config(**common), Qwen2Model
+    lm_cfg._attn_implementation = cfg.attn_implementation
+    return cls(lm_cfg)
+
+
+class SmallVLM(nn.Module):
+    """Builds the context as input embeddings and runs the language model over it."""
+
+    def __init__(self, cfg: VLMConfig, feature_dim: int, grid_hw: tuple[int, int], num_queries: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.feature_dim = feature_dim
+        self.grid_hw = tuple(grid_hw)
+        self.num_patches = grid_hw[0] * grid_hw[1]
+        self.num_queries = num_queries
+        side = math.isqrt(cfg.history_tokens)
+        if side > min(grid_hw):
+            raise ValueError(f"backbone.vlm.history_tokens={cfg.history_tokens} pools to {side}x{side}, "
+                             f"larger than the patch grid {grid_hw}")
+        self.history_pool = (side, side)
+        h = cfg.hidden_size
+        if cfg.text_embedding == "minilm_frozen":
+            table = _minilm_word_embeddings()
+            if table.shape[0] != cfg.vocab_size:
+                raise ValueError(f"backbone.vlm.vocab_size={cfg.vocab_size} but the MiniLM table has {table.shape[0]} rows")
+            # Not persistent: the frozen table comes from the installed MiniLM, not the checkpoint.
+            self.register_buffer("word_embeddings", table, persistent=False)
+            self.text_proj = nn.Linear(table.shape[1], h)
+        else:
+            self.token_embedding = nn.Embedding(cfg.vocab_size, h)
+            nn.init.normal_(self.token_embedding.weight, std=0.02)
+        if cfg.projector == "linear":
+            self.projector = nn.Linear(feature_dim, h)
+        else:
+            self.projector = nn.Sequential(nn.Linear(feature_dim, h), nn.GELU(), nn.Linear(h, h))
+        self.type_embedding = nn.Embedding(len(TOKEN_TYPES), h)
+        nn.init.normal_(self.type_embedding.weight, std=0.02)
+        self.queries = nn.Parameter(torch.randn(num_queries, h) * 0.02)
+        self.lm = build_language_model(cfg)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.cfg.hidden_size
+
+    def context_length(self, instruction_tokens: int, history_frames: int) -> int:
+        return instruction_tokens + history_frames * self.cfg.history_tokens + self.num_patches + self.num_queries
+
+    def embed_instruction(self, ids: torch.Tensor) -> torch.Tensor:
+        if self.cfg.text_embedding == "minilm_frozen":
+            return self.text_proj(self.word_embeddings[ids])
+        return self.token_embedding(ids)
+
+    def check_batch(self, batch: NavBatch) -> None:
+        """Shapes must agree with the config: name the field and what was expected."""
+        b = batch.batch_size
+        li = batch.instruction_ids.shape[1]
+        expect = {
+            "instruction_ids": (b, li), "instruction_mask": (b, li),
+            "current_features": (b, self.num_patches, self.feature_dim),
+        }
+        if self.cfg.history_frames:
+            expect["history_features"] = (b, self.cfg.history_frames, self.num_patches, self.feature_dim)
+            expect["history_mask"] = (b, self.cfg.history_frames)
+        for name, shape in expect.items():
+            got = tuple(getattr(batch, name).shape)
+            if got != shape:
+                raise ValueError(f"batch.{name} has shape {got}, expected {shape} (backbone.vlm: history_frames="
+                                 f"{self.cfg.history_frames}; vision tower: {self.num_patches} patches of width {self.feature_dim})")
+        if li > self.cfg.max_instruction_tokens:
+            raise ValueError(f"batch.instruction_ids has {li} tokens, more than backbone.vlm.max_instruction_tokens="
+                             f"{self.cfg.max_instruction_tokens}")
+        if int(batch.instruction_ids.max()) >= self.cfg.vocab_size or int(batch.instruction_ids.min()) < 0:
+            raise ValueError(f"batch.instruction_ids outside [0, {self.cfg.vocab_size}) (backbone.vlm.vocab_size)")
+
+    def encode_context(self, batch: NavBatch) -> Context:
+        self.check_batch(batch)
+        b = batch.batch_size
+        device = self.queries.device
+        types = self.type_embedding.weight
+        parts = [self.embed_instruction(batch.instruction_ids) + types[TOKEN_TYPES["instruction"]]]
+        valid = [batch.instruction_mask.bool()]
+        if self.cfg.history_frames:
+            th = self.cfg.history_frames
+            gh, gw = self.grid_hw
+            hist = batch.history_features.reshape(b * th, gh, gw, self.feature_dim).permute(0, 3, 1, 2)
+            pooled = nn.functional.adaptive_avg_pool2d(hist, self.history_pool).flatten(2).transpose(1, 2)
+            hist_tokens = self.projector(pooled).reshape(b, th * self.cfg.history_tokens, -1)
+            parts.append(hist_tokens + types[TOKEN_TYPES["history"]])
+            valid.append(batch.history_mask.bool().repeat_interleave(self.cfg.history_tokens, dim=1))
+        visual_tokens = self.projector(batch.current_features)  # V_t (B, Np, H)
+        parts.append(visual_tokens + types[TOKEN_TYPES["current"]])
+        valid.append(torch.ones(b, self.num_patches, dtype=torch.bool, device=device))
+        parts.append((self.queries + types[TOKEN_TYPES["query"]]).unsqueeze(0).expand(b, -1, -1))
+        valid.append(torch.ones(b, self.num_queries, dtype=torch.bool, device=device))
+        inputs_embeds = torch.cat(parts, dim=1)
+        valid_mask = torch.cat(valid, dim=1)
+        lc = inputs_embeds.shape[1]
+        return Context(
+            inputs_embeds=inputs_embeds,
+            mask4d=causal_context_mask(valid_mask),
+            position_ids=real_positions(valid_mask),
+            valid=valid_mask,
+            visual_tokens=visual_tokens,
+            patch_features=batch.current_features,
+            query_index=torch.arange(lc - self.num_queries, lc, device=device),
+        )
+
+    def run_lm(self, inputs_embeds: torch.Tensor, mask4d: torch.Tensor,
+               position_ids: torch.Tensor | None = None) -> torch.Tensor:
+        if position_ids is None:
+            position_ids = torch.arange(inputs_embeds.shape[1], device=inputs_embeds.device)[None]
+        if int(position_ids.max()) >= self.cfg.max_positions:
+            raise ValueError(f"sequence needs position {int(position_ids.max())}, beyond backbone.vlm.max_positions="
+                             f"{self.cfg.max_positions}")
+        out = self.lm(inputs_embeds=inputs_embeds, attention_mask=mask4d, position_ids=position_ids)
+        return out.last_hidden_state
+
+    @staticmethod
+    def query_states(hidden: torch.Tensor, ctx: Context) -> torch.Tensor:
+        return hidden.index_select(1, ctx.query_index)  # (B, Q, H)
+
+
+class FineReadout(nn.Module):
+    """How the head sees the processed FINE tokens, Eq. (fine_action): the head's input
+    h_t (B, Q, H) becomes h_t + W_o MHA(LN(h_t), LN(F~), LN(F~)) over F~ = [E~exp; e~imp].
+
+    W_o starts at zero, so attaching FINE leaves the head's initial function unchanged and
+    the head's interface (it still receives a (B, Q, H) tensor) does not change at all."""
+
+    def __init__(self, hidden: int, heads: int) -> None:
+        super().__init__()
+        self.norm_q = nn.LayerNorm(hidden)
+        self.norm_kv = nn.LayerNorm(hidden)
+        self.attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
+        nn.init.zeros_(self.attn.out_proj.weight)
+        nn.init.zeros_(self.attn.out_proj.bias)
+
+    def forward(self, h_t: torch.Tensor, fine_tokens: torch.Tensor) -> torch.Tensor:
+        kv = self.norm_kv(fine_tokens)
+        read, _ = self.attn(self.norm_q(h_t), kv, kv, need_weights=False)
+        return h_t + read
+
+
+def condition_on_fine(readout: FineReadout | None, h_t: torch.Tensor, fine_tokens: torch.Tensor | None) -> torch.Tensor:
+    if fine_tokens is None:
+        return h_t
+    if readout is None:
+        raise RuntimeError("FINE tokens were given but the backbone has no FINE readout; call attach_fine first")
+    return readout(h_t, fine_tokens)

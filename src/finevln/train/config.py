@@ -1,0 +1,160 @@
+"""The experiment config: one YAML file (``experiments/*.yaml``, ``base:`` composes files) plus
+dotted overrides, resolved into frozen dataclasses: data, backbone, fine, train."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from finevln.backbones.config import BackboneConfig
+from finevln.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
+from finevln.fine.config import FineConfig
+from finevln.train.data import SyntheticDataConfig
+
+PRECISIONS = ("auto", "fp32", "bf16")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 0  # optimisation steps; 0 = derive from epochs (the paper fixes epochs per budget)
+    epochs: float = 2.0
+    batch_size: int = 32  # global batch: split evenly over torchrun ranks
+    lr_lm: float = 5e-4  # language model, projector, embeddings, action head
+    lr_vision: float = 0.0  # the vision tower is frozen; features are precomputed once per frame
+    lr_fine: float = 5e-4  # FINE's modules and the head's FINE readout
+    warmup_steps: int = 50  # linear warm-up, then cosine decay to min_lr_ratio * peak
+    min_lr_ratio: float = 0.1
+    weight_decay: float = 0.01
+    betas: tuple[float, ...] = (0.9, 0.95)
+    grad_clip: float = 1.0
+    seed: int = 0
+    precision: str = "auto"  # auto = bf16 autocast on a GPU that supports it, else fp32
+    device: str = "auto"
+    log_every: int = 10
+    ckpt_every: int = 200
+    eval_every: int = 0  # 0 = only at the end (when a validation split is configured)
+    eval_batches: int = 16
+    keep_checkpoints: int = 2
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        def bad(name: str, msg: str) -> None:
+            raise ConfigError(f"train.{name}: {msg}")
+
+        if self.steps < 0:
+            bad("steps", f"must be >= 0 (0 = use epochs), got {self.steps}")
+        if self.steps == 0 and not self.epochs > 0:
+            bad("epochs", f"must be > 0 when train.steps=0, got {self.epochs}")
+        if self.batch_size < 1:
+            bad("batch_size", f"must be >= 1, got {self.batch_size}")
+        for name in ("lr_lm", "lr_fine"):
+            if not getattr(self, name) > 0:
+                bad(name, f"must be > 0, got {getattr(self, name)}")
+        if self.lr_vision != 0.0:
+            bad("lr_vision", "the vision tower is frozen in this trainer: batches carry f_enc features computed "
+                "once per frame, not pixels; keep 0 (fine-tuning the tower needs an online pixel loader)")
+        if self.warmup_steps < 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
+            bad("warmup_steps", "warmup_steps must be >= 0 and min_lr_ratio in [0, 1]")
+        if self.weight_decay < 0 or self.grad_clip < 0:
+            bad("weight_decay", "weight_decay and grad_clip must be >= 0 (grad_clip 0 = off)")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            bad("betas", f"must be two numbers in [0, 1), got {list(self.betas)}")
+        if self.precision not in PRECISIONS:
+            bad("precision", f"{self.precision!r} is not one of {list(PRECISIONS)}")
+        if self.device not in DEVICES:
+            bad("device", f"{self.device!r} is not one of {list(DEVICES)}")
+        for name in ("log_every", "ckpt_every", "eval_batches", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                bad(name, f"must be >= 1, got {getattr(self, name)}")
+        if self.eval_every < 0:
+            bad("eval_every", f"must be >= 0, got {self.eval_every}")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    source: str = "demonstrations"  # a key of finevln.train.sources.DATA_SOURCES
+    root: str = "data/embedded"  # demonstrations directory (VLN-CE episodes + LeRobot trajectories)
+    split: str = "train"
+    val_split: str = "val_seen"  # "" = no validation loss
+    budget: str = "D100"  # D30 / D70 / D100 from budgets_<split>.json next to the data; "" = all
+    store: str = ""  # prepared store directory (source "store"); "" = <root>/prepared
+    vision_tower: str = ""  # pretrained tower directory; "" = <root>/vision_tower
+    landmarks: str = "gt"  # landmark phrases for the in-memory source: the episode's ground truth
+    future_offset: int = 10  # k of t+ = min(t + k, T)
+    max_episodes: int = 0  # 0 = all (a cap for quick runs and tests)
+    synthetic: SyntheticDataConfig = field(default_factory=SyntheticDataConfig)
+
+    def __post_init__(self) -> None:
+        from finevln.train.sources import DATA_SOURCES
+
+        if self.source not in DATA_SOURCES:
+            raise ConfigError(f"data.source={self.source!r} is unknown; known data sources: {', '.join(DATA_SOURCES)}")
+        if self.future_offset < 1 or self.max_episodes < 0:
+            raise ConfigError("data.future_offset must be >= 1 and data.max_episodes >= 0")
+        if self.landmarks != "gt":
+            raise ConfigError(f"data.landmarks={self.landmarks!r}: the in-memory source supports 'gt'; parsed "
+                              "landmarks come from a prepared store (data.source=store)")
+
+    def tower_dir(self) -> Path:
+        return Path(self.vision_tower) if self.vision_tower else Path(self.root) / "vision_tower"
+
+    def store_dir(self) -> Path:
+        return Path(self.store) if self.store else Path(self.root) / "prepared"
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str = "experiment"
+    output_dir: str = ""  # "" = runs/<name>
+    data: DataConfig = field(default_factory=DataConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    fine: FineConfig = field(default_factory=FineConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        if not self.name or "/" in self.name:
+            raise ConfigError(f"name must be a non-empty string without '/', got {self.name!r}")
+
+    def run_dir(self) -> Path:
+        return Path(self.output_dir) if self.output_dir else Path("runs") / self.name
+
+    @property
+    def chunk(self) -> int:
+        """C of the batch: the discrete head's chunk or the trajectory head's."""
+        if self.backbone.name == "continuous":
+            return self.backbone.continuous.chunk
+        return self.backbone.discrete.chunk_size
+
+
+def load_experiment(path: str | Path | None = None, overrides: list[str] | None = None,
+                    data: dict[str, Any] | None = None) -> ExperimentConfig:
+    """YAML (with ``base:``) + ``section.field=value`` overrides -> a validated config."""
+    raw = load_yaml(path) if path is not None else dict(data or {})
+    if path is not None and "name" not in raw:
+        raw["name"] = Path(path).stem
+    raw = apply_overrides(raw, list(overrides or []))
+    return from_dict(ExperimentConfig, raw)
+
+
+# Fields that may differ between a checkpoint's config and the resuming run: they change
+# logging, not the optimisation trajectory.
+RESUME_MAY_DIFFER = ("train.log_every", "train.ckpt_every", "train.eval_every", "train.eval_batches",
+                     "train.keep_checkpoints", "train.progress", "output_dir")
+
+
+def config_differences(saved: dict[str, Any], current: ExperimentConfig) -> list[str]:
+    """Dotted fields whose values differ (ignoring ``RESUME_MAY_DIFFER``)."""
+    now = to_dict(current)
+    out: list[str] = []
+
+    def walk(a: Any, b: Any, prefix: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b)):
+                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+        elif a != b and prefix not in RESUME_MAY_DIFFER:
+            out.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
+
+    walk(saved, now, "")
+    return out

@@ -1,0 +1,294 @@
+"""The training loop: one flat function that reads top to bottom (nanoGPT style).
+
+``train(cfg)`` runs in one process or under ``torchrun --nproc_per_node N``; each rank takes
+``batch_size / N`` samples of every global batch (a ``DistributedSampler`` over one seeded
+permutation per epoch), DDP averages the gradients, so N ranks follow the one-process run.
+Resume is exact: model, optimizer, schedule, every RNG, and the data position (the sampler is
+a pure function of seed, epoch and step) come back from the latest checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import random
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import DistributedSampler
+
+from finevln.backbones import FinePolicy, build_policy
+from finevln.config import ConfigError, to_dict
+from finevln.data.batch import NavBatch
+from finevln.fine.schedule import LossWeights, loss_weights
+from finevln.train.checkpoint import (
+    latest_checkpoint, load_model_weights, load_rank_state, rng_state, save_checkpoint, set_rng_state,
+)
+from finevln.train.config import ExperimentConfig, config_differences
+from finevln.train.data import DataDims, NavDataset, collate_samples
+from finevln.train.distributed import (
+    DistInfo, any_rank, barrier, cleanup_distributed, mean_across_ranks, setup_distributed,
+)
+from finevln.train.logger import RunLogger
+from finevln.utils.io import atomic_write_json, read_json
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term became NaN or infinite; training stopped, the last good checkpoint is kept."""
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+class BatchStream:
+    """This rank's local batches, from global step ``start_step`` on, forever (epoch after epoch).
+
+    Global batch k of epoch e is ``perm_e[k*G:(k+1)*G]``; rank r takes every N-th index of
+    it (DistributedSampler's split), so the union over ranks is the one-process batch."""
+
+    def __init__(self, dataset: NavDataset, global_batch: int, info: DistInfo, seed: int, start_step: int = 0):
+        if global_batch % info.world_size:
+            raise ConfigError(f"train.batch_size={global_batch} is not divisible by the {info.world_size} ranks")
+        self.dataset = dataset
+        self.local = global_batch // info.world_size
+        self.sampler = DistributedSampler(dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True,
+                                          seed=seed, drop_last=True)
+        self.batches_per_epoch = len(self.sampler) // self.local
+        if self.batches_per_epoch < 1:
+            raise ConfigError(f"train.batch_size={global_batch} is larger than the {len(dataset)} training samples")
+        self.epoch, self.skip = divmod(start_step, self.batches_per_epoch)
+
+    def __iter__(self) -> Iterator[NavBatch]:
+        while True:
+            self.sampler.set_epoch(self.epoch)
+            indices = list(self.sampler)
+            for k in range(self.skip, self.batches_per_epoch):
+                chunk = indices[k * self.local : (k + 1) * self.local]
+                yield collate_samples([self.dataset[i] for i in chunk])
+            self.epoch, self.skip = self.epoch + 1, 0
+
+
+def total_steps_for(cfg: ExperimentConfig, batches_per_epoch: int) -> int:
+    if cfg.train.steps:
+        return cfg.train.steps
+    return max(1, math.ceil(cfg.train.epochs * batches_per_epoch))
+
+
+def lr_factor(step: int, total: int, warmup: int, min_ratio: float) -> float:
+    """Linear warm-up (capped at a tenth of training), then cosine decay to ``min_ratio``."""
+    warmup = min(warmup, total // 10)
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.device) -> torch.optim.Optimizer:
+    """AdamW with separate learning rates for the language model and for FINE; weight decay on
+    matrices only (biases, norms and single vectors are not decayed)."""
+    t = cfg.train
+    groups = []
+    for name, params in policy.parameter_groups().items():
+        lr = t.lr_lm if name == "lm" else t.lr_fine
+        decay = [p for p in params if p.ndim >= 2]
+        no_decay = [p for p in params if p.ndim < 2]
+        groups += [{"name": f"{name}", "params": decay, "lr": lr, "weight_decay": t.weight_decay},
+                   {"name": f"{name}_no_decay", "params": no_decay, "lr": lr, "weight_decay": 0.0}]
+    groups = [g for g in groups if g["params"]]
+    return torch.optim.AdamW(groups, betas=tuple(t.betas), fused=device.type == "cuda")
+
+
+def autocast_for(cfg: ExperimentConfig, device: torch.device) -> contextlib.AbstractContextManager:
+    use_bf16 = cfg.train.precision == "bf16" or (
+        cfg.train.precision == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported())
+    if not use_bf16:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+def check_dims(cfg: ExperimentConfig, dims: DataDims) -> None:
+    if dims.history_frames != cfg.backbone.vlm.history_frames:
+        raise ConfigError(f"data gives {dims.history_frames} history frames, backbone.vlm.history_frames="
+                          f"{cfg.backbone.vlm.history_frames}")
+    if dims.chunk < cfg.chunk:
+        raise ConfigError(f"data gives chunks of {dims.chunk}, the {cfg.backbone.name} head needs {cfg.chunk}")
+    if cfg.fine.enabled and dims.num_slots != cfg.fine.num_slots:
+        raise ConfigError(f"data gives {dims.num_slots} landmark slots, fine.num_slots={cfg.fine.num_slots}")
+    if cfg.fine.trains_aux and not dims.has_fine_targets:
+        raise ConfigError("fine.enabled=true trains L_exp and L_imp, but the data source has no FINE targets")
+
+
+def make_policy(cfg: ExperimentConfig, dims: DataDims) -> FinePolicy:
+    return build_policy(cfg.backbone, cfg.fine, feature_dim=dims.feature_dim, grid_hw=dims.grid_hw,
+                        text_dim=dims.text_dim, semantic_dim=dims.semantic_dim, geometric_dim=dims.geometric_dim)
+
+
+def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.Optimizer,
+               scheduler: torch.optim.lr_scheduler.LRScheduler, weights: LossWeights, step: int,
+               cfg: ExperimentConfig, info: DistInfo, autocast: Any) -> dict[str, float]:
+    model.train()
+    with autocast:
+        out = model(batch, phase=weights.phase)
+    terms = {"action": out.action_loss, "exp": out.aux["exp"], "imp": out.aux["imp"]}
+    bad = [name for name, v in terms.items() if not torch.isfinite(v.detach()).all()]
+    if any_rank(bool(bad), info):
+        what = ", ".join(f"L_{n} = {float(terms[n])}" for n in bad) or "a loss term on another rank"
+        raise NonFiniteLossError(f"step {step}: non-finite loss ({what}); stopped, the last good checkpoint is kept")
+    # Eq. (total): L_total = w_a L_action + w_e L_exp + w_i L_imp
+    loss = weights.w_a * out.action_loss + weights.w_e * out.aux["exp"] + weights.w_i * out.aux["imp"]
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip if cfg.train.grad_clip > 0 else float("inf"))
+    if any_rank(not bool(torch.isfinite(grad_norm)), info):
+        raise NonFiniteLossError(f"step {step}: non-finite gradient norm ({float(grad_norm)}); stopped, the last "
+                                 "good checkpoint is kept")
+    lrs = {f"lr_{g['name']}": g["lr"] for g in optimizer.param_groups if not g["name"].endswith("_no_decay")}
+    optimizer.step()
+    scheduler.step()
+    metrics = {"loss": float(loss.detach()), "L_action": float(out.action_loss.detach()), "L_exp": float(out.aux["exp"].detach()),
+               "L_imp": float(out.aux["imp"].detach()), "w_a": weights.w_a, "w_e": weights.w_e, "w_i": weights.w_i,
+               "phase": weights.phase, "grad_norm": float(grad_norm), **lrs}
+    metrics.update({k: float(v) for k, v in out.parts.items()})
+    return metrics
+
+
+@torch.no_grad()
+def evaluate(policy: FinePolicy, dataset: NavDataset, cfg: ExperimentConfig, device: torch.device,
+             autocast: Any, phase: int) -> dict[str, float]:
+    """Mean losses over the first ``eval_batches`` batches of ``dataset`` in a fixed order, under a
+    forked RNG (the flow head draws noise), so evaluating never perturbs training."""
+    policy.eval()
+    sums: dict[str, float] = {}
+    n_batches = 0
+    local = cfg.train.batch_size
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(cfg.train.seed + 7919)
+        for k in range(min(cfg.train.eval_batches, math.ceil(len(dataset) / local))):
+            idx = range(k * local, min(len(dataset), (k + 1) * local))
+            batch = collate_samples([dataset[i] for i in idx]).to(device)
+            with autocast:
+                out = policy(batch, phase=phase)
+            values = {"L_action": out.action_loss, "L_exp": out.aux["exp"], "L_imp": out.aux["imp"], **out.parts}
+            for key, v in values.items():
+                sums[key] = sums.get(key, 0.0) + float(v)
+            n_batches += 1
+    policy.train()
+    return {k: v / max(1, n_batches) for k, v in sums.items()}
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    steps: int
+    checkpoint: Path | None
+    last: dict[str, float]
+    eval: dict[str, float]
+
+
+def train(cfg: ExperimentConfig, *, resume: bool = True,
+          datasets: tuple[NavDataset, NavDataset | None] | None = None) -> TrainResult:
+    """Train ``cfg``; ``datasets`` overrides the configured data source (train, val)."""
+    from tqdm.auto import tqdm
+
+    info = setup_distributed(cfg.train.device)
+    device = info.device
+    run_dir = cfg.run_dir()
+    try:
+        if datasets is None:
+            from finevln.train.sources import build_datasets
+
+            datasets = build_datasets(cfg)
+        train_set, val_set = datasets
+        dims = train_set.dims
+        check_dims(cfg, dims)
+
+        seed_everything(cfg.train.seed)  # identical initial weights on every rank
+        policy = make_policy(cfg, dims)
+        policy.backbone.set_action_frequencies(train_set.action_counts())
+        policy.to(device)
+        optimizer = build_optimizer(policy, cfg, device)
+        stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed)
+        total_steps = total_steps_for(cfg, stream.batches_per_epoch)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda s: lr_factor(s, total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
+        logger = RunLogger(run_dir, enabled=info.is_main)
+
+        start_step = 0
+        ckpt = latest_checkpoint(run_dir) if resume else None
+        if ckpt is not None:
+            saved = read_json(ckpt / "config.json")
+            diffs = config_differences(saved, cfg)
+            if diffs:
+                raise ConfigError(f"{ckpt}: checkpoint was trained with another config; refusing to resume. "
+                                  "Differences: " + "; ".join(diffs[:10]) + ". Use another output_dir or --no-resume.")
+            load_model_weights(policy, ckpt)
+            state = load_rank_state(ckpt, info.rank)
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            set_rng_state(state["rng"])
+            start_step = int(state["step"])
+            logger.truncate(start_step)
+        else:
+            seed_everything(cfg.train.seed + 1000 * info.rank)  # per-rank seeds for noise / dropout
+        if info.is_main:
+            atomic_write_json(run_dir / "run.json", {
+                "config": to_dict(cfg), "dims": to_dict(dims), "world_size": info.world_size,
+                "total_steps": total_steps, "batches_per_epoch": stream.batches_per_epoch,
+                "train_samples": len(train_set), "resumed_from": start_step})
+        stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed, start_step)
+        model: torch.nn.Module = policy
+        if info.enabled:
+            model = torch.nn.parallel.DistributedDataParallel(
+                policy, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False)
+        autocast = autocast_for(cfg, device)
+        meta = {"dims": to_dict(dims), "total_steps": total_steps, "backbone": cfg.backbone.name,
+                "fine_enabled": cfg.fine.enabled}
+
+        def checkpoint(step: int) -> Path:
+            rank_state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                          "rng": rng_state(), "step": step}
+            return save_checkpoint(run_dir, step, policy, cfg, rank_state=rank_state, rank=info.rank,
+                                   world_size=info.world_size, meta=meta, keep=cfg.train.keep_checkpoints,
+                                   barrier=lambda: barrier(info))
+
+        last: dict[str, float] = {}
+        eval_metrics: dict[str, float] = {}
+        path = ckpt
+        bar = tqdm(total=total_steps, initial=start_step, disable=not (info.is_main and cfg.train.progress),
+                   desc=cfg.name, dynamic_ncols=True)
+        batches = iter(stream)
+        window_start, window_samples = time.time(), 0
+        for step in range(start_step, total_steps):
+            batch = next(batches).to(device)
+            weights = loss_weights(step, total_steps, cfg.fine)
+            metrics = train_step(model, batch, optimizer, scheduler, weights, step, cfg, info, autocast)
+            window_samples += cfg.train.batch_size
+            bar.update(1)
+            if (step + 1) % cfg.train.log_every == 0 or step == start_step or step + 1 == total_steps:
+                metrics = mean_across_ranks(metrics, info)
+                elapsed = max(1e-9, time.time() - window_start)
+                metrics.update({"epoch": (step + 1) / stream.batches_per_epoch, "samples_per_s": window_samples / elapsed})
+                window_start, window_samples = time.time(), 0
+                logger.log(step + 1, metrics)
+                bar.set_postfix(loss=f"{metrics['loss']:.4f}", act=f"{metrics['L_action']:.4f}")
+            last = metrics
+            done = step + 1 == total_steps
+            if val_set is not None and info.is_main and (done or (cfg.train.eval_every and (step + 1) % cfg.train.eval_every == 0)):
+                eval_metrics = evaluate(policy, val_set, cfg, device, autocast, weights.phase)
+                logger.log(step + 1, eval_metrics, prefix="eval")
+            barrier(info)
+            if (step + 1) % cfg.train.ckpt_every == 0 or done:
+                path = checkpoint(step + 1)
+        bar.close()
+        logger.close()
+        return TrainResult(run_dir=run_dir, steps=total_steps, checkpoint=path, last=last, eval=eval_metrics)
+    finally:
+        cleanup_distributed()
