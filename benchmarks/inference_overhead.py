@@ -1,0 +1,225 @@
+"""What FINE costs at inference: latency of a backbone forward with the S + 1 FINE tokens vs
+without (same backbone, same inputs, timed side by side in one run), and the parameters the
+exported ``FineInference`` adds, as a count and as a share of
+
+(a) a self-contained Llama of the embedded default's size (hidden 256, 4 layers, 4 heads,
+    SwiGLU 704, MiniLM vocabulary, ~100 context tokens; random weights), and
+(b) a Qwen2.5-VL-7B-sized transformers model built on the meta device (no weights):
+    text hidden 3584, 28 layers, vocab 152064, plus its vision tower; FINE at H = 3584.
+
+Paper figures (Sec. Real-World Evaluation Setup, Sec. Training and Inference): 5 ms overhead
+over a 95.72 ms end-to-end step on an RTX 5090, about 143M parameters, about 1.7% of 8B.
+
+Prints a Markdown table, then one JSON line. ``--qwen-latency`` also times the 7B-sized
+language model with random bf16 weights (needs a CUDA GPU with ~20 GB free).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import torch
+
+from finevln.fine import FineConfig, FineModule, isolation_mask
+
+PAPER = {"overhead_ms": 5.0, "step_ms": 95.72, "fine_params": 143e6, "share_of_8b": 0.017,
+         "sgad_params": 45.6e6}
+EMBEDDED = dict(hidden=256, layers=4, heads=4, ffn=704, vocab=30522, text_dim=384, feature_dim=128,
+                grid=(8, 8))
+QWEN_TEXT = dict(hidden_size=3584, num_hidden_layers=28, intermediate_size=18944, num_attention_heads=28,
+                 num_key_value_heads=4, vocab_size=152064, tie_word_embeddings=False)
+QWEN_VISION = dict(depth=32, hidden_size=1280, intermediate_size=3420, out_hidden_size=3584, num_heads=16)
+
+
+def fine_inference(hidden: int, text_dim: int, feature_dim: int, grid, heads: int, device, dtype, **cfg_kw):
+    torch.manual_seed(0)
+    cfg = FineConfig(oae_heads=heads, qpool_heads=heads, **cfg_kw)
+    module = FineModule(cfg, hidden, text_dim, feature_dim, feature_dim, 16, grid_hw=grid)
+    return module.export_for_inference().to(device=device, dtype=dtype), module
+
+
+def fine_inputs(cfg: FineConfig, batch, num_visual, grid, text_dim, feature_dim, hidden, device, dtype):
+    g = torch.Generator().manual_seed(1)
+    s = cfg.num_slots
+    out = dict(
+        landmark_text=torch.randn(batch, s, text_dim, generator=g),
+        landmark_valid=torch.arange(s).unsqueeze(0).expand(batch, -1) < 3,  # M = 3 landmarks
+        visual_tokens=torch.randn(batch, num_visual, hidden, generator=g),
+        frozen_features=torch.randn(batch, grid[0] * grid[1], feature_dim, generator=g),
+    )
+    return {k: v.to(device=device, dtype=dtype if v.is_floating_point() else v.dtype) for k, v in out.items()}
+
+
+def _sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+@torch.no_grad()
+def time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype) -> dict:
+    """Median wall time of one LM forward without FINE and of make_tokens + mask + LM forward
+    with FINE, interleaved (alternating order) so drift hits both equally."""
+    hidden = inputs["visual_tokens"].shape[-1]
+    batch = inputs["visual_tokens"].shape[0]
+    context = torch.randn(batch, context_len, hidden, generator=torch.Generator().manual_seed(2)).to(device, dtype)
+    pad = torch.ones(batch, context_len, dtype=torch.bool, device=device)
+
+    def plain():
+        mask = isolation_mask(pad, 0, 0, causal=True, dtype=dtype)  # the same 4-D mask path
+        return lm(inputs_embeds=context, attention_mask=mask, use_cache=False).last_hidden_state
+
+    def with_fine():
+        tokens = fine.make_tokens(**inputs)
+        mask = fine.extend_attention_mask(pad, causal=True, dtype=dtype)
+        return lm(inputs_embeds=torch.cat([context, tokens], 1), attention_mask=mask,
+                  use_cache=False).last_hidden_state
+
+    def once(fn) -> float:
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        return (time.perf_counter() - t0) * 1e3
+
+    def tokens_only():  # the FINE initialisers alone (OAE + QPool + mask)
+        fine.make_tokens(**inputs)
+        fine.extend_attention_mask(pad, causal=True, dtype=dtype)
+
+    for _ in range(warmup):
+        once(plain), once(with_fine), once(tokens_only)
+    base, fine_t, tok_t = [], [], []
+    for r in range(reps):
+        for fn, sink in ((plain, base), (with_fine, fine_t))[:: 1 if r % 2 == 0 else -1]:
+            sink.append(once(fn))
+        tok_t.append(once(tokens_only))
+    b, f = statistics.median(base), statistics.median(fine_t)
+    ratios = sorted(y / x for x, y in zip(base, fine_t))
+    return {"base_ms": b, "fine_ms": f, "overhead_ms": f - b, "ratio": f / b,
+            "make_tokens_ms": statistics.median(tok_t),
+            "ratio_p10": ratios[len(ratios) // 10], "ratio_p90": ratios[(9 * len(ratios)) // 10],
+            "context_tokens": context_len, "fine_tokens": fine.num_tokens, "reps": reps}
+
+
+def small_llama(device, dtype):
+    import transformers
+
+    torch.manual_seed(0)
+    cfg = transformers.LlamaConfig(
+        hidden_size=EMBEDDED["hidden"], num_hidden_layers=EMBEDDED["layers"],
+        num_attention_heads=EMBEDDED["heads"], num_key_value_heads=EMBEDDED["heads"],
+        intermediate_size=EMBEDDED["ffn"], vocab_size=EMBEDDED["vocab"], max_position_embeddings=1024,
+        attn_implementation="sdpa")
+    return transformers.LlamaModel(cfg).to(device=device, dtype=dtype).eval()
+
+
+def count(module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def qwen_sized_counts(mlp_ratios) -> dict:
+    """Parameter counts on the meta device: the Qwen2.5-VL-7B-sized model and FINE at H = 3584
+    (text width = the VLM's own input embeddings, f_enc = the merged vision features)."""
+    import transformers
+
+    cfg = transformers.Qwen2_5_VLConfig(text_config=QWEN_TEXT, vision_config=QWEN_VISION,
+                                        tie_word_embeddings=False)
+    with torch.device("meta"):
+        vlm = transformers.Qwen2_5_VLForConditionalGeneration(cfg)
+    total, vision = count(vlm), count(vlm.model.visual)
+    h = QWEN_TEXT["hidden_size"]
+    rows = []
+    for ratio in mlp_ratios:
+        with torch.device("meta"):
+            fine = FineModule(FineConfig(oae_heads=28, qpool_heads=28, mlp_ratio=ratio, sgad_width=1024,
+                                         sgad_depth=2, sgad_heads=16),
+                              h, h, QWEN_VISION["out_hidden_size"], QWEN_VISION["out_hidden_size"], 2048,
+                              grid_hw=(28, 37))  # a 518 x 392 frame at patch 14 (VGGT's grid)
+        c = fine.count_parameters()
+        rows.append({"mlp_ratio": ratio, **c, "share": c["inference_total"] / total})
+    return {"vlm_params": total, "vision_params": vision, "rows": rows}
+
+
+@torch.no_grad()
+def qwen_latency(reps, warmup, context_len) -> dict:
+    import transformers
+
+    if not torch.cuda.is_available():
+        raise SystemExit("--qwen-latency needs a CUDA GPU")
+    dtype, device = torch.bfloat16, "cuda"
+    with torch.device(device):
+        lm = transformers.Qwen2Model(transformers.Qwen2Config(**QWEN_TEXT, attn_implementation="sdpa")).to(dtype).eval()
+    fine, module = fine_inference(3584, 3584, 3584, (16, 16), 28, device, dtype)
+    inputs = fine_inputs(module.cfg, 1, 256, (16, 16), 3584, 3584, 3584, device, dtype)
+    return time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--reps", type=int, default=100)
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--context", type=int, default=100, help="context tokens of the embedded-size backbone")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--qwen-latency", action="store_true")
+    ap.add_argument("--qwen-context", type=int, default=1024)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    dtype = torch.float32
+
+    lm = small_llama(args.device, dtype)
+    e = EMBEDDED
+    fine, module = fine_inference(e["hidden"], e["text_dim"], e["feature_dim"], e["grid"], e["heads"],
+                                  args.device, dtype)
+    inputs = fine_inputs(module.cfg, 1, e["grid"][0] * e["grid"][1], e["grid"], e["text_dim"],
+                         e["feature_dim"], e["hidden"], args.device, dtype)
+    lat = time_side_by_side(lm, fine, inputs, args.context, args.reps, args.warmup, args.device, dtype)
+    small_counts = module.count_parameters()
+    small = {**lat, "backbone_params": count(lm), **{f"fine_{k}": v for k, v in small_counts.items()},
+             "share": small_counts["inference_total"] / count(lm), "device": args.device, "threads": args.threads}
+    big = qwen_sized_counts([4.0, 2.0, 1.0])
+    if args.qwen_latency:
+        big["latency"] = qwen_latency(args.reps, args.warmup, args.qwen_context)
+
+    default = big["rows"][0]
+    print("## FINE inference overhead\n")
+    print("| measure | this run | paper |")
+    print("| --- | --- | --- |")
+    print(f"| (a) embedded-size Llama forward, {args.context} context tokens, no FINE | {lat['base_ms']:.2f} ms | "
+          f"{PAPER['step_ms'] - PAPER['overhead_ms']:.2f} ms (8B, RTX 5090, end to end) |")
+    print(f"| (a) same + {lat['fine_tokens']} FINE tokens (make_tokens + mask + forward) | {lat['fine_ms']:.2f} ms | "
+          f"{PAPER['step_ms']:.2f} ms |")
+    print(f"| (a) overhead | {lat['overhead_ms']:+.2f} ms, x{lat['ratio']:.3f} "
+          f"(p10-p90 x{lat['ratio_p10']:.3f}-x{lat['ratio_p90']:.3f}) | +{PAPER['overhead_ms']:.0f} ms, "
+          f"x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
+    print(f"| (a) of which make_tokens + mask alone | {lat['make_tokens_ms']:.2f} ms | - |")
+    print(f"| (a) FINE inference params / backbone | {small_counts['inference_total'] / 1e6:.2f}M / "
+          f"{count(lm) / 1e6:.2f}M = {100 * small['share']:.1f}% | - |")
+    print(f"| (b) FINE inference params at H = 3584 (mlp_ratio 4, default) | {default['inference_total'] / 1e6:.1f}M "
+          f"= {100 * default['share']:.2f}% of {big['vlm_params'] / 1e9:.2f}B | "
+          f"{PAPER['fine_params'] / 1e6:.0f}M = {100 * PAPER['share_of_8b']:.1f}% of 8B |")
+    print(f"| (b) SGAD (width 1024, depth 2; training only) | {default['sgad'] / 1e6:.1f}M | "
+          f"{PAPER['sgad_params'] / 1e6:.1f}M |")
+    if "latency" in big:
+        q = big["latency"]
+        print(f"| (b) 7B-sized LM forward, {q['context_tokens']} tokens, bf16: no FINE / FINE | "
+              f"{q['base_ms']:.2f} / {q['fine_ms']:.2f} ms (x{q['ratio']:.3f}) | 90.72 / 95.72 ms |")
+    print("\n| H = 3584, mlp_ratio | slots + OAE | QPool | inference total | share | SGAD | P_imp + target proj |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for row in big["rows"]:
+        print(f"| {row['mlp_ratio']:g} | {row['slots_oae'] / 1e6:.1f}M | {row['qpool'] / 1e6:.1f}M | "
+              f"{row['inference_total'] / 1e6:.1f}M | {100 * row['share']:.2f}% | {row['sgad'] / 1e6:.1f}M | "
+              f"{row['p_imp'] / 1e6:.1f}M |")
+    print(f"\nThe Qwen2.5-VL-7B-sized model has {big['vlm_params'] / 1e9:.3f}B parameters "
+          f"({big['vision_params'] / 1e6:.0f}M in the vision tower). Latency (a) is measured on "
+          f"{args.device} with {args.threads} thread(s), batch 1, median of {args.reps} interleaved runs.\n")
+    print(json.dumps({"benchmark": "inference_overhead", "embedded": small, "qwen2_5_vl_7b_sized": big,
+                      "paper": PAPER}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
