@@ -129,3 +129,63 @@ def tiny_tower(seed: int = 0, width: int = 16):
     cfg = VisionTowerConfig(image_size=32, grid=8, width=width, depth=1, heads=2, stem_channels=(4, 8))
     tower = VisionTower(cfg).eval().requires_grad_(False)
     return VisionTowerTeacher(tower, identity=f"tiny-random-tower-{seed}")
+
+
+class ToySource:
+    """A ``DemonstrationSource`` over toy-env demonstrations. ``corrupt``: episode ids whose
+    RGB frames fail to load (as a truncated JPEG would)."""
+
+    def __init__(self, episodes: list[Episode], corrupt: tuple[str, ...] = ()) -> None:
+        self.episodes = episodes
+        self.corrupt = set(corrupt)
+        self.loads = 0
+
+    def demonstration(self, episode_id: str) -> Demonstration:
+        ep = next((e for e in self.episodes if e.episode_id == episode_id), None)
+        if ep is None:
+            raise KeyError(f"episode {episode_id} does not exist")
+        self.loads += 1
+        demo = record_demo(ToyEnv(), ep)
+        if episode_id in self.corrupt:
+            def broken():
+                raise OSError(f"videos/chunk-000/episode_{episode_id}_3.jpg: image file is truncated")
+            demo._rgb, demo._load_rgb = None, broken
+        return demo
+
+
+def toy_episodes(n: int = 3) -> list[Episode]:
+    """n route-following episodes (start offsets vary the frames), plus one whose instruction
+    names no landmark and one that names three (more than a 2-slot store holds)."""
+    eps = [make_episode(f"ep{k}", start=(0.1 * k, 0.0, 0.05 * k)) for k in range(n)]
+    eps.append(make_episode("nolm", instruction="go forward, turn left, then stop", landmark_ids=()))
+    eps.append(make_episode("many", instruction="pass the red box, the blue ball and the green key",
+                            landmark_ids=(11, 12, 13)))
+    return eps
+
+
+_TEXT: dict = {}
+
+
+def minilm():
+    """The real MiniLM encoder and tokenizer, loaded once per test session."""
+    if not _TEXT:
+        from finevln.data.text import MiniLMTextEncoder, load_tokenizer
+
+        _TEXT["encoder"], _TEXT["tokenizer"] = MiniLMTextEncoder(), load_tokenizer()
+    return _TEXT["encoder"], _TEXT["tokenizer"]
+
+
+def toy_components(world_model: bool = True, semantic=None):
+    from finevln.data.counterfactuals import SimulatorWorldModel
+    from finevln.data.detection import SimulatorDetector
+    from finevln.data.geometry import DepthGeometryTeacher
+    from finevln.data.parsing import GroundTruthParser
+    from finevln.data.prepare import Components
+
+    encoder, tokenizer = minilm()
+    gt = GroundTruthParser()
+    return Components(
+        parse=lambda ep: gt.parse(ep.instruction, ep), detector=SimulatorDetector(),
+        semantic=semantic or tiny_tower(), geometry=DepthGeometryTeacher(), text_encoder=encoder,
+        tokenizer=tokenizer, world_model=SimulatorWorldModel(ToyEnv()) if world_model else None,
+        identities={"parser": "gt-v1"})

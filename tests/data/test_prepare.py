@@ -1,0 +1,144 @@
+import filecmp
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from finevln.data.counterfactuals import CounterfactualConfig, counterfactual_actions
+from finevln.data.prepare import PrepareConfig, prepare_split, shard_block
+from finevln.data.store import SplitStore, StoreError, read_chunk
+from finevln.data.targets import TargetConfig, pool_patches
+
+from prep_helpers import ToySource, tiny_tower, toy_components, toy_episodes
+
+CFG = PrepareConfig(targets=TargetConfig(max_slots=2, grid_hw=(8, 8)), parser="gt")
+
+
+class CountingTeacher:
+    """Wraps f_enc and counts the frames it encodes."""
+
+    def __init__(self, inner):
+        self.inner, self.frames = inner, 0
+        self.dim, self.grid_hw, self.identity = inner.dim, inner.grid_hw, inner.identity
+
+    def encode(self, rgb):
+        self.frames += len(rgb)
+        return self.inner.encode(rgb)
+
+
+def _tree(path: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    teacher = CountingTeacher(tiny_tower())
+    source = ToySource(toy_episodes(3), corrupt=("ep2",))
+    report = prepare_split(source, out, "train", CFG, toy_components(semantic=teacher), data_root="toy", progress=False)
+    return out, report, teacher, source
+
+
+def test_manifest_counts_and_skips(full):
+    out, report, teacher, source = full
+    m = report.manifest
+    assert m is not None and (out / "train" / "manifest.json").exists()
+    c = m["counts"]
+    assert c["episodes_total"] == 5 and c["episodes_kept"] == 4
+    assert c["episodes_skipped"] == {"corrupt_frames": 1}
+    assert "truncated" in m["skipped_episodes"][0]["detail"] and m["skipped_episodes"][0]["episode_id"] == "ep2"
+    assert c["episode_flags"]["no_landmark"] == 1 and c["episode_flags"]["landmarks_beyond_max_slots"] == 1
+    assert c["targets"]["instructions_without_landmark"] == 1
+    assert c["targets"]["landmarks_dropped_beyond_max_slots"] == 1  # "many" names 3, the store holds 2
+    assert all(sum(d.values()) == c["steps"] for d in c["targets"]["per_slot"])
+    assert c["frames"] == sum(e["num_frames"] for e in m["episodes"]) == c["steps"]
+    assert c["counterfactual"]["negatives"] > 0
+    assert set(m["identities"]) >= {"parser", "detector", "semantic_teacher", "geometry_teacher", "world_model"}
+    # f_enc ran once per demonstration frame, plus once per kept counterfactual frame.
+    assert teacher.frames == c["frames"] + c["counterfactual"]["negatives"]
+
+
+def test_chunk_contents_follow_the_rules(full):
+    out, report, _, _ = full
+    arrays, meta = read_chunk(SplitStore(out, "train").chunk_path("ep0"))
+    n = meta["num_frames"]
+    assert arrays["semantic"].dtype == np.float16 and arrays["semantic"].shape[:2] == (n, 64)
+    assert meta["phrases"] == ["red box", "blue ball"]
+    # y = masked mean of f_enc(o_t+) over B_{t+, j(i)} (float16 storage tolerance).
+    ok = arrays["positive_frame"] >= 0
+    assert ok.any()
+    y = pool_patches(arrays["semantic"][arrays["positive_frame"][ok]], arrays["positive_patch_mask"][ok])
+    assert np.allclose(arrays["positive"][ok].astype(np.float32), y, atol=2e-3)
+    # Future frames are at or after t+ = min(t + 10, T).
+    t = np.arange(n)[:, None]
+    ff = arrays["future_frame"]
+    assert ((ff == -1) | (ff >= np.minimum(t + 10, n - 1))).all()
+    # Counterfactual negatives only after divergence.
+    cfc = CounterfactualConfig()
+    for step in range(n):
+        seq, keep_from = counterfactual_actions(arrays["actions"], step, cfc)
+        for k in np.nonzero(arrays["counterfactual_valid"][step])[0]:
+            assert arrays["counterfactual_step"][step, k] > step + keep_from
+    nolm, _ = read_chunk(SplitStore(out, "train").chunk_path("nolm"))
+    assert not nolm["landmark_valid"].any() and (nolm["positive_frame"] == -1).all()
+    assert not nolm["counterfactual_valid"].any() and len(nolm["instruction_ids"]) > 3
+
+
+def test_interrupted_run_resumes_to_identical_bytes(full, tmp_path):
+    ref, _, _, _ = full
+
+    class Interrupting(ToySource):
+        def demonstration(self, episode_id):
+            if self.loads == 2:
+                raise KeyboardInterrupt  # as Ctrl-C or a dying job would
+            return super().demonstration(episode_id)
+
+    comps = toy_components()
+    with pytest.raises(KeyboardInterrupt):
+        prepare_split(Interrupting(toy_episodes(3), corrupt=("ep2",)), tmp_path, "train", CFG, comps,
+                      data_root="toy", progress=False)
+    assert not (tmp_path / "train" / "manifest.json").exists()
+    assert len(list((tmp_path / "train" / "chunks").iterdir())) == 2
+    source = ToySource(toy_episodes(3), corrupt=("ep2",))
+    report = prepare_split(source, tmp_path, "train", CFG, comps, data_root="toy", progress=False)
+    assert report.done_before == 2 and source.loads == 3  # only the rest was prepared
+    assert _tree(tmp_path) == _tree(ref)
+
+
+def test_shards_together_equal_one_run(full, tmp_path):
+    ref, _, _, _ = full
+    comps = toy_components()
+    ids = [e.episode_id for e in toy_episodes(3)]
+    assert sum((shard_block(ids, (i, 3)) for i in range(3)), []) == ids
+    r0 = prepare_split(ToySource(toy_episodes(3), ("ep2",)), tmp_path, "train", CFG, comps, data_root="toy",
+                       shard=(1, 2), progress=False)
+    assert r0.manifest is None  # the other shard is not done yet
+    r1 = prepare_split(ToySource(toy_episodes(3), ("ep2",)), tmp_path, "train", CFG, comps, data_root="toy",
+                       shard=(0, 2), progress=False)
+    assert r1.manifest is not None
+    assert _tree(tmp_path) == _tree(ref)
+
+
+def test_resume_with_another_config_is_refused(full, tmp_path):
+    comps = toy_components(world_model=False)
+    prepare_split(ToySource(toy_episodes(1)), tmp_path, "train", CFG, comps, progress=False, max_episodes=1)
+    other = PrepareConfig(targets=TargetConfig(max_slots=3), parser="gt")
+    with pytest.raises(StoreError, match="different config"):
+        prepare_split(ToySource(toy_episodes(1)), tmp_path, "train", other, comps, progress=False)
+
+
+def test_detector_failure_is_a_counted_skip_and_endpoint_down_aborts(tmp_path):
+    comps = toy_components(world_model=False)
+
+    def bad_parse(ep):
+        if ep.episode_id == "ep0":
+            raise ValueError("answer is not a JSON list")
+        if ep.episode_id == "ep1":
+            raise RuntimeError("llm parser: http://127.0.0.1:9 failed after 4 tries: endpoint unreachable")
+        return ["red box"]
+
+    comps.parse = bad_parse
+    with pytest.raises(RuntimeError, match="unreachable"):
+        prepare_split(ToySource(toy_episodes(2)), tmp_path, "train", CFG, comps, progress=False)
+    skip = SplitStore(tmp_path, "train").skip_path("ep0")
+    assert skip.exists() and "JSON" in skip.read_text()  # finished work (the skip record) is kept

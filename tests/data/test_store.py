@@ -1,0 +1,100 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from finevln.data.prepare import PrepareConfig, prepare_split
+from finevln.data.store import (
+    CHUNK_ARRAYS,
+    SplitStore,
+    StoreError,
+    check_store,
+    chunk_stem,
+    encode_chunk,
+    read_chunk,
+)
+from finevln.data.targets import TargetConfig
+
+from prep_helpers import ToySource, toy_components, toy_episodes
+
+CFG = PrepareConfig(targets=TargetConfig(max_slots=2), parser="gt")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    out = tmp_path_factory.mktemp("store")
+    prepare_split(ToySource(toy_episodes(2)), out, "train", CFG, toy_components(), data_root="toy", progress=False)
+    return out
+
+
+@pytest.fixture
+def copy(store, tmp_path):
+    shutil.copytree(store, tmp_path / "s")
+    return tmp_path / "s"
+
+
+def test_check_passes_on_a_fresh_store(store):
+    assert check_store(store) == {"train": []}
+    assert check_store(store / "train") == {"train": []}  # the split directory itself
+    m = SplitStore(store, "train").manifest()
+    assert m["counts"]["store_bytes"] == sum(e["bytes"] for e in m["episodes"])
+    assert m["code_version"].startswith("0.") and len(m["config_hash"]) == 16
+
+
+def test_check_catches_a_flipped_byte(copy):
+    chunk = copy / "train" / "chunks" / "ep1.safetensors"
+    data = bytearray(chunk.read_bytes())
+    data[-10] ^= 0xFF  # inside the array data: still a valid safetensors file
+    chunk.write_bytes(bytes(data))
+    problems = check_store(copy)["train"]
+    assert len(problems) == 1 and "ep1.safetensors" in problems[0] and "SHA-256" in problems[0]
+
+
+def test_check_catches_truncation_deletion_and_bad_counts(copy):
+    chunks = copy / "train" / "chunks"
+    (chunks / "ep0.safetensors").write_bytes((chunks / "ep0.safetensors").read_bytes()[:100])
+    (chunks / "many.safetensors").unlink()
+    manifest = copy / "train" / "manifest.json"
+    m = json.loads(manifest.read_text())
+    m["counts"]["frames"] += 1
+    manifest.write_text(json.dumps(m))
+    problems = "\n".join(check_store(copy)["train"])
+    assert "ep0.safetensors: size" in problems
+    assert "many.safetensors: chunk listed in the manifest is missing" in problems
+    assert "counts.frames" in problems
+
+
+def test_unfinished_or_missing_store_says_what_to_do(tmp_path):
+    prepare_split(ToySource(toy_episodes(1)), tmp_path, "train", CFG, toy_components(world_model=False),
+                  progress=False, max_episodes=1)
+    with pytest.raises(StoreError, match="rerun finevln prepare"):
+        SplitStore(tmp_path, "train").manifest()
+    assert "rerun finevln prepare" in check_store(tmp_path)["train"][0]
+    with pytest.raises(StoreError, match="run finevln prepare first"):
+        SplitStore(tmp_path, "val_unseen").manifest()
+    assert "no prepared split" in check_store(tmp_path / "nothing")[str(tmp_path / "nothing")][0]
+
+
+def test_chunk_encoding_is_deterministic_and_checked(tmp_path):
+    shapes = {"T1": 3, "S": 2, "Np": 4, "Ds": 5, "Dg": 2, "Dt": 3, "K": 2, "Li": 4}
+    arrays = {name: np.zeros(tuple(int(s) if s.isdigit() else shapes[s] for s in spec), dtype)
+              for name, (dtype, spec) in CHUNK_ARRAYS.items()}
+    meta = {"b": 1, "a": [1, 2], "num_frames": 3}
+    assert encode_chunk(arrays, meta) == encode_chunk(dict(reversed(list(arrays.items()))), dict(reversed(meta.items())))
+    path = tmp_path / "c.safetensors"
+    path.write_bytes(encode_chunk(arrays, meta))
+    back, meta_back = read_chunk(path)
+    assert meta_back == meta and back["future_patch_mask"].dtype == bool
+    with pytest.raises(ValueError, match="missing arrays: semantic"):
+        encode_chunk({k: v for k, v in arrays.items() if k != "semantic"}, meta)
+    path.write_bytes(b"not a chunk")
+    with pytest.raises(StoreError, match="c.safetensors: not a readable chunk"):
+        read_chunk(path)
+
+
+def test_chunk_stem_is_a_safe_file_name():
+    assert chunk_stem("ep_0001") == "ep_0001"
+    odd = chunk_stem("mp3d/17DRP5sb8fy/ep 1")
+    assert "/" not in odd and " " not in odd and odd != chunk_stem("mp3d/17DRP5sb8fy/ep_1")
+    assert not chunk_stem("..").startswith(".")
