@@ -1,0 +1,47 @@
+"""``finevln train CONFIG [section.field=value ...]``: train a policy (baseline or FINE).
+
+Runs in one process, or under ``torchrun --nproc_per_node N -m finevln train CONFIG``. Reruns
+resume from the run's latest checkpoint (exactly: same losses as an uninterrupted run)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+HELP = __doc__
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", help="experiment YAML (experiments/*.yaml)")
+    parser.add_argument("overrides", nargs="*", help="dotted overrides, e.g. train.steps=200 fine.enabled=false")
+    parser.add_argument("--no-resume", action="store_true", help="start from scratch even if checkpoints exist")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def run(args: argparse.Namespace) -> int:
+    from finevln.config import ConfigError, to_dict
+    from finevln.train.config import load_experiment
+
+    try:
+        cfg = load_experiment(args.config, args.overrides)
+    except ConfigError as e:
+        print(f"finevln train: {e}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(json.dumps(to_dict(cfg), indent=2))
+        return 0
+    from finevln.train.loop import NonFiniteLossError, train
+
+    try:
+        result = train(cfg, resume=not args.no_resume)
+    except (ConfigError, NonFiniteLossError, FileNotFoundError) as e:
+        print(f"finevln train: {e}", file=sys.stderr)
+        return 1
+    import os
+
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({"run_dir": str(result.run_dir), "steps": result.steps,
+                          "checkpoint": str(result.checkpoint) if result.checkpoint else None,
+                          "last": result.last, "eval": result.eval}))
+    return 0
