@@ -11,7 +11,8 @@ Paper figures (Sec. Real-World Evaluation Setup, Sec. Training and Inference): 5
 over a 95.72 ms end-to-end step on an RTX 5090, about 143M parameters, about 1.7% of 8B.
 
 Prints a Markdown table, then one JSON line. ``--qwen-latency`` also times the 7B-sized
-language model with random bf16 weights (needs a CUDA GPU with ~20 GB free).
+language model with random bf16 weights (needs a CUDA GPU with ~32 GB free: the
+weights are built in float32 on the GPU, then cast).
 """
 
 from __future__ import annotations
@@ -144,16 +145,19 @@ def qwen_sized_counts(mlp_ratios) -> dict:
 
 
 @torch.no_grad()
-def qwen_latency(reps, warmup, context_len) -> dict:
+def qwen_latency(reps, warmup, context_len, text_cfg=QWEN_TEXT, device="cuda", dtype=torch.bfloat16) -> dict:
+    """Side-by-side latency on a random-weight Qwen2 language model of ``text_cfg``'s size."""
     import transformers
 
-    if not torch.cuda.is_available():
+    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--qwen-latency needs a CUDA GPU")
-    dtype, device = torch.bfloat16, "cuda"
     with torch.device(device):
-        lm = transformers.Qwen2Model(transformers.Qwen2Config(**QWEN_TEXT, attn_implementation="sdpa")).to(dtype).eval()
-    fine, module = fine_inference(3584, 3584, 3584, (16, 16), 28, device, dtype)
-    inputs = fine_inputs(module.cfg, 1, 256, (16, 16), 3584, 3584, 3584, device, dtype)
+        lm = transformers.Qwen2Model(transformers.Qwen2Config(**text_cfg, attn_implementation="sdpa"))
+    lm = lm.to(dtype).eval()
+    h, grid = text_cfg["hidden_size"], (16, 16)
+    heads = text_cfg["num_attention_heads"]
+    fine, module = fine_inference(h, h, h, grid, heads, device, dtype)
+    inputs = fine_inputs(module.cfg, 1, grid[0] * grid[1], grid, h, h, h, device, dtype)
     return time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype)
 
 

@@ -1,0 +1,25 @@
+"""The inference-overhead benchmark script still runs and ends in one JSON line (a smoke
+run with two repetitions; the numbers themselves are not asserted)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "inference_overhead.py"
+
+
+@pytest.mark.slow
+def test_benchmark_smoke(capsys):
+    pytest.importorskip("transformers")
+    spec = importlib.util.spec_from_file_location("inference_overhead", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--reps", "2", "--warmup", "0", "--context", "16"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("## FINE inference overhead")
+    result = json.loads(lines[-1])
+    assert result["embedded"]["fine_tokens"] == 11
+    assert result["embedded"]["fine_inference_total"] < result["embedded"]["fine_training_total"]
+    assert 8.0e9 < result["qwen2_5_vl_7b_sized"]["vlm_params"] < 8.6e9  # Qwen2.5-VL-7B is 8.29B
