@@ -1,0 +1,140 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from finevln.backbones.continuous import relative_waypoints
+from finevln.data.batch import NavBatch
+from finevln.data.geometry import DepthGeometryTeacher
+from finevln.data.loader import PreparedDataset, collate, collate_with_frames, derangement, relative_trajectory
+from finevln.data.prepare import PrepareConfig, prepare_split
+from finevln.data.store import SplitStore, read_chunk
+from finevln.data.targets import TargetConfig
+from finevln.data.teachers import CachedTargetProvider, OnlineTargetProvider, TargetProvider
+
+from prep_helpers import F, L, ToySource, tiny_tower, toy_components, toy_episodes
+
+CFG = PrepareConfig(targets=TargetConfig(max_slots=3), parser="gt")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    out = tmp_path_factory.mktemp("loader")
+    source = ToySource(toy_episodes(2))
+    prepare_split(source, out, "train", CFG, toy_components(), data_root="toy", progress=False)
+    return out, source
+
+
+def test_shapes_and_values(store):
+    out, _ = store
+    ds = PreparedDataset(out, "train", num_slots=2, history=4, chunk=5)
+    m = SplitStore(out, "train").manifest()
+    assert len(ds) == m["counts"]["frames"]
+    batch = collate([ds[i] for i in (0, 3, 17, 20, len(ds) - 1)])
+    assert isinstance(batch, NavBatch) and batch.batch_size == 5
+    B, Np, Df = 5, 64, ds.dims.feature_dim
+    assert batch.history_features.shape == (B, 4, Np, Df) and batch.current_features.shape == (B, Np, Df)
+    assert batch.landmark_text.shape == (B, 2, 384) and batch.current_boxes.shape == (B, 2, 4)
+    assert batch.action_chunk.shape == (B, 5) and batch.trajectory.shape == (B, 5, 3)
+    f = batch.fine
+    assert f.future_patch_mask.shape == (B, 2, Np) and f.future_semantic.shape == (B, 2, Np, Df)
+    assert f.future_geometric.shape == (B, 2, Np, 16) and f.counterfactual.shape == (B, 2, Df)
+    assert f.positive.shape == (B, Df) and f.positive_valid.dtype == torch.bool
+    # Left-padded history: step 0 has none, step 3 has 3 real frames at the end.
+    assert not batch.history_mask[0].any() and batch.history_mask[1].tolist() == [False, True, True, True]
+    # Features are the stored f_enc of the frame; the future targets are those of t+_j.
+    arrays, _ = read_chunk(SplitStore(out, "train").chunk_path("ep0"))
+    assert torch.equal(batch.current_features[1], torch.from_numpy(arrays["semantic"][3].astype(np.float32)))
+    assert torch.equal(batch.history_features[1, -1], torch.from_numpy(arrays["semantic"][2].astype(np.float32)))
+    for s in range(2):
+        u = arrays["future_frame"][3, s]
+        if u >= 0:
+            assert torch.equal(f.future_semantic[1, s], torch.from_numpy(arrays["semantic"][u].astype(np.float32)))
+        else:
+            assert not f.future_patch_mask[1, s].any() and not f.future_semantic[1, s].any()
+    # The last step of an episode: STOP, the chunk is -100 after it, no waypoints.
+    last = ds[len(ds) - 1]
+    assert last["stop"] == 1.0 and last["action_chunk"].tolist() == [0, -100, -100, -100, -100]
+    assert not last["trajectory_mask"].any()
+    # The trainer's collate gives the same batch (the dataset satisfies its NavDataset).
+    from finevln.train.data import NavDataset, collate_samples
+
+    assert isinstance(ds, NavDataset)
+    theirs = collate_samples([ds[i] for i in (0, 3, 17, 20, len(ds) - 1)])
+    assert torch.equal(theirs.instruction_ids, batch.instruction_ids) and torch.equal(theirs.fine.positive, f.positive)
+    # Instruction ids padded with 0 and masked.
+    lengths = batch.instruction_mask.sum(1)
+    assert (batch.instruction_ids[batch.instruction_mask.logical_not()] == 0).all() and lengths.min() > 3
+
+
+def test_slots_truncate_and_episode_index_is_stable(store):
+    out, _ = store
+    full = PreparedDataset(out, "train", num_slots=3)
+    one = PreparedDataset(out, "train", num_slots=1)
+    a, b = full[5], one[5]
+    assert torch.equal(a["fine.future_patch_mask"][:1], b["fine.future_patch_mask"])
+    assert torch.equal(a["landmark_text"][:1], b["landmark_text"]) and torch.equal(a["fine.positive"], b["fine.positive"])
+    with pytest.raises(ValueError, match="1..3 slots"):
+        PreparedDataset(out, "train", num_slots=4)
+
+
+def test_budget_subset(store):
+    out, _ = store
+    full = PreparedDataset(out, "train", num_slots=2)
+    sub = PreparedDataset(out, "train", num_slots=2, episode_ids=["many", "ep0"])
+    assert sub.episode_ids == ["ep0", "many"]  # store order
+    assert len(sub) == sum(e["num_frames"] for e in sub.entries) < len(full)
+    assert {int(sub[i]["episode_index"]) for i in range(len(sub))} == {full.global_index["ep0"], full.global_index["many"]}
+    assert int(sub.action_counts().sum()) == len(sub)
+    with pytest.raises(KeyError, match="not in the store"):
+        PreparedDataset(out, "train", num_slots=2, episode_ids=["ep0", "ep99"])
+
+
+def test_trajectory_matches_the_policy_convention():
+    yaws = np.array([math.pi / 2] * 3 + [math.pi / 2 + math.radians(15)] * 2)
+    pos = np.array([[0, 0, 0], [0, 0, -0.25], [0, 0, -0.5], [0, 0, -0.5], [0, 0, -0.5]], float)
+    traj, mask = relative_trajectory(pos, yaws, 0, 6)
+    assert np.allclose(traj[:2], [[0.25, 0, 0], [0.5, 0, 0]], atol=1e-6)
+    assert np.isclose(traj[2, 2], math.radians(15)) and mask.tolist() == [True] * 4 + [False] * 2
+    ref, ref_mask = relative_waypoints(pos, yaws, 1, 6)
+    got, got_mask = relative_trajectory(pos, yaws, 1, 6)
+    assert np.allclose(got, ref, atol=1e-6) and np.array_equal(got_mask, ref_mask)
+
+
+def test_shuffled_future_placebo_draws_targets_from_another_episode(store):
+    out, _ = store
+    real = PreparedDataset(out, "train", num_slots=2)
+    placebo = PreparedDataset(out, "train", num_slots=2, shuffled_future=True, seed=3)
+    d = derangement(len(real.entries), 3)
+    assert (d != np.arange(len(d))).all()
+    for i in (0, 7, 30):
+        s, p = real[i], placebo[i]
+        assert torch.equal(s["current_features"], p["current_features"]) and s["action"] == p["action"]
+        assert int(p["fine.episode_index"]) != int(s["episode_index"])
+        donor = placebo.global_index[placebo.entries[d[real._ep[i]]]["episode_id"]]
+        assert int(p["fine.episode_index"]) == donor
+    with pytest.raises(ValueError, match="at least 2 episodes"):
+        derangement(1, 0)
+
+
+def test_online_targets_equal_cached_targets(store):
+    out, source = store
+    idx = [0, 2, 9, 20, 33, 40]
+    cached_ds = PreparedDataset(out, "train", num_slots=3)
+    cached = collate([cached_ds[i] for i in idx])
+    frames_ds = PreparedDataset(out, "train", num_slots=3, targets="frames", demonstrations=source.demonstration)
+    batch, future = collate_with_frames([frames_ds[i] for i in idx])
+    assert batch.fine is None and len(future.rgb) <= 4 * len(idx)
+    online = OnlineTargetProvider(tiny_tower(), DepthGeometryTeacher())  # same frozen weights (seed 0)
+    assert isinstance(online, TargetProvider)
+    got = online.targets(batch, future)
+    want = CachedTargetProvider().targets(cached)
+    assert torch.equal(got.future_patch_mask, want.future_patch_mask)
+    assert torch.equal(got.positive_valid, want.positive_valid) and torch.equal(got.future_box, want.future_box)
+    # Cached targets are float16 on disk: equal up to that rounding.
+    for name in ("future_semantic", "future_geometric", "positive"):
+        g, w = getattr(got, name), getattr(want, name)
+        assert torch.allclose(g, w, rtol=2e-3, atol=2e-3), name
+    assert got.future_semantic.requires_grad is False
+    assert torch.equal(got.counterfactual, want.counterfactual)
