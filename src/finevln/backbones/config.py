@@ -28,7 +28,7 @@ class VLMConfig:
     intermediate_size: int = 0  # 0 = about 8/3 * hidden (SwiGLU), rounded up to a multiple of 32
     text_embedding: str = "minilm_frozen"  # frozen MiniLM word embeddings + a learned projection
     vocab_size: int = 30522  # MiniLM WordPiece vocabulary
-    max_instruction_tokens: int = 64
+    max_instruction_tokens: int = 128  # prepare.max_instruction_tokens truncates to the same
     history_frames: int = 8  # T of o_{t-T:t}
     history_tokens: int = 4  # tokens per history frame (adaptive average pool of the patch grid)
     projector: str = "mlp2x"  # LLaVA-style two-layer MLP from f_enc width to H

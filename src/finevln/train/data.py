@@ -147,6 +147,8 @@ class SyntheticDataConfig:
 
 
 class SyntheticDataset:
+    landmark_parser = "none"  # random landmark embeddings, no phrases
+
     def __init__(self, cfg: SyntheticDataConfig, num_slots: int, history_frames: int, chunk: int,
                  future_offset: int = 10) -> None:
         self.cfg = cfg

@@ -71,8 +71,13 @@ class BatchStream:
             indices = list(self.sampler)
             for k in range(self.skip, self.batches_per_epoch):
                 chunk = indices[k * self.local : (k + 1) * self.local]
-                yield collate_samples([self.dataset[i] for i in chunk])
+                yield collate_of(self.dataset)([self.dataset[i] for i in chunk])
             self.epoch, self.skip = self.epoch + 1, 0
+
+
+def collate_of(dataset: NavDataset):
+    """A data source may bring its own collate (the prepared store's); else ``collate_samples``."""
+    return getattr(dataset, "collate", collate_samples)
 
 
 def total_steps_for(cfg: ExperimentConfig, batches_per_epoch: int) -> int:
@@ -173,7 +178,7 @@ def evaluate(policy: FinePolicy, dataset: NavDataset, cfg: ExperimentConfig, dev
         torch.manual_seed(cfg.train.seed + 7919)
         for k in range(min(cfg.train.eval_batches, math.ceil(len(dataset) / local))):
             idx = range(k * local, min(len(dataset), (k + 1) * local))
-            batch = collate_samples([dataset[i] for i in idx]).to(device)
+            batch = collate_of(dataset)([dataset[i] for i in idx]).to(device)
             with autocast:
                 out = policy(batch, phase=phase)
             values = {"L_action": out.action_loss, "L_exp": out.aux["exp"], "L_imp": out.aux["imp"], **out.parts}
@@ -250,7 +255,9 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
                 policy, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False)
         autocast = autocast_for(cfg, device)
         meta = {"dims": to_dict(dims), "total_steps": total_steps, "backbone": cfg.backbone.name,
-                "fine_enabled": cfg.fine.enabled}
+                "fine_enabled": cfg.fine.enabled, "train_samples": len(train_set),
+                # the landmark parse the agent must repeat at inference (FINE keeps the parse)
+                "landmark_parser": getattr(train_set, "landmark_parser", "gt")}
 
         def checkpoint(step: int) -> Path:
             rank_state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),

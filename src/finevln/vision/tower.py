@@ -69,6 +69,7 @@ class VisionTower(nn.Module):
     def __init__(self, cfg: VisionTowerConfig) -> None:
         super().__init__()
         self.cfg = cfg
+        self.identity = "vision-tower@untrained"  # set from the metadata when loaded
         c1, c2 = cfg.stem_channels
         k = cfg.image_size // (4 * cfg.grid)
         self.stem = nn.Sequential(
@@ -90,6 +91,10 @@ class VisionTower(nn.Module):
 
     @property
     def feature_dim(self) -> int:
+        return self.cfg.width
+
+    @property
+    def dim(self) -> int:  # the width SemanticTeacher adapters look for
         return self.cfg.width
 
     @property
@@ -181,6 +186,7 @@ def load_vision_tower(directory: str | Path, device: str | torch.device = "cpu")
     if missing or unexpected:
         raise ValueError(f"{weights}: does not match {meta_path} (missing {missing}, unexpected {unexpected})")
     tower.requires_grad_(False)
+    tower.identity = f"vision-tower@{meta.get('data_hash', '?')}:{str(meta.get('weights_sha256', '?'))[:12]}"
     return tower.to(device).eval()
 
 

@@ -1,0 +1,68 @@
+"""``finevln pretrain-vision --data DIR``: pretrain the frozen vision tower on random views of
+the training houses (per-patch semantic class and log depth from the simulator's labels),
+once. Later runs with the same houses and settings reuse ``DIR/vision_tower``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+HELP = __doc__
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="data directory written by finevln generate")
+    parser.add_argument("--out", default=None, help="output directory (default: DATA/vision_tower)")
+    parser.add_argument("--views", type=int, default=None, help="training views (default 3000)")
+    parser.add_argument("--val-views", type=int, default=None, help="held-out views for the accuracy (default 300)")
+    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--width", type=int, default=None, help="tower width Df (default 128)")
+    parser.add_argument("--depth", type=int, default=None, help="transformer layers (default 4)")
+    parser.add_argument("--force", action="store_true", help="retrain even if a matching tower is cached")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from tqdm.auto import tqdm
+
+    from finevln.config import ConfigError
+    from finevln.vision.pretrain import PretrainConfig
+    from finevln.vision.tower import VisionTowerConfig
+    from finevln.vision.views import ensure_vision_tower
+
+    try:
+        cfg = PretrainConfig()
+        changes = {k: v for k, v in (("num_views", args.views), ("val_views", args.val_views), ("epochs", args.epochs),
+                                     ("batch_size", args.batch_size), ("seed", args.seed)) if v is not None}
+        cfg = replace(cfg, **changes)
+        tower_cfg = VisionTowerConfig()
+        tower_changes = {k: v for k, v in (("width", args.width), ("depth", args.depth)) if v is not None}
+        tower_cfg = replace(tower_cfg, **tower_changes)
+    except ConfigError as e:
+        print(f"finevln pretrain-vision: {e}", file=sys.stderr)
+        return 2
+    bar = None
+
+    def progress(step: int, total: int, loss: float) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, desc="pretrain vision", dynamic_ncols=True)
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.3f}")
+
+    try:
+        _tower, meta = ensure_vision_tower(args.data, args.out, tower_cfg, cfg, force=args.force,
+                                           log=lambda m: print(m, file=sys.stderr), progress=progress)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"finevln pretrain-vision: {e}", file=sys.stderr)
+        return 1
+    finally:
+        if bar is not None:
+            bar.close()
+    print(json.dumps({"out": str(args.out or f"{args.data}/vision_tower"), "data_hash": meta["data_hash"],
+                      "metrics": meta.get("metrics", {})}, indent=2))
+    return 0
