@@ -8,6 +8,7 @@ from finevln.backbones.continuous import relative_waypoints
 from finevln.data.batch import NavBatch
 from finevln.data.geometry import DepthGeometryTeacher
 from finevln.data.loader import PreparedDataset, collate, collate_with_frames, derangement, relative_trajectory
+from finevln.data.parsing import ParserConfig
 from finevln.data.prepare import PrepareConfig, prepare_split
 from finevln.data.store import SplitStore, read_chunk
 from finevln.data.targets import TargetConfig
@@ -15,7 +16,7 @@ from finevln.data.teachers import CachedTargetProvider, OnlineTargetProvider, Ta
 
 from prep_helpers import F, L, ToySource, tiny_tower, toy_components, toy_episodes
 
-CFG = PrepareConfig(targets=TargetConfig(max_slots=3), parser="gt")
+CFG = PrepareConfig(targets=TargetConfig(max_slots=3), parser=ParserConfig(name="gt"))
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def test_shapes_and_values(store):
     assert len(ds) == m["counts"]["frames"]
     batch = collate([ds[i] for i in (0, 3, 17, 20, len(ds) - 1)])
     assert isinstance(batch, NavBatch) and batch.batch_size == 5
-    B, Np, Df = 5, 64, ds.dims.feature_dim
+    B, Np, Df = 5, 64, ds.data_dims.feature_dim
     assert batch.history_features.shape == (B, 4, Np, Df) and batch.current_features.shape == (B, Np, Df)
     assert batch.landmark_text.shape == (B, 2, 384) and batch.current_boxes.shape == (B, 2, 4)
     assert batch.action_chunk.shape == (B, 5) and batch.trajectory.shape == (B, 5, 3)
@@ -58,9 +59,7 @@ def test_shapes_and_values(store):
     assert last["stop"] == 1.0 and last["action_chunk"].tolist() == [0, -100, -100, -100, -100]
     assert not last["trajectory_mask"].any()
     # The trainer's collate gives the same batch (the dataset satisfies its NavDataset).
-    from finevln.train.data import NavDataset, collate_samples
-
-    assert isinstance(ds, NavDataset)
+    from finevln.train.data import collate_samples
     theirs = collate_samples([ds[i] for i in (0, 3, 17, 20, len(ds) - 1)])
     assert torch.equal(theirs.instruction_ids, batch.instruction_ids) and torch.equal(theirs.fine.positive, f.positive)
     # Instruction ids padded with 0 and masked.
@@ -138,3 +137,13 @@ def test_online_targets_equal_cached_targets(store):
         assert torch.allclose(g, w, rtol=2e-3, atol=2e-3), name
     assert got.future_semantic.requires_grad is False
     assert torch.equal(got.counterfactual, want.counterfactual)
+
+
+def test_trainer_store_dataset_reads_it(store):
+    from finevln.train.demos import StoreDataset
+
+    out, _ = store
+    ds = StoreDataset(PreparedDataset(out, "train", num_slots=2, history=3, chunk=4), 3, 4, True)
+    batch = ds.collate([ds[i] for i in range(4)])
+    assert batch.fine is not None and batch.history_features.shape[1] == 3
+    assert ds.dims.num_slots == 2 and int(ds.action_counts().sum()) == len(ds)

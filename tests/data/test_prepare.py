@@ -5,13 +5,14 @@ import numpy as np
 import pytest
 
 from finevln.data.counterfactuals import CounterfactualConfig, counterfactual_actions
+from finevln.data.parsing import ParserConfig
 from finevln.data.prepare import PrepareConfig, prepare_split, shard_block
 from finevln.data.store import SplitStore, StoreError, read_chunk
 from finevln.data.targets import TargetConfig, pool_patches
 
 from prep_helpers import ToySource, tiny_tower, toy_components, toy_episodes
 
-CFG = PrepareConfig(targets=TargetConfig(max_slots=2, grid_hw=(8, 8)), parser="gt")
+CFG = PrepareConfig(targets=TargetConfig(max_slots=2, grid_hw=(8, 8)), parser=ParserConfig(name="gt"))
 
 
 class CountingTeacher:
@@ -122,7 +123,7 @@ def test_shards_together_equal_one_run(full, tmp_path):
 def test_resume_with_another_config_is_refused(full, tmp_path):
     comps = toy_components(world_model=False)
     prepare_split(ToySource(toy_episodes(1)), tmp_path, "train", CFG, comps, progress=False, max_episodes=1)
-    other = PrepareConfig(targets=TargetConfig(max_slots=3), parser="gt")
+    other = PrepareConfig(targets=TargetConfig(max_slots=3), parser=ParserConfig(name="gt"))
     with pytest.raises(StoreError, match="different config"):
         prepare_split(ToySource(toy_episodes(1)), tmp_path, "train", other, comps, progress=False)
 

@@ -4,6 +4,7 @@ import shutil
 import numpy as np
 import pytest
 
+from finevln.data.parsing import ParserConfig
 from finevln.data.prepare import PrepareConfig, prepare_split
 from finevln.data.store import (
     CHUNK_ARRAYS,
@@ -18,7 +19,7 @@ from finevln.data.targets import TargetConfig
 
 from prep_helpers import ToySource, toy_components, toy_episodes
 
-CFG = PrepareConfig(targets=TargetConfig(max_slots=2), parser="gt")
+CFG = PrepareConfig(targets=TargetConfig(max_slots=2), parser=ParserConfig(name="gt"))
 
 
 @pytest.fixture(scope="module")

@@ -18,8 +18,8 @@ semantic target.
   ``t' = round(t * T' / T)``; ``FineTargets.episode_index`` is then the donor's, so that an
   anchor's positive never reappears among its own negatives.
 * Samples are flat dicts keyed by ``NavBatch`` field names, FINE targets under
-  ``fine.<field>`` (``finevln.train.data.Sample``), and the dataset reports ``dims``
-  (``DataDims``) and ``action_counts()``: it satisfies the trainer's ``NavDataset``.
+  ``fine.<field>`` (``finevln.train.data.Sample``); ``data_dims`` gives the trainer's ``DataDims`` and
+  ``action_counts()`` the expert-action histogram (``finevln.train.demos.StoreDataset``).
 * ``targets="frames"``: for the ``OnlineTargetProvider``: samples carry their future frames
   (pixels from the demonstrations) instead of cached target features; use
   ``collate_with_frames`` to get ``(NavBatch, FutureFrames)``.
@@ -107,7 +107,7 @@ class PreparedDataset(Dataset):
             raise ValueError(f"targets={targets!r} is unknown; known: cached, frames")
         self.num_slots, self.history, self.chunk = num_slots, history, chunk
         self.with_fine, self.history_mode, self.targets = with_fine, history_mode, targets
-        self.dims_raw = dims
+        self.dims = dims
         entries = self.manifest["episodes"]
         self.global_index = {e["episode_id"]: i for i, e in enumerate(entries)}  # stable m(i)
         if episode_ids is not None:
@@ -143,10 +143,11 @@ class PreparedDataset(Dataset):
         return [e["episode_id"] for e in self.entries]
 
     @property
-    def dims(self):
+    def data_dims(self):
+        """The trainer's ``DataDims`` (``self.dims`` is the store's raw ``dims`` dict)."""
         from finevln.train.data import DataDims
 
-        d = self.dims_raw
+        d = self.dims
         return DataDims(feature_dim=d["semantic_dim"], grid_hw=tuple(d["grid_hw"]), text_dim=d["text_dim"],
                         semantic_dim=d["semantic_dim"], geometric_dim=d["geometric_dim"], num_slots=self.num_slots,
                         history_frames=self.history, chunk=self.chunk,
@@ -208,7 +209,7 @@ class PreparedDataset(Dataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         ep, t = int(self._ep[i]), int(self._t[i])
         a = self._small(ep)
-        S, Np, Df = self.num_slots, self.dims_raw["num_patches"], self.dims_raw["semantic_dim"]
+        S, Np, Df = self.num_slots, self.dims["num_patches"], self.dims["semantic_dim"]
         hist = self._history_frames(t)
         feats = self._rows(ep, "semantic", np.append(hist, t))
         history = np.zeros((self.history, Np, Df), np.float32)
@@ -265,7 +266,7 @@ class PreparedDataset(Dataset):
         }
         if self.targets == "cached":
             uniq, inv = np.unique(frame[ok], return_inverse=True)
-            d = self.dims_raw
+            d = self.dims
             sem = np.zeros((S, d["num_patches"], d["semantic_dim"]), np.float32)
             geo = np.zeros((S, d["num_patches"], d["geometric_dim"]), np.float32)
             sem[ok] = self._rows(ep, "semantic", uniq)[inv]  # each distinct future frame read once

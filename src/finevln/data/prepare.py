@@ -24,12 +24,17 @@ import numpy as np
 
 from finevln.config import ConfigError, config_hash, to_dict
 from finevln.data.counterfactuals import (
+    WORLD_MODELS,
     CounterfactualConfig,
     Redetector,
     WorldModel,
+    build_world_model,
     episode_counterfactual_frames,
 )
+from finevln.data.detection import DetectorConfig
 from finevln.data.episodes import Demonstration, Episode
+from finevln.data.geometry import GeometryTeacherConfig
+from finevln.data.parsing import ParserConfig
 from finevln.data.store import SplitStore, code_version
 from finevln.data.targets import TargetConfig, box_patches, episode_targets, pool_patches
 from finevln.data.teachers import SemanticTeacher, encode_frames
@@ -39,15 +44,17 @@ from finevln.data.teachers import SemanticTeacher, encode_frames
 class PrepareConfig:
     targets: TargetConfig = field(default_factory=TargetConfig)
     counterfactual: CounterfactualConfig = field(default_factory=CounterfactualConfig)
-    parser: str = "rules"  # finevln.data.parsing table: rules | llm | gt
-    detector: str = "simulator"  # finevln.data.detection table: simulator | grounding_dino
-    geometry: str = "depth"  # finevln.data.geometry table: depth | vggt
-    world_model: str = "simulator"  # finevln.data.counterfactuals table: simulator | none
-    vision_tower: str | None = None  # pretrained tower folder; None: <data>/vision_tower
+    parser: ParserConfig = field(default_factory=ParserConfig)  # rules | llm | gt
+    detector: DetectorConfig = field(default_factory=DetectorConfig)  # simulator | grounding_dino
+    geometry: GeometryTeacherConfig = field(default_factory=GeometryTeacherConfig)  # depth | vggt
+    world_model: str = "simulator"  # finevln.data.counterfactuals.WORLD_MODELS: simulator | none
+    vision_tower: str | None = None  # f_enc: pretrained tower folder; None: <data>/vision_tower
     max_instruction_tokens: int = 128
     teacher_batch_size: int = 64
 
     def __post_init__(self) -> None:
+        if self.world_model not in WORLD_MODELS:
+            raise ConfigError(f"prepare.world_model={self.world_model!r} is unknown; known: {', '.join(WORLD_MODELS)}")
         if self.max_instruction_tokens < 2:
             raise ConfigError(f"prepare.max_instruction_tokens must be >= 2, got {self.max_instruction_tokens}")
         if self.teacher_batch_size < 1:
@@ -76,6 +83,60 @@ class Components:
     world_model: WorldModel | None = None
     identities: dict[str, str] = field(default_factory=dict)
     recoverable: tuple[type[BaseException], ...] = (ValueError, OSError, KeyError, IndexError)
+
+
+def parse_with(parser: Any) -> Callable[[Episode], list[str]]:
+    """``parser.parse(instruction, episode)`` as the pipeline calls it. A parser that counts a
+    failure and returns nothing (the LLM parser with ``on_failure="skip"``) makes the episode
+    a counted ``parser_error`` skip instead of a silent "no landmark"."""
+
+    def parse(episode: Episode) -> list[str]:
+        counter = getattr(parser, "skipped", None)
+        before = sum(counter.values()) if counter is not None else 0
+        out = parser.parse(episode.instruction, episode)
+        if counter is not None and sum(counter.values()) > before:
+            raise EpisodeSkip("parser_error", f"episode {episode.episode_id}: the {parser.name} parser gave no "
+                                              f"valid answer ({dict(counter)})")
+        return list(out)
+
+    return parse
+
+
+def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any = None,
+                     image_hw: tuple[int, int] = (96, 96)) -> Components:
+    """Every plug-in by name from the config: parser, detector, f_enc (the pretrained vision
+    tower of ``finevln pretrain-vision``), f_geo, MiniLM text encoder and tokenizer, world model
+    (the simulator needs ``env`` or builds one for ``data_root``)."""
+    from finevln.data.detection import build_detector
+    from finevln.data.geometry import build_geometry_teacher
+    from finevln.data.parsing import build_parser
+    from finevln.data.teachers import VisionTowerTeacher
+    from finevln.data.text import MiniLMTextEncoder, load_tokenizer
+    from finevln.vision.tower import load_vision_tower, tower_identity
+
+    tower_dir = Path(config.vision_tower) if config.vision_tower else Path(data_root) / "vision_tower"
+    try:
+        tower = load_vision_tower(tower_dir)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{e} (f_enc for prepare: pass --vision-tower DIR or pretrain it first)") from None
+    semantic = VisionTowerTeacher(tower, identity=f"vision-tower@{tower_identity(tower_dir)}")
+    if tuple(semantic.grid_hw) != tuple(config.targets.grid_hw):
+        raise ConfigError(f"the vision tower in {tower_dir} has a {semantic.grid_hw} patch grid but "
+                          f"targets.grid_hw is {config.targets.grid_hw}: set targets.grid_hw to match")
+    parser = build_parser(config.parser)
+    world_model = None
+    if config.world_model == "simulator":
+        if env is None:
+            from finevln.envs import make_env
+
+            env = make_env(data_root, width=image_hw[1], height=image_hw[0])  # the demonstrations' size
+        world_model = build_world_model("simulator", env)
+    return Components(
+        parse=parse_with(parser), detector=build_detector(config.detector), semantic=semantic,
+        geometry=build_geometry_teacher(config.geometry), text_encoder=MiniLMTextEncoder(),
+        tokenizer=load_tokenizer(), world_model=world_model,
+        identities={"parser": f"{parser.name}@{parser.version}", "tokenizer": "minilm-l6-v2-wordpiece"},
+    )
 
 
 @dataclass
@@ -235,6 +296,23 @@ def prepare_episode(demo: Demonstration, comps: Components, config: PrepareConfi
     return arrays, meta
 
 
+# Settings that change how the work is done but not its result: left out of the config hash,
+# so that resuming with another batch size, device, timeout or cache path is allowed.
+OPERATIONAL = {"teacher_batch_size": None, "parser": ("cache", "timeout_s", "retries", "backoff_s", "api_key_env",
+               "on_failure"), "detector": ("device", "batch_size"), "geometry": ("device", "batch_size")}
+
+
+def hashed_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in cfg.items()}
+    for key, sub in OPERATIONAL.items():
+        if sub is None:
+            out.pop(key, None)
+        else:
+            for name in sub:
+                out.get(key, {}).pop(name, None)
+    return out
+
+
 def store_record(config: PrepareConfig, comps: Components, data_root: str | Path, episodes: list[str]) -> dict[str, Any]:
     identities = dict(sorted(comps.identities.items()))
     identities.setdefault("semantic_teacher", comps.semantic.identity)
@@ -245,7 +323,7 @@ def store_record(config: PrepareConfig, comps: Components, data_root: str | Path
     cfg = to_dict(config)
     return {
         "config": cfg,
-        "config_hash": config_hash({"config": cfg, "identities": identities}),
+        "config_hash": config_hash({"config": hashed_config(cfg), "identities": identities}),
         "identities": identities,
         "code_version": code_version(),
         "data_root": str(data_root),
@@ -268,15 +346,22 @@ def prepare_split(
     shard: tuple[int, int] = (0, 1),
     progress: bool = True,
     max_episodes: int | None = None,
+    retry_skipped: bool = False,
 ) -> PrepareReport:
     """Prepare this shard's episodes of ``split`` into ``out/split``; write the manifest if the
-    split is then complete. ``max_episodes`` stops early (the rest is done by a rerun)."""
+    split is then complete. ``max_episodes`` stops early (the rest is done by a rerun);
+    ``retry_skipped`` prepares again the episodes recorded as skipped (e.g. after fixing an
+    LLM endpoint or a corrupt file)."""
     all_ids = [e.episode_id for e in source.episodes]
     if len(set(all_ids)) != len(all_ids):
         raise ValueError(f"{data_root or 'source'}: split {split!r} has duplicate episode ids")
     store = SplitStore(out, split)
     record = store.begin(store_record(config, comps, data_root, all_ids))
     mine = shard_block(all_ids, shard)
+    if retry_skipped:
+        for episode_id in mine:
+            if store.skip_path(episode_id).exists() and not store.chunk_path(episode_id).exists():
+                store.skip_path(episode_id).unlink()
     todo = [e for e in mine if not store.is_done(e)]
     report = PrepareReport(split_dir=store.dir, done_before=len(mine) - len(todo))
     if max_episodes is not None:
