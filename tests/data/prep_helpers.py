@@ -106,16 +106,17 @@ def make_episode(episode_id: str = "ep0", instruction: str = "walk past the red 
                    landmark_names=tuple(names[i] for i in landmark_ids))
 
 
-def record_demo(env: ToyEnv, episode: Episode, actions: list[int] = ROUTE) -> Demonstration:
-    """Frame t is the observation before action t; the last action is STOP."""
+def record_demo(env, episode: Episode, actions: list[int] = ROUTE, names: tuple[str, ...] | None = None) -> Demonstration:
+    """Run ``actions`` in any NavEnv: frame t is the observation before action t; the last
+    action is STOP. ``names``: the entity names (default: the toy env's)."""
     obs = [env.reset(episode)]
     for a in actions[:-1]:
         obs.append(env.step(a))
     return Demonstration(
         episode=episode, actions=np.asarray(actions, np.int64),
         positions=np.stack([o.position for o in obs]), yaws=np.array([o.yaw for o in obs]),
-        poses=np.stack([o.pose for o in obs]), intrinsics=env.K, entity_ids=env.ids,
-        entity_names=tuple(e[1] for e in ENTITIES), boxes=np.stack([o.boxes for o in obs]),
+        poses=np.stack([o.pose for o in obs]), intrinsics=obs[0].intrinsics, entity_ids=obs[0].entity_ids,
+        entity_names=names or tuple(e[1] for e in ENTITIES), boxes=np.stack([o.boxes for o in obs]),
         visible=np.stack([o.visible for o in obs]), _rgb=np.stack([o.rgb for o in obs]),
         _depth=np.stack([o.depth for o in obs]))
 
@@ -189,3 +190,22 @@ def toy_components(world_model: bool = True, semantic=None):
         semantic=semantic or tiny_tower(), geometry=DepthGeometryTeacher(), text_encoder=encoder,
         tokenizer=tokenizer, world_model=SimulatorWorldModel(ToyEnv()) if world_model else None,
         identities={"parser": "gt-v1"})
+
+
+def miniworld_house(root, hw: tuple[int, int] = (32, 32), seed: int = 3):
+    """A real embedded-benchmark house (``finevln.envs``), saved under ``root``, its MiniWorld
+    env, an episode starting in room 0 and the entity names (sorted by id, as the env's)."""
+    from finevln.envs import make_env, save_scene
+    from finevln.envs.houses import generate_house
+
+    spec = generate_house("h0", seed)
+    save_scene(root, spec)
+    names = tuple(e.name for e in sorted(spec.entities, key=lambda e: e.entity_id))
+    r = spec.rooms[0]
+    start = ((r.min_x + r.max_x) / 2, 0.0, (r.min_z + r.max_z) / 2)
+    episode = Episode("mw0", "mw0", "h0", "train", f"turn around to the {names[0]}, then go to the {names[2]}",
+                      start, 0.0, start, 1.0, (start,), 1.0, landmark_ids=(0, 2), landmark_names=(names[0], names[2]))
+    return make_env(root, width=hw[1], height=hw[0]), episode, names
+
+
+MW_ROUTE = [L] * 8 + [F] * 3 + [R] * 3 + [F] * 3 + [L] * 6 + [S]

@@ -128,3 +128,32 @@ def test_config_and_table_errors():
     with pytest.raises(ValueError, match="entity id"):
         simulator_redetect(SimulatorWorldModel(ToyEnv()).rollout(RolloutContext(make_episode(), 0, np.zeros(0)), np.array([F])),
                            "red box", None)
+
+
+@pytest.mark.sim
+def test_miniworld_world_model_branches_after_divergence(tmp_path):
+    from finevln.data.detection import SimulatorDetector
+    from finevln.data.prepare import detector_redetect
+
+    from prep_helpers import MW_ROUTE, miniworld_house
+
+    env, episode, names = miniworld_house(tmp_path)
+    demo = record_demo(env, episode, MW_ROUTE, names)
+    wm = SimulatorWorldModel(env)  # the same env: one MiniWorld per process
+    t = 4
+    ctx = RolloutContext(episode, t, demo.actions[:t])
+    same = wm.rollout(ctx, demo.actions[t : t + 8])
+    assert np.array_equal(same.rgb, demo.rgb[t + 1 : t + 9])  # snapshot/restore replays bit-identically
+    assert np.array_equal(same.boxes, demo.boxes[t + 1 : t + 9])
+    n = demo.num_frames
+    slot = np.zeros(n, np.int32)
+    positive = np.zeros(n, np.int32)
+    out = episode_counterfactual_frames(
+        demo.actions, demo.rgb, episode, slot, positive, [names[0]], [None], wm,
+        detector_redetect(SimulatorDetector(), demo), _patches, CounterfactualConfig())
+    assert out.counts["negatives"] > 0 and out.counts["rollouts"] == n - 1
+    for step in range(n):
+        _, keep_from = counterfactual_actions(demo.actions, step, CounterfactualConfig())
+        for k in np.nonzero(out.slot_index[step] >= 0)[0]:
+            assert out.frame_step[step, k] > step + keep_from
+            assert not np.array_equal(out.frames[out.slot_index[step, k]], demo.rgb[out.frame_step[step, k]])

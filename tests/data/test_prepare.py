@@ -143,3 +143,30 @@ def test_detector_failure_is_a_counted_skip_and_endpoint_down_aborts(tmp_path):
         prepare_split(ToySource(toy_episodes(2)), tmp_path, "train", CFG, comps, progress=False)
     skip = SplitStore(tmp_path, "train").skip_path("ep0")
     assert skip.exists() and "JSON" in skip.read_text()  # finished work (the skip record) is kept
+
+
+@pytest.mark.sim
+def test_prepare_on_a_miniworld_house(tmp_path):
+    from finevln.data.counterfactuals import SimulatorWorldModel
+    from finevln.data.store import check_store
+
+    from prep_helpers import MW_ROUTE, miniworld_house, record_demo
+
+    env, episode, names = miniworld_house(tmp_path / "data")
+    demo = record_demo(env, episode, MW_ROUTE, names)
+
+    class Source:
+        episodes = [episode]
+
+        def demonstration(self, episode_id):
+            return demo
+
+    comps = toy_components(world_model=False)
+    comps.world_model = SimulatorWorldModel(env)
+    report = prepare_split(Source(), tmp_path / "store", "train", CFG, comps, data_root=tmp_path / "data", progress=False)
+    c = report.manifest["counts"]
+    assert c["episodes_kept"] == 1 and c["frames"] == len(MW_ROUTE)
+    assert c["targets"]["per_slot"][0]["supervised"] > 0 and c["counterfactual"]["negatives"] > 0
+    assert check_store(tmp_path / "store") == {"train": []}
+    arrays, meta = read_chunk(SplitStore(tmp_path / "store", "train").chunk_path("mw0"))
+    assert meta["phrases"] == [names[0], names[2]] and meta["entity_ids"][0] == 0
