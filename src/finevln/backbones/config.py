@@ -100,6 +100,7 @@ class TrajectoryHeadConfig:
     layers: int = 2
     heads: int = 4
     flow_steps: int = 5  # Euler steps when sampling
+    noise_samples: int = 4  # (x0, tau) draws per sample and step for the velocity loss
     trajectory_scale: tuple[float, ...] = (1.0, 1.0, 1.0)  # metres, metres, radians per unit
     stop_weight: float = 1.0  # L_action = masked MSE(velocity) + stop_weight * BCE(stop)
     stop_pos_weight: float = 4.0  # BCE positive weight: stops are rare
@@ -108,7 +109,7 @@ class TrajectoryHeadConfig:
     min_forward_m: float = 0.05  # waypoint controller: closer waypoints are turned to, not driven to
 
     def __post_init__(self) -> None:
-        for name in ("num_queries", "chunk", "cond_dim", "width", "layers", "heads", "flow_steps"):
+        for name in ("num_queries", "chunk", "cond_dim", "width", "layers", "heads", "flow_steps", "noise_samples"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"backbone.continuous.{name} must be >= 1, got {getattr(self, name)}")
         if self.width % self.heads:

@@ -51,9 +51,12 @@ class FlowTrajectoryHead(nn.Module):
 
     def velocity(self, x: torch.Tensor, tau: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x (B, C, 3) normalised waypoints at flow time tau (B,), cond (B, Q, Dc) -> (B, C, 3)."""
-        t = self.time_mlp(timestep_embedding(tau, self.cfg.width))[:, None]
+        memory = self.cond_proj(cond)
+        # time and pooled conditioning are added to every waypoint token (DiT-style); the
+        # decoder also cross-attends to each conditioning token
+        t = self.time_mlp(timestep_embedding(tau, self.cfg.width))[:, None] + memory.mean(1, keepdim=True)
         tokens = self.in_proj(x) + self.pos[None] + t
-        return self.out(self.decoder(tokens, self.cond_proj(cond)))
+        return self.out(self.decoder(tokens, memory))
 
     def stop_logit(self, cond: torch.Tensor) -> torch.Tensor:
         return self.stop(cond.mean(1)).squeeze(-1)  # (B,)
@@ -107,14 +110,17 @@ class ContinuousPolicy(nn.Module):
             raise ValueError(f"batch.trajectory has shape {tuple(batch.trajectory.shape)}, expected (B, {c}, 3) "
                              f"(backbone.continuous.chunk={c})")
         cond = self.condition(h_t, fine_tokens)
-        x1 = batch.trajectory.float() / self.trajectory_scale
+        k = self.head_cfg.noise_samples  # several (x0, tau) draws per sample: the head is cheap, the VLM ran once
+        b = cond.shape[0]
+        cond_k = cond.repeat_interleave(k, 0)
+        x1 = (batch.trajectory.float() / self.trajectory_scale).repeat_interleave(k, 0)
         x0 = torch.randn_like(x1)
         tau = torch.rand(x1.shape[0], device=x1.device)
         x_tau = (1 - tau[:, None, None]) * x0 + tau[:, None, None] * x1
-        v_pred = self.head.velocity(x_tau, tau, cond).float()
-        mask = batch.trajectory_mask.float()
-        sq = ((v_pred - (x1 - x0)) ** 2).mean(-1) * mask  # (B, C)
-        mse = (sq.sum(1) / mask.sum(1).clamp(min=1)).mean()
+        v_pred = self.head.velocity(x_tau, tau, cond_k).float()
+        mask = batch.trajectory_mask.float().repeat_interleave(k, 0)
+        sq = ((v_pred - (x1 - x0)) ** 2).mean(-1) * mask  # (B k, C)
+        mse = (sq.sum(1) / mask.sum(1).clamp(min=1)).view(b, k).mean(1).mean()
         logit = self.head.stop_logit(cond).float()
         pos_weight = torch.tensor(self.head_cfg.stop_pos_weight, device=logit.device)
         bce = nn.functional.binary_cross_entropy_with_logits(logit, batch.stop.float(), pos_weight=pos_weight)

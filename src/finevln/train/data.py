@@ -222,3 +222,39 @@ class SyntheticDataset:
             "fine.counterfactual": ep["counterfactual"][t],
             "fine.counterfactual_valid": torch.ones(ep["counterfactual"].shape[1], dtype=torch.bool),
         }
+
+
+def random_nav_batch(dims: DataDims, batch_size: int, instruction_tokens: int = 12, vocab: int = 2048,
+                     counterfactuals: int = 2, with_fine: bool = True, seed: int = 0) -> NavBatch:
+    """A random ``NavBatch`` of the given dims (for shape tests and throughput measurements)."""
+    g = torch.Generator().manual_seed(seed)
+    b, s, np_, c, th = batch_size, dims.num_slots, dims.num_patches, dims.chunk, dims.history_frames
+
+    def randn(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=g)
+
+    def coin(*shape: int, p: float = 0.5) -> torch.Tensor:
+        return torch.rand(*shape, generator=g) < p
+
+    lo = torch.rand(b, s, 2, generator=g) * 0.5
+    boxes = torch.cat([lo, lo + 0.1 + 0.4 * torch.rand(b, s, 2, generator=g)], -1).clamp(0, 1)
+    actions = torch.randint(0, NUM_ACTIONS, (b, c), generator=g)
+    hist_mask = coin(b, th, p=0.7)
+    fine = None
+    if with_fine:
+        fine = FineTargets(
+            future_patch_mask=coin(b, s, np_, p=0.3), future_semantic=randn(b, s, np_, dims.semantic_dim),
+            future_geometric=randn(b, s, np_, dims.geometric_dim), future_box=boxes.clone(),
+            positive=randn(b, dims.semantic_dim), positive_valid=coin(b, p=0.8), episode_index=torch.arange(b),
+            counterfactual=randn(b, counterfactuals, dims.semantic_dim), counterfactual_valid=coin(b, counterfactuals),
+        )
+    return NavBatch(
+        instruction_ids=torch.randint(1, vocab, (b, instruction_tokens), generator=g),
+        instruction_mask=torch.ones(b, instruction_tokens, dtype=torch.bool),
+        history_features=randn(b, th, np_, dims.feature_dim) * hist_mask[..., None, None],
+        history_mask=hist_mask, current_features=randn(b, np_, dims.feature_dim),
+        landmark_text=randn(b, s, dims.text_dim), landmark_valid=coin(b, s, p=0.7),
+        current_boxes=boxes, current_boxes_valid=coin(b, s), action=actions[:, 0].clone(), action_chunk=actions,
+        trajectory=randn(b, c, 3) * 0.3, trajectory_mask=coin(b, c, p=0.8), stop=(actions[:, 0] == 0).float(),
+        episode_index=torch.arange(b), step_index=torch.randint(0, 50, (b,), generator=g), fine=fine,
+    )

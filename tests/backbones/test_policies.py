@@ -1,0 +1,222 @@
+import math
+
+import pytest
+import torch
+
+from finevln.backbones import BACKBONES, Backbone, FinePolicy, build_backbone, build_policy
+from finevln.backbones.base import causal_context_mask, real_positions
+from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig
+from finevln.backbones.continuous import relative_waypoints, waypoint_to_motion
+from finevln.backbones.discrete import rebalance_weights
+from finevln.config import ConfigError, from_dict
+from finevln.train.data import random_nav_batch
+
+from conftest import tiny_backbone, tiny_fine
+
+
+def policy_for(cfg, dims, fine_cfg=None):
+    return build_policy(cfg, fine_cfg, feature_dim=dims.feature_dim, grid_hw=dims.grid_hw, text_dim=dims.text_dim,
+                        semantic_dim=dims.semantic_dim, geometric_dim=dims.geometric_dim)
+
+
+@pytest.mark.parametrize("name", ["discrete", "continuous"])
+@pytest.mark.parametrize("lm", ["llama", "qwen2"])
+def test_backbones_satisfy_protocol_and_train(name, lm, dims):
+    torch.manual_seed(0)
+    backbone = build_backbone(tiny_backbone(name, lm), dims.feature_dim, dims.grid_hw)
+    assert isinstance(backbone, Backbone)
+    batch = random_nav_batch(dims, 3, with_fine=False)
+    ctx = backbone.encode_context(batch)
+    lc = 12 + 2 * 1 + 16 + backbone.vlm.num_queries
+    assert ctx.inputs_embeds.shape == (3, lc, 32)
+    assert ctx.mask4d.shape == (3, 1, lc, lc) and ctx.mask4d.dtype == torch.float32
+    assert ctx.visual_tokens.shape == (3, 16, 32) and ctx.patch_features.shape == (3, 16, dims.feature_dim)
+    hidden = backbone.run_lm(ctx.inputs_embeds, ctx.mask4d, ctx.position_ids)
+    h_t = backbone.query_states(hidden, ctx)
+    loss, parts = backbone.action_loss(h_t, None, batch)
+    assert torch.isfinite(loss) and loss.ndim == 0
+    loss.backward()
+    assert backbone.vlm.lm.layers[0].self_attn.q_proj.weight.grad.abs().sum() > 0
+    assert backbone.vlm.projector[0].weight.grad.abs().sum() > 0
+
+
+def test_context_mask_blocks_padding_and_is_causal():
+    valid = torch.tensor([[True, False, True, True], [True, True, True, True]])
+    mask = causal_context_mask(valid)[:, 0]
+    allowed = mask == 0
+    assert not allowed[:, :, 1][0].any()  # nobody reads the padding column
+    assert allowed[0, 1].any()  # the padding row is not fully blocked (no NaN in softmax)
+    assert torch.equal(allowed[1], torch.ones(4, 4, dtype=torch.bool).tril())
+    assert not allowed[0, 2, 3]  # causal among real tokens
+    assert real_positions(valid).tolist() == [[0, 0, 1, 2], [0, 1, 2, 3]]
+
+
+@pytest.mark.parametrize("name", ["discrete", "continuous"])
+def test_padded_history_frames_do_not_change_h_t(name, dims):
+    torch.manual_seed(0)
+    backbone = build_backbone(tiny_backbone(name), dims.feature_dim, dims.grid_hw).eval()
+    batch = random_nav_batch(dims, 2, with_fine=False)
+    batch.history_mask[:] = torch.tensor([[False, True], [False, False]])
+
+    def h_t(b):
+        ctx = backbone.encode_context(b)
+        return backbone.query_states(backbone.run_lm(ctx.inputs_embeds, ctx.mask4d, ctx.position_ids), ctx)
+
+    before = h_t(batch)
+    batch.history_features[:, 0] += 100.0  # padded frames only
+    assert torch.allclose(before, h_t(batch), atol=1e-5)
+    batch.history_features[0, 1] += 1.0  # a real frame
+    assert not torch.allclose(before[0], h_t(batch)[0], atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["discrete", "continuous"])
+def test_fine_off_path_gives_plain_backbone_losses_bit_for_bit(name, dims):
+    cfg = tiny_backbone(name)
+    torch.manual_seed(3)
+    via_policy = policy_for(cfg, dims, tiny_fine(enabled=False))
+    assert via_policy.fine is None
+    torch.manual_seed(3)
+    plain = build_backbone(cfg, dims.feature_dim, dims.grid_hw)
+    opt_a = torch.optim.AdamW(via_policy.parameters(), lr=1e-3)
+    opt_b = torch.optim.AdamW(plain.parameters(), lr=1e-3)
+    for step in range(3):
+        batch = random_nav_batch(dims, 4, seed=step, with_fine=False)
+        torch.manual_seed(100 + step)  # the flow head draws noise
+        loss_a = via_policy(batch).action_loss
+        torch.manual_seed(100 + step)
+        ctx = plain.encode_context(batch)
+        hidden = plain.run_lm(ctx.inputs_embeds, ctx.mask4d, ctx.position_ids)
+        loss_b, _ = plain.action_loss(plain.query_states(hidden, ctx), None, batch)
+        assert torch.equal(loss_a, loss_b), (step, loss_a.item(), loss_b.item())
+        for opt, loss in ((opt_a, loss_a), (opt_b, loss_b)):
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+
+@pytest.mark.parametrize("name", ["discrete", "continuous"])
+def test_fine_attaches_without_changing_the_head_or_the_context(name, dims):
+    cfg = tiny_backbone(name)
+    torch.manual_seed(0)
+    policy = policy_for(cfg, dims, tiny_fine())
+    assert policy.num_fine_tokens == 3 + 1
+    torch.manual_seed(0)
+    plain = build_backbone(cfg, dims.feature_dim, dims.grid_hw)
+    missing, unexpected = plain.load_state_dict(policy.backbone.state_dict(), strict=False)
+    assert not missing and all(k.startswith("fine_readout.") for k in unexpected)
+    batch = random_nav_batch(dims, 3)
+    policy.eval(), plain.eval()
+    h_fine, tokens = policy.encode(batch)
+    ctx = plain.encode_context(batch)
+    h_plain = plain.query_states(plain.run_lm(ctx.inputs_embeds, ctx.mask4d, ctx.position_ids), ctx)
+    assert tokens.shape == (3, 4, 32)
+    # context rows never see FINE tokens, so h_t is the plain backbone's
+    assert torch.allclose(h_fine, h_plain, atol=1e-5)
+    # the head keeps its interface: h_t (B, Q, H) in; FINE's readout starts as the identity
+    if name == "discrete":
+        assert torch.allclose(policy.backbone.logits(h_fine, tokens), plain.logits(h_plain, None), atol=1e-5)
+    else:
+        assert torch.allclose(policy.backbone.condition(h_fine, tokens), plain.condition(h_plain, None), atol=1e-5)
+    # training moves the readout, after which the head depends on the FINE tokens
+    policy.train()
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-2)
+    for _ in range(2):
+        out = policy(batch, phase=1)
+        loss = out.action_loss + out.aux["exp"] + out.aux["imp"]
+        assert torch.isfinite(loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert policy.backbone.fine_readout.attn.out_proj.weight.abs().sum() > 0
+    groups = policy.parameter_groups()
+    fine_ids = {id(p) for p in policy.fine.parameters()} | {id(p) for p in policy.backbone.fine_readout.parameters()}
+    assert {id(p) for p in groups["fine"]} == fine_ids
+    assert not fine_ids & {id(p) for p in groups["lm"]}
+
+
+def test_discrete_policy_overfits_a_batch(dims):
+    torch.manual_seed(0)
+    policy = policy_for(tiny_backbone("discrete", chunk=2), dims)
+    batch = random_nav_batch(dims, 8, with_fine=False, seed=1)
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+    for _ in range(80):
+        loss = policy(batch).action_loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.05
+    assert torch.equal(policy.eval().act(batch), batch.action)
+
+
+def test_continuous_policy_overfits_trajectories_and_stop(dims):
+    torch.manual_seed(0)
+    policy = policy_for(tiny_backbone("continuous"), dims)
+    batch = random_nav_batch(dims, 6, with_fine=False, seed=2)
+    batch.trajectory_mask[:] = True
+    batch.stop[:] = torch.tensor([1.0, 0, 0, 0, 0, 1.0])
+    opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
+    first = None
+    for _ in range(400):
+        loss = policy(batch).action_loss
+        first = first if first is not None else loss.item()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.1 * first
+    traj, stop_prob = policy.eval().act(batch)
+    # sampled from x0 = 0 with 5 Euler steps; targets have a mean magnitude of about 0.25
+    assert (traj - batch.trajectory).abs().mean() < 0.1
+    assert torch.equal(stop_prob > 0.5, batch.stop > 0.5)
+
+
+def test_rebalance_weights_are_normalised_and_favour_stop():
+    counts = torch.tensor([10, 600, 200, 190])
+    freq = counts / counts.sum()
+    for mode in ("none", "inverse_frequency", "inverse_sqrt_frequency"):
+        w = rebalance_weights(counts, mode, (1, 1, 1, 1))
+        assert math.isclose(float((w * freq).sum()), 1.0, rel_tol=1e-5)
+    w = rebalance_weights(counts, "inverse_sqrt_frequency", (1, 1, 1, 1))
+    assert w[0] > w[2] > w[1]
+    assert torch.allclose(rebalance_weights(counts, "inverse_frequency", (1,) * 4) * freq, torch.full((4,), 0.25))
+
+
+def test_waypoints_and_controller_by_hand():
+    # start at the origin facing -z (yaw = pi/2); forward 0.25 m, then turn left 15 degrees
+    yaws = [math.pi / 2, math.pi / 2, math.pi / 2 + math.radians(15)]
+    positions = [[0, 0, 0], [0, 0, -0.25], [0, 0, -0.25]]
+    traj, mask = relative_waypoints(positions, yaws, 0, 4)
+    assert mask.tolist() == [True, True, False, False]
+    assert traj[0].tolist() == pytest.approx([0.25, 0.0, 0.0], abs=1e-6)
+    assert traj[1].tolist() == pytest.approx([0.25, 0.0, math.radians(15)], abs=1e-6)
+    assert waypoint_to_motion(torch.tensor([[0.25, 0.0, 0.0]])) == pytest.approx((0.25, 0.0))
+    assert waypoint_to_motion(torch.tensor([[0.0, 0.01, -0.26]])) == pytest.approx((0.0, -0.26))
+    assert waypoint_to_motion(torch.tensor([[0.3, 0.3, 0.0]])) == pytest.approx((math.hypot(0.3, 0.3), math.pi / 4))
+    # a point to the agent's left (yaw = 0 faces +x, left is -z)
+    traj, _ = relative_waypoints([[0, 0, 0], [0, 0, -1.0]], [0.0, 0.0], 0, 1)
+    assert traj[0].tolist() == pytest.approx([0.0, 1.0, 0.0], abs=1e-6)
+
+
+def test_bad_input_is_named(dims):
+    with pytest.raises(ConfigError, match="known backbones: discrete, continuous"):
+        from_dict(BackboneConfig, {"name": "transformer"})
+    with pytest.raises(ConfigError, match="known fields"):
+        from_dict(BackboneConfig, {"vlm": {"hidden": 3}})
+    with pytest.raises(ConfigError, match="rebalance"):
+        DiscreteHeadConfig(rebalance="upsample")
+    assert set(BACKBONES) == {"discrete", "continuous"}
+    backbone = build_backbone(tiny_backbone("discrete", chunk=2), dims.feature_dim, dims.grid_hw)
+    batch = random_nav_batch(dims, 2, with_fine=False)
+    batch.current_features = batch.current_features[:, :5]
+    with pytest.raises(ValueError, match="batch.current_features has shape"):
+        backbone.encode_context(batch)
+    batch = random_nav_batch(dims, 2, with_fine=False)
+    batch.action_chunk = batch.action_chunk.clone()
+    batch.action_chunk[:, 0] = (batch.action + 1) % 4
+    ctx = backbone.encode_context(batch)
+    h = backbone.query_states(backbone.run_lm(ctx.inputs_embeds, ctx.mask4d, ctx.position_ids), ctx)
+    with pytest.raises(ValueError, match="action_chunk"):
+        backbone.action_loss(h, None, batch)
+    policy = FinePolicy(build_backbone(tiny_backbone("discrete"), dims.feature_dim, dims.grid_hw),
+                        policy_for(tiny_backbone("discrete"), dims, tiny_fine()).fine)
+    with pytest.raises(ValueError, match="no FineTargets"):
+        policy(random_nav_batch(dims, 2, with_fine=False))
