@@ -1,0 +1,37 @@
+"""``finevln report RESULTS_DIR``: turn ``RESULTS_DIR/summary.json`` (rows written by
+``finevln reproduce``) into ``report.md``: Markdown tables with mean and 95% confidence
+interval over seeds, the paired FINE-minus-baseline difference per budget, the share of the
+100 -> 70 SR loss that FINE recovers, and the budget curve (SR vs budget)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = __doc__
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("results", nargs="+", help="results/<experiment> directories holding summary.json")
+    parser.add_argument("--title", help="report title (default: the directory name)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from finevln.eval.report import write_report
+    from finevln.utils.io import read_json
+
+    for d in args.results:
+        path = Path(d) / "summary.json"
+        try:
+            rows = read_json(path)
+        except (FileNotFoundError, ValueError) as e:
+            print(f"finevln report: {e}", file=sys.stderr)
+            return 2
+        if not rows:
+            print(f"finevln report: {path} has no rows yet", file=sys.stderr)
+            return 2
+        report = write_report(rows, d, args.title or Path(d).name)
+        print(report.read_text())
+        print(f"\nwritten: {report}")
+    return 0
