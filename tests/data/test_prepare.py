@@ -170,3 +170,31 @@ def test_prepare_on_a_miniworld_house(tmp_path):
     assert check_store(tmp_path / "store") == {"train": []}
     arrays, meta = read_chunk(SplitStore(tmp_path / "store", "train").chunk_path("mw0"))
     assert meta["phrases"] == [names[0], names[2]] and meta["entity_ids"][0] == 0
+
+
+def test_cli_config_flags_and_shards(tmp_path, monkeypatch):
+    import argparse
+
+    from finevln.cli.prepare import add_arguments, build_config, parse_shard
+    from finevln.config import ConfigError
+    from finevln.data.prepare import hashed_config
+    from finevln.config import to_dict
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(["--data", "d", "--out", str(tmp_path), "--parser", "rules", "--max-slots", "10",
+                         "--world-model", "none", "--set", "targets.future_offset=7"])
+    cfg = build_config(args)
+    assert cfg.targets.max_slots == 10 and cfg.targets.future_offset == 7 and cfg.world_model == "none"
+    assert cfg.parser.cache == str(tmp_path / "parse_cache.jsonl")
+    assert "cache" not in hashed_config(to_dict(cfg))["parser"]  # a cache path does not change results
+    with pytest.raises(ConfigError, match="known"):
+        build_config(p.parse_args(["--data", "d", "--out", "o", "--world-model", "nanowm"]))
+    with pytest.raises(ConfigError, match="unknown field"):
+        build_config(p.parse_args(["--data", "d", "--out", "o", "--set", "targets.k=3"]))
+    assert parse_shard("1/4") == (1, 4)
+    with pytest.raises(ValueError, match="i/N"):
+        parse_shard("1-4")
+    monkeypatch.setenv("RANK", "2")
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    assert parse_shard(None) == (2, 3)  # torchrun: one shard per rank

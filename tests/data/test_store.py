@@ -99,3 +99,16 @@ def test_chunk_stem_is_a_safe_file_name():
     odd = chunk_stem("mp3d/17DRP5sb8fy/ep 1")
     assert "/" not in odd and " " not in odd and odd != chunk_stem("mp3d/17DRP5sb8fy/ep_1")
     assert not chunk_stem("..").startswith(".")
+
+
+def test_cli_check_exit_codes(copy, capsys):
+    from finevln.cli import main
+
+    assert main(["prepare", "--check", str(copy)]) == 0
+    assert "train: ok" in capsys.readouterr().out
+    chunk = copy / "train" / "chunks" / "ep0.safetensors"
+    data = bytearray(chunk.read_bytes())
+    data[-1] ^= 1
+    chunk.write_bytes(bytes(data))
+    assert main(["prepare", "--check", str(copy)]) == 1
+    assert "ep0.safetensors: SHA-256" in capsys.readouterr().err
