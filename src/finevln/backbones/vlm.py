@@ -59,7 +59,9 @@ def build_language_model(cfg: VLMConfig) -> nn.Module:
 
         lm_cfg, cls = Qwen2Config(**common), Qwen2Model
     lm_cfg._attn_implementation = cfg.attn_implementation
-    return cls(lm_cfg)
+    model = cls(lm_cfg)
+    model.get_input_embeddings().requires_grad_(False)  # never used: no optimizer state, no DDP bucket
+    return model
 
 
 class SmallVLM(nn.Module):

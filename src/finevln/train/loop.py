@@ -144,8 +144,8 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
     terms = {"action": out.action_loss, "exp": out.aux["exp"], "imp": out.aux["imp"]}
     bad = [name for name, v in terms.items() if not torch.isfinite(v.detach()).all()]
     if any_rank(bool(bad), info):
-        what = ", ".join(f"L_{n} = {float(terms[n])}" for n in bad) or "a loss term on another rank"
-        raise NonFiniteLossError(f"step {step}: non-finite loss ({what}); stopped, the last good checkpoint is kept")
+        what = ", ".join(f"L_{n} = {float(terms[n].detach())}" for n in bad) or "a loss term on another rank"
+        raise NonFiniteLossError(f"step {step + 1}: non-finite loss ({what}); stopped, the last good checkpoint is kept")
     # Eq. (total): L_total = w_a L_action + w_e L_exp + w_i L_imp
     loss = weights.w_a * out.action_loss + weights.w_e * out.aux["exp"] + weights.w_i * out.aux["imp"]
     optimizer.zero_grad(set_to_none=True)
@@ -153,7 +153,7 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
     params = [p for g in optimizer.param_groups for p in g["params"]]
     grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip if cfg.train.grad_clip > 0 else float("inf"))
     if any_rank(not bool(torch.isfinite(grad_norm)), info):
-        raise NonFiniteLossError(f"step {step}: non-finite gradient norm ({float(grad_norm)}); stopped, the last "
+        raise NonFiniteLossError(f"step {step + 1}: non-finite gradient norm ({float(grad_norm)}); stopped, the last "
                                  "good checkpoint is kept")
     lrs = {f"lr_{g['name']}": g["lr"] for g in optimizer.param_groups if not g["name"].endswith("_no_decay")}
     optimizer.step()

@@ -1,0 +1,127 @@
+import csv
+import json
+
+import pytest
+import torch
+
+from finevln.config import ConfigError
+from finevln.train.checkpoint import latest_checkpoint
+from finevln.train.config import load_experiment
+from finevln.train.data import SyntheticDataConfig, SyntheticDataset, collate_samples
+from finevln.train.loop import BatchStream, NonFiniteLossError, lr_factor, train
+from finevln.train.distributed import DistInfo
+
+from conftest import TINY
+
+
+def tiny(tmp_path, *overrides):
+    return load_experiment(TINY, [f"output_dir={tmp_path}", *overrides])
+
+
+def rows(path):
+    return list(csv.DictReader(open(path)))
+
+
+def test_tiny_run_logs_checkpoints_and_resumes_to_the_same_end(tmp_path):
+    cfg = tiny(tmp_path / "a")
+    result = train(cfg, resume=False)
+    assert result.steps == 12 and result.checkpoint.name == "step_00000012"
+    log = rows(tmp_path / "a" / "metrics.csv")
+    assert [int(r["step"]) for r in log] == list(range(1, 13))
+    for key in ("loss", "L_action", "L_exp", "L_imp", "w_a", "w_e", "w_i", "lr_lm", "phase", "grad_norm"):
+        assert key in log[0]
+    assert [float(r["w_a"]) for r in log[:6]] == [0.3] * 6 and float(log[6]["w_a"]) == 1.0  # two phases
+    run = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert run["total_steps"] == 12 and run["config"]["train"]["steps"] == 12
+    meta = json.loads((result.checkpoint / "meta.json").read_text())
+    assert meta["step"] == 12 and meta["git_sha"] and meta["dims"]["feature_dim"] == 16
+    assert (tmp_path / "a" / "tb").is_dir() and (tmp_path / "a" / "eval.csv").is_file()
+    # two checkpoints kept; a second call finds the finished run and does no more steps
+    assert sorted(p.name for p in (tmp_path / "a" / "checkpoints").glob("step_*")) == ["step_00000008", "step_00000012"]
+    again = train(cfg)
+    assert again.steps == 12 and len(rows(tmp_path / "a" / "metrics.csv")) == 12
+
+
+def test_resume_from_a_middle_checkpoint_gives_identical_losses(tmp_path):
+    """In-process version of the SIGKILL test: drop the last checkpoint and the log rows after the
+    earlier one, resume, and compare every logged value except throughput."""
+    cfg = tiny(tmp_path / "r", "backbone.name=continuous")
+    train(cfg, resume=False)
+    full = rows(tmp_path / "r" / "metrics.csv")
+    import shutil
+
+    shutil.rmtree(tmp_path / "r" / "checkpoints" / "step_00000012")
+    (tmp_path / "r" / "checkpoints" / "latest.json").write_text(json.dumps({"step": 8, "path": "step_00000008"}))
+    train(cfg)
+    resumed = rows(tmp_path / "r" / "metrics.csv")
+    assert len(resumed) == 12
+    for a, b in zip(full, resumed):
+        assert {k: v for k, v in a.items() if k != "samples_per_s"} == {k: v for k, v in b.items() if k != "samples_per_s"}
+
+
+def test_checkpoint_from_another_config_is_refused(tmp_path):
+    train(tiny(tmp_path, "train.steps=4"), resume=False)
+    with pytest.raises(ConfigError, match=r"another config.*backbone.vlm.hidden_size"):
+        train(tiny(tmp_path, "train.steps=4", "backbone.vlm.hidden_size=64"))
+    train(tiny(tmp_path, "train.steps=4", "train.log_every=2"))  # logging-only changes may differ
+
+
+class NaNAt:
+    """A data source whose sample ``bad`` carries a NaN feature."""
+
+    def __init__(self, inner, bad):
+        self.inner, self.bad, self.dims = inner, bad, inner.dims
+
+    def __len__(self):
+        return len(self.inner)
+
+    def __getitem__(self, i):
+        s = self.inner[i]
+        if i == self.bad:
+            s = dict(s)
+            s["current_features"] = s["current_features"].clone()
+            s["current_features"][0, 0] = float("nan")
+        return s
+
+    def action_counts(self):
+        return self.inner.action_counts()
+
+
+def test_nan_guard_names_step_and_term_and_keeps_last_checkpoint(tmp_path):
+    cfg = tiny(tmp_path, "train.steps=40", "train.ckpt_every=2")
+    inner = SyntheticDataset(cfg.data.synthetic, num_slots=2, history_frames=2, chunk=1)
+    # the sample that the sampler puts into the 6th global batch (steps are logged 1-based)
+    order = list(BatchStream(inner, 8, DistInfo(0, 1, 0, torch.device("cpu")), seed=0).sampler)
+    bad = order[5 * 8 + 3]
+    with pytest.raises(NonFiniteLossError, match=r"step 6: non-finite loss \(L_action = nan"):
+        train(cfg, resume=False, datasets=(NaNAt(inner, bad), None))
+    assert latest_checkpoint(tmp_path).name == "step_00000004"  # the last good one, untouched
+    assert int(rows(tmp_path / "metrics.csv")[-1]["step"]) == 5
+
+
+def test_lr_schedule_warms_up_then_decays():
+    values = [lr_factor(s, 100, 10, 0.1) for s in range(100)]
+    assert values[0] == pytest.approx(0.1) and values[9] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(values[9:], values[10:]))
+    assert values[-1] == pytest.approx(0.1, abs=1e-3)
+
+
+def test_data_shapes_disagreeing_with_the_config_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match="history frames"):
+        cfg = tiny(tmp_path)
+        inner = SyntheticDataset(cfg.data.synthetic, num_slots=2, history_frames=3, chunk=1)
+        train(cfg, resume=False, datasets=(inner, None))
+    with pytest.raises(ConfigError, match="known data sources"):
+        tiny(tmp_path, "data.source=lmdb")
+    with pytest.raises(ConfigError, match="lr_vision"):
+        tiny(tmp_path, "train.lr_vision=1e-5")
+
+
+def test_synthetic_samples_collate_into_a_navbatch():
+    ds = SyntheticDataset(SyntheticDataConfig(num_episodes=3, episode_length=6, feature_dim=8, grid=2, text_dim=8),
+                          num_slots=2, history_frames=2, chunk=3)
+    batch = collate_samples([ds[i] for i in range(5)])
+    assert batch.history_features.shape == (5, 2, 4, 8) and batch.fine.future_semantic.shape == (5, 2, 4, 8)
+    assert batch.history_mask[0].tolist() == [False, False] and batch.history_mask[2].tolist() == [True, True]
+    assert batch.action_chunk[:, 0].tolist() == batch.action.tolist()
+    assert batch.stop.tolist() == [0, 0, 0, 0, 0] and ds[5]["stop"] == 1 and ds[5]["action"] == 0
