@@ -214,6 +214,14 @@ def main() -> int:
     sem, geo = comps.semantic._inner, comps.geometry._inner
     once, once_frames, per_sample, sample_frames = per_sample_recompute(demos, work / "store_wm", args.split, sem, geo, 18)
     store_bytes = results["with_world_model"]["store_bytes"]
+    from finevln.data.loader import PreparedDataset, collate
+
+    ds = PreparedDataset(work / "store_wm", args.split, num_slots=10, history=8, chunk=8)
+    order = np.random.default_rng(0).permutation(len(ds))
+    t0 = time.perf_counter()
+    for i in range(0, len(order), 32):
+        collate([ds[int(j)] for j in order[i : i + 32]])
+    loader_rate = len(ds) / (time.perf_counter() - t0)
     print(f"## finevln prepare throughput ({source}; {frames} frames; torch threads {args.threads})\n")
     print("| pipeline | frames/s | seconds | time by stage (s) |\n| --- | --- | --- | --- |")
     for r in rows:
@@ -223,6 +231,7 @@ def main() -> int:
     print("\n| teachers (f_enc + depth geometry) | frame encodings | seconds |\n| --- | --- | --- |")
     print(f"| once per frame (prepare) | {once_frames} | {once:.2f} |\n| per sample (naive) | {sample_frames} | {per_sample:.2f} |")
     print(f"| speed-up | {sample_frames / max(once_frames, 1):.1f}x fewer | {per_sample / once:.1f}x |\n")
+    print(f"Loader: {loader_rate:,.0f} samples/s (S = 10, 8 history frames, batches of 32, shuffled, one process).\n")
     print(json.dumps({
         "source": source, "episodes": len(demos), "frames": frames, "threads": args.threads, "setup_s": setup_s,
         "frames_per_s_with_world_model": results["with_world_model"]["frames_per_s"],
@@ -231,7 +240,7 @@ def main() -> int:
         "store_bytes_per_episode": store_bytes / len(demos), "store_bytes_per_frame": store_bytes / frames,
         "teacher_once_per_frame_s": once, "teacher_per_sample_s": per_sample, "teacher_cache_speedup": per_sample / once,
         "teacher_frame_encodings": {"once_per_frame": once_frames, "per_sample": sample_frames},
-        "counterfactual_negatives": results["with_world_model"]["negatives"],
+        "counterfactual_negatives": results["with_world_model"]["negatives"], "loader_samples_per_s": loader_rate,
     }))
     return 0
 
