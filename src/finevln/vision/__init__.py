@@ -2,10 +2,10 @@
 teacher f_enc) and its pretraining on random views of the training houses."""
 
 from finevln.vision.pretrain import PretrainConfig, patch_targets, pretrain_tower
-from finevln.vision.tower import VisionTower, VisionTowerConfig, load_vision_tower, patch_grid_of, tower_identity
+from finevln.vision.tower import VisionTower, VisionTowerConfig, load_vision_tower, tower_identity
 
 __all__ = ["PretrainConfig", "VisionTower", "VisionTowerConfig", "ensure_vision_tower", "load_vision_tower",
-           "patch_grid_of", "patch_targets", "pretrain_tower", "tower_identity"]
+           "patch_targets", "pretrain_tower", "tower_identity"]
 
 
 def ensure_vision_tower(*args, **kwargs):

@@ -145,22 +145,6 @@ class VisionTower(nn.Module):
         return torch.cat(out, 0)
 
 
-def patch_grid_of(pixel_boxes: np.ndarray, image_hw: tuple[int, int], grid: int) -> np.ndarray:
-    """Patches covered by pixel xyxy boxes: ``(..., 4)`` -> bool ``(..., grid * grid)``.
-
-    A patch is covered when the box overlaps any part of it; an empty box (x2 <= x1 or
-    y2 <= y1) covers nothing. Row-major, matching ``VisionTower`` patch order."""
-    h, w = image_hw
-    b = np.asarray(pixel_boxes, dtype=np.float64)
-    edges_x = np.arange(grid + 1) * (w / grid)
-    edges_y = np.arange(grid + 1) * (h / grid)
-    x1, y1, x2, y2 = (b[..., i : i + 1] for i in range(4))
-    cols = (edges_x[None, :-1] < x2) & (edges_x[None, 1:] > x1)  # (..., grid)
-    rows = (edges_y[None, :-1] < y2) & (edges_y[None, 1:] > y1)
-    cover = rows[..., :, None] & cols[..., None, :]
-    return cover.reshape(*b.shape[:-1], grid * grid)
-
-
 TOWER_WEIGHTS = "tower.safetensors"
 TOWER_META = "tower.json"
 
