@@ -198,3 +198,38 @@ def test_cli_config_flags_and_shards(tmp_path, monkeypatch):
     monkeypatch.setenv("RANK", "2")
     monkeypatch.setenv("WORLD_SIZE", "3")
     assert parse_shard(None) == (2, 3)  # torchrun: one shard per rank
+
+
+def test_malformed_llm_answer_is_a_counted_skip(tmp_path):
+    import http.server
+    import json as _json
+    import threading
+
+    from finevln.data.parsing import LLMParser
+    from finevln.data.prepare import parse_with
+
+    class Garbage(http.server.BaseHTTPRequestHandler):
+        def do_POST(self):
+            self.rfile.read(int(self.headers["Content-Length"]))
+            body = _json.dumps({"choices": [{"message": {"content": "Sure! The landmarks are a box"}}]}).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *a):
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Garbage)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        parser = LLMParser(f"http://127.0.0.1:{server.server_port}", "tiny", retries=0, on_failure="skip", timeout_s=5)
+        comps = toy_components(world_model=False)
+        comps.parse = parse_with(parser)
+        report = prepare_split(ToySource(toy_episodes(1)), tmp_path, "train", CFG, comps, progress=False)
+    finally:
+        server.shutdown()
+    m = report.manifest
+    assert m["counts"]["episodes_skipped"] == {"parser_error": 3} and m["counts"]["episodes_kept"] == 0
+    assert "invalid_answer" in m["skipped_episodes"][0]["detail"]
