@@ -1,0 +1,5 @@
+# Branch ablation, 100%: plain baseline (no FINE tokens).
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 100, method: baseline}
+data: {budget: D100}
+fine: {enabled: false}

@@ -1,0 +1,5 @@
+# Branch ablation, 100%: implicit future token only (L_imp, InfoNCE).
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 100, method: implicit}
+data: {budget: D100}
+fine: {enabled: true, explicit: false}

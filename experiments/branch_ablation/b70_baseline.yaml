@@ -1,0 +1,5 @@
+# Branch ablation, 70%: plain baseline (no FINE tokens).
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: baseline}
+data: {budget: D70}
+fine: {enabled: false}

@@ -1,0 +1,5 @@
+# Branch ablation, 70%: explicit landmark tokens only (L_exp through SGAD).
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: explicit}
+data: {budget: D70}
+fine: {enabled: true, implicit: false}

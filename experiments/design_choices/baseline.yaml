@@ -1,0 +1,5 @@
+# Design choices, 70%: plain baseline (reference row)
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: baseline}
+data: {budget: D70}
+fine: {enabled: false}

@@ -1,0 +1,5 @@
+# Design choices, 70%: explicit only, geometric target only
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: geometric_only}
+data: {budget: D70}
+fine: {enabled: true, implicit: false, semantic_target: false}

@@ -1,0 +1,5 @@
+# Design choices, 70%: explicit only, S = 10 slots (semantic + geometric targets)
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: explicit_S10}
+data: {budget: D70}
+fine: {enabled: true, implicit: false, num_slots: 10}

@@ -1,0 +1,5 @@
+# Design choices, 70%: explicit only, semantic target only
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: semantic_only}
+data: {budget: D70}
+fine: {enabled: true, implicit: false, geometric_target: false}

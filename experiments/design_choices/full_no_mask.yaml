@@ -1,0 +1,5 @@
+# Design choices, 70%: full FINE without the token-isolation mask
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: no_isolation_mask}
+data: {budget: D70}
+fine: {enabled: true, isolation_mask: false}

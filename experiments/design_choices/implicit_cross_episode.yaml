@@ -1,0 +1,5 @@
+# Design choices, 70%: implicit only, cross-episode negatives only
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: cross_episode_only}
+data: {budget: D70}
+fine: {enabled: true, explicit: false, world_model_negatives: false}

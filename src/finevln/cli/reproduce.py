@@ -1,0 +1,57 @@
+"""``finevln reproduce EXPERIMENT``: train and evaluate every row x seed of one of the
+paper's tables (``experiments/<EXPERIMENT>/``, one YAML per row), writing
+``results/<EXPERIMENT>/summary.json`` and ``report.md`` as runs finish. Interrupt and rerun
+the same command to resume: finished runs are skipped, a half-trained run resumes from its
+last checkpoint, a half-evaluated one from its progress file.
+
+Extra ``section.field=value`` arguments override every row (e.g. ``train.epochs=1
+data.root=data/embedded``). The data (generation, vision tower, budgets, prepared store) must
+exist: ``finevln demo`` or ``finevln reproduce --prepare`` makes it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+HELP = __doc__
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("experiment", nargs="?", help="experiment name (a folder of experiments/); omit to list them")
+    parser.add_argument("overrides", nargs="*", help="section.field=value overrides applied to every row")
+    parser.add_argument("--seeds", help="comma-separated seeds (default: the experiment's)")
+    parser.add_argument("--rows", help="comma-separated row names (default: all)")
+    parser.add_argument("--results", help="results directory (default results/<EXPERIMENT>)")
+    parser.add_argument("--runs", default="runs/reproduce", help="where the runs go (default runs/reproduce)")
+    parser.add_argument("--eval-limit", type=int, help="evaluate only the first N episodes of the split")
+    parser.add_argument("--prepare", action="store_true",
+                        help="first make the data the rows read (generate, vision tower, budgets, store) if missing")
+    parser.add_argument("--data", default="data/embedded", help="data root for --prepare (default data/embedded)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from finevln.config import ConfigError
+    from finevln.eval.reproduce import known_experiments, run_experiment
+
+    if not args.experiment:
+        print("known experiments: " + ", ".join(known_experiments()))
+        return 0
+    if args.prepare:
+        from finevln.pipeline import ensure_pipeline
+
+        ensure_pipeline(args.data)
+    try:
+        run_experiment(
+            args.experiment,
+            overrides=list(args.overrides),
+            seeds=[int(s) for s in args.seeds.split(",")] if args.seeds else None,
+            rows=args.rows.split(",") if args.rows else None,
+            results_dir=args.results,
+            runs_dir=args.runs,
+            eval_limit=args.eval_limit,
+        )
+    except (ConfigError, FileNotFoundError) as e:
+        print(f"finevln reproduce: {e}", file=sys.stderr)
+        return 2
+    print(f"\nreport: {args.results or 'results/' + args.experiment}/report.md")
+    return 0

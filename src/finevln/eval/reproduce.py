@@ -1,0 +1,146 @@
+"""Experiments behind the paper's tables: ``experiments/<name>/`` holds an ``experiment.yaml``
+(title, seeds, evaluation split) and one YAML per table row (``base:`` a policy config, a
+``row:`` record naming policy / budget / method, and the row's overrides).
+
+``run_experiment`` trains and evaluates every row x seed (skipping finished runs, resuming
+interrupted ones: training resumes from its last checkpoint, evaluation from its progress
+file), appends each finished run to ``results/<name>/summary.json`` and rewrites the report.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from finevln.config import ConfigError, apply_overrides, from_dict, load_yaml
+from finevln.utils.io import atomic_write_json, read_json
+
+EXPERIMENTS_DIR = Path(__file__).resolve().parents[3] / "experiments"
+ROW_FIELDS = ("policy", "budget", "method")
+
+
+@dataclass(frozen=True)
+class ExperimentSpec:
+    name: str
+    title: str
+    seeds: tuple[int, ...]
+    eval_split: str = "val_unseen"
+    eval_workers: int = 2
+    eval_limit: int = 0  # 0 = every episode of the split
+    max_steps: int = 500
+    rows: tuple[Path, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            raise ConfigError(f"experiment {self.name}: needs at least one seed")
+        if not self.rows:
+            raise ConfigError(f"experiment {self.name}: no row files next to experiment.yaml")
+
+
+def experiments_dir(root: str | Path | None = None) -> Path:
+    if root is not None:
+        return Path(root)
+    local = Path.cwd() / "experiments"
+    return local if local.is_dir() else EXPERIMENTS_DIR
+
+
+def known_experiments(root: str | Path | None = None) -> list[str]:
+    d = experiments_dir(root)
+    return sorted(p.parent.name for p in d.glob("*/experiment.yaml"))
+
+
+def load_spec(name: str, root: str | Path | None = None) -> ExperimentSpec:
+    d = experiments_dir(root) / name
+    if not (d / "experiment.yaml").is_file():
+        raise ConfigError(f"unknown experiment {name!r}; known experiments: {', '.join(known_experiments(root)) or 'none'}")
+    raw = load_yaml(d / "experiment.yaml")
+    rows = tuple(sorted(p for p in d.glob("*.yaml") if p.name != "experiment.yaml"))
+    raw = {**raw, "name": name, "rows": rows}
+    unknown = set(raw) - {f for f in ExperimentSpec.__dataclass_fields__}
+    if unknown:
+        raise ConfigError(f"{d / 'experiment.yaml'}: unknown field(s) {sorted(unknown)}; known: "
+                          f"{sorted(ExperimentSpec.__dataclass_fields__)}")
+    raw["seeds"] = tuple(int(s) for s in raw.get("seeds", ()))
+    return ExperimentSpec(**raw)
+
+
+def load_row(path: Path, overrides: list[str], seed: int, run_dir: Path):
+    """(row record, ExperimentConfig) of one row file for one seed."""
+    from finevln.train.config import ExperimentConfig
+
+    raw = load_yaml(path)
+    row = raw.pop("row", None)
+    if not isinstance(row, dict) or set(ROW_FIELDS) - set(row):
+        raise ConfigError(f"{path}: needs a 'row:' mapping with {', '.join(ROW_FIELDS)}")
+    raw["name"] = f"{path.parent.name}-{path.stem}-seed{seed}"
+    raw = apply_overrides(raw, list(overrides) + [f"train.seed={seed}", f"output_dir={run_dir}"])
+    try:
+        cfg = from_dict(ExperimentConfig, raw)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from e
+    return {**row, "row": path.stem}, cfg
+
+
+def run_experiment(
+    name: str,
+    *,
+    overrides: list[str] | None = None,
+    seeds: list[int] | None = None,
+    rows: list[str] | None = None,
+    results_dir: str | Path | None = None,
+    runs_dir: str | Path = "runs/reproduce",
+    experiments_root: str | Path | None = None,
+    eval_limit: int | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict[str, Any]]:
+    from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate
+    from finevln.eval.report import write_report
+    from finevln.train.loop import train
+
+    spec = load_spec(name, experiments_root)
+    results = Path(results_dir or Path("results") / name)
+    results.mkdir(parents=True, exist_ok=True)
+    summary_path = results / "summary.json"
+    summary: list[dict[str, Any]] = read_json(summary_path) if summary_path.exists() else []
+    done = {(r["row"], int(r["seed"])) for r in summary}
+    row_files = [p for p in spec.rows if rows is None or p.stem in rows]
+    if rows is not None and len(row_files) != len(rows):
+        missing = sorted(set(rows) - {p.stem for p in spec.rows})
+        raise ConfigError(f"experiment {name}: unknown row(s) {missing}; known: {', '.join(p.stem for p in spec.rows)}")
+    seed_list = [int(s) for s in (seeds if seeds is not None else spec.seeds)]
+    limit = spec.eval_limit if eval_limit is None else eval_limit
+    commands = results / "commands.txt"
+    with open(commands, "a") as f:
+        f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} finevln reproduce {name} "
+                f"--seeds {','.join(map(str, seed_list))} {' '.join(overrides or [])}\n")
+    total = len(row_files) * len(seed_list)
+    k = 0
+    for seed in seed_list:  # seeds outermost: a partial run still has every row at seed 0
+        for path in row_files:
+            k += 1
+            run_dir = Path(runs_dir) / name / path.stem / f"seed{seed}"
+            row, cfg = load_row(path, overrides or [], seed, run_dir)
+            if (row["row"], seed) in done:
+                continue
+            log(f"[{k}/{total}] {name}: {row['row']} seed {seed} -> {run_dir}")
+            started = time.time()
+            result = train(cfg)
+            train_s = time.time() - started
+            metrics = evaluate(cfg.data.root, spec.eval_split, run_dir / f"eval_{spec.eval_split}",
+                               AgentSpec("checkpoint", str(run_dir)), workers=spec.eval_workers,
+                               settings=EvalSettings(max_steps=spec.max_steps), limit=limit or None, progress=False)
+            entry = {**row, "seed": seed, "episodes": metrics["episodes"],
+                     **{m: metrics[m] for m in ("NE", "OS", "SR", "SPL", "nDTW", "sDTW")},
+                     "episodes_failed": metrics["episodes_failed"], "train_steps": result.steps,
+                     "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - started - train_s, 1),
+                     "run_dir": str(run_dir)}
+            summary.append(entry)
+            atomic_write_json(summary_path, summary)
+            log(f"    SR {100 * entry['SR']:.1f}  SPL {100 * entry['SPL']:.1f}  NE {entry['NE']:.2f}  "
+                f"({entry['episodes']} episodes, train {train_s:.0f}s)")
+            write_report(summary, results, spec.title)
+    if summary:
+        write_report(summary, results, spec.title)
+    return summary
