@@ -1,0 +1,105 @@
+"""``finevln demo``: the whole chain on the embedded benchmark, offline, on a CPU.
+
+1. generate the procedural MiniWorld houses, episodes and expert demonstrations (or reuse them);
+2. pretrain the frozen vision tower on random views of the training houses (or reuse it);
+3. draw the nested budgets and prepare the store of future supervision (landmark parse,
+   simulator detections, future frames, teacher targets, simulator counterfactuals);
+4. train the plain baseline and FINE on the same budget, same seed, same number of steps;
+5. evaluate both on val_unseen with the VLN-CE metrics;
+6. print a Markdown table and write plots: training curves of every loss term, SR/SPL by
+   method, top-down trajectories of both agents on a few episodes.
+
+Every step is cached: a rerun (or a rerun after an interruption) continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+HELP = __doc__
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", default="data/embedded", help="data root (default data/embedded; reused if present)")
+    parser.add_argument("--out", default="outputs/demo", help="where runs, evaluations, table and plots go")
+    parser.add_argument("--policy", default="discrete", choices=("discrete", "continuous"),
+                        help="policy class: discrete (NaVILA-like) or continuous (InternVLA-N1-like)")
+    parser.add_argument("--budget", default="D100", help="demonstration budget: D100, D70 or D30 (default D100)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2, help="processes for generation and evaluation")
+    parser.add_argument("--eval-limit", type=int, default=0, help="evaluate only N val_unseen episodes (0 = all)")
+    parser.add_argument("overrides", nargs="*", help="section.field=value overrides for both training runs")
+
+
+def run(args: argparse.Namespace) -> int:
+    from finevln.cli.eval import metrics_table
+    from finevln.eval import plots
+    from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate, load_results
+    from finevln.pipeline import ensure_pipeline
+    from finevln.train.config import load_experiment
+    from finevln.train.loop import train
+    from finevln.utils.io import atomic_write_json, atomic_write_text
+
+    started = time.time()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    say = lambda m: print(f"[demo {time.time() - started:6.0f}s] {m}", flush=True)  # noqa: E731
+
+    say(f"1-3/6 data, vision tower, budgets, prepared store in {args.data}")
+    pipe = ensure_pipeline(args.data, workers=args.workers, log=say)
+
+    base = Path(__file__).resolve().parents[3] / "experiments" / f"base_{args.policy}.yaml"
+    if not base.is_file():
+        base = Path("experiments") / f"base_{args.policy}.yaml"
+    methods = {"baseline": ["fine.enabled=false"], "FINE": ["fine.enabled=true"]}
+    runs: dict[str, Path] = {}
+    for name, extra in methods.items():
+        run_dir = out / "runs" / name
+        cfg = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
+                                     f"data.budget={args.budget}", f"train.seed={args.seed}",
+                                     f"output_dir={run_dir}", f"name=demo-{name}", *extra, *args.overrides])
+        say(f"4/6 training {name} ({args.policy} policy, budget {args.budget}) -> {run_dir}")
+        result = train(cfg)
+        say(f"    {name}: {result.steps} steps, last losses " +
+            ", ".join(f"{k} {v:.3f}" for k, v in result.last.items() if k.startswith("L_")))
+        runs[name] = run_dir
+
+    results: dict[str, dict] = {}
+    for name, run_dir in runs.items():
+        say(f"5/6 evaluating {name} on val_unseen")
+        results[name] = evaluate(pipe.data_root, "val_unseen", run_dir / "eval_val_unseen",
+                                 AgentSpec("checkpoint", str(run_dir)), workers=args.workers,
+                                 settings=EvalSettings(), limit=args.eval_limit or None)
+
+    say("6/6 table and plots")
+    table = metrics_table(list(results.items()))
+    curves = plots.training_curves(runs, out / "training_curves.png")
+    bars = plots.metric_bars(results, out / "sr_spl.png")
+    records = {name: load_results(run_dir / "eval_val_unseen") for name, run_dir in runs.items()}
+    shown = _interesting_episodes(records, 4)
+    trajs = plots.trajectories(pipe.data_root, "val_unseen", shown, records, out / "trajectories.png")
+    atomic_write_json(out / "results.json", {"policy": args.policy, "budget": args.budget, "seed": args.seed,
+                                             "results": results, "pipeline_seconds": pipe.seconds,
+                                             "total_seconds": time.time() - started})
+    atomic_write_text(out / "results.md", f"# finevln demo ({args.policy} policy, budget {args.budget}, seed {args.seed})\n\n"
+                      f"{table}\n\n![training curves](training_curves.png)\n\n![SR/SPL](sr_spl.png)\n\n"
+                      f"![trajectories](trajectories.png)\n")
+    print()
+    print(table)
+    print()
+    print(f"finished in {(time.time() - started) / 60:.1f} min. Outputs in {out}/:")
+    for p in (out / "results.md", curves, bars, trajs, *(r / "metrics.csv" for r in runs.values())):
+        print(f"  {p}")
+    print(f"  TensorBoard: tensorboard --logdir {out / 'runs'}")
+    return 0
+
+
+def _interesting_episodes(records: dict[str, list[dict]], n: int) -> list[str]:
+    """Episodes where the agents disagree first (one succeeds, the other not), then the rest."""
+    per = [{r["episode_id"]: r for r in rows} for rows in records.values()]
+    common = sorted(set.intersection(*(set(p) for p in per))) if per else []
+    disagree = [e for e in common if len({p[e]["SR"] for p in per}) > 1]
+    rest = [e for e in common if e not in disagree]
+    return (disagree + rest)[:n]

@@ -1,0 +1,125 @@
+"""The demo's plots: training curves of every loss term, SR/SPL by method, and top-down
+trajectories of several agents on the same episodes (landmarks, reference path, start)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+LOSS_TERMS = ("L_action", "L_exp", "L_imp", "loss")
+WEIGHT_TERMS = ("w_a", "w_e", "w_i")
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def read_csv(path: str | Path) -> list[dict[str, float]]:
+    rows = []
+    with open(path) as f:
+        for r in csv.DictReader(f):
+            rows.append({k: float(v) for k, v in r.items() if v not in ("", None)})
+    return rows
+
+
+def training_curves(runs: dict[str, str | Path], path: str | Path) -> Path:
+    """One panel per loss term (and the schedule's weights), one line per run."""
+    plt = _plt()
+    data = {name: read_csv(Path(d) / "metrics.csv") for name, d in runs.items() if (Path(d) / "metrics.csv").is_file()}
+    terms = [t for t in (*LOSS_TERMS, "lr_lm") if any(t in r for rows in data.values() for r in rows)]
+    panels = terms + ["weights"]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2), squeeze=False)
+    for ax, term in zip(axes[0], panels):
+        for name, rows in data.items():
+            if term == "weights":
+                for w, style in zip(WEIGHT_TERMS, ("-", "--", ":")):
+                    pts = [(r["step"], r[w]) for r in rows if w in r]
+                    if pts:
+                        ax.plot(*zip(*pts), style, label=f"{name} {w}")
+                continue
+            pts = [(r["step"], r[term]) for r in rows if term in r and not math.isnan(r[term])]
+            if pts:
+                ax.plot(*zip(*pts), label=name)
+        ax.set_title(term if term != "weights" else "loss weights (w_a, w_e, w_i)")
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        if term in LOSS_TERMS and term != "L_imp":
+            ax.set_yscale("log")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def metric_bars(results: dict[str, dict[str, Any]], path: str | Path, metrics: Sequence[str] = ("SR", "SPL", "OS", "nDTW")) -> Path:
+    plt = _plt()
+    names = list(results)
+    x = np.arange(len(metrics))
+    width = 0.8 / max(1, len(names))
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(metrics), 3.4))
+    for i, name in enumerate(names):
+        vals = [100 * float(results[name][m]) for m in metrics]
+        bars = ax.bar(x + (i - (len(names) - 1) / 2) * width, vals, width, label=f"{name} (n={results[name]['episodes']})")
+        ax.bar_label(bars, fmt="%.0f", fontsize=7)
+    ax.set_xticks(x, metrics)
+    ax.set_ylabel("% on val_unseen")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def trajectories(data_root: str | Path, split: str, episode_ids: Sequence[str], agents: dict[str, list[dict[str, Any]]],
+                 path: str | Path) -> Path:
+    """Top-down maps: rooms, landmarks, the reference path and the start (``draw_topdown``), with
+    each agent's trajectory from its evaluation records (``trajectory`` = [[x, z], ...])."""
+    from finevln.data.reader import open_dataset
+    from finevln.envs.scene import load_scene
+    from finevln.envs.topdown import draw_topdown
+
+    plt = _plt()
+    dataset = open_dataset(data_root, split)
+    episodes = {e.episode_id: e for e in dataset.episodes}
+    by_agent = {name: {r["episode_id"]: r for r in rows} for name, rows in agents.items()}
+    fig, axes = plt.subplots(1, len(episode_ids), figsize=(4.2 * len(episode_ids), 4.4), squeeze=False)
+    colours = ("tab:red", "tab:blue", "tab:green", "tab:purple")
+    for ax, eid in zip(axes[0], episode_ids):
+        ep = episodes[eid]
+        draw_topdown(ax, load_scene(data_root, ep.scene_id), episode=ep)
+        for (name, recs), colour in zip(by_agent.items(), colours):
+            rec = recs.get(eid)
+            if rec is None:
+                continue
+            xy = np.asarray(rec["trajectory"], dtype=float)
+            status = "success" if rec["SR"] else f"fail, NE {rec['NE']:.1f} m"
+            ax.plot(xy[:, 0], xy[:, 1], "-", color=colour, lw=1.6, alpha=0.85, label=f"{name} ({status})")
+            ax.plot(xy[-1, 0], xy[-1, 1], "x", color=colour, ms=8)
+        ax.set_title(_wrap(ep.instruction, 48), fontsize=7)
+        ax.legend(fontsize=6, loc="lower left")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _wrap(text: str, width: int) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width)[:4])
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
