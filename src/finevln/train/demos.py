@@ -38,19 +38,16 @@ def budget_episode_ids(cfg: "ExperimentConfig", episodes: Sequence[Any]) -> list
 
 
 class StoreDataset:
-    """``NavDataset`` view of ``finevln.data.loader.PreparedDataset``."""
+    """``NavDataset`` view of ``finevln.data.loader.PreparedDataset`` (its samples, collate,
+    ``data_dims()`` and ``action_counts()``), plus the parser the store was prepared with."""
 
-    def __init__(self, prepared: Any, history_frames: int, chunk: int, has_fine: bool) -> None:
+    def __init__(self, prepared: Any) -> None:
         from finevln.data.loader import collate
 
         self.prepared = prepared
         self.landmark_parser = str(prepared.manifest.get("config", {}).get("parser", "rules"))
-        d = prepared.dims
         self._collate = collate
-        self.dims = DataDims(feature_dim=int(d["semantic_dim"]), grid_hw=tuple(d["grid_hw"]), text_dim=int(d["text_dim"]),
-                             semantic_dim=int(d["semantic_dim"]), geometric_dim=int(d["geometric_dim"]),
-                             num_slots=prepared.num_slots, history_frames=history_frames, chunk=chunk,
-                             has_fine_targets=has_fine)
+        self.dims = prepared.data_dims()
 
     def __len__(self) -> int:
         return len(self.prepared)
@@ -62,7 +59,7 @@ class StoreDataset:
         return self._collate(samples)
 
     def action_counts(self) -> torch.Tensor:
-        return count_actions([self.prepared._small(ep)["actions"] for ep in range(len(self.prepared.entries))])
+        return self.prepared.action_counts()
 
 
 def build_store_datasets(cfg: "ExperimentConfig"):
@@ -88,13 +85,11 @@ def build_store_datasets(cfg: "ExperimentConfig"):
         ids = list(base)[: cfg.data.max_episodes]
     kw = dict(num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
               shuffled_future=cfg.fine.shuffled_future and with_fine, with_fine=with_fine, seed=cfg.train.seed)
-    train = StoreDataset(PreparedDataset(store, cfg.data.split, episode_ids=ids, **kw),
-                         cfg.backbone.vlm.history_frames, cfg.chunk, with_fine)
+    train = StoreDataset(PreparedDataset(store, cfg.data.split, episode_ids=ids, **kw))
     val = None
     if cfg.data.val_split and (store / cfg.data.val_split / "manifest.json").is_file():
         kw["shuffled_future"] = False
-        val = StoreDataset(PreparedDataset(store, cfg.data.val_split, **kw), cfg.backbone.vlm.history_frames,
-                           cfg.chunk, with_fine)
+        val = StoreDataset(PreparedDataset(store, cfg.data.val_split, **kw))
     return train, val
 
 

@@ -156,7 +156,7 @@ def pretrain_tower(
             nn.utils.clip_grad_norm_(tower.parameters(), 1.0)
             opt.step()
             step += 1
-            last_loss = float(loss)
+            last_loss = float(loss.detach())
             if progress is not None:
                 progress(step, total, last_loss)
     metrics: dict[str, Any] = {"steps": step, "final_train_loss": last_loss, "train_seconds": time.time() - started,

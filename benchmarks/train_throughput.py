@@ -1,0 +1,176 @@
+"""Training throughput of baseline vs FINE on both embedded policies, at the embedded default
+size (experiments/base_discrete.yaml, base_continuous.yaml), measured side by side in one run.
+
+For each policy one worker process builds baseline and FINE and times ``--steps`` full
+training steps of each (loader, forward, Eq. (total), backward, clip, AdamW), interleaved so
+that load changes on a shared machine hit both alike (median step time). Peak memory comes
+from a fresh process per method (CPU: peak RSS; GPU: ``torch.cuda.max_memory_allocated``). Batches come from a prepared store (``--store DIR``:
+real targets, the loader's collate included) or, without one, are random batches with the
+store's shapes (labelled so in the output). The FINE / baseline ratio is per policy.
+
+Prints a Markdown table, then one JSON line with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = {"discrete": REPO / "experiments" / "base_discrete.yaml",
+           "continuous": REPO / "experiments" / "base_continuous.yaml"}
+METHODS = {"baseline": ["fine.enabled=false"], "fine": ["fine.enabled=true"]}
+
+
+def setup(policy: str, method: str, args: argparse.Namespace):
+    """(one training step as a closure, trainable params, device, data source) for a method."""
+    import torch
+
+    from finevln.fine.schedule import loss_weights
+    from finevln.train.config import load_experiment
+    from finevln.train.data import DataDims, random_nav_batch
+    from finevln.train.distributed import DistInfo
+    from finevln.train.loop import autocast_for, build_optimizer, make_policy, train_step
+
+    overrides = [*METHODS[method], f"train.batch_size={args.batch_size}", f"train.device={args.device}"]
+    cfg = load_experiment(CONFIGS[policy], overrides)
+    device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()) else "cpu")
+    if args.store:
+        from finevln.data.loader import PreparedDataset, collate
+
+        ds = PreparedDataset(args.store, "train", num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames,
+                             chunk=cfg.chunk, with_fine=method == "fine")
+        dims, n = ds.data_dims(), len(ds)
+
+        def batch_at(k: int):  # the loader runs inside the timed step, as in training
+            return collate([ds[(k * args.batch_size + i) % n] for i in range(args.batch_size)])
+        source = f"prepared store {args.store}"
+    else:
+        dims = DataDims(feature_dim=128, grid_hw=(8, 8), text_dim=384, semantic_dim=128, geometric_dim=16,
+                        num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
+                        has_fine_targets=True)
+        ready = [random_nav_batch(dims, args.batch_size, instruction_tokens=32, vocab=30522,
+                                  with_fine=method == "fine", seed=k) for k in range(4)]
+
+        def batch_at(k: int):
+            return ready[k % len(ready)]
+        source = "random batches with the store's shapes (no --store given)"
+    torch.manual_seed(0)
+    model = make_policy(cfg, dims).to(device)
+    optimizer = build_optimizer(model, cfg, device)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
+    info = DistInfo(0, 1, 0, device)
+    autocast = autocast_for(cfg, device)
+    total = args.warmup + args.steps
+
+    def step(k: int) -> float:
+        start = time.perf_counter()
+        batch = batch_at(k).to(device)
+        train_step(model, batch, optimizer, scheduler, loss_weights(k, total, cfg.fine), k, cfg, info, autocast)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter() - start
+
+    params = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return step, params, device, source, model.num_fine_tokens
+
+
+def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
+    """Both methods in one process, steps interleaved (baseline, FINE, baseline, ...), so load
+    changes on a shared machine hit both alike; the median step time is reported."""
+    import statistics
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    runs = {m: setup(policy, m, args) for m in METHODS}
+    times: dict[str, list[float]] = {m: [] for m in METHODS}
+    for k in range(args.warmup + args.steps):
+        for m, (step, *_rest) in runs.items():
+            t = step(k)
+            if k >= args.warmup:
+                times[m].append(t)
+    out = []
+    for m, (_step, params, device, source, tokens) in runs.items():
+        med = statistics.median(times[m])
+        out.append({"policy": policy, "method": m, "samples_per_s": args.batch_size / med, "step_ms": 1000 * med,
+                    "trainable_params": params, "device": str(device), "source": source, "fine_tokens": tokens})
+    return out
+
+
+def memory_worker(policy: str, method: str, args: argparse.Namespace) -> dict:
+    """Peak memory of one method alone (a fresh process: CPU peak RSS, or CUDA peak allocated)."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    step, *_ = setup(policy, method, args)
+    if torch.cuda.is_available() and args.device != "cpu":
+        torch.cuda.reset_peak_memory_stats()
+    for k in range(2):
+        step(k)
+    if torch.cuda.is_available() and args.device != "cpu":
+        peak = torch.cuda.max_memory_allocated()
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return {"policy": policy, "method": method, "peak_mem_mb": peak / 2**20}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    parser.add_argument("--store", default=None, help="prepared store directory (default: random batches)")
+    parser.add_argument("--policies", default="discrete,continuous")
+    parser.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        kind, *rest = args.worker
+        print(json.dumps(speed_worker(rest[0], args) if kind == "speed" else memory_worker(rest[0], rest[1], args)))
+        return 0
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    common = ["--steps", str(args.steps), "--warmup", str(args.warmup), "--batch-size", str(args.batch_size),
+              "--threads", str(args.threads), "--device", args.device] + (["--store", args.store] if args.store else [])
+
+    def run(*worker: str):
+        out = subprocess.run([sys.executable, __file__, "--worker", *worker, *common], env=env, capture_output=True,
+                             text=True)
+        if out.returncode != 0:
+            raise SystemExit(out.stderr[-3000:])
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    rows = []
+    for policy in args.policies.split(","):
+        speed = run("speed", policy)
+        for r in speed:
+            r.update(run("memory", policy, r["method"]))
+        rows += speed
+    by = {(r["policy"], r["method"]): r for r in rows}
+    print(f"Training throughput, batch {args.batch_size}, {rows[0]['device']}, {args.threads} threads, median of "
+          f"{args.steps} interleaved steps per method; data: {rows[0]['source']}\n")
+    print("| policy | method | FINE tokens | trainable params | samples/s | step (ms) | peak memory (MB) | FINE / baseline |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    ratios = {}
+    for (policy, method), r in by.items():
+        base = by[(policy, "baseline")]
+        ratio = r["samples_per_s"] / base["samples_per_s"]
+        if method == "fine":
+            ratios[policy] = {"throughput": ratio, "peak_memory": r["peak_mem_mb"] / base["peak_mem_mb"]}
+        print(f"| {policy} | {method} | {r['fine_tokens']} | {r['trainable_params']:,} | {r['samples_per_s']:.1f} | "
+              f"{r['step_ms']:.0f} | {r['peak_mem_mb']:.0f} | {ratio:.3f} |")
+    print()
+    print(json.dumps({"benchmark": "train_throughput", "batch_size": args.batch_size, "threads": args.threads,
+                      "rows": rows, "fine_over_baseline": ratios}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
