@@ -157,3 +157,13 @@ def test_miniworld_world_model_branches_after_divergence(tmp_path):
         for k in np.nonzero(out.slot_index[step] >= 0)[0]:
             assert out.frame_step[step, k] > step + keep_from
             assert not np.array_equal(out.frames[out.slot_index[step, k]], demo.rgb[out.frame_step[step, k]])
+
+
+def test_env_factory_builds_the_env_at_the_demonstrations_resolution():
+    demo = record_demo(ToyEnv((24, 40)), make_episode())
+    made = []
+    wm = SimulatorWorldModel(env_factory=lambda hw: made.append(hw) or ToyEnv(hw))
+    roll = wm.rollout(RolloutContext(demo.episode, 2, demo.actions[:2], demo.rgb[2:3]), demo.actions[2:5])
+    assert made == [(24, 40)] and np.array_equal(roll.rgb, demo.rgb[3:6])
+    with pytest.raises(ValueError, match="context frames"):
+        SimulatorWorldModel(env_factory=ToyEnv).rollout(RolloutContext(demo.episode, 0, demo.actions[:0]), demo.actions[:1])

@@ -117,12 +117,11 @@ def run(args: argparse.Namespace) -> int:
             source = open_dataset(args.data, split)
             if not source.episodes:
                 raise ValueError(f"{args.data}: split {split!r} has no episodes")
-            first = source.demonstration(source.episodes[0].episode_id)
-            comps = build_components(config, args.data, env=env, image_hw=tuple(first.rgb.shape[1:3]))
-            env = getattr(comps.world_model, "env", env)  # one simulator per process, reused
+            comps = build_components(config, args.data, env=env)
             report = prepare_split(source, args.out, split, config, comps, data_root=Path(args.data).resolve(),
                                    shard=shard, progress=not args.no_progress, max_episodes=args.max_episodes,
                                    retry_skipped=args.retry_skipped)
+            env = getattr(comps.world_model, "env", None) or env  # one simulator per process, reused
         except (ConfigError, StoreError, FileNotFoundError, ValueError, KeyError) as e:
             print(f"finevln prepare: {e}", file=sys.stderr)
             return 1

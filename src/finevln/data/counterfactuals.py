@@ -131,17 +131,29 @@ class SimulatorWorldModel:
     """The simulator as W (the embedded benchmark): restores the env state at
     ``t + keep_from`` and steps the remaining actions. States along the demonstrated prefix
     are snapshotted once per episode (one replay), so each anchor costs
-    ``len(actions) - keep_from`` simulator steps."""
+    ``len(actions) - keep_from`` simulator steps.
 
-    def __init__(self, env: Any, identity: str = "simulator") -> None:
-        for name in ("reset", "step", "snapshot", "restore"):
-            if not callable(getattr(env, name, None)):
-                raise TypeError(f"SimulatorWorldModel needs a NavEnv with {name}(); got {type(env).__name__}")
+    ``env_factory((H, W)) -> NavEnv`` instead of ``env`` builds the env on the first rollout,
+    at the resolution of the demonstration's frames (``RolloutContext.context_frames``)."""
+
+    def __init__(self, env: Any = None, identity: str = "simulator", *,
+                 env_factory: Callable[[tuple[int, int]], Any] | None = None) -> None:
+        if env is None and env_factory is None:
+            raise TypeError("SimulatorWorldModel needs a NavEnv (env=) or an env_factory")
+        if env is not None:
+            self._check(env)
         self.env = env
+        self._factory = env_factory
         self._identity = identity
         self._episode_id: str | None = None
         self._replayed: list[int] = []  # actions replayed from the episode start
         self._states: list[Any] = []  # _states[u] = snapshot at frame u of that replay
+
+    @staticmethod
+    def _check(env: Any) -> None:
+        for name in ("reset", "step", "snapshot", "restore"):
+            if not callable(getattr(env, name, None)):
+                raise TypeError(f"SimulatorWorldModel needs a NavEnv with {name}(); got {type(env).__name__}")
 
     @property
     def identity(self) -> str:
@@ -167,6 +179,11 @@ class SimulatorWorldModel:
 
     def rollout(self, context: RolloutContext, actions: np.ndarray, keep_from: int = 0) -> Rollout:
         actions = np.asarray(actions, dtype=np.int64)
+        if self.env is None:
+            if context.context_frames is None or not len(context.context_frames):
+                raise ValueError("SimulatorWorldModel(env_factory=...) needs context frames to pick the resolution")
+            self.env = self._factory(tuple(int(v) for v in context.context_frames.shape[1:3]))
+            self._check(self.env)
         prefix = np.concatenate([np.asarray(context.past_actions, np.int64), actions[:keep_from]])
         self.env.restore(self._state_after(context.episode, prefix))
         rgb, boxes, visible, ids = [], [], [], None
@@ -284,11 +301,12 @@ WORLD_MODELS: dict[str, str] = {
 }
 
 
-def build_world_model(name: str, env: Any = None) -> WorldModel | None:
+def build_world_model(name: str, env: Any = None, env_factory: Callable[[tuple[int, int]], Any] | None = None
+                      ) -> WorldModel | None:
     if name not in WORLD_MODELS:
         raise ConfigError(f"world model {name!r} is unknown; known world models: {', '.join(WORLD_MODELS)}")
     if name == "none":
         return None
-    if env is None:
+    if env is None and env_factory is None:
         raise ValueError("the simulator world model needs an environment (make_env of the data root)")
-    return SimulatorWorldModel(env)
+    return SimulatorWorldModel(env, env_factory=env_factory)

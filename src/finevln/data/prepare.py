@@ -102,11 +102,11 @@ def parse_with(parser: Any) -> Callable[[Episode], list[str]]:
     return parse
 
 
-def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any = None,
-                     image_hw: tuple[int, int] = (96, 96)) -> Components:
+def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any = None) -> Components:
     """Every plug-in by name from the config: parser, detector, f_enc (the pretrained vision
     tower of ``finevln pretrain-vision``), f_geo, MiniLM text encoder and tokenizer, world model
-    (the simulator needs ``env`` or builds one for ``data_root``)."""
+    (the simulator uses ``env``, else builds one for ``data_root`` on its first rollout, at the
+    demonstrations' resolution; one MiniWorld env per process)."""
     from finevln.data.detection import build_detector
     from finevln.data.geometry import build_geometry_teacher
     from finevln.data.parsing import build_parser
@@ -124,13 +124,12 @@ def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any =
         raise ConfigError(f"the vision tower in {tower_dir} has a {semantic.grid_hw} patch grid but "
                           f"targets.grid_hw is {config.targets.grid_hw}: set targets.grid_hw to match")
     parser = build_parser(config.parser)
-    world_model = None
-    if config.world_model == "simulator":
-        if env is None:
-            from finevln.envs import make_env
+    def make(hw: tuple[int, int]) -> Any:
+        from finevln.envs import make_env
 
-            env = make_env(data_root, width=image_hw[1], height=image_hw[0])  # the demonstrations' size
-        world_model = build_world_model("simulator", env)
+        return make_env(data_root, width=hw[1], height=hw[0])
+
+    world_model = build_world_model(config.world_model, env, env_factory=make) if config.world_model != "none" else None
     return Components(
         parse=parse_with(parser), detector=build_detector(config.detector), semantic=semantic,
         geometry=build_geometry_teacher(config.geometry), text_encoder=MiniLMTextEncoder(),
