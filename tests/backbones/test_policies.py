@@ -11,7 +11,7 @@ from finevln.backbones.discrete import rebalance_weights
 from finevln.config import ConfigError, from_dict
 from finevln.train.data import random_nav_batch
 
-from conftest import tiny_backbone, tiny_fine
+from backbone_helpers import tiny_backbone, tiny_fine
 
 
 def policy_for(cfg, dims, fine_cfg=None):

@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from conftest import PYTHON, TINY, subprocess_env
+from train_helpers import PYTHON, TINY, subprocess_env
 
 
 @pytest.mark.distributed

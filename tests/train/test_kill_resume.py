@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from conftest import PYTHON, REPO, subprocess_env
+from train_helpers import PYTHON, REPO, subprocess_env
 
 CONFIG = REPO / "experiments" / "tiny_continuous.yaml"  # the flow head draws noise: RNG state must resume too
 

@@ -11,7 +11,7 @@ from finevln.train.data import SyntheticDataConfig, SyntheticDataset, collate_sa
 from finevln.train.loop import BatchStream, NonFiniteLossError, lr_factor, train
 from finevln.train.distributed import DistInfo
 
-from conftest import TINY
+from train_helpers import TINY
 
 
 def tiny(tmp_path, *overrides):
