@@ -220,3 +220,22 @@ def test_bad_input_is_named(dims):
                         policy_for(tiny_backbone("discrete"), dims, tiny_fine()).fine)
     with pytest.raises(ValueError, match="no FineTargets"):
         policy(random_nav_batch(dims, 2, with_fine=False))
+
+
+def test_frozen_minilm_word_embeddings_stay_out_of_checkpoints_and_optimizer(dims):
+    from finevln.data.text import load_tokenizer
+
+    cfg = tiny_backbone("discrete", text_embedding="minilm_frozen", vocab_size=30522)
+    backbone = build_backbone(cfg, dims.feature_dim, dims.grid_hw)
+    assert backbone.vlm.word_embeddings.shape == (30522, 384)
+    assert "vlm.word_embeddings" not in backbone.state_dict()
+    assert all(p.requires_grad for p in FinePolicy(backbone).parameter_groups()["lm"])
+    assert not any(p is backbone.vlm.word_embeddings for p in backbone.parameters())
+    ids = load_tokenizer()(["walk past the red box and stop at the plant"], return_tensors="pt")["input_ids"]
+    batch = random_nav_batch(dims, 1, instruction_tokens=ids.shape[1], vocab=30522, with_fine=False)
+    batch.instruction_ids = ids
+    emb = backbone.vlm.embed_instruction(ids)
+    same_word = (ids[0] == ids[0, 3]).nonzero().flatten()  # a repeated token embeds identically
+    assert emb.shape == (1, ids.shape[1], 32) and torch.allclose(emb[0, same_word[0]], emb[0, same_word[-1]])
+    loss = FinePolicy(backbone)(batch).action_loss
+    assert torch.isfinite(loss)
