@@ -66,6 +66,8 @@ class OccupancyGrid:
     origin: np.ndarray  # (2,) x, z of cell (0, 0)'s lower corner
     free: np.ndarray  # (nx, nz) bool
     walls: np.ndarray  # (S, 2, 2) wall segments (x, z), doorways cut out
+    obstacles: np.ndarray  # (O, 3) entity discs (x, z, radius) the grid avoids
+    _inside: np.ndarray  # (nx, nz) bool, the cell lies in the house (before clearances)
 
     @classmethod
     def build(cls, spec: SceneSpec, resolution: float = 0.1, agent_radius: float = AGENT_RADIUS,
@@ -90,11 +92,12 @@ class OccupancyGrid:
         clearance = agent_radius + margin
         walls = wall_segments(spec)
         free = inside & (point_segment_distance(pts, walls) >= clearance)
+        obstacles = np.zeros((0, 3))
         if not ignore_entities:
-            for e in spec.entities:
-                d = np.hypot(pts[:, 0] - e.position[0], pts[:, 1] - e.position[2])
-                free &= d >= clearance + e.radius
-        return cls(spec, resolution, clearance, origin, free.reshape(nx, nz), walls)
+            obstacles = np.array([[e.position[0], e.position[2], e.radius] for e in spec.entities]).reshape(-1, 3)
+            for x, z, r in obstacles:
+                free &= np.hypot(pts[:, 0] - x, pts[:, 1] - z) >= clearance + r
+        return cls(spec, resolution, clearance, origin, free.reshape(nx, nz), walls, obstacles, inside.reshape(nx, nz))
 
     # --- coordinates ------------------------------------------------------------------------
     @property
@@ -121,14 +124,22 @@ class OccupancyGrid:
         return self.center_of(ix, iz)
 
     def segment_free(self, a: np.ndarray, b: np.ndarray) -> bool:
-        """Every sample along the straight segment a -> b (x, z) lies in a free cell."""
-        n = max(2, int(math.ceil(np.linalg.norm(b - a) / (self.resolution / 3))) + 1)
+        """The straight segment a -> b (x, z) keeps the grid's clearance from every wall and
+        entity (checked geometrically on samples 2 cm apart, not on cells)."""
+        n = max(2, int(math.ceil(np.linalg.norm(b - a) / 0.02)) + 1)
         t = np.linspace(0.0, 1.0, n)[:, None]
         p = a[None] * (1 - t) + b[None] * t
         ix = np.floor((p[:, 0] - self.origin[0]) / self.resolution).astype(int)
         iz = np.floor((p[:, 1] - self.origin[1]) / self.resolution).astype(int)
-        ok = (ix >= 0) & (ix < self.shape[0]) & (iz >= 0) & (iz < self.shape[1])
-        return bool(ok.all() and self.free[ix, iz].all())
+        inside = (ix >= 0) & (ix < self.shape[0]) & (iz >= 0) & (iz < self.shape[1])
+        if not inside.all() or not self._inside[ix, iz].all():
+            return False
+        if (point_segment_distance(p, self.walls) < self.clearance).any():
+            return False
+        for e in self.obstacles:
+            if (np.hypot(p[:, 0] - e[0], p[:, 1] - e[1]) < self.clearance + e[2]).any():
+                return False
+        return True
 
     # --- graph ------------------------------------------------------------------------------
     def _graph(self) -> csr_matrix:
@@ -171,11 +182,14 @@ class OccupancyGrid:
         return int(cx[j] + x0), int(cz[j] + z0)
 
     def unobstructed(self, p: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """(N,) bool: the straight segment p -> points[i] crosses no wall (x, z)."""
+        """(N,) bool: the straight segment p -> points[i] crosses no wall (x, z); ``p`` is
+        one point (2,) or one per segment (N, 2)."""
         if len(self.walls) == 0 or len(points) == 0:
             return np.ones(len(points), dtype=bool)
         a, b = self.walls[None, :, 0], self.walls[None, :, 1]  # (1, S, 2)
         q = points[:, None, :]  # (N, 1, 2)
+        p = np.asarray(p, dtype=np.float64)
+        p = p[:, None, :] if p.ndim == 2 else p
 
         def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
             return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
@@ -269,7 +283,11 @@ class DistanceField:
         cx, cz, c = g._window(x, z, 1.0)
         if len(cx):
             vals = self.dist[cx, cz] + np.hypot(c[:, 0] - x, c[:, 1] - z)
-            j = int(np.argmin(vals))
+            # first hop: prefer cells reachable in a straight line with full clearance (a
+            # cell across a doorway can be in sight yet too close to the jamb to pass)
+            p = np.array([x, z])
+            order = np.argsort(vals)
+            j = next((int(i) for i in order[:64] if np.isfinite(vals[i]) and g.segment_free(p, c[i])), int(order[0]))
         if not len(cx) or not np.isfinite(vals[j]):
             raise ValueError(f"scene {g.spec.scene_id}: no path from ({x:.2f}, {z:.2f}) to {self.target.round(2).tolist()}")
         nz = g.shape[1]

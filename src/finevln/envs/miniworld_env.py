@@ -263,8 +263,8 @@ class MiniWorldNavEnv:
         return self._advance()
 
     def move(self, forward_m: float, turn_rad: float) -> Observation:
-        """Turn by ``turn_rad`` (positive = left), then move ``forward_m`` (clipped at the
-        first contact, so the agent ends touching the obstacle rather than not moving)."""
+        """Turn by ``turn_rad`` (positive = left), then move ``forward_m`` (sliding along walls
+        on contact, like FORWARD)."""
         self._check_running()
         self.world.agent.dir = wrap_angle(self.world.agent.dir + float(turn_rad))
         self._forward(float(forward_m))
@@ -278,25 +278,44 @@ class MiniWorldNavEnv:
         self._done = self._stopped or self._step >= self.config.max_steps
         return self.observe()
 
-    def _blocked(self, dist: float) -> bool:
+    def _free(self, pos: np.ndarray) -> bool:
         agent = self.world.agent
-        return bool(self.world.intersect(agent, agent.pos + agent.dir_vec * dist, agent.radius))
+        return not self.world.intersect(agent, pos, agent.radius)
 
     def _forward(self, dist: float) -> bool:
-        """Move along the heading; on contact, the largest collision-free fraction (bisection,
-        deterministic). Returns whether the full distance was covered."""
+        """Move ``dist`` along the heading with sliding, as Habitat's VLN-CE configs do: on
+        contact the agent goes as far as it can (bisection, deterministic), then slides the
+        rest along the axis-aligned wall (the free component of the remaining motion).
+        Returns whether the full motion was possible."""
         agent = self.world.agent
-        if dist == 0.0:
-            return True
-        if not self._blocked(dist):
-            agent.pos = agent.pos + agent.dir_vec * dist
+        move = agent.dir_vec * dist
+        start = agent.pos.copy()
+        if dist == 0.0 or self._free(start + move):
+            agent.pos = start + move
             return True
         lo, hi = 0.0, 1.0
         for _ in range(12):
             mid = (lo + hi) / 2
-            lo, hi = (mid, hi) if not self._blocked(dist * mid) else (lo, mid)
-        if lo > 0:
-            agent.pos = agent.pos + agent.dir_vec * (dist * lo)
+            lo, hi = (mid, hi) if self._free(start + move * mid) else (lo, mid)
+        pos = start + move * lo
+        rest = move * (1.0 - lo)
+        # slide: the larger free axis component of what is left
+        for axis in sorted((0, 2), key=lambda a: -abs(rest[a])):
+            part = np.zeros(3)
+            part[axis] = rest[axis]
+            if abs(part[axis]) < 1e-9:
+                continue
+            a, b = 0.0, 1.0
+            if self._free(pos + part):
+                a = 1.0
+            else:
+                for _ in range(12):
+                    mid = (a + b) / 2
+                    a, b = (mid, b) if self._free(pos + part * mid) else (a, mid)
+            if a > 0:
+                pos = pos + part * a
+                break
+        agent.pos = pos
         return False
 
     @property
