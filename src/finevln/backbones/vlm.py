@@ -173,6 +173,11 @@ class SmallVLM(nn.Module):
         if int(position_ids.max()) >= self.cfg.max_positions:
             raise ValueError(f"sequence needs position {int(position_ids.max())}, beyond backbone.vlm.max_positions="
                              f"{self.cfg.max_positions}")
+        device_type = inputs_embeds.device.type
+        if device_type == "cuda" and torch.is_autocast_enabled(device_type):
+            # fused SDPA kernels want the additive mask in the query dtype (bf16 under autocast)
+            dtype = torch.get_autocast_dtype(device_type)
+            mask4d = mask4d.clamp(min=torch.finfo(dtype).min).to(dtype)
         out = self.lm(inputs_embeds=inputs_embeds, attention_mask=mask4d, position_ids=position_ids)
         return out.last_hidden_state
 
