@@ -30,10 +30,14 @@ class PipelineResult:
 def ensure_data(data_root: str | Path, overrides: list[str] | None = None, workers: int = 2,
                 log: Callable[[str], None] = print) -> None:
     """Generate the embedded benchmark into ``data_root`` (a rerun skips finished episodes)."""
-    from finevln.data.generate import generate_dataset, load_generate_config
+    from finevln.config import apply_overrides, from_dict, to_dict
+    from finevln.data.generate import GenerateConfig, generate_dataset
 
-    cfg = load_generate_config(None, list(overrides or []))
-    generate_dataset(data_root, cfg, workers=workers, progress=True, log=log)
+    raw = apply_overrides(to_dict(GenerateConfig()), [f"workers={workers}", *(overrides or [])])
+    summary = generate_dataset(data_root, from_dict(GenerateConfig, raw, "generate"), progress=True)
+    for split, s in summary["splits"].items():
+        log(f"data {split}: {s['episodes']} episodes in {s['scenes']} houses, {s['frames']} frames, "
+            f"{100 * s['share_not_visible_at_start']:.0f}% of instruction landmarks not visible at t=0")
 
 
 def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ...] = STORE_SPLITS,
