@@ -242,7 +242,7 @@ def merge(root: Path, cfg: GenerateConfig, units: list[Unit]) -> dict[str, Any]:
             "mean_steps": float(np.mean([r["meta"]["length"] for r in records])) if records else 0.0,
             "mean_path_length": float(np.mean([r["stats"]["path_length"] for r in records])) if records else 0.0,
             "mean_geodesic_distance": float(np.mean([r["episode"]["info"]["geodesic_distance"] for r in records])) if records else 0.0,
-            "landmarks_per_episode": dict(sorted(Counter(len(r["episode"]["landmark_ids"]) for r in records).items())),
+            "landmarks_per_episode": {str(k): v for k, v in sorted(Counter(len(r["episode"]["landmark_ids"]) for r in records).items())},
             "instruction_landmarks": n_lm,
             "not_visible_at_start": hidden,
             "share_not_visible_at_start": hidden / n_lm if n_lm else 0.0,

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import io
 import json
+import os
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from finevln.utils.io import atomic_path, atomic_write_bytes, atomic_write_text
+from finevln.utils.io import atomic_path, atomic_write_text
 
 CHUNK_SIZE = 1000
 CODEBASE_VERSION = "v2.1"
@@ -69,12 +70,22 @@ def encode_depth(depth_m: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _replace_into(path: Path, data: bytes) -> None:
+    """Write to a temporary name, then rename: atomic against interruption. No fsync per
+    frame (it tripled generation time); the episode's parquet and record, written after its
+    frames, are fsynced."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
 def write_frames(scene_dir: Path, episode_index: int, rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray] | None,
                  cam: str = camera_key(), rgb_format: str = "jpg", jpeg_quality: int = 95) -> None:
     for t, img in enumerate(rgb):
-        atomic_write_bytes(frame_path(scene_dir, episode_index, t, "rgb", cam, rgb_format), encode_rgb(img, rgb_format, jpeg_quality))
+        _replace_into(frame_path(scene_dir, episode_index, t, "rgb", cam, rgb_format), encode_rgb(img, rgb_format, jpeg_quality))
     for t, d in enumerate(depth or ()):
-        atomic_write_bytes(frame_path(scene_dir, episode_index, t, "depth", cam, "png"), encode_depth(d))
+        _replace_into(frame_path(scene_dir, episode_index, t, "depth", cam, "png"), encode_depth(d))
 
 
 def write_parquet(scene_dir: Path, episode_index: int, columns: dict[str, Any], cam: str = camera_key()) -> Path:

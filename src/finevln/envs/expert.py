@@ -121,7 +121,7 @@ class Expert:
                     if blocked > 3:
                         trace.failure = f"blocked at {p.round(2).tolist()} on leg {leg_i}"
                         return trace
-                    path = smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*env.position[[0, 2]]))
+                    path = self._away_from_contact(goal)
                 elif action == Action.MOVE_FORWARD:
                     blocked = 0
             last = leg_i == len(route.landmark_ids) - 1
@@ -133,6 +133,17 @@ class Expert:
         act(Action.STOP, (float(p[0]), float(p[1]), float(env.yaw)))
         trace.reached = True
         return trace
+
+    def _away_from_contact(self, goal: np.ndarray) -> np.ndarray:
+        """A path that first steps to the nearest cell with full clearance (away from the
+        wall or corner the agent touches), then follows the shortest path from there."""
+        p = self.env.position[[0, 2]]
+        cell = self.grid.nearest_free_cell(*p, max_radius_m=1.0)
+        if cell is None:
+            return smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*p))
+        c = self.grid.center_of(*cell)
+        rest = smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*c))
+        return np.concatenate([p[None], rest], axis=0)
 
     def _face(self, route: Route, lm_id: int, index: dict[int, int], act, seen: np.ndarray, until_seen: bool) -> bool:
         """Turn towards a landmark (until it is seen, or until facing it for the goal)."""

@@ -125,8 +125,8 @@ class OccupancyGrid:
 
     def segment_free(self, a: np.ndarray, b: np.ndarray) -> bool:
         """The straight segment a -> b (x, z) keeps the grid's clearance from every wall and
-        entity (checked geometrically on samples 2 cm apart, not on cells)."""
-        n = max(2, int(math.ceil(np.linalg.norm(b - a) / 0.02)) + 1)
+        entity (checked geometrically on samples 5 cm apart, so within 2.5 cm, not on cells)."""
+        n = max(2, int(math.ceil(np.linalg.norm(b - a) / 0.05)) + 1)
         t = np.linspace(0.0, 1.0, n)[:, None]
         p = a[None] * (1 - t) + b[None] * t
         ix = np.floor((p[:, 0] - self.origin[0]) / self.resolution).astype(int)
@@ -301,15 +301,16 @@ class DistanceField:
 
 
 def smooth_path(grid: OccupancyGrid, path: np.ndarray) -> np.ndarray:
-    """String-pulling: keep only the points needed for straight free segments between them."""
+    """String-pulling: from each kept point, go straight to the farthest following point that
+    is still reachable in a straight free line (scanning forward, so O(path) checks)."""
     if len(path) <= 2:
         return path.copy()
     out = [path[0]]
     i = 0
     while i < len(path) - 1:
-        j = len(path) - 1
-        while j > i + 1 and not grid.segment_free(path[i], path[j]):
-            j -= 1
+        j = i + 1
+        while j + 1 < len(path) and grid.segment_free(path[i], path[j + 1]):
+            j += 1
         out.append(path[j])
         i = j
     return np.asarray(out)

@@ -16,7 +16,6 @@ import numpy as np
 
 from finevln.config import ConfigError
 from finevln.envs.grid import DistanceField, OccupancyGrid, polyline_length, smooth_path
-from finevln.envs.miniworld_env import CAMERA_FOV_Y_DEG, CAMERA_HEIGHT
 from finevln.envs.scene import EntitySpec, SceneSpec
 
 
@@ -24,10 +23,12 @@ from finevln.envs.scene import EntitySpec, SceneSpec
 class RouteConfig:
     min_landmarks: int = 1
     max_landmarks: int = 4
-    # approach points: at least approach_min from the landmark's surface and far enough for
-    # the whole landmark to fit under the camera's lower field-of-view edge, within a band
+    # approach points lie approach_min..approach_max from the landmark's surface ("next to
+    # it"); small landmarks are then below the 60-degree view, so they must have been seen
+    # on the way (the generator checks that every landmark is visible in some frame)
     approach_min: float = 0.45
-    approach_band: float = 0.7
+    approach_max: float = 1.15
+    min_leg: float = 1.0  # each leg walks at least this far (no landmark "passed" at the start)
     near_path: float = 1.6  # an intermediate landmark "on the way" is this close to the path
     max_detour: float = 1.8  # route length <= max_detour * direct start-goal geodesic + 3 m
     min_length: float = 3.0  # geodesic start -> goal, metres
@@ -37,8 +38,10 @@ class RouteConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.min_landmarks <= self.max_landmarks:
             raise ConfigError(f"route.min_landmarks must be >= 1 and <= max_landmarks, got {self.min_landmarks}, {self.max_landmarks}")
-        if self.approach_min <= 0 or self.approach_band <= 0:
-            raise ConfigError(f"route.approach_min and approach_band must be > 0, got {self.approach_min}, {self.approach_band}")
+        if not 0 < self.approach_min < self.approach_max:
+            raise ConfigError(f"route.approach_min must be > 0 and < approach_max, got {self.approach_min}, {self.approach_max}")
+        if self.min_leg < 0:
+            raise ConfigError(f"route.min_leg must be >= 0, got {self.min_leg}")
         if self.min_length < 0 or self.max_length <= self.min_length:
             raise ConfigError(f"route.max_length must exceed min_length >= 0, got {self.min_length}, {self.max_length}")
         if self.max_detour < 1.0:
@@ -66,22 +69,12 @@ class Route:
         return float(sum(polyline_length(leg) for leg in self.legs))
 
 
-def approach_distance(entity: EntitySpec, cfg: RouteConfig) -> tuple[float, float]:
-    """Centre-distance band of the approach points: a 0.5 m box is out of view (below the
-    60-degree frustum of a 1.5 m camera) closer than (1.5 - 0.5) / tan 30 deg = 1.73 m; 0.3 m
-    more leaves room for the expert's arrival tolerance."""
-    below = (CAMERA_HEIGHT - entity.size[1]) / math.tan(math.radians(CAMERA_FOV_Y_DEG) / 2) + 0.3
-    low = max(entity.radius + cfg.approach_min, below)
-    return low, low + cfg.approach_band
-
-
 def approach_cells(grid: OccupancyGrid, entity: EntitySpec, cfg: RouteConfig) -> np.ndarray:
-    """(N, 2) free cells from which ``entity`` is close, in plain sight, and fits the view."""
+    """(N, 2) free cells from which ``entity`` is close and in plain sight."""
     cells = grid.free_cells()
     centre = np.array([entity.position[0], entity.position[2]])
-    low, high = approach_distance(entity, cfg)
-    dist = np.hypot(cells[:, 0] - centre[0], cells[:, 1] - centre[1])
-    near = cells[(dist >= low) & (dist <= high)]
+    surface = np.hypot(cells[:, 0] - centre[0], cells[:, 1] - centre[1]) - entity.radius
+    near = cells[(surface >= cfg.approach_min) & (surface <= cfg.approach_max)]
     if not len(near):
         return near
     # the whole landmark in sight from anywhere within ARRIVE distance of the point: rays from
@@ -168,7 +161,9 @@ class RoutePlanner:
             found = best_approach(grid.distance_field(*here), self.approach[e.entity_id])
             if found is None:
                 return None
-            pt, _ = found
+            pt, leg_length = found
+            if leg_length < cfg.min_leg:
+                return None
             legs.append(smooth_path(grid, grid.distance_field(*pt).path_from(*here)))
             subgoals.append(pt)
             here = pt

@@ -1,0 +1,185 @@
+"""The generator on a tiny benchmark: the expert replayed through the env scores SR = 1 and
+nDTW > 0.95 on every split, every instruction landmark is seen, reruns resume, errors are
+clear."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from finevln.config import ConfigError, from_dict
+from finevln.data import lerobot as lr
+from finevln.data.generate import SPLITS, GenerateConfig, generate_dataset, plan_units, record_path
+from finevln.data.reader import open_dataset
+from finevln.envs import default_success_distance
+from finevln.envs.base import Action
+from finevln.eval.metrics import episode_metrics
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny_benchmark")
+    summary = generate_dataset(root, GenerateConfig.tiny(), progress=False)
+    return root, summary
+
+
+def test_layout_and_summary(tiny_root):
+    root, summary = tiny_root
+    for split in SPLITS:
+        assert (root / "episodes" / f"{split}.json.gz").exists() and (root / "episodes" / f"{split}_gt.json.gz").exists()
+        s = summary["splits"][split]
+        assert s["episodes"] == 4 if split == "train" else s["episodes"] == 2
+        assert sum(s["failed"].values()) == 0
+    assert sorted(p.name for p in (root / "scenes").iterdir()) == ["house_t000.json", "house_t001.json", "house_u000.json"]
+    meta = root / "trajectories" / "train" / "house_t000" / "meta"
+    assert [r["episode_index"] for r in lr.read_jsonl(meta / "episodes.jsonl")] == [0, 1]
+    assert json.loads((meta / "info.json").read_text())["codebase_version"] == "v2.1"
+    assert json.loads((root / "dataset.json").read_text()) == summary
+    assert default_success_distance(root) == 1.5
+    # val_seen reuses the train houses, val_unseen does not
+    seen = {e.scene_id for e in open_dataset(root, "val_seen").episodes}
+    unseen = {e.scene_id for e in open_dataset(root, "val_unseen").episodes}
+    assert seen <= {"house_t000", "house_t001"} and unseen == {"house_u000"}
+    assert not list(root.rglob("*.tmp"))
+
+
+def test_expert_replay_scores_perfectly_on_every_split(tiny_root, sim_env_tiny):
+    root, _ = tiny_root
+    env = sim_env_tiny
+    threshold = default_success_distance(root)
+    for split in SPLITS:
+        ds = open_dataset(root, split)
+        for ep in ds.episodes:
+            demo = ds.demonstration(ep.episode_id)
+            assert demo.actions[-1] == Action.STOP and len(demo.actions) == demo.num_frames == len(demo.positions)
+            obs = env.reset(ep)
+            assert np.array_equal(obs.rgb.shape, demo.rgb[0].shape)
+            positions, distances = [obs.position], [env.geodesic_distance()]
+            for a in demo.actions[:-1]:
+                obs = env.step(int(a))
+                positions.append(obs.position)
+                distances.append(env.geodesic_distance())
+            env.step(Action.STOP)
+            np.testing.assert_allclose(np.asarray(positions), demo.positions, atol=1e-9)
+            m = episode_metrics(np.asarray(positions), distances, ep.reference_path, ep.geodesic_distance,
+                                called_stop=env.stopped, success_distance=threshold)
+            assert m["SR"] == 1.0, (ep.episode_id, m)
+            assert m["nDTW"] > 0.95, (ep.episode_id, m)
+            assert m["SPL"] > 0.5
+
+
+def test_frames_and_boxes_match_the_env(tiny_root, sim_env_tiny):
+    root, _ = tiny_root
+    ds = open_dataset(root, "train")
+    ep = ds.episodes[0]
+    demo = ds.demonstration(ep.episode_id)
+    obs = sim_env_tiny.reset(ep)
+    assert np.abs(demo.depth[0] - obs.depth).max() < 0.002  # millimetre PNG
+    assert np.abs(demo.rgb[0].astype(int) - obs.rgb.astype(int)).mean() < 6  # JPEG 95
+    np.testing.assert_array_equal(demo.boxes[0], obs.boxes)
+    np.testing.assert_array_equal(demo.visible[0], obs.visible)
+    np.testing.assert_allclose(demo.poses[0], obs.pose)
+    assert demo.entity_names == tuple(ds.scene(ep.scene_id).entity(int(i)).name for i in demo.entity_ids)
+    assert demo.waypoints is not None and demo.waypoints.shape == (demo.num_frames, 3)
+
+
+def test_every_instruction_landmark_is_seen(tiny_root):
+    root, summary = tiny_root
+    hidden = total = 0
+    for split in SPLITS:
+        ds = open_dataset(root, split)
+        for ep in ds.episodes:
+            assert 1 <= len(ep.landmark_ids) <= 3 and len(ep.landmark_names) == len(ep.landmark_ids)
+            demo = ds.demonstration(ep.episode_id)
+            col = {int(e): j for j, e in enumerate(demo.entity_ids)}
+            for lm, name in zip(ep.landmark_ids, ep.landmark_names):
+                assert demo.visible[:, col[lm]].any(), (ep.episode_id, name)
+                assert demo.entity_names[col[lm]] == name
+                hidden += int(not demo.visible[0, col[lm]])
+                total += 1
+            assert ep.instruction and ep.instruction[0].isupper()
+    reported = sum(s["not_visible_at_start"] for s in summary["splits"].values())
+    assert reported == hidden
+    assert hidden / total >= 0.4
+
+
+def test_rerun_resumes_without_redoing_or_tearing(tiny_root, tmp_path, monkeypatch):
+    root, _ = tiny_root
+    cfg = GenerateConfig.tiny()
+    units = plan_units(cfg)
+    victim = units[1]
+    before = json.loads(record_path(root, victim).read_text())
+    parquet = lr.parquet_path(root / "trajectories" / victim.split / victim.scene_id, victim.index)
+    table_before = lr.read_parquet(parquet)
+    # simulate an interruption in the middle of that episode: its record and parquet are gone
+    record_path(root, victim).unlink()
+    parquet.unlink()
+    from finevln.data import generate_worker
+
+    calls = []
+    real = generate_worker._run
+    monkeypatch.setattr(generate_worker, "_run", lambda u: calls.append(u.episode_id) or real(u))
+    generate_dataset(root, cfg, progress=False)
+    assert calls == [victim.episode_id]  # only the unfinished episode ran again
+    assert json.loads(record_path(root, victim).read_text()) == before
+    after = lr.read_parquet(parquet)
+    for k in table_before:
+        np.testing.assert_array_equal(table_before[k], after[k])
+    # a crash while writing leaves no torn files and no finished marker
+    record_path(root, victim).unlink()
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(lr, "write_parquet", boom)
+    with pytest.raises(RuntimeError, match=f"{victim.episode_id}.*disk full"):
+        generate_dataset(root, cfg, progress=False)
+    assert not record_path(root, victim).exists()
+    assert not list(root.rglob("*.tmp"))
+    monkeypatch.undo()
+    generate_dataset(root, cfg, progress=False)
+    assert json.loads(record_path(root, victim).read_text()) == before
+
+
+def test_rerun_with_another_config_is_refused(tiny_root):
+    root, _ = tiny_root
+    with pytest.raises(ConfigError, match="different config"):
+        generate_dataset(root, GenerateConfig.tiny(seed=5), progress=False)
+
+
+@pytest.mark.parametrize(
+    "data, match",
+    [
+        ({"width": 0}, "width"),
+        ({"house": {"min_rooms": 0}}, "min_rooms"),
+        ({"house": {"min_landmarks": 8, "max_landmarks": 8, "max_entities_per_room": 2}}, "more landmarks than fit"),
+        ({"rgb_format": "gif"}, "rgb_format"),
+        ({"route": {"min_landmarks": 0}}, "route.min_landmarks"),
+        ({"trian_houses": 3}, "unknown field.*trian_houses"),
+    ],
+)
+def test_bad_config_values(data, match):
+    with pytest.raises(ConfigError, match=match):
+        from_dict(GenerateConfig, data, "generate")
+
+
+@pytest.mark.distributed
+def test_worker_processes_give_the_same_episodes(tmp_path, tiny_root):
+    root, _ = tiny_root
+    cfg = GenerateConfig.tiny(workers=2, val_seen_episodes=0, val_unseen_houses=0, train_houses=1)
+    generate_dataset(tmp_path, cfg, progress=False)
+    for u in plan_units(cfg):
+        assert json.loads(record_path(tmp_path, u).read_text()) == json.loads(record_path(root, u).read_text())
+
+
+@pytest.fixture(scope="module")
+def sim_env_tiny(tiny_root):
+    from finevln.envs import make_env
+
+    env = make_env(tiny_root[0], width=64, height=64)
+    yield env
+    env.close()
