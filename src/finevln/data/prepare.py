@@ -16,6 +16,7 @@ parser answer) is a counted skip or flag, never a crash that loses finished work
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
@@ -102,6 +103,14 @@ def parse_with(parser: Any) -> Callable[[Episode], list[str]]:
     return parse
 
 
+@functools.lru_cache(maxsize=1)
+def _minilm() -> tuple[Any, Any]:
+    """The frozen MiniLM encoder and tokenizer, loaded once per process (seconds each)."""
+    from finevln.data.text import MiniLMTextEncoder, load_tokenizer
+
+    return MiniLMTextEncoder(), load_tokenizer()
+
+
 def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any = None) -> Components:
     """Every plug-in by name from the config: parser, detector, f_enc (the pretrained vision
     tower of ``finevln pretrain-vision``), f_geo, MiniLM text encoder and tokenizer, world model
@@ -111,7 +120,6 @@ def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any =
     from finevln.data.geometry import build_geometry_teacher
     from finevln.data.parsing import build_parser
     from finevln.data.teachers import VisionTowerTeacher
-    from finevln.data.text import MiniLMTextEncoder, load_tokenizer
     from finevln.vision.tower import load_vision_tower, tower_identity
 
     tower_dir = Path(config.vision_tower) if config.vision_tower else Path(data_root) / "vision_tower"
@@ -130,10 +138,11 @@ def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any =
         return make_env(data_root, width=hw[1], height=hw[0])
 
     world_model = build_world_model(config.world_model, env, env_factory=make) if config.world_model != "none" else None
+    text_encoder, tokenizer = _minilm()
     return Components(
         parse=parse_with(parser), detector=build_detector(config.detector), semantic=semantic,
-        geometry=build_geometry_teacher(config.geometry), text_encoder=MiniLMTextEncoder(),
-        tokenizer=load_tokenizer(), world_model=world_model,
+        geometry=build_geometry_teacher(config.geometry), text_encoder=text_encoder,
+        tokenizer=tokenizer, world_model=world_model,
         identities={"parser": f"{parser.name}@{parser.version}", "tokenizer": "minilm-l6-v2-wordpiece"},
     )
 

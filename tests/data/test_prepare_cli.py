@@ -1,0 +1,67 @@
+"""``finevln prepare`` end to end on a tiny generated embedded benchmark (real reader, rules
+parser, simulator boxes, a random-weight vision tower saved where pretraining puts it, depth
+geometry, MiniWorld counterfactuals)."""
+
+import json
+
+import pytest
+import torch
+
+from finevln.cli import main
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    from finevln.data.generate import GenerateConfig, generate_dataset
+    from finevln.vision.pretrain import save_tower
+    from finevln.vision.tower import VisionTower, VisionTowerConfig
+
+    root = tmp_path_factory.mktemp("tiny")
+    generate_dataset(root, GenerateConfig.tiny(), progress=False)
+    torch.manual_seed(0)
+    tower = VisionTower(VisionTowerConfig(image_size=64, grid=8, width=16, depth=1, heads=2, stem_channels=(4, 8)))
+    save_tower(tower, root / "vision_tower", {"data_hash": "random-test-tower"})
+    return root
+
+
+def _tree(path):
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.sim
+def test_prepare_cli_resumes_checks_and_reads_back(data, tmp_path, capsys):
+    from finevln.data.loader import PreparedDataset, collate
+
+    out = tmp_path / "store"
+    base = ["prepare", "--data", str(data), "--out", str(out), "--split", "train", "--no-progress"]
+    assert main(base + ["--max-episodes", "2"]) == 0  # an interrupted run: 2 of 4 episodes
+    assert not (out / "train" / "manifest.json").exists()
+    assert main(base) == 0  # the rerun finishes the other 2
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["train"]["done_before"] == 2 and summary["train"]["complete"]
+    assert main(["prepare", "--check", str(out)]) == 0
+    manifest = json.loads((out / "train" / "manifest.json").read_text())
+    c = manifest["counts"]
+    assert c["episodes_kept"] == 4 and manifest["identities"]["parser"].startswith("rules@")
+    assert sum(d["supervised"] for d in c["targets"]["per_slot"]) > 0 and c["counterfactual"]["negatives"] > 0
+    assert (out / "parse_cache.jsonl").exists()
+    # One uninterrupted run gives the same chunk bytes and the same manifest (but for the
+    # parse-cache path in the config, which names the other directory).
+    again = tmp_path / "again"
+    assert main(["prepare", "--data", str(data), "--out", str(again), "--split", "train", "--no-progress"]) == 0
+    assert _tree(again / "train" / "chunks") == _tree(out / "train" / "chunks")
+    other = json.loads((again / "train" / "manifest.json").read_text())
+    assert other["config_hash"] == manifest["config_hash"]
+    assert other["episodes"] == manifest["episodes"] and other["counts"] == manifest["counts"]
+    ds = PreparedDataset(out, "train", num_slots=2, history=4, chunk=4)
+    batch = collate([ds[i] for i in range(0, len(ds), 7)])
+    assert batch.fine is not None and batch.current_features.shape[1:] == (64, 16)
+
+
+@pytest.mark.sim
+def test_prepare_cli_wrong_layout_and_missing_tower(data, tmp_path, capsys):
+    assert main(["prepare", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "s")]) == 1
+    assert "no split 'train'" in capsys.readouterr().err
+    assert main(["prepare", "--data", str(data), "--out", str(tmp_path / "s"), "--split", "val_seen",
+                 "--vision-tower", str(tmp_path / "no_tower"), "--no-progress"]) == 1
+    assert "pretrain" in capsys.readouterr().err
