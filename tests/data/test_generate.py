@@ -183,3 +183,26 @@ def sim_env_tiny(tiny_root):
     env = make_env(tiny_root[0], width=64, height=64)
     yield env
     env.close()
+
+
+def test_cli_generate_and_show(tmp_path, capsys):
+    from PIL import Image
+
+    from finevln.cli import main
+
+    out = tmp_path / "cli"
+    rc = main(["generate", "--out", str(out), "--preset", "tiny", "--no-progress", "train_houses=1",
+               "train_episodes_per_house=1", "val_seen_episodes=0", "val_unseen_houses=0", "house.max_rooms=2"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "train: 1 episodes in 1 houses" in printed
+    ds = open_dataset(out, "train")
+    assert len(ds) == 1
+    png = tmp_path / "show.png"
+    assert main(["show", "--data", str(out), "--split", "train", "--episode", ds.episodes[0].episode_id, "--out", str(png), "--frames", "4"]) == 0
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.size[0] > 600 and im.size[1] > 500
+    assert main(["generate", "--out", str(tmp_path / "bad"), "--preset", "tiny", "width=-1"]) == 2
+    assert "width" in capsys.readouterr().out
+    with pytest.raises(KeyError, match="no-such-episode"):
+        main(["show", "--data", str(out), "--split", "train", "--episode", "no-such-episode"])

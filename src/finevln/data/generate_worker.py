@@ -63,10 +63,16 @@ def _run(unit: Any) -> dict[str, Any]:
     spec = planner.spec
     rng = np.random.default_rng(unit.seed)
     rejections: Counter = Counter()
-    for _ in range(cfg.max_route_tries):
-        route = planner.sample(rng)
+    # the number of landmarks is drawn once, so that hard (long) routes are not crowded out
+    # by easy ones; after every quarter of the tries without success it drops by one
+    k = int(rng.integers(cfg.route.min_landmarks, cfg.route.max_landmarks + 1))
+    step_down = max(1, cfg.max_route_tries // 4)
+    for attempt in range(cfg.max_route_tries):
+        if attempt and attempt % step_down == 0:
+            k = max(cfg.route.min_landmarks, k - 1)
+        route, why = planner.sample_with_reason(rng, k)
         if route is None:
-            rejections["no_route"] += 1
+            rejections["route_" + why] += 1
             continue
         episode = _episode(unit, route, cfg)
         env.reset(episode, scene=spec)

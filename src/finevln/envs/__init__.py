@@ -14,6 +14,8 @@ from pathlib import Path
 from finevln.envs.base import Action, NavEnv, Observation
 from finevln.envs.miniworld_env import EnvConfig, EnvState, MiniWorldNavEnv, camera_intrinsics, camera_pose, make_env
 from finevln.envs.scene import SceneSpec, load_scene, save_scene
+from finevln.envs.topdown import draw_topdown
+from finevln.envs.views import NUM_SEMANTIC_CLASSES, SEMANTIC_CLASSES, sample_random_views
 
 # The embedded houses' success threshold (README, "Benchmark"): rooms are 3.6-5.6 m wide, so
 # VLN-CE's 3.0 m would accept stopping almost anywhere in the goal's room or the next one.
@@ -38,6 +40,8 @@ __all__ = [
     "EMBEDDED_SUCCESS_DISTANCE",
     "EnvConfig",
     "EnvState",
+    "NUM_SEMANTIC_CLASSES",
+    "SEMANTIC_CLASSES",
     "MiniWorldNavEnv",
     "NavEnv",
     "Observation",
@@ -46,7 +50,9 @@ __all__ = [
     "camera_intrinsics",
     "camera_pose",
     "default_success_distance",
+    "draw_topdown",
     "load_scene",
     "make_env",
+    "sample_random_views",
     "save_scene",
 ]

@@ -220,6 +220,15 @@ class OccupancyGrid:
         j = int(np.argmin(np.hypot(c[:, 0] - x, c[:, 1] - z)))
         return int(cx[j]), int(cz[j])
 
+    def distance_to_cells(self, points: np.ndarray) -> np.ndarray:
+        """(nx, nz) geodesic distance from every cell to the nearest of ``points`` (free cell
+        centres, (N, 2)); inf where unreachable."""
+        n = self.shape[0] * self.shape[1]
+        ix = np.floor((points[:, 0] - self.origin[0]) / self.resolution).astype(int)
+        iz = np.floor((points[:, 1] - self.origin[1]) / self.resolution).astype(int)
+        dist = dijkstra(self._graph(), directed=False, indices=ix * self.shape[1] + iz, min_only=True)
+        return np.asarray(dist).reshape(self.shape)
+
     def distance_field(self, x: float, z: float) -> "DistanceField":
         """Geodesic distance from every free cell to the point (x, z): Dijkstra from a virtual
         node joined to the free cells that see the point, weighted by their distance to it."""

@@ -113,45 +113,71 @@ class RoutePlanner:
         self.cells = grid.free_cells()
         self.cell_rooms = np.array([spec.room_at(x, z) for x, z in self.cells], dtype=object)
         self.approach = {e.entity_id: approach_cells(grid, e, cfg) for e in self.landmarks}
+        self._to_goal: dict[int, np.ndarray] = {}  # landmark id -> geodesic distance of each free cell
+
+    def _distance_to(self, entity_id: int) -> np.ndarray:
+        """(F,) geodesic distance from each free cell to the landmark's approach region."""
+        if entity_id not in self._to_goal:
+            d = self.grid.distance_to_cells(self.approach[entity_id])
+            g = self.grid
+            ix = np.floor((self.cells[:, 0] - g.origin[0]) / g.resolution).astype(int)
+            iz = np.floor((self.cells[:, 1] - g.origin[1]) / g.resolution).astype(int)
+            self._to_goal[entity_id] = d[ix, iz]
+        return self._to_goal[entity_id]
 
     def sample(self, rng: np.random.Generator, num_landmarks: int | None = None) -> Route | None:
         """One random route, or None when this draw does not satisfy the constraints."""
+        return self.sample_with_reason(rng, num_landmarks)[0]
+
+    def sample_with_reason(self, rng: np.random.Generator, num_landmarks: int | None = None) -> tuple[Route | None, str]:
+        """(route, "") or (None, why this draw was rejected)."""
         spec, grid, cfg = self.spec, self.grid, self.cfg
         usable = [e for e in self.landmarks if len(self.approach[e.entity_id])]
         if not usable:
-            return None
+            return None, "no_approachable_landmark"
         k = int(num_landmarks if num_landmarks is not None else rng.integers(cfg.min_landmarks, cfg.max_landmarks + 1))
         k = min(k, len(usable))
         goal_lm = usable[int(rng.integers(len(usable)))]
         goal_room = spec.room_at(goal_lm.position[0], goal_lm.position[2])
-        pool = self.cells
-        if rng.random() < cfg.other_room_prob and len(spec.rooms) > 1:
-            pool = self.cells[self.cell_rooms != goal_room]
+        # starts far enough for k landmarks (about 2 m a landmark), preferably in another room
+        dist = self._distance_to(goal_lm.entity_id)
+        ok = (dist >= max(cfg.min_length, 2.0 * k)) & (dist <= cfg.max_length)
+        if not ok.any():
+            ok = (dist >= cfg.min_length) & (dist <= cfg.max_length)
+        if rng.random() < cfg.other_room_prob and len(spec.rooms) > 1 and (ok & (self.cell_rooms != goal_room)).any():
+            ok &= self.cell_rooms != goal_room
+        pool = self.cells[ok]
         if len(pool) == 0:
-            return None
+            return None, "no_start_cell"
         start = tuple(map(float, pool[int(rng.integers(len(pool)))]))
         start_yaw = float(rng.uniform(-math.pi, math.pi))
         found = best_approach(grid.distance_field(*start), self.approach[goal_lm.entity_id])
         if found is None:
-            return None
+            return None, "goal_unreachable"
         goal_pt, direct = found
         if not cfg.min_length <= direct <= cfg.max_length:
-            return None
+            return None, "route_too_short" if direct < cfg.min_length else "route_too_long"
         direct_path = smooth_path(grid, grid.distance_field(*goal_pt).path_from(*start))
 
         # intermediate landmarks: near the direct path first (ordered by progress along it)
         others = [e for e in usable if e.entity_id != goal_lm.entity_id]
         progress, near = _progress_along(direct_path, others)
-        on_way = [e for e, _, d in sorted(zip(others, progress, near), key=lambda t: t[1]) if d - e.radius <= cfg.near_path]
+        total = polyline_length(direct_path)
+        gap = cfg.min_leg + 0.5  # spacing along the path between consecutive landmarks
+        on_way = [(e, p) for e, p, d in zip(others, progress, near)
+                  if d - e.radius <= cfg.near_path and gap <= p <= total - gap]
         chosen: list[EntitySpec] = []
         if k > 1:
-            if len(on_way) >= k - 1:
-                idx = np.sort(rng.choice(len(on_way), size=k - 1, replace=False))
-                chosen = [on_way[int(i)] for i in idx]
-            else:
-                rest = [e for e in others if e not in on_way]
-                extra = [rest[int(i)] for i in rng.permutation(len(rest))[: k - 1 - len(on_way)]]
-                chosen = _nearest_neighbour_order(np.asarray(start), list(on_way) + extra)
+            picked: list[tuple[EntitySpec, float]] = []
+            for i in rng.permutation(len(on_way)):
+                e, p = on_way[int(i)]
+                if len(picked) < k - 1 and all(abs(p - q) >= gap for _, q in picked):
+                    picked.append((e, p))
+            chosen = [e for e, _ in sorted(picked, key=lambda t: t[1])]
+            if len(chosen) < k - 1:  # detours to landmarks off the path
+                rest = [e for e in others if e not in chosen]
+                extra = [rest[int(i)] for i in rng.permutation(len(rest))[: k - 1 - len(chosen)]]
+                chosen = _nearest_neighbour_order(np.asarray(start), chosen + extra)
         order = chosen + [goal_lm]
 
         # legs through the approach points, each leg from where the previous one ended
@@ -160,17 +186,17 @@ class RoutePlanner:
         for e in order:
             found = best_approach(grid.distance_field(*here), self.approach[e.entity_id])
             if found is None:
-                return None
+                return None, "landmark_unreachable"
             pt, leg_length = found
             if leg_length < cfg.min_leg:
-                return None
+                return None, "leg_too_short"
             legs.append(smooth_path(grid, grid.distance_field(*pt).path_from(*here)))
             subgoals.append(pt)
             here = pt
         route = Route(spec.scene_id, start, start_yaw, tuple(e.entity_id for e in order), tuple(subgoals), tuple(legs), direct)
         if route.length > cfg.max_detour * direct + 3.0:
-            return None
-        return route
+            return None, "detour_too_long"
+        return route, ""
 
 
 def _progress_along(path: np.ndarray, entities: list[EntitySpec]) -> tuple[list[float], list[float]]:
