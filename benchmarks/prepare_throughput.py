@@ -168,9 +168,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="finevln generate directory (default: scripted routes in procedural houses)")
     ap.add_argument("--split", default="train")
-    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--vision-tower", help="pretrained tower folder (default: random-init default tower)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--naive-episodes", type=int, default=3,
+                    help="episodes for the once-per-frame vs per-sample teacher comparison (the naive way is slow)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     from finevln.data.parsing import ParserConfig
@@ -212,7 +214,8 @@ def main() -> int:
         rows.append((key.replace("_", " "), f"{frames / wall:.1f}", f"{wall:.2f}",
                      ", ".join(f"{k} {v:.2f}" for k, v in sorted(totals.items(), key=lambda kv: -kv[1]))))
     sem, geo = comps.semantic._inner, comps.geometry._inner
-    once, once_frames, per_sample, sample_frames = per_sample_recompute(demos, work / "store_wm", args.split, sem, geo, 18)
+    naive = demos[: args.naive_episodes]
+    once, once_frames, per_sample, sample_frames = per_sample_recompute(naive, work / "store_wm", args.split, sem, geo, 18)
     store_bytes = results["with_world_model"]["store_bytes"]
     from finevln.data.loader import PreparedDataset, collate
 
@@ -231,7 +234,7 @@ def main() -> int:
         print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} |")
     print("\n| store | value |\n| --- | --- |")
     print(f"| bytes per episode | {store_bytes / len(demos):,.0f} |\n| bytes per frame | {store_bytes / frames:,.0f} |")
-    print("\n| teachers (f_enc + depth geometry) | frame encodings | seconds |\n| --- | --- | --- |")
+    print(f"\n| teachers (f_enc + depth geometry), {len(naive)} episodes | frame encodings | seconds |\n| --- | --- | --- |")
     print(f"| once per frame (prepare) | {once_frames} | {once:.2f} |\n| per sample (naive) | {sample_frames} | {per_sample:.2f} |")
     print(f"| speed-up | {sample_frames / max(once_frames, 1):.1f}x fewer | {per_sample / once:.1f}x |\n")
     print(f"Loader: {loader_rate:,.0f} samples/s (S = 10, 8 history frames, batches of 32, shuffled, one process, after a warm-up pass).\n")
@@ -241,7 +244,7 @@ def main() -> int:
         "frames_per_s_without_world_model": results["without_world_model"]["frames_per_s"],
         "stage_seconds_with_world_model": results["with_world_model"]["stage_seconds"],
         "store_bytes_per_episode": store_bytes / len(demos), "store_bytes_per_frame": store_bytes / frames,
-        "teacher_once_per_frame_s": once, "teacher_per_sample_s": per_sample, "teacher_cache_speedup": per_sample / once,
+        "teacher_comparison_episodes": len(naive), "teacher_once_per_frame_s": once, "teacher_per_sample_s": per_sample, "teacher_cache_speedup": per_sample / once,
         "teacher_frame_encodings": {"once_per_frame": once_frames, "per_sample": sample_frames},
         "counterfactual_negatives": results["with_world_model"]["negatives"], "loader_samples_per_s": loader_rate,
     }))
