@@ -109,6 +109,7 @@ def test_episode_targets_and_skip_counts():
     assert st.later_frame_used == 2  # t = 0, 1: t+ = 10, 11 hidden -> frame 12
     # j(i): landmark 0 until frame 5, then landmark 1 (landmark 2 is never visible: reached at -1).
     assert tg.implicit_slot[:5].tolist() == [0] * 5 and tg.implicit_slot[5:14].tolist() == [1] * 9
+    assert tg.implicit_slot[14] == 1  # all reached: the last landmark ever seen, not the undetected one
     assert (tg.positive_frame[:5] == -1).all() and tg.positive_frame[5] == 14
     assert sum(st.implicit.values()) == n and st.implicit["positive"] == int((tg.positive_frame >= 0).sum())
     assert np.array_equal(tg.positive_patch_mask[5], tg.future_patch_mask[5, 1])

@@ -27,7 +27,8 @@ supervision"), with the choices the paper leaves open written down here:
     ``r_j`` is the first frame in which the agent base is within ``reach_radius_m`` of the
     landmark on the floor plane, else the frame of closest approach.
 
-  When every landmark is reached (the end of the route), ``j(i)`` is the last landmark.
+  When every landmark is reached (the end of the route), ``j(i)`` is the last landmark
+  that was ever seen.
   The positive ``y`` uses ``j(i)``'s future frame from the same selection rule; none
   there means no positive for that anchor (counted).
 
@@ -253,15 +254,19 @@ def reach_frames(
 
 
 def implicit_slots(reach: np.ndarray, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
-    """``j(i)`` per step: the first landmark with ``r_j > t``, else the last landmark.
+    """``j(i)`` per step: the first landmark with ``r_j > t``, else (all reached) the last
+    landmark that was ever seen (``r_j >= 0``; the last one if none was).
     Returns ``(slot (T+1,) int32, after_last (T+1,) bool)``; slot -1 when there are none."""
+    reach = np.asarray(reach)
     m = len(reach)
     if m == 0:
         return np.full(num_frames, -1, np.int32), np.zeros(num_frames, bool)
     t = np.arange(num_frames)[:, None]
-    not_reached = np.asarray(reach)[None, :] > t  # (T+1, M)
+    not_reached = reach[None, :] > t  # (T+1, M)
     any_left = not_reached.any(axis=1)
-    slot = np.where(any_left, np.argmax(not_reached, axis=1), m - 1).astype(np.int32)
+    seen = np.nonzero(reach >= 0)[0]
+    last = int(seen[-1]) if len(seen) else m - 1
+    slot = np.where(any_left, np.argmax(not_reached, axis=1), last).astype(np.int32)
     return slot, ~any_left
 
 
