@@ -39,6 +39,9 @@ class PretrainConfig:
     weight_decay: float = 0.05
     warmup_steps: int = 20
     depth_weight: float = 1.0  # loss = CE(semantic) + depth_weight * MSE(log depth)
+    # Walls and floor cover most patches; weighting the cross-entropy by the inverse square root
+    # of each class's patch frequency keeps the rare landmark categories from being ignored.
+    class_balance: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -83,23 +86,38 @@ def _lr_at(step: int, total: int, cfg: PretrainConfig) -> float:
 
 
 @torch.no_grad()
-def evaluate_tower(tower: VisionTower, rgb: np.ndarray, classes: torch.Tensor, log_depth: torch.Tensor) -> dict[str, float]:
-    """Patch semantic accuracy, majority-class baseline accuracy, depth RMSE (log) and
-    mean relative depth error on a set of views."""
+def evaluate_tower(tower: VisionTower, rgb: np.ndarray, classes: torch.Tensor, log_depth: torch.Tensor,
+                   first_object_class: int = 3) -> dict[str, float]:
+    """Patch semantic accuracy (overall, mean over classes, on object patches: classes from
+    ``first_object_class`` on, i.e. not floor / wall / ceiling), the majority-class baseline,
+    depth RMSE (log) and mean relative depth error on a set of views."""
     tower.eval()
     correct = total = 0
+    hits: dict[int, int] = {}
+    seen: dict[int, int] = {}
     sq = rel = 0.0
     for start in range(0, len(rgb), 128):
         feats = tower.forward_features(tower.preprocess(rgb[start : start + 128]))
         logits, pred_depth = tower.heads(feats)
         target_c, target_d = classes[start : start + 128], log_depth[start : start + 128]
-        correct += int((logits.argmax(-1) == target_c).sum())
+        right = logits.argmax(-1) == target_c
+        correct += int(right.sum())
+        for c in target_c.unique().tolist():
+            sel = target_c == c
+            hits[c] = hits.get(c, 0) + int(right[sel].sum())
+            seen[c] = seen.get(c, 0) + int(sel.sum())
         total += target_c.numel()
         sq += float(((pred_depth - target_d) ** 2).sum())
         rel += float(((pred_depth.exp() - target_d.exp()).abs() / target_d.exp()).sum())
     majority = int(torch.bincount(classes.flatten()).max()) / max(1, classes.numel())
+    per_class = [hits[c] / seen[c] for c in sorted(seen) if seen[c]]
+    object_hits = sum(hits[c] for c in seen if c >= first_object_class)
+    object_seen = sum(seen[c] for c in seen if c >= first_object_class)
     return {
         "semantic_accuracy": correct / max(1, total),
+        "mean_class_accuracy": sum(per_class) / max(1, len(per_class)),
+        "object_patch_accuracy": object_hits / object_seen if object_seen else float("nan"),
+        "object_patches": object_seen,
         "majority_class_accuracy": majority,
         "log_depth_rmse": math.sqrt(sq / max(1, total)),
         "depth_abs_rel": rel / max(1, total),
@@ -129,6 +147,12 @@ def pretrain_tower(
     opt = torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr
     )
+    weights = None
+    if cfg.class_balance:
+        freq = torch.bincount(classes.flatten(), minlength=tower_cfg.num_classes).double()
+        freq = freq / freq.sum()
+        w = torch.where(freq > 0, freq.clamp(min=1e-12).rsqrt(), torch.zeros_like(freq))
+        weights = (w / (w * freq).sum()).float()  # frequency-weighted mean 1
     steps_per_epoch = max(1, n // cfg.batch_size)
     total = steps_per_epoch * cfg.epochs
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -148,7 +172,8 @@ def pretrain_tower(
             for group in opt.param_groups:
                 group["lr"] = _lr_at(step, total, cfg)
             logits, pred_depth = tower.heads(tower.forward_features(tower.preprocess(batch_rgb)))
-            loss = nn.functional.cross_entropy(logits.flatten(0, 1), target_c.flatten()) + cfg.depth_weight * nn.functional.mse_loss(pred_depth, target_d)
+            ce = nn.functional.cross_entropy(logits.flatten(0, 1), target_c.flatten(), weight=weights)
+            loss = ce + cfg.depth_weight * nn.functional.mse_loss(pred_depth, target_d)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"vision pretraining: loss is {float(loss)} at step {step}")
             opt.zero_grad(set_to_none=True)

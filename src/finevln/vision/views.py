@@ -37,11 +37,21 @@ def scene_keys(data_root: str | Path, scenes: list[str]) -> list[str]:
     return keys
 
 
+def _views_api():
+    """``sample_random_views`` and ``SEMANTIC_CLASSES`` of the embedded benchmark."""
+    try:
+        from finevln.envs import SEMANTIC_CLASSES, sample_random_views
+    except ImportError:  # exported by finevln.envs.views
+        from finevln.envs.views import SEMANTIC_CLASSES, sample_random_views
+    return sample_random_views, SEMANTIC_CLASSES
+
+
 def render_views(data_root: str | Path, scenes: list[str], num_views: int, seed: int,
                  image_size: int) -> dict[str, np.ndarray]:
     """``num_views`` frames at random poses spread over ``scenes``: rgb, metric depth, semantic ids."""
-    from finevln.envs import sample_random_views
     from finevln.envs.scene import load_scene
+
+    sample_random_views, _ = _views_api()
 
     per_scene = [num_views // len(scenes) + (1 if i < num_views % len(scenes) else 0) for i in range(len(scenes))]
     parts: dict[str, list[np.ndarray]] = {"rgb": [], "depth": [], "semantic": []}
@@ -55,9 +65,7 @@ def render_views(data_root: str | Path, scenes: list[str], num_views: int, seed:
 
 
 def num_semantic_classes() -> int:
-    from finevln.envs import SEMANTIC_CLASSES
-
-    return len(SEMANTIC_CLASSES)
+    return len(_views_api()[1])
 
 
 def ensure_vision_tower(
@@ -96,10 +104,9 @@ def ensure_vision_tower(
     tower, metrics = pretrain_tower(train_views, val_views, tower_cfg, cfg, progress=progress)
     from finevln.config import to_dict
 
-    from finevln.envs import SEMANTIC_CLASSES
-
+    semantic_classes = _views_api()[1]
     meta = {"data_hash": key, "data_root": str(data_root), "scenes": scenes, "pretrain": to_dict(cfg),
-            "semantic_classes": list(SEMANTIC_CLASSES), "metrics": metrics}
+            "semantic_classes": list(semantic_classes), "metrics": metrics}
     save_tower(tower, out_dir, meta)
     tower = cached_tower(out_dir, key)
     assert tower is not None
