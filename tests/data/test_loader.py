@@ -143,7 +143,8 @@ def test_trainer_store_dataset_reads_it(store):
     from finevln.train.demos import StoreDataset
 
     out, _ = store
-    ds = StoreDataset(PreparedDataset(out, "train", num_slots=2, history=3, chunk=4), 3, 4, True)
+    ds = StoreDataset(PreparedDataset(out, "train", num_slots=2, history=3, chunk=4))
     batch = ds.collate([ds[i] for i in range(4)])
     assert batch.fine is not None and batch.history_features.shape[1] == 3
     assert ds.dims.num_slots == 2 and int(ds.action_counts().sum()) == len(ds)
+    assert ds.landmark_parser == "gt"  # read from the store's manifest
