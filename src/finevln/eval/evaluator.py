@@ -80,15 +80,26 @@ class ExpertAgent:
         return self._actions.pop(0) if self._actions else int(Action.STOP)
 
 
+EMBEDDED_MAX_STEPS = 200  # the embedded houses' expert needs 55 steps on average, at most ~115
+VLNCE_MAX_STEPS = 500
+
+
+def default_max_steps(data_root: str | os.PathLike) -> int:
+    """VLN-CE's 500-step limit, or 200 for the embedded benchmark (a ``dataset.json`` from
+    ``finevln generate``): 3.6x the expert's mean episode, 1.7x its longest, and it keeps a
+    policy that never stops from costing 500 renders per episode."""
+    return EMBEDDED_MAX_STEPS if (Path(data_root) / "dataset.json").is_file() else VLNCE_MAX_STEPS
+
+
 @dataclass(frozen=True)
 class EvalSettings:
-    max_steps: int = 500  # VLN-CE's limit
+    max_steps: int | None = None  # None: default_max_steps(data_root)
     success_distance: float | None = None  # None: the benchmark's default threshold
     exact_dtw: bool = True  # InternNav uses exact DTW; VLN-CE defaults to fastdtw
     retries: int = 2
 
     def __post_init__(self) -> None:
-        if self.max_steps <= 0:
+        if self.max_steps is not None and self.max_steps <= 0:
             raise ValueError(f"max_steps must be positive, got {self.max_steps}")
         if self.success_distance is not None and self.success_distance <= 0:
             raise ValueError(f"success_distance must be positive, got {self.success_distance}")
@@ -189,6 +200,11 @@ def _worker_run(episode_id: str, settings: EvalSettings, default_threshold: floa
         return {"ok": False, "episode_id": episode_id, "error": f"{type(e).__name__}: {e}"}
 
 
+def _task(episode_id: str, settings: EvalSettings, default_threshold: float) -> dict[str, Any]:
+    """What the pool pickles: a module-level name that looks ``_worker_run`` up when it runs."""
+    return _worker_run(episode_id, settings, default_threshold)
+
+
 # --------------------------------------------------------------------------- driver
 
 
@@ -248,9 +264,18 @@ def evaluate(
         episodes = episodes[:limit]
     mine = shard_episodes(episodes, rank, world_size)
     results_path = out / f"episodes.rank{rank}.jsonl"
-    done = {r["episode_id"] for r in read_jsonl(results_path)}
+    previous = read_jsonl(results_path)
+    if results_path.exists():  # drop a torn last line so new records start on a fresh line
+        from finevln.utils.io import atomic_write_text
+
+        atomic_write_text(results_path, "".join(json.dumps(r) + "\n" for r in previous))
+    done = {r["episode_id"] for r in previous}
     todo = [e.episode_id for e in mine if e.episode_id not in done]
     threshold = float(default_success_distance(data_root))
+    if settings.max_steps is None:
+        from dataclasses import replace
+
+        settings = replace(settings, max_steps=default_max_steps(data_root))
     failures: dict[str, str] = {}
     bar = None
     if progress:
@@ -258,38 +283,46 @@ def evaluate(
 
         bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=f"eval {split}", unit="ep", dynamic_ncols=True)
     attempts = {eid: 0 for eid in todo}
+    # A crash breaks the whole pool, so it cannot say which episode was at fault: after one,
+    # every unfinished episode runs alone in its own pool, where a crash is its own.
+    isolate = False
     while todo:
-        pending = list(todo)
+        groups = [[eid] for eid in todo] if isolate else [list(todo)]
         todo = []
-        try:
-            with ProcessPoolExecutor(
-                max_workers=max(1, min(workers, len(pending))),
-                initializer=_worker_init,
-                initargs=(str(data_root), split, spec, dict(env_kwargs or {})),
-            ) as pool:
-                futures = {pool.submit(_worker_run, eid, settings, threshold): eid for eid in pending}
-                for fut in as_completed(futures):
-                    eid = futures[fut]
-                    try:
-                        res = fut.result()
-                    except BrokenProcessPool:
-                        raise
-                    except Exception as e:  # pickling or worker-side failure
-                        res = {"ok": False, "episode_id": eid, "error": f"{type(e).__name__}: {e}"}
-                    if res["ok"]:
-                        _append_jsonl(results_path, res["record"])
-                        failures.pop(eid, None)
-                        if bar is not None:
-                            bar.update(1)
-                    else:
-                        attempts[eid] += 1
-                        failures[eid] = res["error"]
-                        if attempts[eid] <= settings.retries:
-                            todo.append(eid)
-        except BrokenProcessPool:
-            finished = {r["episode_id"] for r in read_jsonl(results_path)}
-            for eid in pending:
-                if eid not in finished and eid not in todo:
+        for pending in groups:
+            try:
+                with ProcessPoolExecutor(
+                    max_workers=max(1, min(workers, len(pending))),
+                    initializer=_worker_init,
+                    initargs=(str(data_root), split, spec, dict(env_kwargs or {})),
+                ) as pool:
+                    futures = {pool.submit(_task, eid, settings, threshold): eid for eid in pending}
+                    for fut in as_completed(futures):
+                        eid = futures[fut]
+                        try:
+                            res = fut.result()
+                        except BrokenProcessPool:
+                            raise
+                        except Exception as e:  # pickling or worker-side failure
+                            res = {"ok": False, "episode_id": eid, "error": f"{type(e).__name__}: {e}"}
+                        if res["ok"]:
+                            _append_jsonl(results_path, res["record"])
+                            failures.pop(eid, None)
+                            if bar is not None:
+                                bar.update(1)
+                        else:
+                            attempts[eid] += 1
+                            failures[eid] = res["error"]
+                            if attempts[eid] <= settings.retries:
+                                todo.append(eid)
+            except BrokenProcessPool:
+                finished = {r["episode_id"] for r in read_jsonl(results_path)}
+                unfinished = [eid for eid in pending if eid not in finished and eid not in todo]
+                if not isolate:
+                    isolate = True  # nobody is charged yet: rerun each alone
+                    todo.extend(unfinished)
+                    continue
+                for eid in unfinished:
                     attempts[eid] += 1
                     failures[eid] = "worker process crashed"
                     if attempts[eid] <= settings.retries:
@@ -306,6 +339,7 @@ def evaluate(
         agent=spec.kind,
         checkpoint=spec.path,
         success_distance=settings.success_distance or threshold,
+        max_steps=settings.max_steps,
         dtw="exact" if settings.exact_dtw else "fastdtw",
         episodes_expected=len(episodes) if rank == 0 else len(mine),
         episodes_failed=sum(len(_read_failed(out / f"failed.rank{r}.jsonl")) for r in range(world_size)) if rank == 0 else len(failures),

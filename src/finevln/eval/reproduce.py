@@ -29,7 +29,7 @@ class ExperimentSpec:
     eval_split: str = "val_unseen"
     eval_workers: int = 2
     eval_limit: int = 0  # 0 = every episode of the split
-    max_steps: int = 500
+    max_steps: int = 0  # 0 = the evaluator's default for the data (200 embedded, 500 VLN-CE)
     rows: tuple[Path, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
@@ -130,7 +130,7 @@ def run_experiment(
             train_s = time.time() - started
             metrics = evaluate(cfg.data.root, spec.eval_split, run_dir / f"eval_{spec.eval_split}",
                                AgentSpec("checkpoint", str(run_dir)), workers=spec.eval_workers,
-                               settings=EvalSettings(max_steps=spec.max_steps), limit=limit or None, progress=False)
+                               settings=EvalSettings(max_steps=spec.max_steps or None), limit=limit or None, progress=False)
             entry = {**row, "seed": seed, "episodes": metrics["episodes"],
                      **{m: metrics[m] for m in ("NE", "OS", "SR", "SPL", "nDTW", "sDTW")},
                      "episodes_failed": metrics["episodes_failed"], "train_steps": result.steps,

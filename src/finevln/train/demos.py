@@ -45,9 +45,10 @@ class StoreDataset:
         from finevln.data.loader import collate
 
         self.prepared = prepared
-        self.landmark_parser = str(prepared.manifest.get("config", {}).get("parser", "rules"))
+        parser = prepared.manifest.get("config", {}).get("parser", "rules")  # a ParserConfig dict
+        self.landmark_parser = str(parser.get("name", "rules") if isinstance(parser, dict) else parser)
         self._collate = collate
-        self.dims = prepared.data_dims()
+        self.dims = prepared.data_dims
 
     def __len__(self) -> int:
         return len(self.prepared)
