@@ -11,11 +11,11 @@ backbone:
   name: discrete
   vlm:
     lm: llama
-    hidden_size: 256
-    num_layers: 4
+    hidden_size: 128        # sized for a 2-core CPU: ~150-300 samples/s (benchmarks/train_throughput.py)
+    num_layers: 3
     num_heads: 4
     text_embedding: minilm_frozen
-    history_frames: 8
+    history_frames: 6
     history_tokens: 4
     projector: mlp2x
     attn_implementation: sdpa
@@ -25,8 +25,10 @@ backbone:
 fine:
   enabled: true
   num_slots: 10
+  sgad_width: 64           # SGAD stays lightweight next to the backbone, as in the paper
+  sgad_depth: 1
 train:
-  epochs: 2
+  epochs: 3
   batch_size: 32
   lr_lm: 5.0e-4
   lr_fine: 5.0e-4

@@ -17,6 +17,15 @@ from typing import Any, Callable
 
 STORE_SPLITS = ("train", "val_seen")
 
+# The embedded default that `finevln demo` and the committed results use: sized so that the
+# whole chain (generate, vision tower, prepare, two trainings, two evaluations) runs in about
+# 20 minutes on 2 CPU cores. `finevln generate` without overrides makes the larger default
+# (24 train houses x 20 episodes) for users with more time.
+DEMO_DATA = (
+    "train_houses=12", "train_episodes_per_house=10", "val_seen_episodes=20",
+    "val_unseen_houses=4", "val_unseen_episodes_per_house=10",
+)
+
 
 @dataclass(frozen=True)
 class PipelineResult:
@@ -66,7 +75,7 @@ def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ..
         log(f"prepared {split}: {report.prepared} episodes, {report.frames} frames; skipped {report.skipped or 'none'}")
 
 
-def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrides: list[str] | None = None,
+def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrides: list[str] | None = DEMO_DATA,
                     store: str | Path | None = None, parser: str = "rules", workers: int = 2,
                     log: Callable[[str], None] = print) -> PipelineResult:
     from finevln.data.budgets import budget_file, ensure_budgets
@@ -78,7 +87,7 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
     seconds: dict[str, float] = {}
 
     t = time.time()
-    ensure_data(data_root, generate_overrides, workers=workers, log=log)
+    ensure_data(data_root, list(generate_overrides or ()), workers=workers, log=log)
     seconds["generate"] = time.time() - t
 
     t = time.time()
