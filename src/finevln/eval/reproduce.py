@@ -66,20 +66,28 @@ def load_spec(name: str, root: str | Path | None = None) -> ExperimentSpec:
     return ExperimentSpec(**raw)
 
 
-def load_row(path: Path, overrides: list[str], seed: int, run_dir: Path):
-    """(row record, ExperimentConfig) of one row file for one seed."""
+def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
+    """(row record, ExperimentConfig) of one row file for one seed.
+
+    The run directory is named by the hash of the resolved config, so a row that two tables
+    share (the 100% baseline of the budget table and of the branch ablation) trains once."""
+    from dataclasses import replace
+
+    from finevln.config import config_hash
     from finevln.train.config import ExperimentConfig
 
     raw = load_yaml(path)
     row = raw.pop("row", None)
     if not isinstance(row, dict) or set(ROW_FIELDS) - set(row):
         raise ConfigError(f"{path}: needs a 'row:' mapping with {', '.join(ROW_FIELDS)}")
-    raw["name"] = f"{path.parent.name}-{path.stem}-seed{seed}"
-    raw = apply_overrides(raw, list(overrides) + [f"train.seed={seed}", f"output_dir={run_dir}"])
+    raw["name"] = "run"
+    raw = apply_overrides(raw, list(overrides) + [f"train.seed={seed}"])
     try:
         cfg = from_dict(ExperimentConfig, raw)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from e
+    key = config_hash(replace(cfg, output_dir=""))
+    cfg = replace(cfg, name=f"run-{key}", output_dir=str(Path(runs_dir) / key))
     return {**row, "row": path.stem}, cfg
 
 
@@ -120,13 +128,13 @@ def run_experiment(
     for seed in seed_list:  # seeds outermost: a partial run still has every row at seed 0
         for path in row_files:
             k += 1
-            run_dir = Path(runs_dir) / name / path.stem / f"seed{seed}"
-            row, cfg = load_row(path, overrides or [], seed, run_dir)
+            row, cfg = load_row(path, overrides or [], seed, Path(runs_dir))
+            run_dir = cfg.run_dir()
             if (row["row"], seed) in done:
                 continue
             log(f"[{k}/{total}] {name}: {row['row']} seed {seed} -> {run_dir}")
             started = time.time()
-            result = train(cfg)
+            result = train(cfg)  # resumes, or returns at once when the shared run is already trained
             train_s = time.time() - started
             metrics = evaluate(cfg.data.root, spec.eval_split, run_dir / f"eval_{spec.eval_split}",
                                AgentSpec("checkpoint", str(run_dir)), workers=spec.eval_workers,

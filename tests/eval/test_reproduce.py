@@ -1,0 +1,56 @@
+"""Experiment specs: every committed row loads, shared rows share one run, bad names are clear."""
+
+from pathlib import Path
+
+import pytest
+
+from finevln.config import ConfigError
+from finevln.eval.reproduce import known_experiments, load_row, load_spec
+
+ROOT = Path(__file__).resolve().parents[2] / "experiments"
+
+
+def test_every_committed_row_loads_with_its_method():
+    names = known_experiments(ROOT)
+    assert {"budget_table", "branch_ablation", "design_choices"} <= set(names)
+    for name in names:
+        spec = load_spec(name, ROOT)
+        assert len(spec.seeds) >= 3
+        for path in spec.rows:
+            row, cfg = load_row(path, [], 0, Path("runs"))
+            assert cfg.data.budget == f"D{row['budget']}"
+            assert cfg.fine.enabled == (row["method"] != "baseline")
+            if row["method"] == "control":
+                assert cfg.fine.aux_weights_zero and not cfg.fine.trains_aux
+
+
+def test_budget_table_rows():
+    spec = load_spec("budget_table", ROOT)
+    rows = {(r["policy"], r["budget"], r["method"]) for r in (load_row(p, [], 0, Path("r"))[0] for p in spec.rows)}
+    assert rows == {(p, b, m) for p in ("discrete", "continuous") for b in (100, 70, 30) for m in ("baseline", "fine")}
+
+
+def test_identical_rows_share_a_run_and_seeds_do_not():
+    a = load_row(ROOT / "budget_table" / "discrete_70_fine.yaml", [], 0, Path("runs"))[1]
+    b = load_row(ROOT / "branch_ablation" / "b70_fine.yaml", [], 0, Path("runs"))[1]
+    c = load_row(ROOT / "branch_ablation" / "b70_fine.yaml", [], 1, Path("runs"))[1]
+    d = load_row(ROOT / "branch_ablation" / "b70_explicit.yaml", [], 0, Path("runs"))[1]
+    assert a.output_dir == b.output_dir and len({b.output_dir, c.output_dir, d.output_dir}) == 3
+    assert load_row(ROOT / "branch_ablation" / "b70_fine.yaml", ["train.epochs=1"], 0, Path("runs"))[1].output_dir != b.output_dir
+
+
+def test_unknown_experiment_lists_known_ones():
+    with pytest.raises(ConfigError, match="known experiments: branch_ablation, budget_table"):
+        load_spec("table9", ROOT)
+
+
+def test_row_without_record_is_refused(tmp_path):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "experiment.yaml").write_text("title: t\nseeds: [0, 1, 2]\n")
+    (tmp_path / "x" / "r.yaml").write_text("fine: {enabled: false}\n")
+    spec = load_spec("x", tmp_path)
+    with pytest.raises(ConfigError, match="needs a 'row:' mapping"):
+        load_row(spec.rows[0], [], 0, tmp_path)
+    (tmp_path / "x" / "r.yaml").write_text("row: {policy: d, budget: 70, method: fine}\nfine: {colour: 1}\n")
+    with pytest.raises(ConfigError, match="known fields"):
+        load_row(spec.rows[0], [], 0, tmp_path)
