@@ -17,7 +17,7 @@ import tempfile
 import time
 
 
-def _steps_worker(args: tuple[int, int, int, int]) -> tuple[int, float]:
+def _steps_worker(args: tuple[int, int, int, int]) -> tuple[int, float, float]:
     seed, steps, width, height = args
     import numpy as np
 
@@ -33,24 +33,23 @@ def _steps_worker(args: tuple[int, int, int, int]) -> tuple[int, float]:
     actions = rng.choice([1, 1, 2, 3], size=steps)  # forward twice as often as each turn
     for a in actions[:50]:  # warm-up (texture upload, first frames)
         env.step(int(a))
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for a in actions:
         obs = env.step(int(a))
         assert obs.rgb.shape == (height, width, 3) and obs.depth.shape == (height, width)
-    return steps, time.perf_counter() - start
+    return steps, time.perf_counter() - start, time.process_time() - cpu
 
 
-def steps_per_second(workers: int, steps: int, width: int, height: int) -> float:
+def steps_per_second(workers: int, steps: int, width: int, height: int) -> tuple[float, float]:
+    """(aggregate steps per wall second, steps per CPU second of one process)."""
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers) as pool:
         # start every worker (spawn + imports) before timing: a barrier on a trivial task
         pool.map(time.sleep, [0.0] * workers)
-        t0 = time.perf_counter()
         results = pool.map(_steps_worker, [(s, steps, width, height) for s in range(workers)])
-        wall = time.perf_counter() - t0
-    total = sum(n for n, _ in results)
+    total = sum(n for n, _, _ in results)
     # aggregate throughput: all steps over the longest worker's stepping time
-    return total / max(t for _, t in results) if wall > 0 else float("nan")
+    return total / max(t for _, t, _ in results), total / sum(c for _, _, c in results)
 
 
 def episodes_per_minute(episodes: int, width: int, height: int, workers: int) -> tuple[float, float]:
@@ -74,22 +73,25 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=96)
     parser.add_argument("--height", type=int, default=96)
     args = parser.parse_args()
-    one = steps_per_second(1, args.steps, args.width, args.height)
-    two = steps_per_second(2, args.steps, args.width, args.height)
+    one, cpu_rate = steps_per_second(1, args.steps, args.width, args.height)
+    two, _ = steps_per_second(2, args.steps, args.width, args.height)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     epm, fps = episodes_per_minute(args.episodes, args.width, args.height, workers=2)
     res = f"{args.width}x{args.height}"
     rows = [
         ("env steps/s, 1 process (RGB + depth + boxes)", f"{one:.0f}"),
         ("env steps/s, 2 processes (sum)", f"{two:.0f}"),
+        ("env steps per CPU-second of one process (independent of other load)", f"{cpu_rate:.0f}"),
         ("episodes generated per minute (2 workers, incl. start-up and writing)", f"{epm:.1f}"),
         ("frames generated per second (2 workers)", f"{fps:.0f}"),
     ]
-    print(f"| measure ({res}, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}) | value |")
+    print(f"| measure ({res}, {os.cpu_count()} CPUs, {platform.machine()}, load average {load:.1f} at the end) | value |")
     print("| --- | --- |")
     for name, value in rows:
         print(f"| {name} | {value} |")
     print(json.dumps({"resolution": res, "cpus": os.cpu_count(), "steps_per_s_1proc": round(one, 1),
-                      "steps_per_s_2proc": round(two, 1), "episodes_per_min": round(epm, 2), "frames_per_s": round(fps, 1)}))
+                      "steps_per_s_2proc": round(two, 1), "steps_per_cpu_s": round(cpu_rate, 1), "load_avg": round(load, 2),
+                      "episodes_per_min": round(epm, 2), "frames_per_s": round(fps, 1)}))
 
 
 if __name__ == "__main__":

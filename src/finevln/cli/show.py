@@ -69,12 +69,12 @@ def render_episode(data_root: str | Path, split: str, episode_id: str | None, ou
     ax = fig.add_subplot(grid[1, :])
     draw_topdown(ax, scene, reference_path=ep.reference_path, start=ep.start_position, start_yaw=ep.start_yaw,
                  goal=ep.goal_position, success_distance=default_success_distance(data_root), landmark_ids=ep.landmark_ids,
-                 markers=[(demo.positions[t], str(t)) for t in picks])
+                 markers=[(demo.positions[t], str(t)) for t in picks], names="all")
     for t in picks:  # heading of each shown frame
         x, _, z = demo.positions[t]
         ax.annotate("", xy=(x + 0.45 * np.cos(demo.yaws[t]), z - 0.45 * np.sin(demo.yaws[t])), xytext=(x, z),
                     arrowprops=dict(arrowstyle="->", color="#1f77b4", lw=1.0), zorder=7)
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     fig.suptitle(f"{ep.episode_id}: {_wrap(ep.instruction)}", fontsize=9)
     out = Path(out) if out else Path(data_root) / "show" / f"{ep.episode_id}.png"
     with atomic_path(out) as tmp:

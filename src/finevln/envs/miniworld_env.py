@@ -172,6 +172,7 @@ class MiniWorldNavEnv:
         self._scenes: dict[str, SceneSpec] = {}
         self._grids: dict[tuple[str, float], OccupancyGrid] = {}
         self._goal_field: DistanceField | None = None
+        self._fields: dict[tuple[float, float], DistanceField] = {}  # goal -> field, current house
         self.episode: Episode | None = None
         self.intrinsics = camera_intrinsics(config.width, config.height, self.world.agent.cam_fov_y)
         self._step = 0
@@ -211,6 +212,8 @@ class MiniWorldNavEnv:
         if spec is self._spec or (spec.scene_id == self._spec.scene_id and spec == self._spec):
             return
         self._spec = spec
+        self._grids.clear()  # grids (with their graphs, MBs each) only for the current house
+        self._fields.clear()
         with quiet():
             self.world.reset()
             self._ids.compile(self.world, self._entities)
@@ -232,8 +235,10 @@ class MiniWorldNavEnv:
     def reset(self, episode: Episode, scene: SceneSpec | None = None) -> Observation:
         self.load_scene(scene if scene is not None else self.scene(episode.scene_id))
         self.episode = episode
-        gx, _, gz = episode.goal_position
-        self._goal_field = self.grid().distance_field(gx, gz)
+        goal = (float(episode.goal_position[0]), float(episode.goal_position[2]))
+        if goal not in self._fields:
+            self._fields[goal] = self.grid().distance_field(*goal)
+        self._goal_field = self._fields[goal]
         return self.set_pose(np.asarray(episode.start_position, dtype=np.float64), episode.start_yaw)
 
     def set_pose(self, position: np.ndarray, yaw: float, step: int = 0) -> Observation:

@@ -156,7 +156,7 @@ class RoutePlanner:
             return None, "goal_unreachable"
         goal_pt, direct = found
         if not cfg.min_length <= direct <= cfg.max_length:
-            return None, "route_too_short" if direct < cfg.min_length else "route_too_long"
+            return None, "start_too_close" if direct < cfg.min_length else "start_too_far"
         direct_path = smooth_path(grid, grid.distance_field(*goal_pt).path_from(*start))
 
         # intermediate landmarks: near the direct path first (ordered by progress along it)

@@ -58,14 +58,13 @@ def draw_topdown(
         ax.add_patch(Circle((x, z), max(e.radius, 0.12), facecolor=entity_colour(e.category, e.color),
                             edgecolor="black" if on_route else "white", lw=1.5 if on_route else 0.5, zorder=4,
                             alpha=1.0 if on_route or e.role == "landmark" else 0.6))
-        label = None
+        if names == "none":
+            continue
         if on_route:
-            label = f"{order[e.entity_id] + 1}. {e.name}"
+            ax.text(x + e.radius + 0.08, z, f"{order[e.entity_id] + 1}. {e.name}", fontsize=7, va="center", zorder=6,
+                    fontweight="bold", bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8))
         elif names == "all":
-            label = e.name
-        if label and names != "none":
-            ax.text(x + e.radius + 0.08, z, label, fontsize=7, va="center", zorder=6,
-                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.75))
+            ax.text(x + e.radius + 0.06, z, e.name, fontsize=5.5, va="center", color="#555555", zorder=5)
     if reference_path is not None and len(reference_path):
         p = _xz(reference_path)
         ax.plot(p[:, 0], p[:, 1], color="#1f77b4", lw=2.0, alpha=0.8, zorder=3, label="reference path")
