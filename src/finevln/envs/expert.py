@@ -2,7 +2,7 @@
 grid, string-pulled) with VLN-CE's discrete actions, FORWARD 0.25 m and TURN 15 degrees.
 
 Control: a pure-pursuit carrot 0.6 m ahead on the current leg; turn while the heading error
-exceeds half a turn step, else step forward. At an intermediate landmark that has not been
+exceeds 3/4 of a turn step (hysteresis against zigzagging), else step forward. At an intermediate landmark that has not been
 seen yet the expert glances towards it (as a person does when told to pass it); at the goal
 it turns to face the goal landmark and calls STOP. Frame t is the observation before action
 t; the last action is STOP (``finevln.data.episodes``). The expert also records, per frame,
@@ -22,6 +22,9 @@ from finevln.envs.miniworld_env import MiniWorldNavEnv, wrap_angle
 from finevln.envs.routes import Route
 
 LOOKAHEAD_M = 0.6
+# turn only when the heading error exceeds 3/4 of a turn step: with half a step, a carrot
+# direction halfway between two reachable headings made the expert zigzag (L, F, R, F, ...)
+TURN_HYSTERESIS = 0.75
 ARRIVE_M = 0.2  # close enough to an approach point
 REPLAN_M = 0.35  # off the leg by more than this: plan again from here
 
@@ -70,6 +73,7 @@ class Expert:
         self.grid = grid
         self.max_steps = max_steps if max_steps is not None else env.config.max_steps
         self.half_turn = math.radians(env.config.turn_step_deg) / 2 + 1e-9
+        self.turn_threshold = math.radians(env.config.turn_step_deg) * TURN_HYSTERESIS
 
     def run(self, route: Route) -> ExpertTrace:
         """The env must already be reset to the route's start."""
@@ -95,17 +99,24 @@ class Expert:
             goal = np.asarray(target, dtype=float)
             path = route.legs[leg_i]
             blocked = 0
+            escape: np.ndarray | None = None  # after a contact: first back off to this free cell
             while True:
                 p = env.position[[0, 2]]
                 if np.linalg.norm(goal - p) <= ARRIVE_M:
                     break
-                carrot, off = _carrot(path, p, LOOKAHEAD_M)
-                if off > REPLAN_M:
+                if escape is not None and np.linalg.norm(escape - p) <= 0.1:
+                    escape = None
                     path = smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*p))
+                if escape is not None:
+                    carrot = escape
+                else:
                     carrot, off = _carrot(path, p, LOOKAHEAD_M)
+                    if off > REPLAN_M:
+                        path = smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*p))
+                        carrot, off = _carrot(path, p, LOOKAHEAD_M)
                 want = heading_to(p, carrot)
                 err = wrap_angle(want - env.yaw)
-                if abs(err) > self.half_turn:
+                if abs(err) > (self.half_turn if escape is not None else self.turn_threshold):
                     action = Action.TURN_LEFT if err > 0 else Action.TURN_RIGHT
                 else:
                     step = env.config.forward_step_m
@@ -117,11 +128,15 @@ class Expert:
                     trace.failure = f"step limit ({self.max_steps}) on leg {leg_i}"
                     return trace
                 if action == Action.MOVE_FORWARD and np.linalg.norm(env.position[[0, 2]] - p) < 0.05:
-                    blocked += 1  # against a corner: plan again from here (away from it)
+                    blocked += 1  # against a corner: back off to the nearest cell with clearance
                     if blocked > 3:
                         trace.failure = f"blocked at {p.round(2).tolist()} on leg {leg_i}"
                         return trace
-                    path = self._away_from_contact(goal)
+                    here = env.position[[0, 2]]
+                    cell = self.grid.nearest_free_cell(*here, max_radius_m=1.0)
+                    if cell is not None:  # at least 0.3 m away from the contact, towards clearance
+                        away = self.grid.center_of(*cell) - here
+                        escape = here + away / max(np.linalg.norm(away), 1e-9) * max(np.linalg.norm(away), 0.3)
                 elif action == Action.MOVE_FORWARD:
                     blocked = 0
             last = leg_i == len(route.landmark_ids) - 1
@@ -133,17 +148,6 @@ class Expert:
         act(Action.STOP, (float(p[0]), float(p[1]), float(env.yaw)))
         trace.reached = True
         return trace
-
-    def _away_from_contact(self, goal: np.ndarray) -> np.ndarray:
-        """A path that first steps to the nearest cell with full clearance (away from the
-        wall or corner the agent touches), then follows the shortest path from there."""
-        p = self.env.position[[0, 2]]
-        cell = self.grid.nearest_free_cell(*p, max_radius_m=1.0)
-        if cell is None:
-            return smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*p))
-        c = self.grid.center_of(*cell)
-        rest = smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*c))
-        return np.concatenate([p[None], rest], axis=0)
 
     def _face(self, route: Route, lm_id: int, index: dict[int, int], act, seen: np.ndarray, until_seen: bool) -> bool:
         """Turn towards a landmark (until it is seen, or until facing it for the goal)."""
