@@ -83,6 +83,7 @@ def trajectories(data_root: str | Path, split: str, episode_ids: Sequence[str], 
     """Top-down maps: rooms, landmarks, the reference path and the start (``draw_topdown``), with
     each agent's trajectory from its evaluation records (``trajectory`` = [[x, z], ...])."""
     from finevln.data.reader import open_dataset
+    from finevln.envs import default_success_distance
     from finevln.envs.scene import load_scene
     from finevln.envs.topdown import draw_topdown
 
@@ -94,7 +95,9 @@ def trajectories(data_root: str | Path, split: str, episode_ids: Sequence[str], 
     colours = ("tab:red", "tab:blue", "tab:green", "tab:purple")
     for ax, eid in zip(axes[0], episode_ids):
         ep = episodes[eid]
-        draw_topdown(ax, load_scene(data_root, ep.scene_id), episode=ep)
+        draw_topdown(ax, load_scene(data_root, ep.scene_id), reference_path=ep.reference_path,
+                     start=ep.start_position, start_yaw=ep.start_yaw, goal=ep.goal_position,
+                     success_distance=default_success_distance(data_root), landmark_ids=ep.landmark_ids)
         for (name, recs), colour in zip(by_agent.items(), colours):
             rec = recs.get(eid)
             if rec is None:
