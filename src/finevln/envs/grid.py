@@ -104,6 +104,12 @@ class OccupancyGrid:
     def shape(self) -> tuple[int, int]:
         return self.free.shape  # type: ignore[return-value]
 
+    def cells_of(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(ix, iz) cell indices of (N, 2) points (x, z); not bounds-checked."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        return (np.floor((p[:, 0] - self.origin[0]) / self.resolution).astype(int),
+                np.floor((p[:, 1] - self.origin[1]) / self.resolution).astype(int))
+
     def cell_of(self, x: float, z: float) -> tuple[int, int]:
         return int(math.floor((x - self.origin[0]) / self.resolution)), int(math.floor((z - self.origin[1]) / self.resolution))
 
@@ -129,8 +135,7 @@ class OccupancyGrid:
         n = max(2, int(math.ceil(np.linalg.norm(b - a) / 0.05)) + 1)
         t = np.linspace(0.0, 1.0, n)[:, None]
         p = a[None] * (1 - t) + b[None] * t
-        ix = np.floor((p[:, 0] - self.origin[0]) / self.resolution).astype(int)
-        iz = np.floor((p[:, 1] - self.origin[1]) / self.resolution).astype(int)
+        ix, iz = self.cells_of(p)
         inside = (ix >= 0) & (ix < self.shape[0]) & (iz >= 0) & (iz < self.shape[1])
         if not inside.all() or not self._inside[ix, iz].all():
             return False
@@ -224,8 +229,7 @@ class OccupancyGrid:
         """(nx, nz) geodesic distance from every cell to the nearest of ``points`` (free cell
         centres, (N, 2)); inf where unreachable."""
         n = self.shape[0] * self.shape[1]
-        ix = np.floor((points[:, 0] - self.origin[0]) / self.resolution).astype(int)
-        iz = np.floor((points[:, 1] - self.origin[1]) / self.resolution).astype(int)
+        ix, iz = self.cells_of(points)
         dist = dijkstra(self._graph(), directed=False, indices=ix * self.shape[1] + iz, min_only=True)
         return np.asarray(dist).reshape(self.shape)
 

@@ -94,9 +94,7 @@ def best_approach(field: DistanceField, cells: np.ndarray) -> tuple[tuple[float,
     """The approach cell nearest (geodesically) to where ``field`` was computed from."""
     if len(cells) == 0:
         return None
-    g = field.grid
-    ix = np.floor((cells[:, 0] - g.origin[0]) / g.resolution).astype(int)
-    iz = np.floor((cells[:, 1] - g.origin[1]) / g.resolution).astype(int)
+    ix, iz = field.grid.cells_of(cells)
     d = field.dist[ix, iz]
     j = int(np.argmin(d))
     if not np.isfinite(d[j]):
@@ -119,10 +117,7 @@ class RoutePlanner:
         """(F,) geodesic distance from each free cell to the landmark's approach region."""
         if entity_id not in self._to_goal:
             d = self.grid.distance_to_cells(self.approach[entity_id])
-            g = self.grid
-            ix = np.floor((self.cells[:, 0] - g.origin[0]) / g.resolution).astype(int)
-            iz = np.floor((self.cells[:, 1] - g.origin[1]) / g.resolution).astype(int)
-            self._to_goal[entity_id] = d[ix, iz]
+            self._to_goal[entity_id] = d[self.grid.cells_of(self.cells)]
         return self._to_goal[entity_id]
 
     def sample(self, rng: np.random.Generator, num_landmarks: int | None = None) -> Route | None:
