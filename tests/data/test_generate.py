@@ -206,3 +206,19 @@ def test_cli_generate_and_show(tmp_path, capsys):
     assert "width" in capsys.readouterr().out
     with pytest.raises(KeyError, match="no-such-episode"):
         main(["show", "--data", str(out), "--split", "train", "--episode", "no-such-episode"])
+
+
+def test_cli_config_layers(tmp_path):
+    import argparse
+
+    from finevln.cli.generate import build_config
+
+    yaml_path = tmp_path / "gen.yaml"
+    yaml_path.write_text("train_houses: 3\nhouse:\n  max_rooms: 3\nroute:\n  max_landmarks: 2\n")
+    args = argparse.Namespace(preset="tiny", config=str(yaml_path), overrides=["house.max_rooms=2", "width=80"])
+    cfg = build_config(args)
+    assert cfg.train_houses == 3 and cfg.house.max_rooms == 2 and cfg.route.max_landmarks == 2
+    assert cfg.width == 80 and cfg.height == 64  # the rest from the tiny preset
+    assert cfg.house.min_landmarks == 4
+    with pytest.raises(ConfigError, match="house.max_rooms"):
+        build_config(argparse.Namespace(preset="tiny", config=None, overrides=["house.max_rooms=1", "house.min_rooms=2"]))

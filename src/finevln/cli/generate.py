@@ -22,21 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace):
-    from finevln.config import apply_overrides, from_dict, load_yaml, to_dict
+    from finevln.config import _deep_merge, apply_overrides, from_dict, load_yaml, to_dict
     from finevln.data.generate import PRESETS, GenerateConfig
 
     data = to_dict(PRESETS[args.preset]())
     if args.config:
-        data = _merge(data, load_yaml(args.config))
+        data = _deep_merge(data, load_yaml(args.config))
     data = apply_overrides(data, list(args.overrides))
     return from_dict(GenerateConfig, data, "generate")
-
-
-def _merge(a: dict, b: dict) -> dict:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def run(args: argparse.Namespace) -> int:

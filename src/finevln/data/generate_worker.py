@@ -19,6 +19,7 @@ from finevln.data import lerobot as lr
 from finevln.data.episodes import Episode
 from finevln.data.vlnce import episode_record
 from finevln.envs.base import Action
+from finevln.eval.metrics import moved_points
 from finevln.utils.io import atomic_write_json
 
 _STATE: dict[str, Any] = {}
@@ -117,7 +118,7 @@ def _run(unit: Any) -> dict[str, Any]:
         "boxes": np.asarray([o.boxes for o in obs]),
         "visible": vis,
     })
-    moved = [positions[0]] + [p for prev, p in zip(positions[:-1], positions[1:]) if not np.array_equal(prev, p)]
+    moved = moved_points(positions)  # VLN-CE's gt locations (what nDTW compares against)
     extras = {
         "landmark_phrases": list(instruction.landmark_phrases),
         "entities": [dict(entity_id=e.entity_id, name=e.name, category=e.category, color=e.color,

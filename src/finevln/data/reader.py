@@ -28,6 +28,7 @@ import numpy as np
 from finevln.data import lerobot as lr
 from finevln.data.episodes import Demonstration, Episode
 from finevln.data.vlnce import parse_episode, read_split
+from finevln.eval.metrics import moved_points  # VLN-CE's gt locations: positions that moved
 
 INSTRUCTION_SEP = "<INSTRUCTION_SEP>"
 _POSE = re.compile(r"^pose\.(\d+)cm_(-?\d+)deg$")
@@ -141,7 +142,7 @@ def _open_interndata(root: Path, split: str) -> Dataset:
             height = int(cam.split("cm")[0]) / 100.0
             pos = cv[:, :3, 3] - np.array([0.0, height, 0.0])
             yaws = _yaws(cv)
-            path = _moved(pos)
+            path = moved_points(pos)
             length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
             traj_id = f"{scene}/{idx:06d}"
             for k, text in enumerate(texts):
@@ -174,11 +175,6 @@ def _to_opencv(poses: np.ndarray, convention: str) -> np.ndarray:
 def _yaws(cv_poses: np.ndarray) -> np.ndarray:
     fwd = cv_poses[:, :3, 2]
     return np.arctan2(-fwd[:, 2], fwd[:, 0])
-
-
-def _moved(pos: np.ndarray) -> np.ndarray:
-    keep = [0] + [i for i in range(1, len(pos)) if not np.array_equal(pos[i], pos[i - 1])]
-    return pos[keep]
 
 
 def _rgb_ext(scene_dir: Path, idx: int, cam: str) -> str:
