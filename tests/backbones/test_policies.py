@@ -239,3 +239,24 @@ def test_frozen_minilm_word_embeddings_stay_out_of_checkpoints_and_optimizer(dim
     assert emb.shape == (1, ids.shape[1], 32) and torch.allclose(emb[0, same_word[0]], emb[0, same_word[-1]])
     loss = FinePolicy(backbone)(batch).action_loss
     assert torch.isfinite(loss)
+
+
+def test_fit_to_data_sets_class_weights_and_waypoint_statistics(dims):
+    from finevln.train.data import SyntheticDataConfig, SyntheticDataset, trajectory_statistics
+
+    data = SyntheticDataset(SyntheticDataConfig(num_episodes=3, episode_length=10, feature_dim=16, grid=4, text_dim=16),
+                            num_slots=3, history_frames=2, chunk=4)
+    mean, std = trajectory_statistics(data, 4)
+    real = [(data[i]["trajectory"][1], data[i]["trajectory_mask"][1]) for i in range(len(data))]
+    second = torch.stack([t for t, m in real if m])
+    assert torch.allclose(mean[1], second.mean(0), atol=1e-5)
+    assert torch.allclose(std[1], second.std(0, unbiased=False), atol=1e-5)
+    cont = build_backbone(tiny_backbone("continuous"), dims.feature_dim, dims.grid_hw)
+    cont.fit_to_data(data)
+    assert torch.allclose(cont.trajectory_mean, mean) and (cont.trajectory_std >= 0.05).all()
+    assert "trajectory_std" in cont.state_dict()  # the agent gets the statistics from the checkpoint
+    disc = build_backbone(tiny_backbone("discrete"), dims.feature_dim, dims.grid_hw)
+    disc.head_cfg = DiscreteHeadConfig(rebalance="inverse_frequency")
+    disc.fit_to_data(data)
+    counts = data.action_counts().float()
+    assert torch.allclose(disc.class_weights * counts / counts.sum(), torch.full((4,), 0.25) * (counts > 0), atol=1e-5)

@@ -63,6 +63,10 @@ class Backbone(Protocol):
     def attach_fine(self, num_tokens: int) -> None:
         """Give the head its conditioning on ``num_tokens`` processed FINE tokens."""
 
+    def fit_to_data(self, dataset: Any) -> None:
+        """Statistics the head needs from the training set, before training (class weights,
+        waypoint normalisation); stored in buffers, so checkpoints carry them."""
+
     def action_loss(self, h_t: torch.Tensor, fine_tokens: torch.Tensor | None,
                     batch: NavBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """(L_action, named parts for logging)."""

@@ -56,7 +56,10 @@ class FlowTrajectoryHead(nn.Module):
         # decoder also cross-attends to each conditioning token
         t = self.time_mlp(timestep_embedding(tau, self.cfg.width))[:, None] + memory.mean(1, keepdim=True)
         tokens = self.in_proj(x) + self.pos[None] + t
-        return self.out(self.decoder(tokens, memory))
+        # Skip-connection preconditioning (as EDM's c_skip): the network predicts v + x_tau, whose
+        # target x1 + tau (x1 - x_tau) / (1 - tau) is noise-free at tau = 0, where sampling from
+        # x0 = 0 takes its largest step. The loss is still the plain velocity MSE.
+        return self.out(self.decoder(tokens, memory)) - x
 
     def stop_logit(self, cond: torch.Tensor) -> torch.Tensor:
         return self.stop(cond.mean(1)).squeeze(-1)  # (B,)
@@ -76,7 +79,11 @@ class ContinuousPolicy(nn.Module):
         # The InternVLA-N1 MLP from latent hidden states to System 1's conditioning (3584 -> 768 there).
         self.latent_mlp = nn.Sequential(nn.LayerNorm(h), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.continuous.cond_dim))
         self.head = FlowTrajectoryHead(cfg.continuous)
-        self.register_buffer("trajectory_scale", torch.tensor(cfg.continuous.trajectory_scale, dtype=torch.float32))
+        c = cfg.continuous.chunk
+        scale = torch.tensor(cfg.continuous.trajectory_scale, dtype=torch.float32)
+        # Waypoint standardisation, (C, 3) each; "dataset" statistics come from fit_to_data.
+        self.register_buffer("trajectory_mean", torch.zeros(c, 3))
+        self.register_buffer("trajectory_std", scale.expand(c, 3).clone())
         self.fine_readout: FineReadout | None = None
 
     @property
@@ -94,10 +101,18 @@ class ContinuousPolicy(nn.Module):
 
     def attach_fine(self, num_tokens: int) -> None:
         if num_tokens > 0 and self.fine_readout is None:
-            self.fine_readout = FineReadout(self.hidden_size, self.cfg.fine_readout_heads).to(self.trajectory_scale.device)
+            self.fine_readout = FineReadout(self.hidden_size, self.cfg.fine_readout_heads).to(self.trajectory_std.device)
 
-    def set_action_frequencies(self, counts: torch.Tensor) -> None:
-        """The trajectory head balances stops with ``stop_pos_weight``; action counts are unused."""
+    def fit_to_data(self, dataset) -> None:
+        """Waypoint statistics of the training set (``normalize="dataset"``); stops are balanced
+        by ``stop_pos_weight``."""
+        if self.head_cfg.normalize != "dataset":
+            return
+        from finevln.train.data import trajectory_statistics
+
+        mean, std = trajectory_statistics(dataset, self.head_cfg.chunk)
+        self.trajectory_mean.copy_(mean)
+        self.trajectory_std.copy_(std.clamp(min=self.head_cfg.min_std))
 
     def condition(self, h_t: torch.Tensor, fine_tokens: torch.Tensor | None) -> torch.Tensor:
         return self.latent_mlp(condition_on_fine(self.fine_readout, h_t, fine_tokens))  # (B, Q, Dc)
@@ -113,7 +128,7 @@ class ContinuousPolicy(nn.Module):
         k = self.head_cfg.noise_samples  # several (x0, tau) draws per sample: the head is cheap, the VLM ran once
         b = cond.shape[0]
         cond_k = cond.repeat_interleave(k, 0)
-        x1 = (batch.trajectory.float() / self.trajectory_scale).repeat_interleave(k, 0)
+        x1 = ((batch.trajectory.float() - self.trajectory_mean) / self.trajectory_std).repeat_interleave(k, 0)
         x0 = torch.randn_like(x1)
         tau = torch.rand(x1.shape[0], device=x1.device)
         x_tau = (1 - tau[:, None, None]) * x0 + tau[:, None, None] * x1
@@ -130,18 +145,22 @@ class ContinuousPolicy(nn.Module):
 
     @torch.no_grad()
     def sample_trajectory(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Euler integration of the learned flow from x0 (zeros, or noise) to a trajectory (B, C, 3)."""
+        """Euler integration of the learned flow from x0 to a trajectory (B, C, 3); x0 is a normal
+        draw from ``generator`` (default: seeded with ``sample_seed``, so acting is deterministic
+        and never touches the global RNG) or zeros (``sample_start``)."""
         b = cond.shape[0]
         shape = (b, self.head_cfg.chunk, 3)
-        if self.head_cfg.sample_noise:
-            x = torch.randn(shape, generator=generator, device="cpu").to(cond.device)
+        if self.head_cfg.sample_start == "noise":
+            if generator is None:
+                generator = torch.Generator().manual_seed(self.head_cfg.sample_seed)
+            x = torch.randn(shape, generator=generator).to(cond.device)
         else:
             x = torch.zeros(shape, device=cond.device)
         steps = self.head_cfg.flow_steps
         for k in range(steps):
             tau = torch.full((b,), k / steps, device=cond.device)
             x = x + self.head.velocity(x, tau, cond).float() / steps
-        return x * self.trajectory_scale
+        return x * self.trajectory_std + self.trajectory_mean
 
     @torch.no_grad()
     def act(self, h_t, fine_tokens, generator: torch.Generator | None = None):

@@ -83,6 +83,10 @@ class DiscretePolicy(nn.Module):
         """Set the STOP-imbalance class weights from the training set's action counts (A,)."""
         self.class_weights.copy_(rebalance_weights(counts, self.head_cfg.rebalance, self.head_cfg.class_weights))
 
+    def fit_to_data(self, dataset) -> None:
+        """What the head takes from the training set before training: the action histogram."""
+        self.set_action_frequencies(dataset.action_counts())
+
     def logits(self, h_t: torch.Tensor, fine_tokens: torch.Tensor | None) -> torch.Tensor:
         return self.head(condition_on_fine(self.fine_readout, h_t, fine_tokens)[:, 0])  # (B, C, A)
 

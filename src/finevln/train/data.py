@@ -115,6 +115,27 @@ def action_chunk(actions: np.ndarray, t: int, chunk: int) -> torch.Tensor:
     return out
 
 
+def trajectory_statistics(dataset: "NavDataset", chunk: int, max_samples: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std (C, 3) of the real waypoints per chunk position, over up to ``max_samples``
+    samples spread evenly over the dataset (deterministic)."""
+    n = len(dataset)
+    if n == 0:
+        raise ValueError("trajectory statistics of an empty dataset")
+    picks = np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(np.int64))
+    total = torch.zeros(chunk, 3, dtype=torch.float64)
+    square = torch.zeros(chunk, 3, dtype=torch.float64)
+    count = torch.zeros(chunk, 1, dtype=torch.float64)
+    for i in picks:
+        s = dataset[int(i)]
+        traj, mask = s["trajectory"][:chunk].double(), s["trajectory_mask"][:chunk].double()[:, None]
+        total += traj * mask
+        square += traj * traj * mask
+        count += mask
+    mean = total / count.clamp(min=1)
+    var = (square / count.clamp(min=1) - mean * mean).clamp(min=0)
+    return mean.float(), var.sqrt().float()
+
+
 def count_actions(actions: Sequence[np.ndarray]) -> torch.Tensor:
     counts = torch.zeros(NUM_ACTIONS, dtype=torch.long)
     for a in actions:

@@ -217,7 +217,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
 
         seed_everything(cfg.train.seed)  # identical initial weights on every rank
         policy = make_policy(cfg, dims)
-        policy.backbone.set_action_frequencies(train_set.action_counts())
+        policy.backbone.fit_to_data(train_set)  # class weights / waypoint statistics (buffers)
         policy.to(device)
         optimizer = build_optimizer(policy, cfg, device)
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed)
