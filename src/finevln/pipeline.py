@@ -91,7 +91,20 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
     seconds["generate"] = time.time() - t
 
     t = time.time()
-    ensure_vision_tower(data_root, log=log)
+    bar = None
+
+    def progress(step: int, total: int, loss: float) -> None:
+        nonlocal bar
+        if bar is None:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=total, desc="pretrain vision tower", dynamic_ncols=True)
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.3f}")
+
+    ensure_vision_tower(data_root, log=log, progress=progress)
+    if bar is not None:
+        bar.close()
     seconds["vision_tower"] = time.time() - t
 
     train = open_dataset(data_root, "train")
