@@ -1,0 +1,143 @@
+"""End to end on the embedded benchmark: generate a tiny house, pretrain a small vision tower on
+random views of it, overfit both policies on its demonstrations, then replay the learned policies
+in the simulator through ``PolicyAgent`` (the evaluator's interface): they must reproduce the
+expert's actions."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+pytestmark = [pytest.mark.sim, pytest.mark.slow]
+
+MOTION = {0: None, 1: (0.25, 0.0), 2: (0.0, math.radians(15)), 3: (0.0, -math.radians(15))}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from finevln.data.generate import GenerateConfig, generate_dataset
+    from finevln.data.reader import open_dataset
+    from finevln.envs.houses import HouseConfig
+    from finevln.envs.routes import RouteConfig
+    from finevln.vision.pretrain import PretrainConfig
+    from finevln.vision.tower import VisionTowerConfig
+    from finevln.vision.views import ensure_vision_tower
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("embedded")
+    generate_dataset(root, GenerateConfig(
+        seed=3, train_houses=1, train_episodes_per_house=2, val_seen_episodes=1, val_unseen_houses=1,
+        val_unseen_episodes_per_house=1, workers=0, rgb_format="png",  # lossless: replayed frames equal the stored ones
+        house=HouseConfig(min_rooms=2, max_rooms=2, min_landmarks=4, max_landmarks=4),
+        route=RouteConfig(max_landmarks=1, max_length=5.0, min_length=2.0, other_room_prob=0.0)), progress=False)
+    tower_cfg = VisionTowerConfig(grid=4, width=64, depth=2, heads=4, stem_channels=(16, 32))  # 16 patches: fast
+    pre = PretrainConfig(num_views=384, val_views=64, epochs=3, batch_size=32, lr=2e-3, warmup_steps=5)
+    tower, meta = ensure_vision_tower(root, tower_cfg=tower_cfg, cfg=pre, log=lambda m: None)
+    assert meta["scenes"] == sorted({e.scene_id for e in open_dataset(root, "train").episodes})
+    assert meta["metrics"]["heldout"]["semantic_accuracy"] > meta["metrics"]["heldout"]["majority_class_accuracy"]
+    again, _ = ensure_vision_tower(root, tower_cfg=tower_cfg, cfg=pre, log=lambda m: None)  # cached
+    assert torch.equal(again.encode(np.zeros((1, 96, 96, 3), np.uint8)), tower.encode(np.zeros((1, 96, 96, 3), np.uint8)))
+    data = open_dataset(root, "train")
+    return root, tower, [data.demonstration(e.episode_id) for e in data.episodes]
+
+
+def overfit(world, tmp_path, name, steps, fine=False, episodes=None, batch_size=32):
+    from finevln.train.config import load_experiment
+    from finevln.train.demos import DemonstrationDataset
+    from finevln.train.loop import train
+
+    root, tower, demos = world
+    demos = demos if episodes is None else [demos[i] for i in episodes]
+    chunk = 8 if name == "continuous" else 1
+    data = DemonstrationDataset(demos, tower, num_slots=3, history_frames=4, chunk=chunk, with_fine=fine)
+    cfg = load_experiment(None, [
+        f"output_dir={tmp_path / name}", f"backbone.name={name}", f"data.root={root}", "data.val_split=",
+        "backbone.vlm.hidden_size=64", "backbone.vlm.num_layers=2", "backbone.vlm.history_frames=4",
+        "backbone.vlm.history_tokens=1", "backbone.discrete.rebalance=none", "backbone.continuous.width=64",
+        "backbone.continuous.cond_dim=64", f"backbone.continuous.chunk={chunk}", f"fine.enabled={fine}",
+        "fine.num_slots=3", "fine.sgad_width=32", "fine.sgad_depth=1", "fine.contrastive_dim=16",
+        f"train.steps={steps}", f"train.batch_size={min(batch_size, len(data))}", "train.lr_lm=2e-3",
+        "train.lr_fine=2e-3", "train.warmup_steps=10", "train.min_lr_ratio=0.5", "train.log_every=25", "train.progress=false", f"train.ckpt_every={steps}"],
+        data={"name": f"overfit-{name}"})
+    return train(cfg, resume=False, datasets=(data, None)), data
+
+
+def replay(run_dir, world, episodes=None, teacher_forced=False):
+    """Rollouts of the checkpoint through ``PolicyAgent`` in the simulator. Per episode: the number
+    of steps whose command equals the expert's action (continuous: the expert's motion within
+    8 cm / 4.6 degrees; closed loop: only the leading run of such steps counts), the expert's step
+    count, whether the agent stopped, and its final distance to the goal. ``teacher_forced``: the
+    env executes the expert's action whatever the agent said (the agent still keeps its own
+    history of rendered frames)."""
+    from finevln.envs import make_env
+    from finevln.train.agent import PolicyAgent
+
+    root, _tower, demos = world
+    demos = demos if episodes is None else [demos[i] for i in episodes]
+    agent = PolicyAgent.from_checkpoint(run_dir, tower_dir=root / "vision_tower")
+    env = make_env(root)
+    out = []
+    try:
+        for demo in demos:
+            obs = env.reset(demo.episode)
+            agent.reset(demo.episode)
+            expert = [int(a) for a in demo.actions]
+            matched, diverged, stopped = 0, False, False
+            for t in range(3 * len(expert)):
+                command = agent.act(obs)
+                want = expert[t] if t < len(expert) else None
+                if isinstance(command, tuple):
+                    forward_m, turn_rad, stop = command
+                    same = want is not None and (stop if MOTION[want] is None else not stop and abs(
+                        forward_m - MOTION[want][0]) <= 0.08 and abs(turn_rad - MOTION[want][1]) <= 0.08)
+                else:
+                    stop, same = command == 0, command == want
+                if teacher_forced:
+                    matched += same
+                    stopped = stop
+                    if want == 0 or t + 1 >= len(expert):
+                        break
+                    obs = env.step(want)
+                    continue
+                diverged = diverged or not same
+                matched += not diverged
+                if stop:
+                    stopped = True
+                    break
+                obs = env.step(command) if not isinstance(command, tuple) else env.move(forward_m, turn_rad)
+            goal = np.asarray(demo.episode.goal_position)
+            out.append((matched, len(expert), stopped, float(np.linalg.norm((obs.position - goal)[[0, 2]]))))
+    finally:
+        env.close()
+    return out
+
+
+def test_discrete_policy_overfits_and_replays_the_expert(world, tmp_path):
+    result, _ = overfit(world, tmp_path, "discrete", steps=250, batch_size=64)
+    assert result.last["L_action"] < 0.05
+    for matched, total, stopped, _dist in replay(result.run_dir, world):
+        assert matched == total and stopped  # every expert action, STOP included
+
+
+def test_continuous_policy_overfits_and_replays_the_expert(world, tmp_path):
+    """A flow head regresses waypoints instead of picking one of 4 actions, so one imprecise step
+    closed loop leads to frames it never saw. Replayed along the expert's actions, its waypoint
+    controller's command must match the expert's motion (8 cm / 4.6 degrees) at nearly every step
+    and it must stop exactly at the end."""
+    result, data = overfit(world, tmp_path, "continuous", steps=400, episodes=[1])
+    assert result.last["stop_bce"] < 0.05 and result.last["flow_mse"] < 0.3
+    (matched, total, stopped, _dist), = replay(result.run_dir, world, episodes=[1], teacher_forced=True)
+    assert matched >= total - 2 and stopped, (matched, total)
+
+
+def test_fine_trains_on_real_targets_and_acts_through_its_export(world, tmp_path):
+    result, data = overfit(world, tmp_path, "discrete", steps=8, fine=True)
+    assert data.dims.has_fine_targets and result.last["w_e"] > 0
+    assert math.isfinite(result.last["L_exp"]) and result.last["L_exp"] > 0 and math.isfinite(result.last["L_imp"])
+    from finevln.fine.module import FineInference
+    from finevln.train.agent import PolicyAgent
+
+    agent = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=world[0] / "vision_tower")
+    assert isinstance(agent.policy.fine, FineInference)  # no SGAD, no P_imp at inference
+    assert len(replay(result.run_dir, world)) == 2
