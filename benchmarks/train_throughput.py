@@ -46,7 +46,7 @@ def setup(policy: str, method: str, args: argparse.Namespace):
 
         ds = PreparedDataset(args.store, "train", num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames,
                              chunk=cfg.chunk, with_fine=method == "fine")
-        dims, n = ds.data_dims(), len(ds)
+        dims, n = ds.data_dims, len(ds)
 
         def batch_at(k: int):  # the loader runs inside the timed step, as in training
             return collate([ds[(k * args.batch_size + i) % n] for i in range(args.batch_size)])

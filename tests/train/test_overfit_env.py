@@ -141,3 +141,34 @@ def test_fine_trains_on_real_targets_and_acts_through_its_export(world, tmp_path
     agent = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=world[0] / "vision_tower")
     assert isinstance(agent.policy.fine, FineInference)  # no SGAD, no P_imp at inference
     assert len(replay(result.run_dir, world)) == 2
+
+
+def test_training_reads_the_prepared_store_under_a_budget(world, tmp_path):
+    """``data.source=store``: prepare the tiny train split, draw the budgets next to the data,
+    train FINE from the store for a few steps (the loader's samples and collate)."""
+    from finevln.config import from_dict
+    from finevln.data.budgets import budget_file, load_budget
+    from finevln.data.prepare import PrepareConfig, build_components, prepare_split
+    from finevln.data.reader import open_dataset
+    from finevln.train.config import load_experiment
+    from finevln.train.loop import train
+
+    root, tower, _demos = world
+    store = tmp_path / "prepared"
+    config = from_dict(PrepareConfig, {"parser": {"name": "gt"}, "world_model": "none",
+                                       "targets": {"grid_hw": list(tower.grid_hw), "max_slots": 3}}, "prepare")
+    prepare_split(open_dataset(root, "train"), store, "train", config, build_components(config, root), data_root=root)
+    cfg = load_experiment(None, [
+        f"output_dir={tmp_path / 'run'}", "data.source=store", f"data.root={root}", f"data.store={store}",
+        "data.val_split=", "data.budget=D30", "backbone.vlm.hidden_size=32", "backbone.vlm.num_layers=1",
+        "backbone.vlm.history_frames=2", "backbone.vlm.history_tokens=1", "fine.num_slots=3", "fine.sgad_width=32",
+        "fine.sgad_depth=1", "fine.contrastive_dim=16", "train.steps=3", "train.batch_size=4", "train.progress=false",
+        "train.log_every=1"], data={"name": "from-store"})
+    result = train(cfg, resume=False)
+    assert budget_file(root).is_file() and len(load_budget(root, "D30")) == 1  # 1 of 2 episodes in one scene
+    assert result.steps == 3 and result.last["L_exp"] > 0
+    import json
+
+    meta = json.loads((result.checkpoint / "meta.json").read_text())
+    assert meta["landmark_parser"] == "gt" and meta["train_samples"] == len(
+        open_dataset(root, "train").demonstration(load_budget(root, "D30")[0]).actions)
