@@ -125,3 +125,21 @@ def test_synthetic_samples_collate_into_a_navbatch():
     assert batch.history_mask[0].tolist() == [False, False] and batch.history_mask[2].tolist() == [True, True]
     assert batch.action_chunk[:, 0].tolist() == batch.action.tolist()
     assert batch.stop.tolist() == [0, 0, 0, 0, 0] and ds[5]["stop"] == 1 and ds[5]["action"] == 0
+
+
+def test_capacity_matched_control_attaches_tokens_without_aux_losses(tmp_path):
+    control = train(tiny(tmp_path / "c", "fine.enabled=true", "fine.aux_weights_zero=true"), resume=False)
+    full = train(tiny(tmp_path / "f", "fine.enabled=true"), resume=False)
+    log_c, log_f = rows(tmp_path / "c" / "metrics.csv"), rows(tmp_path / "f" / "metrics.csv")
+    assert all(float(r["w_e"]) == float(r["w_i"]) == 0.0 == float(r["L_exp"]) == float(r["L_imp"]) for r in log_c)
+    assert float(log_f[0]["w_e"]) == 1.0 and float(log_f[0]["L_exp"]) > 0 and float(log_f[0]["L_imp"]) > 0
+    meta = json.loads((control.checkpoint / "meta.json").read_text())
+    assert meta["fine_enabled"] is True
+    from safetensors.torch import load_file
+
+    keys_c = set(load_file(str(control.checkpoint / "model.safetensors")))
+    keys_f = set(load_file(str(full.checkpoint / "model.safetensors")))
+    # same tokens (slots, OAE, QPool) and head readout; only the training-only heads differ
+    assert {k for k in keys_c if k.startswith("fine.core.")} == {k for k in keys_f if k.startswith("fine.core.")}
+    assert any(k.startswith("backbone.fine_readout.") for k in keys_c)
+    assert any(k.startswith("fine.sgad.") for k in keys_f) and not any(k.startswith("fine.sgad.") for k in keys_c)

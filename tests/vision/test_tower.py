@@ -67,3 +67,10 @@ def test_pretraining_learns_labels_and_caches(tmp_path):
     assert cached_tower(tmp_path, data_hash(["scene_b:0"], TINY, cfg)) is None  # other houses: rebuild
     with pytest.raises(FileNotFoundError, match="pretrain-vision"):
         load_vision_tower(tmp_path / "missing")
+
+
+def test_pretrain_vision_cli_names_a_missing_data_directory(tmp_path, capsys):
+    from finevln.cli import main
+
+    assert main(["pretrain-vision", "--data", str(tmp_path / "nowhere")]) == 1
+    assert "nowhere" in capsys.readouterr().err
