@@ -117,6 +117,68 @@ def small_llama(device, dtype):
     return transformers.LlamaModel(cfg).to(device=device, dtype=dtype).eval()
 
 
+def random_batch(dims, batch: int, instruction_tokens: int = 32):
+    """A NavBatch with the embedded default's shapes (inference needs no targets)."""
+    from finevln.data.batch import NavBatch
+
+    g = torch.Generator().manual_seed(0)
+    B, S, Np, Th, C = batch, dims.num_slots, dims.num_patches, dims.history_frames, dims.chunk
+    boxes = torch.rand(B, S, 2, 2, generator=g).sort(dim=2).values.reshape(B, S, 4)
+    return NavBatch(
+        instruction_ids=torch.randint(1000, 30000, (B, instruction_tokens), generator=g),
+        instruction_mask=torch.ones(B, instruction_tokens, dtype=torch.bool),
+        history_features=torch.randn(B, Th, Np, dims.feature_dim, generator=g),
+        history_mask=torch.ones(B, Th, dtype=torch.bool),
+        current_features=torch.randn(B, Np, dims.feature_dim, generator=g),
+        landmark_text=torch.randn(B, S, dims.text_dim, generator=g),
+        landmark_valid=torch.arange(S).expand(B, S) < 3,
+        current_boxes=boxes, current_boxes_valid=torch.zeros(B, S, dtype=torch.bool),
+        action=torch.zeros(B, dtype=torch.long), action_chunk=torch.zeros(B, C, dtype=torch.long),
+        trajectory=torch.zeros(B, C, 3), trajectory_mask=torch.ones(B, C, dtype=torch.bool),
+        stop=torch.zeros(B), episode_index=torch.arange(B), step_index=torch.zeros(B, dtype=torch.long))
+
+
+def embedded_policy_overhead(reps: int, warmup: int, policy_name: str = "discrete") -> dict:
+    """The real embedded default (experiments/base_<policy>.yaml): the whole inference step of
+    the plain policy vs the same policy with FINE's exported inference module, same weights
+    for everything they share, same inputs, interleaved."""
+    from pathlib import Path
+
+    from finevln.train.config import load_experiment
+    from finevln.train.data import DataDims
+    from finevln.train.loop import make_policy
+
+    base = Path(__file__).resolve().parents[1] / "experiments" / f"base_{policy_name}.yaml"
+    out = {}
+    policies = {}
+    for enabled in (False, True):
+        cfg = load_experiment(base, [f"fine.enabled={str(enabled).lower()}"])
+        dims = DataDims(feature_dim=128, grid_hw=(8, 8), text_dim=384, semantic_dim=128, geometric_dim=16,
+                        num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames,
+                        chunk=cfg.chunk, has_fine_targets=enabled)
+        torch.manual_seed(0)
+        pol = make_policy(cfg, dims).eval()
+        if pol.fine is not None:
+            pol.fine = pol.fine.export_for_inference()
+        policies[enabled] = pol
+    policies[True].backbone.load_state_dict(policies[False].backbone.state_dict(), strict=False)
+    batch = random_batch(dims, 1)
+    times = {False: [], True: []}
+    with torch.no_grad():
+        for i in range(warmup + reps):
+            for enabled in (False, True):
+                start = time.perf_counter()
+                policies[enabled].act(batch)
+                if i >= warmup:
+                    times[enabled].append(time.perf_counter() - start)
+    b, f = statistics.median(times[False]) * 1e3, statistics.median(times[True]) * 1e3
+    n_base = count(policies[False])
+    n_fine = count(policies[True]) - n_base
+    out.update(policy=policy_name, base_ms=b, fine_ms=f, overhead_ms=f - b, ratio=f / b,
+               backbone_params=n_base, fine_inference_params=n_fine, share=n_fine / n_base)
+    return out
+
+
 def count(module) -> int:
     return sum(p.numel() for p in module.parameters())
 
@@ -184,6 +246,7 @@ def main(argv=None) -> int:
     small_counts = module.count_parameters()
     small = {**lat, "backbone_params": count(lm), **{f"fine_{k}": v for k, v in small_counts.items()},
              "share": small_counts["inference_total"] / count(lm), "device": args.device, "threads": args.threads}
+    real = [embedded_policy_overhead(max(10, args.reps // 4), args.warmup, name) for name in ("discrete", "continuous")]
     big = qwen_sized_counts([4.0, 2.0, 1.0])
     if args.qwen_latency:
         big["latency"] = qwen_latency(args.reps, args.warmup, args.qwen_context)
@@ -202,6 +265,11 @@ def main(argv=None) -> int:
     print(f"| (a) of which make_tokens + mask alone | {lat['make_tokens_ms']:.2f} ms | - |")
     print(f"| (a) FINE inference params / backbone | {small_counts['inference_total'] / 1e6:.2f}M / "
           f"{count(lm) / 1e6:.2f}M = {100 * small['share']:.1f}% | - |")
+    for r in real:
+        print(f"| (a) embedded default {r['policy']} policy, one inference step: plain / + FINE export | "
+              f"{r['base_ms']:.2f} / {r['fine_ms']:.2f} ms (x{r['ratio']:.3f}, {r['overhead_ms']:+.2f} ms) | - |")
+        print(f"| (a) embedded default {r['policy']} policy: FINE inference params / policy | "
+              f"{r['fine_inference_params'] / 1e6:.2f}M / {r['backbone_params'] / 1e6:.2f}M = {100 * r['share']:.1f}% | - |")
     print(f"| (b) FINE inference params at H = 3584 (mlp_ratio 4, default) | {default['inference_total'] / 1e6:.1f}M "
           f"= {100 * default['share']:.2f}% of {big['vlm_params'] / 1e9:.2f}B | "
           f"{PAPER['fine_params'] / 1e6:.0f}M = {100 * PAPER['share_of_8b']:.1f}% of 8B |")
@@ -220,7 +288,7 @@ def main(argv=None) -> int:
     print(f"\nThe Qwen2.5-VL-7B-sized model has {big['vlm_params'] / 1e9:.3f}B parameters "
           f"({big['vision_params'] / 1e6:.0f}M in the vision tower). Latency (a) is measured on "
           f"{args.device} with {args.threads} thread(s), batch 1, median of {args.reps} interleaved runs.\n")
-    print(json.dumps({"benchmark": "inference_overhead", "embedded": small, "qwen2_5_vl_7b_sized": big,
+    print(json.dumps({"benchmark": "inference_overhead", "embedded": small, "embedded_policies": real, "qwen2_5_vl_7b_sized": big,
                       "paper": PAPER}))
     return 0
 
