@@ -69,13 +69,15 @@ def setup(policy: str, method: str, args: argparse.Namespace):
     autocast = autocast_for(cfg, device)
     total = args.warmup + args.steps
 
-    def step(k: int) -> float:
+    def step(k: int) -> tuple[float, float]:
+        """(loader seconds, compute seconds) of one training step."""
         start = time.perf_counter()
         batch = batch_at(k).to(device)
+        loaded = time.perf_counter()
         train_step(model, batch, optimizer, scheduler, loss_weights(k, total, cfg.fine), k, cfg, info, autocast)
         if device.type == "cuda":
             torch.cuda.synchronize()
-        return time.perf_counter() - start
+        return loaded - start, time.perf_counter() - loaded
 
     params = sum(p.numel() for p in model.parameters() if p.requires_grad)
     return step, params, device, source, model.num_fine_tokens
@@ -90,7 +92,7 @@ def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
 
     torch.set_num_threads(args.threads)
     runs = {m: setup(policy, m, args) for m in METHODS}
-    times: dict[str, list[float]] = {m: [] for m in METHODS}
+    times: dict[str, list[tuple[float, float]]] = {m: [] for m in METHODS}
     for k in range(args.warmup + args.steps):
         for m, (step, *_rest) in runs.items():
             t = step(k)
@@ -98,8 +100,10 @@ def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
                 times[m].append(t)
     out = []
     for m, (_step, params, device, source, tokens) in runs.items():
-        med = statistics.median(times[m])
+        med = statistics.median(a + b for a, b in times[m])
         out.append({"policy": policy, "method": m, "samples_per_s": args.batch_size / med, "step_ms": 1000 * med,
+                    "loader_ms": 1000 * statistics.median(a for a, _ in times[m]),
+                    "compute_ms": 1000 * statistics.median(b for _, b in times[m]),
                     "trainable_params": params, "device": str(device), "source": source, "fine_tokens": tokens})
     return out
 
@@ -156,8 +160,8 @@ def main() -> int:
     by = {(r["policy"], r["method"]): r for r in rows}
     print(f"Training throughput, batch {args.batch_size}, {rows[0]['device']}, {args.threads} threads, median of "
           f"{args.steps} interleaved steps per method; data: {rows[0]['source']}\n")
-    print("| policy | method | FINE tokens | trainable params | samples/s | step (ms) | peak memory (MB) | FINE / baseline |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| policy | method | FINE tokens | trainable params | samples/s | step (ms) | loader (ms) | compute (ms) | peak memory (MB) | FINE / baseline |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     ratios = {}
     for (policy, method), r in by.items():
         base = by[(policy, "baseline")]
@@ -165,7 +169,7 @@ def main() -> int:
         if method == "fine":
             ratios[policy] = {"throughput": ratio, "peak_memory": r["peak_mem_mb"] / base["peak_mem_mb"]}
         print(f"| {policy} | {method} | {r['fine_tokens']} | {r['trainable_params']:,} | {r['samples_per_s']:.1f} | "
-              f"{r['step_ms']:.0f} | {r['peak_mem_mb']:.0f} | {ratio:.3f} |")
+              f"{r['step_ms']:.0f} | {r['loader_ms']:.0f} | {r['compute_ms']:.0f} | {r['peak_mem_mb']:.0f} | {ratio:.3f} |")
     print()
     print(json.dumps({"benchmark": "train_throughput", "batch_size": args.batch_size, "threads": args.threads,
                       "rows": rows, "fine_over_baseline": ratios}))
