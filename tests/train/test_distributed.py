@@ -21,7 +21,7 @@ def test_two_process_gloo_matches_one_process(tmp_path):
     one = subprocess.run([PYTHON, "-m", "finevln", "train", *common, f"output_dir={tmp_path / 'one'}"], env=env,
                          capture_output=True, text=True, timeout=300)
     assert one.returncode == 0, one.stderr[-2000:]
-    two = subprocess.run([PYTHON, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+    two = subprocess.run([PYTHON, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                           "-m", "finevln", "train", *common, f"output_dir={tmp_path / 'two'}"], env=env,
                          capture_output=True, text=True, timeout=300)
     assert two.returncode == 0, two.stderr[-3000:]
