@@ -80,7 +80,7 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
                     log: Callable[[str], None] = print) -> PipelineResult:
     from finevln.data.budgets import budget_file, ensure_budgets
     from finevln.data.reader import open_dataset
-    from finevln.vision.views import ensure_vision_tower
+    from finevln.vision.views import TqdmProgress, ensure_vision_tower
 
     data_root = Path(data_root)
     store = Path(store) if store else data_root / "prepared"
@@ -91,20 +91,11 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
     seconds["generate"] = time.time() - t
 
     t = time.time()
-    bar = None
-
-    def progress(step: int, total: int, loss: float) -> None:
-        nonlocal bar
-        if bar is None:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=total, desc="pretrain vision tower", dynamic_ncols=True)
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss:.3f}")
-
-    ensure_vision_tower(data_root, log=log, progress=progress)
-    if bar is not None:
-        bar.close()
+    progress = TqdmProgress()
+    try:
+        ensure_vision_tower(data_root, log=log, progress=progress)
+    finally:
+        progress.close()
     seconds["vision_tower"] = time.time() - t
 
     train = open_dataset(data_root, "train")

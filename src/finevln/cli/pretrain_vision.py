@@ -27,12 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from tqdm.auto import tqdm
-
     from finevln.config import ConfigError
     from finevln.vision.pretrain import PretrainConfig
     from finevln.vision.tower import VisionTowerConfig
-    from finevln.vision.views import ensure_vision_tower
+    from finevln.vision.views import TqdmProgress, ensure_vision_tower
 
     try:
         cfg = PretrainConfig()
@@ -45,15 +43,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"finevln pretrain-vision: {e}", file=sys.stderr)
         return 2
-    bar = None
-
-    def progress(step: int, total: int, loss: float) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, desc="pretrain vision", dynamic_ncols=True)
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss:.3f}")
-
+    progress = TqdmProgress("pretrain vision")
     try:
         _tower, meta = ensure_vision_tower(args.data, args.out, tower_cfg, cfg, force=args.force,
                                            log=lambda m: print(m, file=sys.stderr), progress=progress)
@@ -61,8 +51,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"finevln pretrain-vision: {e}", file=sys.stderr)
         return 1
     finally:
-        if bar is not None:
-            bar.close()
+        progress.close()
     print(json.dumps({"out": str(args.out or f"{args.data}/vision_tower"), "data_hash": meta["data_hash"],
                       "metrics": meta.get("metrics", {})}, indent=2))
     return 0

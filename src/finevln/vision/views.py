@@ -111,3 +111,24 @@ def ensure_vision_tower(
     tower = cached_tower(out_dir, key)
     assert tower is not None
     return tower, json.loads((out_dir / TOWER_META).read_text())
+
+
+class TqdmProgress:
+    """A ``progress(step, total, loss)`` callback for ``ensure_vision_tower`` drawing a tqdm bar."""
+
+    def __init__(self, desc: str = "pretrain vision tower") -> None:
+        self.desc = desc
+        self.bar: Any = None
+
+    def __call__(self, step: int, total: int, loss: float) -> None:
+        if self.bar is None:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, desc=self.desc, dynamic_ncols=True)
+        self.bar.update(1)
+        self.bar.set_postfix(loss=f"{loss:.3f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
