@@ -122,7 +122,10 @@ def run_experiment(
     commands = results / "commands.txt"
     with open(commands, "a") as f:
         f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} finevln reproduce {name} "
-                f"--seeds {','.join(map(str, seed_list))} {' '.join(overrides or [])}\n")
+                f"--seeds {','.join(map(str, seed_list))}"
+                + (f" --rows {','.join(rows)}" if rows else "")
+                + (f" --eval-limit {eval_limit}" if eval_limit else "")
+                + f" {' '.join(overrides or [])}\n")
     total = len(row_files) * len(seed_list)
     k = 0
     for seed in seed_list:  # seeds outermost: a partial run still has every row at seed 0
