@@ -16,9 +16,8 @@ import math
 import torch
 from torch import nn
 
-from finevln.backbones.base import Context
 from finevln.backbones.config import BackboneConfig, TrajectoryHeadConfig
-from finevln.backbones.vlm import FineReadout, SmallVLM, condition_on_fine
+from finevln.backbones.vlm import SmallVLM, SmallVLMBackbone, condition_on_fine
 from finevln.data.batch import NavBatch
 
 
@@ -65,7 +64,7 @@ class FlowTrajectoryHead(nn.Module):
         return self.stop(cond.mean(1)).squeeze(-1)  # (B,)
 
 
-class ContinuousPolicy(nn.Module):
+class ContinuousPolicy(SmallVLMBackbone):
     """Satisfies ``Backbone``; h_t are the hidden states of the latent queries (B, Q, H)."""
 
     kind = "continuous"
@@ -84,24 +83,7 @@ class ContinuousPolicy(nn.Module):
         # Waypoint standardisation, (C, 3) each; "dataset" statistics come from fit_to_data.
         self.register_buffer("trajectory_mean", torch.zeros(c, 3))
         self.register_buffer("trajectory_std", scale.expand(c, 3).clone())
-        self.fine_readout: FineReadout | None = None
-
-    @property
-    def hidden_size(self) -> int:
-        return self.vlm.hidden_size
-
-    def encode_context(self, batch: NavBatch) -> Context:
-        return self.vlm.encode_context(batch)
-
-    def run_lm(self, inputs_embeds, mask4d, position_ids=None):
-        return self.vlm.run_lm(inputs_embeds, mask4d, position_ids)
-
-    def query_states(self, hidden: torch.Tensor, ctx: Context) -> torch.Tensor:
-        return self.vlm.query_states(hidden, ctx)
-
-    def attach_fine(self, num_tokens: int) -> None:
-        if num_tokens > 0 and self.fine_readout is None:
-            self.fine_readout = FineReadout(self.hidden_size, self.cfg.fine_readout_heads).to(self.trajectory_std.device)
+        self.fine_readout = None
 
     def fit_to_data(self, dataset) -> None:
         """Waypoint statistics of the training set (``normalize="dataset"``); stops are balanced

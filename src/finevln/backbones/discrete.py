@@ -7,9 +7,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from finevln.backbones.base import Context
 from finevln.backbones.config import BackboneConfig
-from finevln.backbones.vlm import FineReadout, SmallVLM, condition_on_fine
+from finevln.backbones.vlm import SmallVLM, SmallVLMBackbone, condition_on_fine
 from finevln.data.batch import NavBatch
 from finevln.envs.base import NUM_ACTIONS
 
@@ -48,7 +47,7 @@ class DiscreteActionHead(nn.Module):
         return self.net(h).view(h.shape[0], self.chunk_size, NUM_ACTIONS)  # (B, C, A)
 
 
-class DiscretePolicy(nn.Module):
+class DiscretePolicy(SmallVLMBackbone):
     """Satisfies ``Backbone``; h_t is the hidden state of one learned action query (B, 1, H)."""
 
     kind = "discrete"
@@ -60,24 +59,7 @@ class DiscretePolicy(nn.Module):
         self.vlm = SmallVLM(cfg.vlm, feature_dim, grid_hw, num_queries=1)
         self.head = DiscreteActionHead(cfg.vlm.hidden_size, cfg.discrete.chunk_size)
         self.register_buffer("class_weights", torch.ones(NUM_ACTIONS))
-        self.fine_readout: FineReadout | None = None
-
-    @property
-    def hidden_size(self) -> int:
-        return self.vlm.hidden_size
-
-    def encode_context(self, batch: NavBatch) -> Context:
-        return self.vlm.encode_context(batch)
-
-    def run_lm(self, inputs_embeds, mask4d, position_ids=None):
-        return self.vlm.run_lm(inputs_embeds, mask4d, position_ids)
-
-    def query_states(self, hidden: torch.Tensor, ctx: Context) -> torch.Tensor:
-        return self.vlm.query_states(hidden, ctx)
-
-    def attach_fine(self, num_tokens: int) -> None:
-        if num_tokens > 0 and self.fine_readout is None:
-            self.fine_readout = FineReadout(self.hidden_size, self.cfg.fine_readout_heads).to(self.class_weights.device)
+        self.fine_readout = None
 
     def set_action_frequencies(self, counts: torch.Tensor) -> None:
         """Set the STOP-imbalance class weights from the training set's action counts (A,)."""

@@ -12,6 +12,7 @@ blind to FINE tokens) and the head receives them through its FINE readout.
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 import math
 
 import torch
@@ -20,6 +21,9 @@ from torch import nn
 from finevln.backbones.base import Context, causal_context_mask, real_positions
 from finevln.backbones.config import VLMConfig
 from finevln.data.batch import NavBatch
+
+if TYPE_CHECKING:
+    from finevln.backbones.config import BackboneConfig
 
 TOKEN_TYPES = {"instruction": 0, "history": 1, "current": 2, "query": 3}
 
@@ -205,6 +209,34 @@ class FineReadout(nn.Module):
         kv = self.norm_kv(fine_tokens)
         read, _ = self.attn(self.norm_q(h_t), kv, kv, need_weights=False)
         return h_t + read
+
+
+class SmallVLMBackbone(nn.Module):
+    """The Backbone calls both embedded policies share: they delegate context building, the
+    language model and the query read-out to ``self.vlm`` and attach one ``FineReadout``.
+    Subclasses set ``self.cfg`` (a BackboneConfig), ``self.vlm`` and ``self.fine_readout``."""
+
+    cfg: "BackboneConfig"
+    vlm: SmallVLM
+    fine_readout: "FineReadout | None"
+
+    @property
+    def hidden_size(self) -> int:
+        return self.vlm.hidden_size
+
+    def encode_context(self, batch: NavBatch) -> Context:
+        return self.vlm.encode_context(batch)
+
+    def run_lm(self, inputs_embeds, mask4d, position_ids=None):
+        return self.vlm.run_lm(inputs_embeds, mask4d, position_ids)
+
+    def query_states(self, hidden: torch.Tensor, ctx: Context) -> torch.Tensor:
+        return self.vlm.query_states(hidden, ctx)
+
+    def attach_fine(self, num_tokens: int) -> None:
+        if num_tokens > 0 and self.fine_readout is None:
+            device = next(self.vlm.parameters()).device
+            self.fine_readout = FineReadout(self.hidden_size, self.cfg.fine_readout_heads).to(device)
 
 
 def condition_on_fine(readout: FineReadout | None, h_t: torch.Tensor, fine_tokens: torch.Tensor | None) -> torch.Tensor:

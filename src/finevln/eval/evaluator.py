@@ -16,21 +16,18 @@ episodes actually evaluated.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Protocol
+from typing import Any, Iterable, Protocol
 
 import numpy as np
 
 from finevln.envs.base import Action, Observation
 from finevln.utils.io import atomic_write_json
-
-METRIC_KEYS = ("NE", "OS", "SR", "SPL", "nDTW", "sDTW", "path_length")
 
 
 class Agent(Protocol):
@@ -367,12 +364,11 @@ def _gather(out: Path, world_size: int) -> list[dict[str, Any]]:
 
 
 def aggregate(rows: Iterable[dict[str, Any]]) -> dict[str, Any]:
-    """Mean of each VLN-CE metric over the episodes actually evaluated."""
-    rows = list(rows)
-    out: dict[str, Any] = {"episodes": len(rows)}
-    for key in METRIC_KEYS:
-        values = [float(r[key]) for r in rows if key in r]
-        out[key] = float(np.mean(values)) if values else math.nan
+    """Mean of each VLN-CE metric over the episodes actually evaluated (``metrics.aggregate``)."""
+    from finevln.eval import metrics
+
+    out: dict[str, Any] = metrics.aggregate(rows)
+    out["episodes"] = int(out["episodes"])
     return out
 
 
@@ -385,5 +381,3 @@ def load_results(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
             rows[row["episode_id"]] = row
     return list(rows.values())
 
-
-AgentFactory = Callable[[], Agent]
