@@ -26,7 +26,7 @@ def test_expert_scores_success(tiny_root, tmp_path):
     summary = evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, progress=False)
     assert summary["episodes"] == 3 and summary["episodes_failed"] == 0
     assert summary["SR"] == 1.0 and summary["nDTW"] > 0.95
-    assert summary["max_steps"] == 200  # the embedded benchmark's limit
+    assert summary["max_steps"] == 150  # the embedded benchmark's limit
     rows = read_jsonl(tmp_path / "episodes.rank0.jsonl")
     assert all(len(r["trajectory"]) == r["steps"] for r in rows)  # STOP adds no position
     assert json.loads((tmp_path / "metrics.json").read_text())["episodes"] == 3
@@ -95,3 +95,15 @@ def _episodes(root: Path, split: str = "val_unseen"):
     from finevln.data.reader import open_dataset
 
     return open_dataset(root, split).episodes
+
+
+def test_default_step_limit_covers_the_longest_expert_episode(tmp_path):
+    import json
+
+    from finevln.eval.evaluator import EMBEDDED_MAX_STEPS, VLNCE_MAX_STEPS, default_max_steps
+
+    assert default_max_steps(tmp_path) == VLNCE_MAX_STEPS  # no dataset.json: VLN-CE data
+    (tmp_path / "dataset.json").write_text(json.dumps({"splits": {"a": {"max_steps": 60}, "b": {"max_steps": 200}}}))
+    assert default_max_steps(tmp_path, "a") == EMBEDDED_MAX_STEPS
+    assert default_max_steps(tmp_path, "b") == 340  # 1.7 x the longest expert episode
+    assert default_max_steps(tmp_path, "missing") == EMBEDDED_MAX_STEPS

@@ -54,3 +54,41 @@ def test_row_without_record_is_refused(tmp_path):
     (tmp_path / "x" / "r.yaml").write_text("row: {policy: d, budget: 70, method: fine}\nfine: {colour: 1}\n")
     with pytest.raises(ConfigError, match="known fields"):
         load_row(spec.rows[0], [], 0, tmp_path)
+
+
+def test_summary_rows_from_several_processes_are_merged(tmp_path):
+    import multiprocessing as mp
+
+    from finevln.eval.reproduce import add_summary_row
+    from finevln.utils.io import read_json
+
+    path = tmp_path / "summary.json"
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_write_rows, args=(path, w)) for w in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    rows = read_json(path)
+    assert sorted((r["row"], r["seed"]) for r in rows) == sorted((f"r{w}", s) for w in range(3) for s in range(5))
+    add_summary_row(path, {"row": "r0", "seed": 0, "SR": 1.0})  # the same row and seed replaces
+    rows = read_json(path)
+    assert len(rows) == 15 and [r["SR"] for r in rows if (r["row"], r["seed"]) == ("r0", 0)] == [1.0]
+
+
+def _write_rows(path, worker):
+    from finevln.eval.reproduce import add_summary_row
+
+    for seed in range(5):
+        add_summary_row(path, {"row": f"r{worker}", "seed": seed, "SR": 0.0})
+
+
+def test_a_run_locked_by_another_process_is_skipped(tmp_path):
+    from finevln.eval.reproduce import _try_lock
+
+    with _try_lock(tmp_path / "run" / "reproduce.lock") as first:
+        assert first
+        with _try_lock(tmp_path / "run" / "reproduce.lock") as second:  # a second open file = another holder
+            assert not second
+    with _try_lock(tmp_path / "run" / "reproduce.lock") as again:
+        assert again

@@ -233,3 +233,12 @@ def test_pool_region():
     m = torch.tensor([[True, False, True, False]])
     assert torch.equal(pool_region(f, m), torch.tensor([[3.0, 4.0, 5.0]]))
     assert torch.equal(pool_region(f, torch.zeros(1, 4, dtype=torch.bool)), torch.zeros(1, 3))
+
+
+def test_mean_reduction_divides_each_term_by_its_width():
+    s_hat, g_hat, s, g, mask, valid = _hand_example()
+    # slot 0: (1/2 + 0.5*4/1, 2/2 + 0) / 2 = (2.5 + 1) / 2 = 1.75; slot 1: 9/2 + 0.5 = 5.0
+    loss = explicit_loss(s_hat, g_hat, s, g, mask, valid, beta=0.5, reduction="mean")
+    assert loss.item() == pytest.approx((1.75 + 5.0) / 2)
+    with pytest.raises(ValueError, match="reduction"):
+        explicit_loss(s_hat, g_hat, s, g, mask, valid, reduction="max")

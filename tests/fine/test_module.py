@@ -219,3 +219,54 @@ def test_attach_to_tiny_llama_and_backpropagate():
     for part in (m.core.oae, m.core.qpool, m.sgad, m.p_imp):
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in part.parameters())
     assert llama.layers[0].self_attn.q_proj.weight.grad.abs().sum() > 0
+
+
+def test_standardized_targets_make_lexp_invariant_to_teacher_scale():
+    """With fitted statistics, an affine rescaling of a teacher (per channel) leaves L_exp and
+    L_imp unchanged; without standardisation it does not."""
+    from dataclasses import replace
+
+    tg = targets(1)
+    scale_s, shift_s = torch.linspace(0.5, 40.0, DS), torch.linspace(-3.0, 7.0, DS)
+    scale_g, shift_g = torch.linspace(2.0, 90.0, DG), torch.linspace(10.0, 1.0, DG)
+    big = replace(tg, future_semantic=tg.future_semantic * scale_s + shift_s,
+                  future_geometric=tg.future_geometric * scale_g + shift_g,
+                  positive=tg.positive * scale_s + shift_s, counterfactual=tg.counterfactual * scale_s + shift_s)
+    tokens = torch.randn(B, S + 1, H, generator=torch.Generator().manual_seed(3))
+
+    def losses(module, t):
+        module.eval()
+        out = module.aux_losses(tokens, t, phase=2)
+        return out["exp"].item(), out["imp"].item()
+
+    m = make(4)
+    ref = losses(m, tg)  # identity statistics
+    m.set_target_statistics({"semantic_mean": shift_s, "semantic_std": scale_s,
+                             "geometric_mean": shift_g, "geometric_std": scale_g})
+    assert losses(m, big) == pytest.approx(ref, rel=1e-4)
+    raw = make(4, standardize_targets=False)
+    raw.set_target_statistics({"semantic_mean": shift_s, "semantic_std": scale_s})
+    assert losses(raw, big)[0] > 10 * ref[0]
+    with pytest.raises(ValueError, match="semantic_mean"):
+        m.set_target_statistics({"semantic_mean": torch.zeros(DS + 1)})
+
+
+def test_teacher_statistics_come_from_valid_future_patches_only():
+    from finevln.train.data import teacher_statistics
+
+    g = torch.Generator().manual_seed(0)
+    samples = []
+    for i in range(6):
+        mask = torch.zeros(S, NP, dtype=torch.bool)
+        mask[0, : i + 1] = True
+        sem = torch.full((S, NP, DS), 1e6)  # outside the mask: must not count
+        geo = torch.full((S, NP, DG), -1e6)
+        sem[mask] = 2.0 + 3.0 * torch.randn(int(mask.sum()), DS, generator=g)
+        geo[mask] = -1.0 + 0.5 * torch.randn(int(mask.sum()), DG, generator=g)
+        samples.append({"fine.future_patch_mask": mask, "fine.future_semantic": sem, "fine.future_geometric": geo})
+    stats = teacher_statistics(samples)
+    allsem = torch.cat([s["fine.future_semantic"][s["fine.future_patch_mask"]] for s in samples])
+    assert torch.allclose(stats["semantic_mean"], allsem.mean(0), atol=1e-5)
+    assert torch.allclose(stats["semantic_std"], allsem.std(0, unbiased=False), atol=1e-4)
+    assert stats["geometric_mean"].abs().max() < 5  # the -1e6 fill outside the mask is ignored
+    assert teacher_statistics([{"action": torch.tensor(1)}]) is None

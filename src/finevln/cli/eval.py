@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="output directory (default: RUN/eval_<split>)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes, one env each (default 2)")
     parser.add_argument("--limit", type=int, help="evaluate only the first N episodes (sorted by scene, id)")
-    parser.add_argument("--max-steps", type=int, help="step limit per episode (default: 500 as VLN-CE, 200 for the embedded houses)")
+    parser.add_argument("--max-steps", type=int, help="step limit per episode (default: 500 as VLN-CE, 150 for the embedded houses)")
     parser.add_argument("--success-distance", type=float, help="success threshold in metres (default: the data's)")
     parser.add_argument("--fastdtw", action="store_true", help="approximate DTW as VLN-CE's default (exact otherwise)")
     parser.add_argument("--expert", action="store_true", help="evaluate the recorded expert actions")

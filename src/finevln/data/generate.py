@@ -240,6 +240,7 @@ def merge(root: Path, cfg: GenerateConfig, units: list[Unit]) -> dict[str, Any]:
             "failed": dict(failed),
             "frames": int(sum(r["meta"]["length"] for r in records)),
             "mean_steps": float(np.mean([r["meta"]["length"] for r in records])) if records else 0.0,
+            "max_steps": int(max(r["meta"]["length"] for r in records)) if records else 0,
             "mean_path_length": float(np.mean([r["stats"]["path_length"] for r in records])) if records else 0.0,
             "mean_geodesic_distance": float(np.mean([r["episode"]["info"]["geodesic_distance"] for r in records])) if records else 0.0,
             "landmarks_per_episode": {str(k): v for k, v in sorted(Counter(len(r["episode"]["landmark_ids"]) for r in records).items())},

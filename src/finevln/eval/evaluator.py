@@ -16,6 +16,7 @@ episodes actually evaluated.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -77,15 +78,26 @@ class ExpertAgent:
         return self._actions.pop(0) if self._actions else int(Action.STOP)
 
 
-EMBEDDED_MAX_STEPS = 200  # the embedded houses' expert needs 55 steps on average, at most ~115
+EMBEDDED_MAX_STEPS = 150  # the embedded default's expert needs 41 steps on average, at most ~90
 VLNCE_MAX_STEPS = 500
 
 
-def default_max_steps(data_root: str | os.PathLike) -> int:
-    """VLN-CE's 500-step limit, or 200 for the embedded benchmark (a ``dataset.json`` from
-    ``finevln generate``): 3.6x the expert's mean episode, 1.7x its longest, and it keeps a
-    policy that never stops from costing 500 renders per episode."""
-    return EMBEDDED_MAX_STEPS if (Path(data_root) / "dataset.json").is_file() else VLNCE_MAX_STEPS
+def default_max_steps(data_root: str | os.PathLike, split: str | None = None) -> int:
+    """VLN-CE's 500-step limit, or for the embedded benchmark (a ``dataset.json`` from
+    ``finevln generate``) 150 steps (3.7x the expert's mean episode on the embedded default,
+    1.7x its longest), raised to 1.7x the split's longest expert episode where the data set
+    records a longer one; it keeps a policy that never stops from costing 500 renders per
+    episode."""
+    meta = Path(data_root) / "dataset.json"
+    if not meta.is_file():
+        return VLNCE_MAX_STEPS
+    longest = 0
+    try:
+        splits = json.loads(meta.read_text()).get("splits", {})
+        longest = int(splits.get(split, {}).get("max_steps", 0)) if split else 0
+    except (ValueError, AttributeError):
+        pass
+    return max(EMBEDDED_MAX_STEPS, math.ceil(1.7 * longest))
 
 
 @dataclass(frozen=True)
@@ -272,7 +284,7 @@ def evaluate(
     if settings.max_steps is None:
         from dataclasses import replace
 
-        settings = replace(settings, max_steps=default_max_steps(data_root))
+        settings = replace(settings, max_steps=default_max_steps(data_root, split))
     failures: dict[str, str] = {}
     bar = None
     if progress:

@@ -5,10 +5,19 @@
 ``run_experiment`` trains and evaluates every row x seed (skipping finished runs, resuming
 interrupted ones: training resumes from its last checkpoint, evaluation from its progress
 file), appends each finished run to ``results/<name>/summary.json`` and rewrites the report.
+
+Several invocations of the same command (in other terminals, or with other experiments that
+share runs) split the work: a run is trained and evaluated under an exclusive lock on its run
+directory, a process that finds the lock taken moves on to the next run, and summary rows are
+merged into ``summary.json`` under a lock, so no process overwrites another's rows. Rerun the
+command once all have finished to pick up rows whose shared run another experiment trained.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +38,7 @@ class ExperimentSpec:
     eval_split: str = "val_unseen"
     eval_workers: int = 2
     eval_limit: int = 0  # 0 = every episode of the split
-    max_steps: int = 0  # 0 = the evaluator's default for the data (200 embedded, 500 VLN-CE)
+    max_steps: int = 0  # 0 = the evaluator's default for the data (150 embedded, 500 VLN-CE)
     rows: tuple[Path, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
@@ -91,6 +100,51 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
     return {**row, "row": path.stem}, cfg
 
 
+@contextlib.contextmanager
+def _try_lock(path: Path):
+    """An exclusive, non-blocking ``flock`` on ``path``: yields True when held, False when
+    another process holds it (released when the block ends or the process dies)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def _read_summary(summary_path: Path) -> list[dict[str, Any]]:
+    return read_json(summary_path) if summary_path.exists() else []
+
+
+def add_summary_row(summary_path: Path, entry: dict[str, Any]) -> list[dict[str, Any]]:
+    """Merge ``entry`` into ``summary_path`` (replacing the same row and seed) under a lock,
+    re-reading the file first so rows written by other processes are kept."""
+    with _locked(summary_path.with_name(summary_path.name + ".lock")):
+        key = (entry["row"], int(entry["seed"]))
+        summary = [r for r in _read_summary(summary_path) if (r["row"], int(r["seed"])) != key] + [entry]
+        atomic_write_json(summary_path, summary)
+    return summary
+
+
 def run_experiment(
     name: str,
     *,
@@ -111,8 +165,7 @@ def run_experiment(
     results = Path(results_dir or Path("results") / name)
     results.mkdir(parents=True, exist_ok=True)
     summary_path = results / "summary.json"
-    summary: list[dict[str, Any]] = read_json(summary_path) if summary_path.exists() else []
-    done = {(r["row"], int(r["seed"])) for r in summary}
+    summary: list[dict[str, Any]] = _read_summary(summary_path)
     row_files = [p for p in spec.rows if rows is None or p.stem in rows]
     if rows is not None and len(row_files) != len(rows):
         missing = sorted(set(rows) - {p.stem for p in spec.rows})
@@ -133,25 +186,31 @@ def run_experiment(
             k += 1
             row, cfg = load_row(path, overrides or [], seed, Path(runs_dir))
             run_dir = cfg.run_dir()
-            if (row["row"], seed) in done:
+            if (row["row"], seed) in {(r["row"], int(r["seed"])) for r in _read_summary(summary_path)}:
                 continue
-            log(f"[{k}/{total}] {name}: {row['row']} seed {seed} -> {run_dir}")
-            started = time.time()
-            result = train(cfg)  # resumes, or returns at once when the shared run is already trained
-            train_s = time.time() - started
-            metrics = evaluate(cfg.data.root, spec.eval_split, run_dir / f"eval_{spec.eval_split}",
-                               AgentSpec("checkpoint", str(run_dir)), workers=spec.eval_workers,
-                               settings=EvalSettings(max_steps=spec.max_steps or None), limit=limit or None, progress=False)
+            with _try_lock(run_dir / "reproduce.lock") as mine:
+                if not mine:
+                    log(f"[{k}/{total}] {name}: {row['row']} seed {seed}: {run_dir} is being run by another process; "
+                        "skipped here (rerun to collect it)")
+                    continue
+                log(f"[{k}/{total}] {name}: {row['row']} seed {seed} -> {run_dir}")
+                started = time.time()
+                result = train(cfg)  # resumes, or returns at once when the shared run is already trained
+                train_s = time.time() - started
+                metrics = evaluate(cfg.data.root, spec.eval_split, run_dir / f"eval_{spec.eval_split}",
+                                   AgentSpec("checkpoint", str(run_dir)), workers=spec.eval_workers,
+                                   settings=EvalSettings(max_steps=spec.max_steps or None), limit=limit or None,
+                                   progress=False)
             entry = {**row, "seed": seed, "episodes": metrics["episodes"],
                      **{m: metrics[m] for m in ("NE", "OS", "SR", "SPL", "nDTW", "sDTW")},
                      "episodes_failed": metrics["episodes_failed"], "train_steps": result.steps,
                      "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - started - train_s, 1),
                      "run_dir": str(run_dir)}
-            summary.append(entry)
-            atomic_write_json(summary_path, summary)
+            summary = add_summary_row(summary_path, entry)
             log(f"    SR {100 * entry['SR']:.1f}  SPL {100 * entry['SPL']:.1f}  NE {entry['NE']:.2f}  "
                 f"({entry['episodes']} episodes, train {train_s:.0f}s)")
             write_report(summary, results, spec.title)
+    summary = _read_summary(summary_path)
     if summary:
         write_report(summary, results, spec.title)
     return summary

@@ -44,6 +44,14 @@ class FineConfig:
     semantic_target: bool = True  # ||s_hat - s||^2 term of Eq. (lexp)
     geometric_target: bool = True  # beta ||g_hat - g||^2 term of Eq. (lexp)
     beta: float = 1.0  # Eq. (lexp) weight of the geometric term
+    # Teacher features live on arbitrary scales (f_enc activations, metric geometry): each
+    # channel of s and g is standardised with training-set statistics (buffers fitted before
+    # training) so that beta = 1 balances the two terms. False = raw teacher features.
+    standardize_targets: bool = True
+    # "mean": each squared norm of Eq. (lexp) is divided by its width (the "masked MSE" of the
+    # text, ||.||^2 / D), so L_exp starts near 1 + beta like L_action; "sum": the literal
+    # ||.||^2 (L_exp then scales with D_s + beta D_g).
+    explicit_reduction: str = "mean"
     temperature: float = 0.07  # lambda, Eq. (infonce)
     contrastive_dim: int = 128  # d_e, width of z_t = P_imp(e~imp_t)
     # How the pooled teacher feature y (width Ds) reaches the d_e space of z for the cosine
@@ -88,6 +96,8 @@ class FineConfig:
             bad("temperature", f"must be > 0 (paper: 0.07), got {self.temperature}")
         if self.contrastive_dim < 1:
             bad("contrastive_dim", f"must be >= 1, got {self.contrastive_dim}")
+        if self.explicit_reduction not in ("mean", "sum"):
+            bad("explicit_reduction", f"{self.explicit_reduction!r} is not one of ['mean', 'sum']")
         if self.target_projection not in TARGET_PROJECTIONS:
             bad("target_projection", f"{self.target_projection!r} is not one of {list(TARGET_PROJECTIONS)}")
         if self.slot_init not in SLOT_INITS:

@@ -36,6 +36,7 @@ def explicit_loss(
     beta: float = 1.0,
     use_semantic: bool = True,
     use_geometric: bool = True,
+    reduction: str = "sum",
 ) -> torch.Tensor:
     """Eq. (lexp): for each sample, the mean over valid slots j in V_t = {mu_j = 1,
     B_{t+, j} non-empty} of the per-slot mean over its patches of
@@ -44,7 +45,11 @@ def explicit_loss(
     the whole batch gives 0 with a graph, so ``backward()`` still works.
 
     ``use_semantic`` / ``use_geometric`` are the "geometric only" / "semantic only" ablations.
+    ``reduction="mean"`` divides each squared norm by its width (||.||^2 / D, per-channel MSE),
+    ``"sum"`` keeps the literal ||.||^2.
     """
+    if reduction not in ("sum", "mean"):
+        raise ValueError(f"reduction={reduction!r}: known are 'sum' and 'mean'")
     if not (use_semantic or use_geometric):
         raise ValueError("explicit_loss needs use_semantic or use_geometric")
     patch_mask = patch_mask.bool()
@@ -55,10 +60,14 @@ def explicit_loss(
         if s_hat is None or s is None:
             raise ValueError("use_semantic=True needs s_hat and s")
         err = _masked_sq_error(s_hat, s, mask)
+        if reduction == "mean":
+            err = err / s.shape[-1]
     if use_geometric:
         if g_hat is None or g is None:
             raise ValueError("use_geometric=True needs g_hat and g")
         geo = beta * _masked_sq_error(g_hat, g, mask)
+        if reduction == "mean":
+            geo = geo / g.shape[-1]
         err = geo if err is None else err + geo
     assert err is not None
     patches = mask.sum(dim=-1).clamp(min=1).to(err.dtype)  # |B_{t+, j}|

@@ -175,6 +175,13 @@ class FineModule(nn.Module):
         if cfg.trains_aux and cfg.implicit:
             self.p_imp = ImplicitProjector(hidden_size, cfg.contrastive_dim)
             self.target_proj = TargetProjector(semantic_dim, cfg.contrastive_dim, cfg.target_projection)
+        # Teacher statistics (fine.standardize_targets): refitted on the training set before
+        # every (resumed) run, deterministically, so not saved (inference never uses them);
+        # identity until fitted.
+        self.register_buffer("semantic_mean", torch.zeros(semantic_dim), persistent=False)
+        self.register_buffer("semantic_std", torch.ones(semantic_dim), persistent=False)
+        self.register_buffer("geometric_mean", torch.zeros(geometric_dim), persistent=False)
+        self.register_buffer("geometric_std", torch.ones(geometric_dim), persistent=False)
 
     # --- the inference surface, delegated to the core -------------------------------------
     @property
@@ -193,6 +200,33 @@ class FineModule(nn.Module):
         return self.core.split_outputs(hidden)
 
     # --- training-only ----------------------------------------------------------------------
+    def set_target_statistics(self, stats: dict[str, torch.Tensor]) -> None:
+        """Per-channel mean/std of s and g (keys ``semantic_mean`` ... ``geometric_std``)."""
+        for name in ("semantic_mean", "semantic_std", "geometric_mean", "geometric_std"):
+            if name in stats:
+                value = torch.as_tensor(stats[name], dtype=torch.float32)
+                buf = getattr(self, name)
+                if value.shape != buf.shape:
+                    raise ValueError(f"target statistics {name}: shape {tuple(value.shape)}, expected {tuple(buf.shape)}")
+                buf.copy_(value)
+
+    def fit_to_data(self, dataset) -> None:
+        """Before training: the teacher statistics of ``dataset`` (when targets are standardised
+        and the dataset carries cached targets; see ``train.data.teacher_statistics``)."""
+        if not (self.cfg.trains_aux and self.cfg.standardize_targets):
+            return
+        from finevln.train.data import teacher_statistics
+
+        stats = teacher_statistics(dataset)
+        if stats is not None:
+            self.set_target_statistics(stats)
+
+    def _standardize(self, x: torch.Tensor, kind: str) -> torch.Tensor:
+        if not self.cfg.standardize_targets:
+            return x.float()
+        mean, std = getattr(self, f"{kind}_mean"), getattr(self, f"{kind}_std")
+        return (x.float() - mean) / std
+
     def _zero(self, *tensors: torch.Tensor) -> torch.Tensor:
         """0 with a graph through the given tensors and every trainable parameter, so a
         step with nothing to supervise still backpropagates (and DDP sees every parameter)."""
@@ -223,8 +257,9 @@ class FineModule(nn.Module):
         if self.p_imp is not None and targets is not None:
             _check(targets.positive, "targets.positive", (batch, self.semantic_dim))
             z = self.p_imp(processed_tokens[:, -1].float())
-            y = self.target_proj(targets.positive.float())
-            cf = self.target_proj(targets.counterfactual.float()) if targets.counterfactual.shape[1] else None
+            y = self.target_proj(self._standardize(targets.positive, "semantic"))
+            cf = (self.target_proj(self._standardize(targets.counterfactual, "semantic"))
+                  if targets.counterfactual.shape[1] else None)
             out["imp"] = implicit_infonce(
                 z, y, targets.positive_valid, targets.episode_index, cf, targets.counterfactual_valid,
                 self.cfg.temperature, use_counterfactual=uses_counterfactuals(phase, self.cfg),
@@ -263,9 +298,10 @@ class FineModule(nn.Module):
 
         return explicit_loss(
             full(s_pred, self.semantic_dim), full(g_pred, self.geometric_dim),
-            targets.future_semantic if use_sem else None, targets.future_geometric if use_geo else None,
+            self._standardize(targets.future_semantic, "semantic") if use_sem else None,
+            self._standardize(targets.future_geometric, "geometric") if use_geo else None,
             targets.future_patch_mask, slot_valid, beta=self.cfg.beta,
-            use_semantic=use_sem, use_geometric=use_geo,
+            use_semantic=use_sem, use_geometric=use_geo, reduction=self.cfg.explicit_reduction,
         )
 
     # --- export and accounting --------------------------------------------------------------

@@ -218,6 +218,8 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         seed_everything(cfg.train.seed)  # identical initial weights on every rank
         policy = make_policy(cfg, dims)
         policy.backbone.fit_to_data(train_set)  # class weights / waypoint statistics (buffers)
+        if policy.fine is not None:
+            policy.fine.fit_to_data(train_set)  # teacher statistics of Eq. (lexp) targets (buffers)
         policy.to(device)
         optimizer = build_optimizer(policy, cfg, device)
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed)
