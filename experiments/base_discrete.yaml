@@ -28,10 +28,10 @@ fine:
   sgad_width: 64           # SGAD stays lightweight next to the backbone, as in the paper
   sgad_depth: 1
 train:
-  epochs: 3
+  epochs: 1               # one pass over D100 = 720 episodes (~29.7k steps of demonstration)
   batch_size: 32
-  lr_lm: 5.0e-4
-  lr_fine: 5.0e-4
+  lr_lm: 1.0e-3
+  lr_fine: 1.0e-3
   warmup_steps: 50
   weight_decay: 0.01
   grad_clip: 1.0

@@ -4,4 +4,4 @@
 title: "Branch ablation (embedded benchmark, val_unseen)"
 seeds: [0, 1, 2]
 eval_split: val_unseen
-eval_workers: 2
+eval_workers: 1          # runs go side by side (finevln reproduce in 2 terminals), one core each

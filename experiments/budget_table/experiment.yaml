@@ -3,4 +3,4 @@
 title: "Demonstration budgets: baseline vs FINE (embedded benchmark, val_unseen)"
 seeds: [0, 1, 2]
 eval_split: val_unseen
-eval_workers: 2
+eval_workers: 1          # runs go side by side (finevln reproduce in 2 terminals), one core each

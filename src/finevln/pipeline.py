@@ -17,14 +17,10 @@ from typing import Any, Callable
 
 STORE_SPLITS = ("train", "val_seen")
 
-# The embedded default that `finevln demo` and the committed results use: sized so that the
-# whole chain (generate, vision tower, prepare, two trainings, two evaluations) runs in about
-# 20 minutes on 2 CPU cores. `finevln generate` without overrides makes the larger default
-# (24 train houses x 20 episodes) for users with more time.
-DEMO_DATA = (
-    "train_houses=12", "train_episodes_per_house=10", "val_seen_episodes=20",
-    "val_unseen_houses=4", "val_unseen_episodes_per_house=10",
-)
+# Generation overrides of the embedded default: none, `GenerateConfig()` is the default that
+# `finevln demo` and the committed results use (60 houses x 12 episodes, 2-3 rooms, routes
+# through 1-2 landmarks). Pass overrides for another size, e.g. ("train_houses=12",).
+DEMO_DATA: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -36,24 +32,45 @@ class PipelineResult:
     seconds: dict[str, float]
 
 
+PRESETS = ("embedded", "tiny")
+
+
 def ensure_data(data_root: str | Path, overrides: list[str] | None = None, workers: int = 2,
-                log: Callable[[str], None] = print) -> None:
-    """Generate the embedded benchmark into ``data_root`` (a rerun skips finished episodes)."""
+                log: Callable[[str], None] = print, preset: str = "embedded") -> None:
+    """Generate the embedded benchmark into ``data_root`` (a rerun skips finished episodes);
+    ``preset="tiny"`` starts from ``GenerateConfig.tiny()`` (seconds, for smoke runs)."""
     from finevln.config import apply_overrides, from_dict, to_dict
     from finevln.data.generate import GenerateConfig, generate_dataset
 
-    raw = apply_overrides(to_dict(GenerateConfig()), [f"workers={workers}", *(overrides or [])])
+    start = GenerateConfig.tiny() if preset == "tiny" else GenerateConfig()
+    raw = apply_overrides(to_dict(start), [f"workers={workers}", *(overrides or [])])
     summary = generate_dataset(data_root, from_dict(GenerateConfig, raw, "generate"), progress=True)
     for split, s in summary["splits"].items():
         log(f"data {split}: {s['episodes']} episodes in {s['scenes']} houses, {s['frames']} frames, "
             f"{100 * s['share_not_visible_at_start']:.0f}% of instruction landmarks not visible at t=0")
 
 
-def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ...] = STORE_SPLITS,
-                 parser: str = "rules", log: Callable[[str], None] = print) -> None:
-    """Prepare each split (resumable: finished episodes are kept, the rest is done)."""
-    from finevln.config import apply_overrides, from_dict
+def _prepare_shard(data_root: str, store: str, split: str, raw: dict, shard: tuple[int, int], progress: bool) -> dict:
+    import torch
+
+    from finevln.config import from_dict
     from finevln.data.prepare import PrepareConfig, build_components, prepare_split
+    from finevln.data.reader import open_dataset
+
+    torch.set_num_threads(1)
+    config = from_dict(PrepareConfig, raw, "prepare")
+    report = prepare_split(open_dataset(data_root, split), store, split, config, build_components(config, data_root),
+                           data_root=data_root, shard=shard, progress=progress)
+    return {"prepared": report.prepared, "frames": report.frames, "skipped": dict(report.skipped)}
+
+
+def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ...] = STORE_SPLITS,
+                 parser: str = "rules", log: Callable[[str], None] = print, workers: int = 1) -> None:
+    """Prepare each split (resumable: finished episodes are kept, the rest is done); with
+    ``workers`` > 1, that many shard processes side by side (one thread each; the progress bar
+    follows shard 0, the last shard to finish writes the manifest)."""
+    from finevln.config import apply_overrides, from_dict, to_dict
+    from finevln.data.prepare import PrepareConfig
     from finevln.data.reader import open_dataset
     from finevln.data.store import SplitStore
 
@@ -61,39 +78,65 @@ def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ..
     raw: dict[str, Any] = {"parser": {"name": parser}}
     if parser != "gt":
         raw = apply_overrides(raw, [f"parser.cache={store / 'parse_cache.jsonl'}"])
-    config = from_dict(PrepareConfig, raw, "prepare")
-    comps = None
+    raw = to_dict(from_dict(PrepareConfig, raw, "prepare"))
     for split in splits:
         dataset = open_dataset(data_root, split)
         split_store = SplitStore(store, split)
         if split_store.manifest_path.exists() and all(split_store.is_done(e.episode_id) for e in dataset.episodes):
             log(f"prepared store: reusing {store / split}")
             continue
-        if comps is None:
-            comps = build_components(config, data_root)
-        report = prepare_split(dataset, store, split, config, comps, data_root=data_root)
-        log(f"prepared {split}: {report.prepared} episodes, {report.frames} frames; skipped {report.skipped or 'none'}")
+        n = max(1, min(workers, len(dataset.episodes)))
+        if n == 1:
+            reports = [_prepare_shard(str(data_root), str(store), split, raw, (0, 1), True)]
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            log(f"preparing {split} in {n} shard processes")
+            with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
+                futures = [pool.submit(_prepare_shard, str(data_root), str(store), split, raw, (i, n), i == 0)
+                           for i in range(n)]
+                reports = [f.result() for f in futures]
+        skipped: dict[str, int] = {}
+        for r in reports:
+            for k, v in r["skipped"].items():
+                skipped[k] = skipped.get(k, 0) + v
+        log(f"prepared {split}: {sum(r['prepared'] for r in reports)} episodes, "
+            f"{sum(r['frames'] for r in reports)} frames; skipped {skipped or 'none'}")
 
 
 def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrides: list[str] | None = DEMO_DATA,
                     store: str | Path | None = None, parser: str = "rules", workers: int = 2,
-                    log: Callable[[str], None] = print) -> PipelineResult:
+                    log: Callable[[str], None] = print, preset: str = "embedded") -> PipelineResult:
+    """``preset="tiny"``: a few 64 x 64 episodes and a small, briefly pretrained tower (a smoke
+    run of the whole chain in about a minute; the numbers mean nothing)."""
     from finevln.data.budgets import budget_file, ensure_budgets
     from finevln.data.reader import open_dataset
     from finevln.vision.views import TqdmProgress, ensure_vision_tower
 
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is unknown; known: {', '.join(PRESETS)}")
     data_root = Path(data_root)
     store = Path(store) if store else data_root / "prepared"
     seconds: dict[str, float] = {}
 
     t = time.time()
-    ensure_data(data_root, list(generate_overrides or ()), workers=workers, log=log)
+    if preset == "tiny" and generate_overrides is DEMO_DATA:
+        generate_overrides = ()
+    ensure_data(data_root, list(generate_overrides or ()), workers=workers, log=log, preset=preset)
     seconds["generate"] = time.time() - t
 
     t = time.time()
     progress = TqdmProgress()
     try:
-        ensure_vision_tower(data_root, log=log, progress=progress)
+        kw: dict[str, Any] = {}
+        if preset == "tiny":
+            from finevln.vision.pretrain import PretrainConfig
+            from finevln.vision.tower import VisionTowerConfig
+
+            kw = dict(tower_cfg=VisionTowerConfig(width=64, depth=2, heads=4, stem_channels=(16, 32)),
+                      cfg=PretrainConfig(num_views=192, val_views=32, epochs=1, batch_size=32, warmup_steps=2))
+        ensure_vision_tower(data_root, log=log, progress=progress, **kw)
     finally:
         progress.close()
     seconds["vision_tower"] = time.time() - t
@@ -102,6 +145,6 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
     ensure_budgets(data_root, [(e.episode_id, e.scene_id) for e in train.episodes])
 
     t = time.time()
-    ensure_store(data_root, store, parser=parser, log=log)
+    ensure_store(data_root, store, parser=parser, log=log, workers=workers)
     seconds["prepare"] = time.time() - t
     return PipelineResult(data_root, store, data_root / "vision_tower", budget_file(data_root), seconds)

@@ -28,7 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="policy class: discrete (NaVILA-like) or continuous (InternVLA-N1-like)")
     parser.add_argument("--budget", default="D100", help="demonstration budget: D100, D70 or D30 (default D100)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=2, help="processes for generation and evaluation")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes for generation, evaluation, and training (baseline and FINE train side by "
+                             "side, one thread each, when >= 2)")
+    parser.add_argument("--preset", default="embedded", choices=("embedded", "tiny"),
+                        help="embedded: the default benchmark; tiny: a few 64x64 episodes and a small tower, a "
+                             "one-minute smoke run of the chain whose numbers mean nothing (use with tiny overrides)")
     parser.add_argument("--eval-limit", type=int, default=0, help="evaluate only N val_unseen episodes (0 = all)")
     parser.add_argument("overrides", nargs="*", help="section.field=value overrides for both training runs")
 
@@ -48,23 +53,25 @@ def run(args: argparse.Namespace) -> int:
     say = lambda m: print(f"[demo {time.time() - started:6.0f}s] {m}", flush=True)  # noqa: E731
 
     say(f"1-3/6 data, vision tower, budgets, prepared store in {args.data}")
-    pipe = ensure_pipeline(args.data, workers=args.workers, log=say)
+    pipe = ensure_pipeline(args.data, workers=args.workers, log=say, preset=getattr(args, "preset", "embedded"))
 
     base = Path(__file__).resolve().parents[3] / "experiments" / f"base_{args.policy}.yaml"
     if not base.is_file():
         base = Path("experiments") / f"base_{args.policy}.yaml"
     methods = {"baseline": ["fine.enabled=false"], "FINE": ["fine.enabled=true"]}
     runs: dict[str, Path] = {}
+    configs = {}
     for name, extra in methods.items():
         run_dir = out / "runs" / name
-        cfg = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
-                                     f"data.budget={args.budget}", f"train.seed={args.seed}",
-                                     f"output_dir={run_dir}", f"name=demo-{name}", *extra, *args.overrides])
-        say(f"4/6 training {name} ({args.policy} policy, budget {args.budget}) -> {run_dir}")
-        result = train(cfg)
-        say(f"    {name}: {result.steps} steps, last losses " +
-            ", ".join(f"{k} {v:.3f}" for k, v in result.last.items() if k.startswith("L_")))
+        configs[name] = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
+                                               f"data.budget={args.budget}", f"train.seed={args.seed}",
+                                               f"output_dir={run_dir}", f"name=demo-{name}", *extra, *args.overrides])
         runs[name] = run_dir
+    say(f"4/6 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}"
+        + (" side by side" if args.workers >= 2 else ""))
+    for name, last in _train_all(configs, parallel=args.workers >= 2).items():
+        say(f"    {name}: {last['steps']} steps, last losses " +
+            ", ".join(f"{k} {v:.3f}" for k, v in last["last"].items() if k.startswith("L_")))
 
     results: dict[str, dict] = {}
     for name, run_dir in runs.items():
@@ -94,6 +101,63 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {p}")
     print(f"  TensorBoard: tensorboard --logdir {out / 'runs'}")
     return 0
+
+
+def _train_one(cfg_dict: dict, threads: int) -> dict:
+    import torch
+
+    from finevln.config import from_dict
+    from finevln.train.config import ExperimentConfig
+    from finevln.train.loop import train
+
+    if threads:
+        torch.set_num_threads(threads)
+    result = train(from_dict(ExperimentConfig, cfg_dict))
+    return {"steps": result.steps, "last": result.last}
+
+
+def _train_all(configs: dict, parallel: bool) -> dict[str, dict]:
+    """Train every config; with ``parallel`` in one spawned process each (one thread each, so
+    two runs use two cores without OpenMP oversubscription) under one progress bar that
+    follows the runs' metrics.csv. A rerun resumes each from its last checkpoint."""
+    from dataclasses import replace
+
+    from finevln.config import to_dict
+
+    if not parallel or len(configs) < 2:
+        return {name: _train_one(to_dict(cfg), 0) for name, cfg in configs.items()}
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm.auto import tqdm
+
+    quiet = {n: replace(c, train=replace(c.train, progress=False)) for n, c in configs.items()}
+    with ProcessPoolExecutor(len(configs), mp_context=mp.get_context("spawn")) as pool:
+        futures = {name: pool.submit(_train_one, to_dict(cfg), 1) for name, cfg in quiet.items()}
+        bar = tqdm(total=0, desc="training " + " + ".join(configs), unit="step", dynamic_ncols=True)
+        while not all(f.done() for f in futures.values()):
+            totals, steps = _progress([c.run_dir() for c in configs.values()])
+            bar.total, bar.n = totals, steps
+            bar.refresh()
+            time.sleep(2.0)
+        bar.close()
+        return {name: f.result() for name, f in futures.items()}
+
+
+def _progress(run_dirs: list[Path]) -> tuple[int, int]:
+    """(total steps, steps done) over the runs, from run.json and the last metrics.csv row."""
+    import json
+
+    total = done = 0
+    for d in run_dirs:
+        try:
+            total += int(json.loads((d / "run.json").read_text())["total_steps"])
+            with open(d / "metrics.csv") as f:
+                last = f.readlines()[-1]
+            done += int(last.split(",", 1)[0]) if last[:1].isdigit() else 0
+        except (OSError, ValueError, KeyError, IndexError):
+            continue
+    return total, done
 
 
 def _interesting_episodes(records: dict[str, list[dict]], n: int) -> list[str]:

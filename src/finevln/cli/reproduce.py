@@ -6,7 +6,10 @@ last checkpoint, a half-evaluated one from its progress file.
 
 Extra ``section.field=value`` arguments override every row (e.g. ``train.epochs=1
 data.root=data/embedded``). The data (generation, vision tower, budgets, prepared store) must
-exist: ``finevln demo`` or ``finevln reproduce --prepare`` makes it."""
+exist: ``finevln demo`` or ``finevln reproduce --prepare`` makes it.
+
+``--jobs N`` runs N worker processes (one thread each) that share the rows through run locks;
+several invocations in different terminals share them the same way."""
 
 from __future__ import annotations
 
@@ -27,6 +30,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prepare", action="store_true",
                         help="first make the data the rows read (generate, vision tower, budgets, store) if missing")
     parser.add_argument("--data", default="data/embedded", help="data root for --prepare (default data/embedded)")
+    parser.add_argument("--experiments", help="folder of experiment folders (default: the repository's experiments/)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="worker processes side by side, one torch thread each (default 1; use the number of cores)")
+
+
+def _job(kwargs: dict, job: int) -> int:
+    import torch
+
+    from finevln.eval.reproduce import run_experiment
+
+    torch.set_num_threads(1)
+    run_experiment(**kwargs, log=lambda m: print(f"[job {job}] {m}", flush=True))
+    return job
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,22 +50,37 @@ def run(args: argparse.Namespace) -> int:
     from finevln.eval.reproduce import known_experiments, run_experiment
 
     if not args.experiment:
-        print("known experiments: " + ", ".join(known_experiments()))
+        print("known experiments: " + ", ".join(known_experiments(args.experiments)))
         return 0
     if args.prepare:
         from finevln.pipeline import ensure_pipeline
 
         ensure_pipeline(args.data)
+    if args.jobs < 1:
+        print(f"finevln reproduce: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
+        return 2
+    kwargs = dict(
+        overrides=list(args.overrides),
+        seeds=[int(s) for s in args.seeds.split(",")] if args.seeds else None,
+        rows=args.rows.split(",") if args.rows else None,
+        results_dir=args.results,
+        runs_dir=args.runs,
+        eval_limit=args.eval_limit,
+        experiments_root=args.experiments,
+    )
     try:
-        run_experiment(
-            args.experiment,
-            overrides=list(args.overrides),
-            seeds=[int(s) for s in args.seeds.split(",")] if args.seeds else None,
-            rows=args.rows.split(",") if args.rows else None,
-            results_dir=args.results,
-            runs_dir=args.runs,
-            eval_limit=args.eval_limit,
-        )
+        if args.jobs > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            from finevln.eval.reproduce import load_spec
+
+            load_spec(args.experiment, args.experiments)  # an unknown name fails here, once
+            with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:
+                for f in [pool.submit(_job, {"name": args.experiment, **kwargs}, j) for j in range(args.jobs)]:
+                    f.result()
+        # collects every row (with --jobs, also those whose shared run another job finished)
+        run_experiment(args.experiment, **kwargs)
     except (ConfigError, FileNotFoundError) as e:
         print(f"finevln reproduce: {e}", file=sys.stderr)
         return 2

@@ -34,22 +34,28 @@ _SPLIT_CODE = {"train": 0, "val_seen": 1, "val_unseen": 2}
 
 @dataclass(frozen=True)
 class GenerateConfig:
+    # The embedded default (what `finevln demo` and results/ use): 60 training houses of 2-3
+    # rooms, routes through 1-2 instruction landmarks of at most 14 m (41 expert steps on
+    # average); sized so that a 30% budget is data-starved for the CPU-sized policies while
+    # the whole chain still runs on 2 cores.
     seed: int = 0
-    train_houses: int = 24
-    train_episodes_per_house: int = 20
-    val_seen_episodes: int = 60  # spread over the train houses
-    val_unseen_houses: int = 8
-    val_unseen_episodes_per_house: int = 10
+    train_houses: int = 60
+    train_episodes_per_house: int = 12
+    val_seen_episodes: int = 20  # spread over the train houses
+    val_unseen_houses: int = 5
+    val_unseen_episodes_per_house: int = 8
     width: int = 96
     height: int = 96
     workers: int = 2  # worker processes; 0 runs in this process
     success_distance: float = 1.5  # stored as the goal radius and in dataset.json
     max_steps: int = 500
-    rgb_format: str = "jpg"  # InternData-N1 stores JPEG frames; "png" is lossless
+    # "png" is lossless, so replayed observations equal the stored frames; InternData-N1 itself
+    # stores JPEG ("jpg", jpeg_quality)
+    rgb_format: str = "png"
     jpeg_quality: int = 95
     max_route_tries: int = 40  # route draws per episode before it is given up (and counted)
-    house: HouseConfig = field(default_factory=HouseConfig)
-    route: RouteConfig = field(default_factory=RouteConfig)
+    house: HouseConfig = field(default_factory=lambda: HouseConfig(max_rooms=3))
+    route: RouteConfig = field(default_factory=lambda: RouteConfig(max_landmarks=2, max_length=14.0))
     instructions: InstructionConfig = field(default_factory=InstructionConfig)
 
     def __post_init__(self) -> None:

@@ -1,0 +1,83 @@
+"""``finevln demo`` and ``finevln reproduce --jobs 2`` end to end on the tiny preset: data,
+tower, store, baseline and FINE trained side by side in two processes, both evaluated, table
+and plots written, and a rerun reuses everything."""
+
+import argparse
+import json
+import textwrap
+
+import pytest
+
+pytestmark = pytest.mark.sim
+
+TINY_MODEL = [
+    "backbone.vlm.hidden_size=32", "backbone.vlm.num_layers=1", "backbone.vlm.num_heads=2",
+    "backbone.vlm.history_frames=2", "backbone.vlm.history_tokens=1", "fine.num_slots=3", "fine.sgad_width=16",
+    "fine.contrastive_dim=8", "fine.oae_heads=2", "fine.qpool_heads=2", "fine.sgad_heads=2", "train.steps=6",
+    "train.batch_size=8", "train.log_every=2", "train.ckpt_every=6", "train.eval_batches=1",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from finevln.pipeline import ensure_pipeline
+
+    root = tmp_path_factory.mktemp("demo") / "data"
+    ensure_pipeline(root, workers=2, preset="tiny", log=lambda m: None)  # 2 prepare shards side by side
+    return root
+
+
+def _args(tmp_path, data, **kw):
+    base = dict(data=str(data), out=str(tmp_path / "out"), policy="discrete", budget="D100", seed=0,
+                workers=2, eval_limit=2, preset="tiny", overrides=TINY_MODEL)
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+def test_demo_runs_the_chain_and_reuses_it(tiny_data, tmp_path, capsys):
+    from finevln.cli import demo
+
+    assert demo.run(_args(tmp_path, tiny_data)) == 0
+    out = tmp_path / "out"
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["results"]) == {"baseline", "FINE"}
+    for name in ("baseline", "FINE"):
+        assert results["results"][name]["episodes"] == 2
+        assert (out / "runs" / name / "checkpoints" / "latest.json").is_file()
+    for png in ("training_curves.png", "sr_spl.png", "trajectories.png"):
+        assert (out / png).stat().st_size > 10_000
+    table = (out / "results.md").read_text()
+    assert "| baseline |" in table and "| FINE |" in table
+    assert "Outputs in" in capsys.readouterr().out
+
+    assert demo.run(_args(tmp_path, tiny_data)) == 0  # everything cached: data, tower, store, runs, evaluations
+    assert "reusing" in capsys.readouterr().out
+    assert json.loads((out / "results.json").read_text())["results"] == results["results"]
+
+
+def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkeypatch):
+    from finevln.cli import main
+
+    exp = tmp_path / "experiments" / "tiny_table"
+    exp.mkdir(parents=True)
+    (exp / "experiment.yaml").write_text("title: tiny\nseeds: [0]\neval_split: val_unseen\neval_workers: 1\neval_limit: 1\n")
+    base = (tmp_path / "experiments" / "base.yaml")
+    base.write_text(textwrap.dedent(f"""\
+        name: base
+        data: {{source: store, root: {tiny_data}, split: train, val_split: val_seen, budget: D100}}
+        train: {{progress: false}}
+        """))
+    for method, enabled in (("baseline", "false"), ("fine", "true")):
+        (exp / f"r_{method}.yaml").write_text(
+            f"base: ../base.yaml\nrow: {{policy: discrete, budget: 100, method: {method}}}\nfine: {{enabled: {enabled}}}\n")
+    monkeypatch.chdir(tmp_path)
+    argv = ["reproduce", "tiny_table", *TINY_MODEL, "--experiments", str(tmp_path / "experiments"), "--jobs", "2",
+            "--runs", str(tmp_path / "runs")]
+    assert main(argv) == 0
+    rows = json.loads((tmp_path / "results" / "tiny_table" / "summary.json").read_text())
+    assert sorted(r["row"] for r in rows) == ["r_baseline", "r_fine"]
+    assert all(r["episodes"] == 1 for r in rows)
+    assert len({r["run_dir"] for r in rows}) == 2
+    assert (tmp_path / "results" / "tiny_table" / "report.md").is_file()
+    assert main(argv) == 0  # a rerun finds every row done
+    assert len(json.loads((tmp_path / "results" / "tiny_table" / "summary.json").read_text())) == 2
