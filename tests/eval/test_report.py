@@ -45,3 +45,35 @@ def test_write_report(tmp_path):
     assert "fine − baseline" in text and "recovered" in text
     assert (tmp_path / "budget_curve.png").stat().st_size > 1000
     assert summary_table(rows).count("\n") == 2 + 6 - 1
+
+
+def test_episode_level_paired_difference_and_its_cache(tmp_path):
+    import json
+
+    from finevln.eval.report import collect_episodes, episode_paired_differences, run_key, write_episodes
+
+    rows, episodes = [], {}
+    for seed in (0, 1):
+        for method, sr in (("baseline", [1, 0, 0, 0]), ("fine", [1, 1, 0, 1 - seed])):
+            run_dir = tmp_path / f"{method}{seed}" / "eval_val_unseen"
+            run_dir.mkdir(parents=True)
+            lines = [json.dumps({"episode_id": f"e{i}", "SR": v, "SPL": v / 2, "NE": 3.0 - v, "OS": v, "nDTW": 0.5})
+                     for i, v in enumerate(sr)]
+            (run_dir / "episodes.rank0.jsonl").write_text("\n".join(lines) + "\n{\"torn")
+            rows.append({**_row("discrete", 70, method, seed, sum(sr) / 4), "row": f"d70_{method}",
+                         "run_dir": str(run_dir.parent)})
+    episodes = collect_episodes(rows)
+    assert episodes[run_key(rows[0])]["e1"]["SR"] == 0.0 and len(episodes) == 4
+    (d,) = episode_paired_differences(rows, episodes, resamples=2000)
+    # per-episode differences averaged over seeds: e0 0, e1 1, e2 0, e3 (1 + 0) / 2 -> mean 0.375
+    assert (d["seeds"], d["episodes"]) == (2, 4)
+    assert d["SR"] == pytest.approx(0.375)
+    assert d["NE"] == pytest.approx(-0.375)
+    assert 0.0 <= d["SR_lo"] <= d["SR"] <= d["SR_hi"] <= 0.75
+    # the committed cache gives the same answer once the runs are gone
+    write_episodes(episodes, tmp_path / "episodes.jsonl")
+    gone = [{**r, "run_dir": str(tmp_path / "missing")} for r in rows]
+    again = episode_paired_differences(gone, collect_episodes(gone, tmp_path / "episodes.jsonl"), resamples=2000)
+    assert again == [d]
+    text = write_report(rows, tmp_path / "report", "t").read_text()
+    assert "bootstrap" in text and "37.5 [" in text

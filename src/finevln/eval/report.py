@@ -6,7 +6,13 @@ VLN-CE metrics. Statistics:
 - the paired FINE-minus-baseline difference per budget and policy (pairs share a seed, so
   both runs saw the same subset, initialisation seed and data order), with its own t interval;
 - the share of the 100 -> 70 SR loss that FINE recovers:
-  (SR_FINE(70) - SR_base(70)) / (SR_base(100) - SR_base(70)), the paper's "about a third".
+  (SR_FINE(70) - SR_base(70)) / (SR_base(100) - SR_base(70)), the paper's "about a third";
+- the episode-level paired difference: both methods of a seed are evaluated on the same
+  episodes, so per episode the difference (averaged over the seeds both have) is taken, and
+  its 95% interval comes from a bootstrap over episodes (each resampled episode keeps all its
+  seeds). With a few seeds of 40 episodes this is much tighter than the t interval over seed
+  means, which has 2 degrees of freedom at 3 seeds. Per-episode results are read from each
+  run's evaluation and kept in ``episodes.jsonl`` next to the report.
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 REPORT_METRICS = ("NE", "OS", "SR", "SPL", "nDTW")
+EPISODE_METRICS = ("SR", "SPL", "NE", "OS", "nDTW")
+PAIRED_METRICS = ("SR", "SPL", "NE")
 PERCENT_METRICS = {"OS", "SR", "SPL", "nDTW", "sDTW"}
 BASELINE_METHODS = ("baseline", "control")
 
@@ -75,7 +83,7 @@ def _sort_key(key: tuple) -> tuple:
 
 
 def paired_differences(
-    rows: list[dict[str, Any]], method: str = "fine", baseline: str = "baseline", metrics: Sequence[str] = ("SR", "SPL")
+    rows: list[dict[str, Any]], method: str = "fine", baseline: str = "baseline", metrics: Sequence[str] = PAIRED_METRICS
 ) -> list[dict[str, Any]]:
     """FINE minus baseline per (policy, budget), paired by seed."""
     out = []
@@ -95,12 +103,97 @@ def paired_differences(
     return out
 
 
-def paired_table(diffs: list[dict[str, Any]], metrics: Sequence[str] = ("SR", "SPL")) -> str:
+def paired_table(diffs: list[dict[str, Any]], metrics: Sequence[str] = PAIRED_METRICS) -> str:
     header = ["policy", "budget", "comparison", "seeds", *[f"Δ{m}" for m in metrics]]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for d in diffs:
         cells = [d["policy"], str(d["budget"]), f"{d['method']} − {d['baseline']}", str(d["seeds"])]
         cells += [_fmt(d[m], d[f"{m}_ci95"], m) for m in metrics]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def run_key(row: dict[str, Any]) -> str:
+    return f"{row['row']}@{int(row['seed'])}" if "row" in row else f"{row['policy']}-{row['budget']}-{row['method']}@{row['seed']}"
+
+
+def collect_episodes(rows: list[dict[str, Any]], cache: str | Path | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """{run key: {episode id: metrics}} from each row's ``run_dir/eval_*/episodes.rank*.jsonl``
+    where the run is on disk, else from ``cache`` (an ``episodes.jsonl`` written by
+    ``write_episodes``)."""
+    import json
+
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    if cache is not None and Path(cache).is_file():
+        for line in Path(cache).read_text().splitlines():
+            if line.strip():
+                rec = json.loads(line)
+                out.setdefault(rec["run"], {})[rec["episode_id"]] = {m: float(rec[m]) for m in EPISODE_METRICS}
+    for r in rows:
+        files = sorted(Path(r["run_dir"]).glob("eval_*/episodes.rank*.jsonl")) if r.get("run_dir") else []
+        if not files:
+            continue
+        episodes: dict[str, dict[str, float]] = {}
+        for f in files:
+            for line in f.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue  # a torn last line of an unfinished evaluation
+                episodes[rec["episode_id"]] = {m: float(rec[m]) for m in EPISODE_METRICS}
+        out[run_key(r)] = episodes
+    return out
+
+
+def write_episodes(episodes: dict[str, dict[str, dict[str, float]]], path: str | Path) -> Path:
+    import json
+
+    from finevln.utils.io import atomic_write_text
+
+    lines = [json.dumps({"run": run, "episode_id": e, **m}, sort_keys=True)
+             for run in sorted(episodes) for e, m in sorted(episodes[run].items())]
+    atomic_write_text(Path(path), "\n".join(lines) + ("\n" if lines else ""))
+    return Path(path)
+
+
+def episode_paired_differences(
+    rows: list[dict[str, Any]], episodes: dict[str, dict[str, dict[str, float]]], method: str = "fine",
+    baseline: str = "baseline", metrics: Sequence[str] = PAIRED_METRICS, resamples: int = 10_000, seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Per (policy, budget): mean over episodes of (method - baseline), each episode's
+    difference averaged over the seeds where both runs evaluated it; 95% percentile interval
+    of a bootstrap over episodes."""
+    out = []
+    rng = np.random.default_rng(seed)
+    for (policy, budget), g in sorted(group_rows(rows, ("policy", "budget")).items(), key=lambda kv: (kv[0][0], -kv[0][1])):
+        base = {r["seed"]: episodes.get(run_key(r)) for r in g if r["method"] == baseline}
+        meth = {r["seed"]: episodes.get(run_key(r)) for r in g if r["method"] == method}
+        seeds = [s for s in sorted(set(base) & set(meth)) if base[s] and meth[s]]
+        if not seeds:
+            continue
+        ids = sorted(set.union(*[set(base[s]) & set(meth[s]) for s in seeds]))
+        entry: dict[str, Any] = {"policy": policy, "budget": budget, "method": method, "baseline": baseline,
+                                 "seeds": len(seeds), "episodes": len(ids)}
+        draws = rng.integers(0, len(ids), size=(resamples, len(ids)))
+        for m in metrics:
+            per = np.array([np.mean([meth[s][e][m] - base[s][e][m] for s in seeds if e in meth[s] and e in base[s]])
+                            for e in ids])
+            boot = per[draws].mean(axis=1)
+            entry[m] = float(per.mean())
+            entry[f"{m}_lo"], entry[f"{m}_hi"] = (float(v) for v in np.percentile(boot, [2.5, 97.5]))
+        out.append(entry)
+    return out
+
+
+def episode_paired_table(diffs: list[dict[str, Any]], metrics: Sequence[str] = PAIRED_METRICS) -> str:
+    header = ["policy", "budget", "comparison", "seeds", "episodes", *[f"Δ{m} [95% CI]" for m in metrics]]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for d in diffs:
+        cells = [d["policy"], str(d["budget"]), f"{d['method']} − {d['baseline']}", str(d["seeds"]), str(d["episodes"])]
+        for m in metrics:
+            s = _scale(m)
+            fmt = "{:.1f}" if s == 100 else "{:.2f}"
+            cells.append(f"{fmt.format(d[m] * s)} [{fmt.format(d[m + '_lo'] * s)}, {fmt.format(d[m + '_hi'] * s)}]")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -158,10 +251,18 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) ->
     parts = [f"# {title}", "", "Mean ± 95% CI over seeds (Student t). SR, OS, SPL, nDTW in %; NE in metres.", ""]
     parts += [summary_table(rows), ""]
     methods = sorted({r["method"] for r in rows} - set(BASELINE_METHODS))
-    for method in methods:
+    episodes = collect_episodes(rows, out / "episodes.jsonl")
+    if episodes:
+        write_episodes(episodes, out / "episodes.jsonl")
+    for method in [*methods, *(["control"] if any(r["method"] == "control" for r in rows) else [])]:
         diffs = paired_differences(rows, method=method)
         if diffs:
-            parts += [f"## Paired difference: {method} − baseline (same seed)", "", paired_table(diffs), ""]
+            parts += [f"## Paired difference: {method} − baseline (same seed)", "",
+                      "Mean ± 95% t interval over the seeds' differences:", "", paired_table(diffs), ""]
+        ep = episode_paired_differences(rows, episodes, method=method)
+        if ep:
+            parts += ["Per episode (same episodes and seed for both; 95% bootstrap interval over episodes):", "",
+                      episode_paired_table(ep), ""]
     budgets = sorted({int(r["budget"]) for r in rows})
     if 100 in budgets and 70 in budgets:
         parts += ["## Share of the 100% → 70% SR loss recovered", ""]
