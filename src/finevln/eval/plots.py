@@ -48,7 +48,14 @@ def training_curves(runs: dict[str, str | Path], path: str | Path) -> Path:
                 continue
             pts = [(r["step"], r[term]) for r in rows if term in r and not math.isnan(r[term])]
             if pts:
-                ax.plot(*zip(*pts), label=name)
+                steps, values = (np.asarray(v, dtype=float) for v in zip(*pts))
+                if term in LOSS_TERMS and len(values) >= 10:  # per-batch values are noisy: raw faint, mean of 10 bold
+                    line, = ax.plot(steps, values, alpha=0.25, linewidth=0.8)
+                    k = 10
+                    smooth = np.convolve(values, np.ones(k) / k, mode="valid")
+                    ax.plot(steps[k - 1:], smooth, color=line.get_color(), label=f"{name} (mean of {k} logs)")
+                else:
+                    ax.plot(steps, values, label=name)
         ax.set_title(term if term != "weights" else "loss weights (w_a, w_e, w_i)")
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
