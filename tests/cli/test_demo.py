@@ -8,14 +8,9 @@ import textwrap
 
 import pytest
 
-pytestmark = pytest.mark.sim
+from finevln.cli.demo import TINY_OVERRIDES as TINY_MODEL
 
-TINY_MODEL = [
-    "backbone.vlm.hidden_size=32", "backbone.vlm.num_layers=1", "backbone.vlm.num_heads=2",
-    "backbone.vlm.history_frames=2", "backbone.vlm.history_tokens=1", "fine.num_slots=3", "fine.sgad_width=16",
-    "fine.contrastive_dim=8", "fine.oae_heads=2", "fine.qpool_heads=2", "fine.sgad_heads=2", "train.steps=6",
-    "train.batch_size=8", "train.log_every=2", "train.ckpt_every=6", "train.eval_batches=1",
-]
+pytestmark = pytest.mark.sim
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +24,7 @@ def tiny_data(tmp_path_factory):
 
 def _args(tmp_path, data, **kw):
     base = dict(data=str(data), out=str(tmp_path / "out"), policy="discrete", budget="D100", seed=0,
-                workers=2, eval_limit=2, preset="tiny", overrides=TINY_MODEL)
+                workers=2, eval_limit=2, preset="tiny", overrides=[])
     base.update(kw)
     return argparse.Namespace(**base)
 

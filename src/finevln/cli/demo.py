@@ -20,6 +20,14 @@ from pathlib import Path
 
 HELP = __doc__
 
+# ``--preset tiny``: a policy small enough that the whole chain is a one-minute smoke run.
+TINY_OVERRIDES = (
+    "backbone.vlm.hidden_size=32", "backbone.vlm.num_layers=1", "backbone.vlm.num_heads=2",
+    "backbone.vlm.history_frames=2", "backbone.vlm.history_tokens=1", "fine.num_slots=3", "fine.sgad_width=16",
+    "fine.contrastive_dim=8", "fine.oae_heads=2", "fine.qpool_heads=2", "fine.sgad_heads=2", "train.steps=6",
+    "train.batch_size=8", "train.log_every=2", "train.ckpt_every=6", "train.eval_batches=1",
+)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default="data/embedded", help="data root (default data/embedded; reused if present)")
@@ -33,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "side, one thread each, when >= 2)")
     parser.add_argument("--preset", default="embedded", choices=("embedded", "tiny"),
                         help="embedded: the default benchmark; tiny: a few 64x64 episodes and a small tower, a "
-                             "one-minute smoke run of the chain whose numbers mean nothing (use with tiny overrides)")
+                             "one-minute smoke run of the chain with a tiny policy, whose numbers mean nothing")
     parser.add_argument("--eval-limit", type=int, default=0, help="evaluate only N val_unseen episodes (0 = all)")
     parser.add_argument("overrides", nargs="*", help="section.field=value overrides for both training runs")
 
@@ -59,13 +67,15 @@ def run(args: argparse.Namespace) -> int:
     if not base.is_file():
         base = Path("experiments") / f"base_{args.policy}.yaml"
     methods = {"baseline": ["fine.enabled=false"], "FINE": ["fine.enabled=true"]}
+    preset_overrides = list(TINY_OVERRIDES) if getattr(args, "preset", "embedded") == "tiny" else []
     runs: dict[str, Path] = {}
     configs = {}
     for name, extra in methods.items():
         run_dir = out / "runs" / name
         configs[name] = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
                                                f"data.budget={args.budget}", f"train.seed={args.seed}",
-                                               f"output_dir={run_dir}", f"name=demo-{name}", *extra, *args.overrides])
+                                               f"output_dir={run_dir}", f"name=demo-{name}", *extra, *preset_overrides,
+                                               *args.overrides])
         runs[name] = run_dir
     say(f"4/6 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}"
         + (" side by side" if args.workers >= 2 else ""))
