@@ -172,3 +172,42 @@ def test_training_reads_the_prepared_store_under_a_budget(world, tmp_path):
     meta = json.loads((result.checkpoint / "meta.json").read_text())
     assert meta["landmark_parser"] == "gt" and meta["train_samples"] == len(
         open_dataset(root, "train").demonstration(load_budget(root, "D30")[0]).actions)
+
+
+def test_detector_at_inference_feeds_the_location_token(world, tmp_path):
+    """``detector_at_inference``: l_t gets the simulator detector's boxes of the parsed phrases at
+    test time, the same boxes prepare gives training (here: the demonstration's visible boxes);
+    by default (the paper) the agent feeds no boxes."""
+    from finevln.envs import make_env
+    from finevln.train.agent import PolicyAgent
+
+    root, _tower, demos = world
+    result, _ = overfit(world, tmp_path, "discrete", steps=2, fine=True)
+    plain = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=root / "vision_tower")
+    agent = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=root / "vision_tower", detector_at_inference=True)
+    assert not plain.detect_boxes and agent.detect_boxes and agent.policy.fine.cfg.location_token_at_inference
+    demo = demos[0]
+    cols = [list(demo.entity_ids).index(i) for i in demo.episode.landmark_ids]
+    env = make_env(root)
+    try:
+        obs = env.reset(demo.episode)
+        seen = 0
+        for t, action in enumerate(demo.actions):
+            for a in (plain, agent):
+                a.reset(demo.episode, landmark_phrases=list(demo.episode.landmark_names))
+                a.set_scene_entities(env.entity_names())
+            assert not plain._current_boxes(obs)[1].any()
+            boxes, valid = agent._current_boxes(obs)
+            for j, c in enumerate(cols[: boxes.shape[1]]):
+                assert bool(valid[0, j]) == bool(demo.visible[t, c])
+                if demo.visible[t, c]:
+                    seen += 1
+                    h, w = obs.rgb.shape[:2]
+                    want = np.asarray(demo.boxes[t, c], np.float32) / np.array([w, h, w, h], np.float32)
+                    assert np.allclose(boxes[0, j].numpy(), want.clip(0, 1), atol=1e-5)
+            if int(action) == 0:
+                break
+            obs = env.step(int(action))
+        assert seen > 0
+    finally:
+        env.close()

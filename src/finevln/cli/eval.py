@@ -25,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--success-distance", type=float, help="success threshold in metres (default: the data's)")
     parser.add_argument("--fastdtw", action="store_true", help="approximate DTW as VLN-CE's default (exact otherwise)")
     parser.add_argument("--expert", action="store_true", help="evaluate the recorded expert actions")
+    parser.add_argument("--detector-at-inference", action="store_true",
+                        help="feed FINE's location token with simulator detections of the parsed landmarks at test "
+                             "time (the paper discards the detector: a diagnostic of the train/test gap of l_t); "
+                             "results go to RUN/eval_<split>_detector by default")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -62,8 +66,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"finevln eval: {e}", file=sys.stderr)
             return 2
         data_root = Path(args.data or trained_root)
-        spec = AgentSpec("checkpoint", str(ckpt), args.device)
-        out = Path(args.out or ckpt.parent.parent / f"eval_{args.split}")
+        spec = AgentSpec("checkpoint", str(ckpt), args.device, detector_at_inference=args.detector_at_inference)
+        suffix = "_detector" if args.detector_at_inference else ""
+        out = Path(args.out or ckpt.parent.parent / f"eval_{args.split}{suffix}")
     splits = known_splits(data_root)
     if args.split not in splits:
         print(f"finevln eval: split {args.split!r} does not exist in {data_root}; known splits: "

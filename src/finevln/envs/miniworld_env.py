@@ -344,6 +344,10 @@ class MiniWorldNavEnv:
     def yaw(self) -> float:
         return float(self.world.agent.dir)
 
+    def entity_names(self) -> dict[int, str]:
+        """{entity id: name} of the current scene's named entities (what a detector is asked for)."""
+        return {int(e.entity_id): str(e.name) for e in self.spec.entities}
+
     def geodesic_distance(self, position: np.ndarray | None = None) -> float:
         if self._goal_field is None:
             raise RuntimeError("geodesic_distance needs an episode: call reset(episode) first")

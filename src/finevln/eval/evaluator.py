@@ -51,12 +51,16 @@ class AgentSpec:
     kind: str
     path: str = ""
     device: str = "cpu"
+    # FINE's location token l_t fed with the simulator's detections of the parsed landmarks at
+    # test time (the paper discards the detector; a diagnostic of the train/test gap of l_t).
+    detector_at_inference: bool = False
 
     def build(self, data_root: str, split: str) -> Agent:
         if self.kind == "checkpoint":
             from finevln.train.agent import PolicyAgent
 
-            return PolicyAgent.from_checkpoint(self.path, device=self.device)
+            return PolicyAgent.from_checkpoint(self.path, device=self.device,
+                                               detector_at_inference=self.detector_at_inference)
         if self.kind == "expert":
             return ExpertAgent(data_root, split)
         raise ValueError(f"unknown agent kind {self.kind!r}; known kinds: checkpoint, expert")
@@ -122,6 +126,8 @@ def rollout(env: Any, agent: Agent, episode: Any, max_steps: int) -> dict[str, A
     geodesic distances the metrics need."""
     obs = env.reset(episode)
     agent.reset(episode)
+    if hasattr(agent, "set_scene_entities") and hasattr(env, "entity_names"):
+        agent.set_scene_entities(env.entity_names())  # only used by an agent that detects at test time
     positions = [obs.position.tolist()]
     distances = [float(env.geodesic_distance())]
     actions: list[Any] = []
@@ -347,6 +353,7 @@ def evaluate(
         split=split,
         agent=spec.kind,
         checkpoint=spec.path,
+        detector_at_inference=spec.detector_at_inference,
         success_distance=settings.success_distance or threshold,
         max_steps=settings.max_steps,
         dtw="exact" if settings.exact_dtw else "fastdtw",

@@ -28,7 +28,8 @@ from finevln.train.data import DataDims
 
 class PolicyAgent:
     def __init__(self, policy: Any, cfg: ExperimentConfig, dims: DataDims, tower: Any, *, tokenizer: Any = None,
-                 text_encoder: Any = None, landmark_parser: str = "gt", device: str | torch.device = "cpu") -> None:
+                 text_encoder: Any = None, landmark_parser: str = "gt", device: str | torch.device = "cpu",
+                 detector_at_inference: bool = False) -> None:
         if tokenizer is None:
             from finevln.data.text import load_tokenizer
 
@@ -45,12 +46,24 @@ class PolicyAgent:
         self.text_encoder = text_encoder
         self.landmark_parser = landmark_parser
         self._parser = None
+        # l_t at test time: the learned no-box token (the paper), unless the run was trained
+        # with fine.location_token_at_inference or detector_at_inference asks for detections
+        self.detect_boxes = self.fine is not None and bool(self.fine.num_explicit) and (
+            cfg.fine.location_token_at_inference or detector_at_inference)
+        if self.detect_boxes and not self.fine.cfg.location_token_at_inference:
+            from dataclasses import replace
+
+            self.fine.cfg = replace(self.fine.cfg, location_token_at_inference=True)
+        self._detector = None
+        self.entity_names: dict[int, str] = {}
+        self.phrases: list[str] = []
         self.history: deque[torch.Tensor] = deque(maxlen=max(1, dims.history_frames))
         self._episode = None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", tower_dir: str | Path | None = None,
                         **kwargs: Any) -> "PolicyAgent":
+        """``kwargs`` go to the constructor (e.g. ``detector_at_inference=True``)."""
         from finevln.train.loop import make_policy
         from finevln.vision.tower import load_vision_tower
 
@@ -92,6 +105,7 @@ class PolicyAgent:
         if self.fine is not None and self.fine.num_explicit:
             phrases = list(landmark_phrases) if landmark_phrases is not None else self._parse(episode)
             phrases = phrases[:s]
+            self.phrases = phrases
             if phrases:
                 self.landmark_text[0, : len(phrases)] = self.text_encoder.encode(phrases).to(self.device)
                 self.landmark_valid[0, : len(phrases)] = True
@@ -99,15 +113,37 @@ class PolicyAgent:
                 self.landmark_ids = [int(i) for i in getattr(episode, "landmark_ids", ())][:s]
         self.history.clear()
 
+    def set_scene_entities(self, names_by_id: dict[int, str]) -> None:
+        """The current scene's {entity id: name} (the evaluator calls this after each reset); the
+        simulator detector matches the parsed phrases against these names."""
+        self.entity_names = dict(names_by_id)
+
     def _current_boxes(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
-        """l_t's boxes: only used with ``fine.location_token_at_inference`` (the paper drops the
-        detector at test time); then the simulator's boxes of the ground-truth landmarks."""
+        """l_t's boxes: only with ``detect_boxes`` (the paper drops the detector at test time);
+        then the simulator's boxes of the ground-truth landmarks (gt parser), or the simulator
+        detector's boxes of the parsed phrases, as ``finevln prepare`` made them for training."""
         s = self.dims.num_slots
         boxes = torch.zeros(1, s, 4, device=self.device)
         valid = torch.zeros(1, s, dtype=torch.bool, device=self.device)
-        if self.fine is None or not self.cfg.fine.location_token_at_inference:
+        if not self.detect_boxes:
             return boxes, valid
         h, w = obs.rgb.shape[:2]
+        if not self.landmark_ids:
+            if not self.phrases:
+                return boxes, valid
+            from finevln.data.detection import DetectionFrame, SimulatorDetector
+
+            if not self.entity_names:
+                raise RuntimeError("detecting landmarks at test time needs the scene's entity names "
+                                   "(set_scene_entities; the evaluator passes them for the embedded env)")
+            self._detector = self._detector or SimulatorDetector()
+            found = self._detector.detect(DetectionFrame.from_observation(obs, self.entity_names), self.phrases)
+            for j, box in enumerate(found):
+                if box is not None:
+                    b = np.array([box.x0, box.y0, box.x1, box.y1], np.float32) / np.array([w, h, w, h], np.float32)
+                    boxes[0, j] = torch.from_numpy(b.clip(0, 1))
+                    valid[0, j] = True
+            return boxes, valid
         cols = {int(e): i for i, e in enumerate(obs.entity_ids)}
         for j, ent in enumerate(self.landmark_ids):
             if ent in cols and bool(obs.visible[cols[ent]]):
