@@ -36,7 +36,10 @@ def test_identical_rows_share_a_run_and_seeds_do_not():
     c = load_row(ROOT / "branch_ablation" / "b70_fine.yaml", [], 1, Path("runs"))[1]
     d = load_row(ROOT / "branch_ablation" / "b70_explicit.yaml", [], 0, Path("runs"))[1]
     assert a.output_dir == b.output_dir and len({b.output_dir, c.output_dir, d.output_dir}) == 3
-    assert load_row(ROOT / "branch_ablation" / "b70_fine.yaml", ["train.epochs=1"], 0, Path("runs"))[1].output_dir != b.output_dir
+    assert load_row(ROOT / "branch_ablation" / "b70_fine.yaml", ["train.epochs=2"], 0, Path("runs"))[1].output_dir != b.output_dir
+    assert load_row(ROOT / "design_choices" / "full.yaml", [], 0, Path("runs"))[1].output_dir == a.output_dir
+    drop = load_row(ROOT / "design_choices" / "full_box_dropout.yaml", [], 0, Path("runs"))[1]
+    assert drop.fine.box_dropout == 0.5 and drop.output_dir != a.output_dir
 
 
 def test_unknown_experiment_lists_known_ones():
