@@ -38,7 +38,8 @@ def test_demo_runs_the_chain_and_reuses_it(tiny_data, tmp_path, capsys):
     assert set(results["results"]) == {"baseline", "FINE"}
     for name in ("baseline", "FINE"):
         assert results["results"][name]["episodes"] == 2
-        assert (out / "runs" / name / "checkpoints" / "latest.json").is_file()
+        (run,) = (out / "runs").glob(f"{name}-*")  # keyed by the resolved config
+        assert (run / "checkpoints" / "latest.json").is_file()
     for png in ("training_curves.png", "sr_spl.png", "trajectories.png"):
         assert (out / png).stat().st_size > 10_000
     table = (out / "results.md").read_text()
@@ -48,9 +49,10 @@ def test_demo_runs_the_chain_and_reuses_it(tiny_data, tmp_path, capsys):
     assert demo.run(_args(tmp_path, tiny_data)) == 0  # everything cached: data, tower, store, runs, evaluations
     assert "reusing" in capsys.readouterr().out
     assert json.loads((out / "results.json").read_text())["results"] == results["results"]
+    assert len(list((out / "runs").iterdir())) == 2  # reused, not retrained under new names
 
 
-def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkeypatch):
+def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkeypatch, capfd):
     from finevln.cli import main
 
     exp = tmp_path / "experiments" / "tiny_table"
@@ -69,6 +71,9 @@ def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkey
     argv = ["reproduce", "tiny_table", *TINY_MODEL, "--experiments", str(tmp_path / "experiments"), "--jobs", "2",
             "--runs", str(tmp_path / "runs")]
     assert main(argv) == 0
+    printed = capfd.readouterr().out  # the jobs' logs too (spawned processes write to the same fd)
+    for row in ("r_baseline", "r_fine"):  # each run entered (trained and evaluated) by exactly one process
+        assert printed.count(f"tiny_table: {row} seed 0 ->") == 1, printed
     rows = json.loads((tmp_path / "results" / "tiny_table" / "summary.json").read_text())
     assert sorted(r["row"] for r in rows) == ["r_baseline", "r_fine"]
     assert all(r["episodes"] == 1 for r in rows)

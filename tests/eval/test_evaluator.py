@@ -107,3 +107,12 @@ def test_default_step_limit_covers_the_longest_expert_episode(tmp_path):
     assert default_max_steps(tmp_path, "a") == EMBEDDED_MAX_STEPS
     assert default_max_steps(tmp_path, "b") == 340  # 1.7 x the longest expert episode
     assert default_max_steps(tmp_path, "missing") == EMBEDDED_MAX_STEPS
+
+
+def test_resume_refuses_other_settings(tiny_root, tmp_path):
+    evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=1, progress=False)
+    with pytest.raises(ValueError, match="max_steps"):
+        evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=2, progress=False,
+                 settings=EvalSettings(max_steps=40))
+    summary = evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=2, progress=False)
+    assert summary["episodes"] == 2  # the same settings resume

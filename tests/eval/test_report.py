@@ -57,6 +57,10 @@ def test_episode_level_paired_difference_and_its_cache(tmp_path):
         for method, sr in (("baseline", [1, 0, 0, 0]), ("fine", [1, 1, 0, 1 - seed])):
             run_dir = tmp_path / f"{method}{seed}" / "eval_val_unseen"
             run_dir.mkdir(parents=True)
+            other = tmp_path / f"{method}{seed}" / "eval_val_unseen_detector"  # another evaluation: never read
+            other.mkdir()
+            (other / "episodes.rank0.jsonl").write_text(json.dumps(
+                {"episode_id": "e0", "SR": 0.5, "SPL": 0.5, "NE": 9.0, "OS": 0.5, "nDTW": 0.5}) + "\n")
             lines = [json.dumps({"episode_id": f"e{i}", "SR": v, "SPL": v / 2, "NE": 3.0 - v, "OS": v, "nDTW": 0.5})
                      for i, v in enumerate(sr)]
             (run_dir / "episodes.rank0.jsonl").write_text("\n".join(lines) + "\n{\"torn")
@@ -65,7 +69,7 @@ def test_episode_level_paired_difference_and_its_cache(tmp_path):
     episodes = collect_episodes(rows)
     assert episodes[run_key(rows[0])]["e1"]["SR"] == 0.0 and len(episodes) == 4
     (d,) = episode_paired_differences(rows, episodes, resamples=2000)
-    # per-episode differences averaged over seeds: e0 0, e1 1, e2 0, e3 (1 + 0) / 2 -> mean 0.375
+    # differences per (seed, episode): seed 0 (0, 1, 0, 1), seed 1 (0, 1, 0, 0) -> mean 0.375
     assert (d["seeds"], d["episodes"]) == (2, 4)
     assert d["SR"] == pytest.approx(0.375)
     assert d["NE"] == pytest.approx(-0.375)

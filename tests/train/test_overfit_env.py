@@ -186,6 +186,7 @@ def test_detector_at_inference_feeds_the_location_token(world, tmp_path):
     plain = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=root / "vision_tower")
     agent = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=root / "vision_tower", detector_at_inference=True)
     assert not plain.detect_boxes and agent.detect_boxes and agent.policy.fine.cfg.location_token_at_inference
+    assert not plain.policy.fine.cfg.location_token_at_inference
     demo = demos[0]
     cols = [list(demo.entity_ids).index(i) for i in demo.episode.landmark_ids]
     env = make_env(root)
@@ -202,6 +203,13 @@ def test_detector_at_inference_feeds_the_location_token(world, tmp_path):
                 assert bool(valid[0, j]) == bool(demo.visible[t, c])
                 if demo.visible[t, c]:
                     seen += 1
+                    if seen == 1:  # the boxes reach the FINE tokens (not only _current_boxes)
+                        import torch
+
+                        with torch.no_grad():
+                            with_boxes = agent.policy.encode(agent.observe_batch(obs))[1]
+                            without = plain.policy.encode(plain.observe_batch(obs))[1]
+                        assert not torch.allclose(with_boxes, without)
                     h, w = obs.rgb.shape[:2]
                     want = np.asarray(demo.boxes[t, c], np.float32) / np.array([w, h, w, h], np.float32)
                     assert np.allclose(boxes[0, j].numpy(), want.clip(0, 1), atol=1e-5)

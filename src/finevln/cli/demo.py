@@ -30,8 +30,9 @@ TINY_OVERRIDES = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", default="data/embedded", help="data root (default data/embedded; reused if present)")
-    parser.add_argument("--out", default="outputs/demo", help="where runs, evaluations, table and plots go")
+    parser.add_argument("--data", help="data root (default data/embedded, data/tiny with --preset tiny; reused if present)")
+    parser.add_argument("--out", help="where runs, evaluations, table and plots go (default outputs/demo, "
+                                      "outputs/demo-tiny with --preset tiny)")
     parser.add_argument("--policy", default="discrete", choices=("discrete", "continuous"),
                         help="policy class: discrete (NaVILA-like) or continuous (InternVLA-N1-like)")
     parser.add_argument("--budget", default="D100", help="demonstration budget: D100, D70 or D30 (default D100)")
@@ -56,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
     from finevln.utils.io import atomic_write_json, atomic_write_text
 
     started = time.time()
+    tiny = getattr(args, "preset", "embedded") == "tiny"
+    args.data = args.data or ("data/tiny" if tiny else "data/embedded")
+    args.out = args.out or ("outputs/demo-tiny" if tiny else "outputs/demo")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     say = lambda m: print(f"[demo {time.time() - started:6.0f}s] {m}", flush=True)  # noqa: E731
@@ -70,12 +74,17 @@ def run(args: argparse.Namespace) -> int:
     preset_overrides = list(TINY_OVERRIDES) if getattr(args, "preset", "embedded") == "tiny" else []
     runs: dict[str, Path] = {}
     configs = {}
+    from dataclasses import replace
+
+    from finevln.config import config_hash, to_dict
+
     for name, extra in methods.items():
-        run_dir = out / "runs" / name
-        configs[name] = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
-                                               f"data.budget={args.budget}", f"train.seed={args.seed}",
-                                               f"output_dir={run_dir}", f"name=demo-{name}", *extra, *preset_overrides,
-                                               *args.overrides])
+        cfg = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
+                                     f"data.budget={args.budget}", f"train.seed={args.seed}", f"name=demo-{name}",
+                                     *extra, *preset_overrides, *args.overrides])
+        # keyed by the resolved config: a rerun with the same settings resumes, other settings train anew
+        run_dir = out / "runs" / f"{name}-{config_hash(to_dict(cfg))[:8]}"
+        configs[name] = replace(cfg, output_dir=str(run_dir))
         runs[name] = run_dir
     say(f"4/6 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}"
         + (" side by side" if args.workers >= 2 else ""))

@@ -145,8 +145,9 @@ def _check_config(root: Path, cfg: GenerateConfig) -> None:
         old = read_json(path)
         if old.get("config_hash") != h:
             raise ConfigError(
-                f"{root} was generated with a different config (hash {old.get('config_hash')} vs {h}); "
-                "use another --out, or delete the folder to start over"
+                f"{root} was generated with a different config (hash {old.get('config_hash')} vs {h}; the "
+                "embedded default changed in finevln 0.2: 60 houses x 12 episodes of 2-3 rooms); use another data "
+                "directory (finevln generate --out, finevln demo --data), or delete the folder to start over"
             )
         return
     atomic_write_json(path, {"config_hash": h, "config": cfg.identity()})

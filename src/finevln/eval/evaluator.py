@@ -279,6 +279,15 @@ def evaluate(
         episodes = episodes[:limit]
     mine = shard_episodes(episodes, rank, world_size)
     results_path = out / f"episodes.rank{rank}.jsonl"
+    threshold = float(default_success_distance(data_root))
+    if settings.max_steps is None:
+        from dataclasses import replace
+
+        settings = replace(settings, max_steps=default_max_steps(data_root, split))
+    check_resume_settings(out, rank, {
+        "split": split, "agent": spec.kind, "checkpoint": spec.path, "detector_at_inference": spec.detector_at_inference,
+        "max_steps": settings.max_steps, "success_distance": settings.success_distance or threshold,
+        "exact_dtw": settings.exact_dtw})
     previous = read_jsonl(results_path)
     if results_path.exists():  # drop a torn last line so new records start on a fresh line
         from finevln.utils.io import atomic_write_text
@@ -286,11 +295,6 @@ def evaluate(
         atomic_write_text(results_path, "".join(json.dumps(r) + "\n" for r in previous))
     done = {r["episode_id"] for r in previous}
     todo = [e.episode_id for e in mine if e.episode_id not in done]
-    threshold = float(default_success_distance(data_root))
-    if settings.max_steps is None:
-        from dataclasses import replace
-
-        settings = replace(settings, max_steps=default_max_steps(data_root, split))
     failures: dict[str, str] = {}
     bar = None
     if progress:
@@ -363,6 +367,23 @@ def evaluate(
     if rank == 0:
         atomic_write_json(out / "metrics.json", summary)
     return summary
+
+
+def check_resume_settings(out: Path, rank: int, settings: dict[str, Any]) -> None:
+    """Record what an evaluation in ``out`` is (agent, checkpoint, step limit, threshold, DTW,
+    detector at inference) and refuse to continue one made with other settings, so a resumed
+    progress file never mixes two kinds of rollouts. Directories from before this check (no
+    record) are adopted."""
+    path = out / f"settings.rank{rank}.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        diffs = [f"{k}: {old.get(k)!r} there, {v!r} now" for k, v in settings.items() if k in old and old[k] != v]
+        if diffs:
+            raise ValueError(f"{out}: holds an evaluation made with other settings ({'; '.join(diffs)}); "
+                             "use another output directory (--out) or delete it")
+        if all(k in old for k in settings):
+            return
+    atomic_write_json(path, settings)
 
 
 def _read_failed(path: Path) -> list[dict[str, Any]]:

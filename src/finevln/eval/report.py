@@ -8,11 +8,12 @@ VLN-CE metrics. Statistics:
 - the share of the 100 -> 70 SR loss that FINE recovers:
   (SR_FINE(70) - SR_base(70)) / (SR_base(100) - SR_base(70)), the paper's "about a third";
 - the episode-level paired difference: both methods of a seed are evaluated on the same
-  episodes, so per episode the difference (averaged over the seeds both have) is taken, and
-  its 95% interval comes from a bootstrap over episodes (each resampled episode keeps all its
-  seeds). With a few seeds of 40 episodes this is much tighter than the t interval over seed
-  means, which has 2 degrees of freedom at 3 seeds. Per-episode results are read from each
-  run's evaluation and kept in ``episodes.jsonl`` next to the report.
+  episodes, so the difference is taken per (seed, episode), and its 95% interval comes from
+  a two-stage bootstrap (seeds with replacement, then episodes within each drawn seed). It
+  uses the episode outcomes instead of only three seed means (the t interval over seed
+  means has 2 degrees of freedom at 3 seeds), but with 3 seeds the seed stage is itself
+  coarse. Per-episode results are read from each run's evaluation and kept in
+  ``episodes.jsonl`` next to the report.
 """
 
 from __future__ import annotations
@@ -118,8 +119,8 @@ def run_key(row: dict[str, Any]) -> str:
 
 
 def collect_episodes(rows: list[dict[str, Any]], cache: str | Path | None = None) -> dict[str, dict[str, dict[str, float]]]:
-    """{run key: {episode id: metrics}} from each row's ``run_dir/eval_*/episodes.rank*.jsonl``
-    where the run is on disk, else from ``cache`` (an ``episodes.jsonl`` written by
+    """{run key: {episode id: metrics}} from the evaluation each row was scored on
+    (``eval_dir``, else ``run_dir/eval_<eval_split>``) where the run is on disk, else from ``cache`` (an ``episodes.jsonl`` written by
     ``write_episodes``)."""
     import json
 
@@ -130,7 +131,10 @@ def collect_episodes(rows: list[dict[str, Any]], cache: str | Path | None = None
                 rec = json.loads(line)
                 out.setdefault(rec["run"], {})[rec["episode_id"]] = {m: float(rec[m]) for m in EPISODE_METRICS}
     for r in rows:
-        files = sorted(Path(r["run_dir"]).glob("eval_*/episodes.rank*.jsonl")) if r.get("run_dir") else []
+        # only the evaluation the row was scored on (not a --detector-at-inference or other-split one)
+        eval_dir = r.get("eval_dir") or (Path(r["run_dir"]) / f"eval_{r.get('eval_split', 'val_unseen')}"
+                                         if r.get("run_dir") else None)
+        files = sorted(Path(eval_dir).glob("episodes.rank*.jsonl")) if eval_dir else []
         if not files:
             continue
         episodes: dict[str, dict[str, float]] = {}
@@ -160,9 +164,10 @@ def episode_paired_differences(
     rows: list[dict[str, Any]], episodes: dict[str, dict[str, dict[str, float]]], method: str = "fine",
     baseline: str = "baseline", metrics: Sequence[str] = PAIRED_METRICS, resamples: int = 10_000, seed: int = 0,
 ) -> list[dict[str, Any]]:
-    """Per (policy, budget): mean over episodes of (method - baseline), each episode's
-    difference averaged over the seeds where both runs evaluated it; 95% percentile interval
-    of a bootstrap over episodes."""
+    """Per (policy, budget): the mean over seeds and episodes of (method - baseline) on the
+    episodes both runs of a seed evaluated, with a 95% percentile interval of a two-stage
+    bootstrap: seeds resampled with replacement, then episodes within each drawn seed, so the
+    interval reflects training randomness (as far as the seeds show it) and episode sampling."""
     out = []
     rng = np.random.default_rng(seed)
     for (policy, budget), g in sorted(group_rows(rows, ("policy", "budget")).items(), key=lambda kv: (kv[0][0], -kv[0][1])):
@@ -171,15 +176,18 @@ def episode_paired_differences(
         seeds = [s for s in sorted(set(base) & set(meth)) if base[s] and meth[s]]
         if not seeds:
             continue
-        ids = sorted(set.union(*[set(base[s]) & set(meth[s]) for s in seeds]))
+        ids = sorted(set.intersection(*[set(base[s]) & set(meth[s]) for s in seeds]))
+        if not ids:
+            continue
         entry: dict[str, Any] = {"policy": policy, "budget": budget, "method": method, "baseline": baseline,
                                  "seeds": len(seeds), "episodes": len(ids)}
-        draws = rng.integers(0, len(ids), size=(resamples, len(ids)))
+        n_s, n_e = len(seeds), len(ids)
+        seed_draw = rng.integers(0, n_s, size=(resamples, n_s))
+        ep_draw = rng.integers(0, n_e, size=(resamples, n_s, n_e))
         for m in metrics:
-            per = np.array([np.mean([meth[s][e][m] - base[s][e][m] for s in seeds if e in meth[s] and e in base[s]])
-                            for e in ids])
-            boot = per[draws].mean(axis=1)
-            entry[m] = float(per.mean())
+            d = np.array([[meth[s][e][m] - base[s][e][m] for e in ids] for s in seeds])  # (seeds, episodes)
+            boot = d[seed_draw[..., None], ep_draw].mean(axis=(1, 2))
+            entry[m] = float(d.mean())
             entry[f"{m}_lo"], entry[f"{m}_hi"] = (float(v) for v in np.percentile(boot, [2.5, 97.5]))
         out.append(entry)
     return out
@@ -261,7 +269,8 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) ->
                       "Mean ± 95% t interval over the seeds' differences:", "", paired_table(diffs), ""]
         ep = episode_paired_differences(rows, episodes, method=method)
         if ep:
-            parts += ["Per episode (same episodes and seed for both; 95% bootstrap interval over episodes):", "",
+            parts += ["Per (seed, episode) pair (same episodes and seed for both; 95% interval of a bootstrap over seeds, "
+                      "then episodes):", "",
                       episode_paired_table(ep), ""]
     budgets = sorted({int(r["budget"]) for r in rows})
     if 100 in budgets and 70 in budgets:

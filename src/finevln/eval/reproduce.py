@@ -186,27 +186,33 @@ def run_experiment(
             k += 1
             row, cfg = load_row(path, overrides or [], seed, Path(runs_dir))
             run_dir = cfg.run_dir()
-            if (row["row"], seed) in {(r["row"], int(r["seed"])) for r in _read_summary(summary_path)}:
+
+            def finished() -> bool:
+                return (row["row"], seed) in {(r["row"], int(r["seed"])) for r in _read_summary(summary_path)}
+
+            if finished():
                 continue
             with _try_lock(run_dir / "reproduce.lock") as mine:
                 if not mine:
                     log(f"[{k}/{total}] {name}: {row['row']} seed {seed}: {run_dir} is being run by another process; "
                         "skipped here (rerun to collect it)")
                     continue
+                if finished():  # another process completed it between the check and the lock
+                    continue
                 log(f"[{k}/{total}] {name}: {row['row']} seed {seed} -> {run_dir}")
                 started = time.time()
                 result = train(cfg)  # resumes, or returns at once when the shared run is already trained
                 train_s = time.time() - started
-                metrics = evaluate(cfg.data.root, spec.eval_split, run_dir / f"eval_{spec.eval_split}",
-                                   AgentSpec("checkpoint", str(run_dir)), workers=spec.eval_workers,
-                                   settings=EvalSettings(max_steps=spec.max_steps or None), limit=limit or None,
-                                   progress=False)
-            entry = {**row, "seed": seed, "episodes": metrics["episodes"],
-                     **{m: metrics[m] for m in ("NE", "OS", "SR", "SPL", "nDTW", "sDTW")},
-                     "episodes_failed": metrics["episodes_failed"], "train_steps": result.steps,
-                     "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - started - train_s, 1),
-                     "run_dir": str(run_dir)}
-            summary = add_summary_row(summary_path, entry)
+                eval_dir = run_dir / f"eval_{spec.eval_split}"
+                metrics = evaluate(cfg.data.root, spec.eval_split, eval_dir, AgentSpec("checkpoint", str(run_dir)),
+                                   workers=spec.eval_workers, settings=EvalSettings(max_steps=spec.max_steps or None),
+                                   limit=limit or None, progress=False)
+                entry = {**row, "seed": seed, "episodes": metrics["episodes"],
+                         **{m: metrics[m] for m in ("NE", "OS", "SR", "SPL", "nDTW", "sDTW")},
+                         "episodes_failed": metrics["episodes_failed"], "train_steps": result.steps,
+                         "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - started - train_s, 1),
+                         "run_dir": str(run_dir), "eval_split": spec.eval_split, "eval_dir": str(eval_dir)}
+                summary = add_summary_row(summary_path, entry)  # inside the run lock: no second process re-enters
             log(f"    SR {100 * entry['SR']:.1f}  SPL {100 * entry['SPL']:.1f}  NE {entry['NE']:.2f}  "
                 f"({entry['episodes']} episodes, train {train_s:.0f}s)")
             write_report(summary, results, spec.title)

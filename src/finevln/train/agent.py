@@ -48,12 +48,16 @@ class PolicyAgent:
         self._parser = None
         # l_t at test time: the learned no-box token (the paper), unless the run was trained
         # with fine.location_token_at_inference or detector_at_inference asks for detections
-        self.detect_boxes = self.fine is not None and bool(self.fine.num_explicit) and (
-            cfg.fine.location_token_at_inference or detector_at_inference)
-        if self.detect_boxes and not self.fine.cfg.location_token_at_inference:
+        has_slots = self.fine is not None and bool(self.fine.num_explicit)
+        if detector_at_inference and not has_slots:
+            raise ValueError("detector_at_inference: this checkpoint has no FINE landmark slots (a baseline or an "
+                             "implicit-only run), so there is no location token to feed")
+        self.detect_boxes = has_slots and (cfg.fine.location_token_at_inference or detector_at_inference)
+        core = getattr(self.fine, "core", self.fine)  # FineInference (exported) or a live FineModule's core
+        if self.detect_boxes and not core.cfg.location_token_at_inference:
             from dataclasses import replace
 
-            self.fine.cfg = replace(self.fine.cfg, location_token_at_inference=True)
+            core.cfg = replace(core.cfg, location_token_at_inference=True)
         self._detector = None
         self.entity_names: dict[int, str] = {}
         self.phrases: list[str] = []
@@ -113,6 +117,18 @@ class PolicyAgent:
                 self.landmark_ids = [int(i) for i in getattr(episode, "landmark_ids", ())][:s]
         self.history.clear()
 
+    def _store_detector(self) -> Any:
+        """The detector the training store was prepared with (its recorded settings), if known."""
+        from finevln.data.detection import DetectorConfig, build_detector
+        from finevln.utils.io import read_json
+
+        path = self.cfg.data.store_dir() / self.cfg.data.split / "store_config.json"
+        try:
+            raw = read_json(path)["config"]["detector"]
+        except (OSError, KeyError, ValueError):
+            return None
+        return build_detector(from_dict(DetectorConfig, raw, "detector"))
+
     def set_scene_entities(self, names_by_id: dict[int, str]) -> None:
         """The current scene's {entity id: name} (the evaluator calls this after each reset); the
         simulator detector matches the parsed phrases against these names."""
@@ -136,7 +152,7 @@ class PolicyAgent:
             if not self.entity_names:
                 raise RuntimeError("detecting landmarks at test time needs the scene's entity names "
                                    "(set_scene_entities; the evaluator passes them for the embedded env)")
-            self._detector = self._detector or SimulatorDetector()
+            self._detector = self._detector or self._store_detector() or SimulatorDetector()
             found = self._detector.detect(DetectionFrame.from_observation(obs, self.entity_names), self.phrases)
             for j, box in enumerate(found):
                 if box is not None:

@@ -218,8 +218,6 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         seed_everything(cfg.train.seed)  # identical initial weights on every rank
         policy = make_policy(cfg, dims)
         policy.backbone.fit_to_data(train_set)  # class weights / waypoint statistics (buffers)
-        if policy.fine is not None:
-            policy.fine.fit_to_data(train_set)  # teacher statistics of Eq. (lexp) targets (buffers)
         policy.to(device)
         optimizer = build_optimizer(policy, cfg, device)
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed)
@@ -250,6 +248,9 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
                 "config": to_dict(cfg), "dims": to_dict(dims), "world_size": info.world_size,
                 "total_steps": total_steps, "batches_per_epoch": stream.batches_per_epoch,
                 "train_samples": len(train_set), "resumed_from": start_step})
+        if policy.fine is not None and start_step < total_steps:
+            policy.fine.fit_to_data(train_set)  # teacher statistics of Eq. (lexp) targets (buffers; not saved)
+            policy.fine.to(device)
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed, start_step)
         model: torch.nn.Module = policy
         if info.enabled:
