@@ -278,8 +278,14 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) ->
         for policy in sorted({r["policy"] for r in rows}):
             for method in methods:
                 share = recovery_share(rows, policy, method=method)
+                sr = {(m, b): [float(r["SR"]) for r in rows if r["policy"] == policy and r["method"] == m
+                               and int(r["budget"]) == b] for m in ("baseline", method) for b in (100, 70)}
+                mean = {k: 100 * float(np.mean(v)) if v else math.nan for k, v in sr.items()}
+                lost, gained = mean[("baseline", 100)] - mean[("baseline", 70)], mean[(method, 70)] - mean[("baseline", 70)]
                 txt = "n/a (baseline lost no SR)" if math.isnan(share) else f"{100 * share:.0f}%"
-                parts.append(f"- {policy}, {method}: {txt}")
+                parts.append(f"- {policy}, {method}: {txt} (the baseline lost {lost:.1f} SR points from 100% to 70%; "
+                             f"{method} at 70% is {gained:+.1f} points from the baseline; a share of a loss smaller "
+                             "than the seed-to-seed spread means little)")
         parts.append("")
     if len(budgets) > 1:
         budget_curve(rows, out / "budget_curve.png", methods=("baseline", *methods[:1]) if methods else ("baseline",))
