@@ -121,8 +121,6 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
     seconds: dict[str, float] = {}
 
     t = time.time()
-    if preset == "tiny" and generate_overrides is DEMO_DATA:
-        generate_overrides = ()
     ensure_data(data_root, list(generate_overrides or ()), workers=workers, log=log, preset=preset)
     seconds["generate"] = time.time() - t
 

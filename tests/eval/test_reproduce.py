@@ -87,11 +87,11 @@ def _write_rows(path, worker):
 
 
 def test_a_run_locked_by_another_process_is_skipped(tmp_path):
-    from finevln.eval.reproduce import _try_lock
+    from finevln.eval.reproduce import _flock
 
-    with _try_lock(tmp_path / "run" / "reproduce.lock") as first:
+    with _flock(tmp_path / "run" / "reproduce.lock", blocking=False) as first:
         assert first
-        with _try_lock(tmp_path / "run" / "reproduce.lock") as second:  # a second open file = another holder
+        with _flock(tmp_path / "run" / "reproduce.lock", blocking=False) as second:  # a second open file = another holder
             assert not second
-    with _try_lock(tmp_path / "run" / "reproduce.lock") as again:
+    with _flock(tmp_path / "run" / "reproduce.lock", blocking=False) as again:
         assert again

@@ -65,13 +65,13 @@ def run(args: argparse.Namespace) -> int:
     say = lambda m: print(f"[demo {time.time() - started:6.0f}s] {m}", flush=True)  # noqa: E731
 
     say(f"1-3/6 data, vision tower, budgets, prepared store in {args.data}")
-    pipe = ensure_pipeline(args.data, workers=args.workers, log=say, preset=getattr(args, "preset", "embedded"))
+    pipe = ensure_pipeline(args.data, workers=args.workers, log=say, preset="tiny" if tiny else "embedded")
 
     base = Path(__file__).resolve().parents[3] / "experiments" / f"base_{args.policy}.yaml"
     if not base.is_file():
         base = Path("experiments") / f"base_{args.policy}.yaml"
     methods = {"baseline": ["fine.enabled=false"], "FINE": ["fine.enabled=true"]}
-    preset_overrides = list(TINY_OVERRIDES) if getattr(args, "preset", "embedded") == "tiny" else []
+    preset_overrides = list(TINY_OVERRIDES) if tiny else []
     runs: dict[str, Path] = {}
     configs = {}
     from dataclasses import replace

@@ -101,14 +101,15 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
 
 
 @contextlib.contextmanager
-def _try_lock(path: Path):
-    """An exclusive, non-blocking ``flock`` on ``path``: yields True when held, False when
-    another process holds it (released when the block ends or the process dies)."""
+def _flock(path: Path, blocking: bool = True):
+    """An exclusive ``flock`` on ``path`` (created if missing): yields True once held, or,
+    with ``blocking=False``, False at once when another process holds it (released when the
+    block ends or the process dies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
         except BlockingIOError:
             yield False
             return
@@ -120,17 +121,6 @@ def _try_lock(path: Path):
         os.close(fd)
 
 
-@contextlib.contextmanager
-def _locked(path: Path):
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)
-
-
 def _read_summary(summary_path: Path) -> list[dict[str, Any]]:
     return read_json(summary_path) if summary_path.exists() else []
 
@@ -138,7 +128,7 @@ def _read_summary(summary_path: Path) -> list[dict[str, Any]]:
 def add_summary_row(summary_path: Path, entry: dict[str, Any]) -> list[dict[str, Any]]:
     """Merge ``entry`` into ``summary_path`` (replacing the same row and seed) under a lock,
     re-reading the file first so rows written by other processes are kept."""
-    with _locked(summary_path.with_name(summary_path.name + ".lock")):
+    with _flock(summary_path.with_name(summary_path.name + ".lock")):
         key = (entry["row"], int(entry["seed"]))
         summary = [r for r in _read_summary(summary_path) if (r["row"], int(r["seed"])) != key] + [entry]
         atomic_write_json(summary_path, summary)
@@ -165,7 +155,6 @@ def run_experiment(
     results = Path(results_dir or Path("results") / name)
     results.mkdir(parents=True, exist_ok=True)
     summary_path = results / "summary.json"
-    summary: list[dict[str, Any]] = _read_summary(summary_path)
     row_files = [p for p in spec.rows if rows is None or p.stem in rows]
     if rows is not None and len(row_files) != len(rows):
         missing = sorted(set(rows) - {p.stem for p in spec.rows})
@@ -192,7 +181,7 @@ def run_experiment(
 
             if finished():
                 continue
-            with _try_lock(run_dir / "reproduce.lock") as mine:
+            with _flock(run_dir / "reproduce.lock", blocking=False) as mine:
                 if not mine:
                     log(f"[{k}/{total}] {name}: {row['row']} seed {seed}: {run_dir} is being run by another process; "
                         "skipped here (rerun to collect it)")
