@@ -67,7 +67,7 @@ def draw_topdown(
             ax.text(x + e.radius + 0.06, z, e.name, fontsize=5.5, va="center", color="#555555", zorder=5)
     if reference_path is not None and len(reference_path):
         p = _xz(reference_path)
-        ax.plot(p[:, 0], p[:, 1], color="#1f77b4", lw=2.0, alpha=0.8, zorder=3, label="reference path")
+        ax.plot(p[:, 0], p[:, 1], color="0.15", ls="--", lw=1.8, alpha=0.8, zorder=3, label="reference path")
     for k, (label, path) in enumerate((agent_paths or {}).items()):
         p = _xz(path)
         ax.plot(p[:, 0], p[:, 1], lw=1.6, ls="--", zorder=3, label=label, color=f"C{(k + 1) % 10}")

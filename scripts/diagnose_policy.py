@@ -1,0 +1,126 @@
+"""Why does a trained discrete policy fail? Teacher-forced action confusion, the false-STOP
+hazard, closed-loop stopping behaviour, and whether the goal is visible when the expert stops.
+
+    python scripts/diagnose_policy.py runs/reproduce/042bd04adad052b0            # one run
+    python scripts/diagnose_policy.py RUN --samples 1500 --eval-dir RUN/eval_val_unseen
+
+Prints Markdown, then one JSON line:
+
+1. the confusion matrix of greedy actions against the expert's on evenly spread frames of the
+   run's training and validation splits (teacher forcing: the expert's own history);
+2. the false-STOP hazard: the share of FORWARD frames on which the policy says STOP, and the
+   chance that an episode of the training set's mean length gets through without one;
+3. from the run's closed-loop evaluation (``finevln eval``): how many episodes called STOP,
+   their step counts, NE next to the NE of stopping at the start (the floor a policy must beat);
+4. the share of the training set's STOP frames in which the goal landmark (the last
+   instruction landmark) has a detector box: a STOP the camera cannot see is hard to learn.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import math
+from pathlib import Path
+
+ACTIONS = ("STOP", "FORWARD", "LEFT", "RIGHT")
+
+
+def confusion(policy, dataset, samples: int, batch: int = 64):
+    import torch
+
+    from finevln.train.loop import collate_of
+
+    n = min(len(dataset), samples)
+    idx = torch.linspace(0, len(dataset) - 1, n).long().tolist()
+    mat = torch.zeros(len(ACTIONS), len(ACTIONS), dtype=torch.long)
+    goal_visible = []
+    with torch.no_grad():
+        for k in range(0, n, batch):
+            b = collate_of(dataset)([dataset[i] for i in idx[k : k + batch]])
+            pred = policy.act(b).view(-1)
+            for a, p in zip(b.action.view(-1).tolist(), pred.tolist()):
+                mat[a, p] += 1
+            stop = b.action.view(-1) == 0
+            if stop.any():
+                last = b.landmark_valid.long().sum(1).clamp(min=1) - 1  # the goal landmark's slot
+                vis = b.current_boxes_valid[torch.arange(len(last)), last]
+                goal_visible += vis[stop].tolist()
+    return mat, goal_visible
+
+
+def stop_at_start_ne(data_root: Path, split: str) -> dict[str, float]:
+    path = data_root / "episodes" / f"{split}.json.gz"
+    with gzip.open(path, "rt") as f:
+        episodes = json.load(f)["episodes"]
+    return {e["episode_id"]: math.dist(e["start_position"], e["goals"][0]["position"]) for e in episodes}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", help="run directory (discrete policy) or checkpoint directory")
+    ap.add_argument("--samples", type=int, default=1500, help="frames per split for the confusion matrix")
+    ap.add_argument("--eval-dir", help="closed-loop results (default: RUN/eval_val_unseen)")
+    args = ap.parse_args()
+
+    import torch
+
+    from finevln.config import from_dict
+    from finevln.train.checkpoint import load_model_weights, resolve_checkpoint
+    from finevln.train.config import ExperimentConfig
+    from finevln.train.loop import make_policy
+    from finevln.train.sources import build_datasets
+
+    torch.set_num_threads(1)
+    ckpt = resolve_checkpoint(args.run)
+    cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
+    if cfg.backbone.name != "discrete":
+        raise SystemExit(f"{ckpt}: backbone {cfg.backbone.name!r}; this diagnosis is for the discrete policy")
+    train_set, val_set = build_datasets(cfg)
+    policy = make_policy(cfg, train_set.dims)
+    load_model_weights(policy, ckpt)
+    policy.eval()
+    out: dict = {"run": str(args.run)}
+    for name, ds in (("train", train_set), ("val", val_set)):
+        if ds is None:
+            continue
+        mat, goal_visible = confusion(policy, ds, args.samples)
+        recall = {a: float(mat[i, i] / mat[i].sum()) if mat[i].sum() else float("nan") for i, a in enumerate(ACTIONS)}
+        false_stop = float(mat[1, 0] / mat[1].sum()) if mat[1].sum() else float("nan")
+        print(f"## {name}: teacher-forced greedy actions ({int(mat.sum())} frames)\n")
+        print("| expert \\ policy | " + " | ".join(ACTIONS) + " | recall |")
+        print("|---|" + "---|" * (len(ACTIONS) + 1))
+        for i, a in enumerate(ACTIONS):
+            print(f"| {a} | " + " | ".join(str(int(v)) for v in mat[i]) + f" | {100 * recall[a]:.0f}% |")
+        print(f"\naccuracy {100 * float(mat.diag().sum() / mat.sum()):.1f}% (FORWARD share "
+              f"{100 * float(mat[1].sum() / mat.sum()):.1f}%); STOP said on {100 * false_stop:.1f}% of FORWARD frames\n")
+        out[name] = {"confusion": mat.tolist(), "recall": recall, "false_stop_per_forward": false_stop}
+        if name == "train":
+            survive = (1 - false_stop) ** (mat[1].sum() / max(1, mat[0].sum())) if mat[0].sum() else float("nan")
+            seen = sum(goal_visible) / len(goal_visible) if goal_visible else float("nan")
+            print(f"chance of no false STOP over the FORWARD steps of a mean episode: {100 * float(survive):.0f}%")
+            print(f"goal landmark visible (detector box) on {100 * seen:.0f}% of {len(goal_visible)} STOP frames\n")
+            out["no_false_stop_per_episode"] = float(survive)
+            out["goal_visible_at_stop"] = seen
+    eval_dir = Path(args.eval_dir) if args.eval_dir else Path(args.run) / "eval_val_unseen"
+    files = sorted(eval_dir.glob("episodes.rank*.jsonl"))
+    if files:
+        rows = [json.loads(line) for f in files for line in f.read_text().splitlines() if line.strip()]
+        floor = stop_at_start_ne(Path(cfg.data.root), "val_unseen")
+        ne = sum(r["NE"] for r in rows) / len(rows)
+        ne0 = sum(floor[r["episode_id"]] for r in rows if r["episode_id"] in floor) / len(rows)
+        stopped = sum(bool(r["called_stop"]) for r in rows)
+        steps = sorted(int(r["steps"]) for r in rows)
+        print(f"## closed loop ({eval_dir}, {len(rows)} episodes)\n")
+        print(f"called STOP in {stopped}; steps {steps}")
+        print(f"NE {ne:.2f} m; stopping at the start would give {ne0:.2f} m; SR {100 * sum(r['SR'] for r in rows) / len(rows):.1f}, "
+              f"OS {100 * sum(r['OS'] for r in rows) / len(rows):.1f}\n")
+        out["closed_loop"] = {"episodes": len(rows), "called_stop": stopped, "NE": ne, "NE_stop_at_start": ne0,
+                              "steps": steps}
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
