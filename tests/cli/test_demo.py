@@ -51,6 +51,22 @@ def test_demo_runs_the_chain_and_reuses_it(tiny_data, tmp_path, capsys):
     assert json.loads((out / "results.json").read_text())["results"] == results["results"]
     assert len(list((out / "runs").iterdir())) == 2  # reused, not retrained under new names
 
+    # scripts/diagnose_policy.py on the demo's baseline: confusion over the sampled frames, the
+    # closed-loop episodes the demo evaluated, the stop-at-start floor
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (run,) = (out / "runs").glob("baseline-*")
+    script = Path(__file__).resolve().parents[2] / "scripts" / "diagnose_policy.py"
+    proc = subprocess.run([sys.executable, str(script), str(run), "--samples", "40"], capture_output=True, text=True,
+                          check=True)
+    diag = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert sum(map(sum, diag["train"]["confusion"])) == 40
+    assert 0.0 <= diag["no_false_stop_per_episode"] <= 1.0
+    assert diag["closed_loop"]["episodes"] == 2 and diag["closed_loop"]["NE_stop_at_start"] > 0
+    assert "| STOP |" in proc.stdout
+
 
 def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkeypatch, capfd):
     from finevln.cli import main
