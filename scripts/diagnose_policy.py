@@ -19,12 +19,14 @@ Prints Markdown, then one JSON line:
 from __future__ import annotations
 
 import argparse
-import gzip
 import json
 import math
 from pathlib import Path
 
-ACTIONS = ("STOP", "FORWARD", "LEFT", "RIGHT")
+from finevln.envs.base import Action
+
+ACTIONS = tuple(a.name.removeprefix("MOVE_").removeprefix("TURN_") for a in Action)  # STOP, FORWARD, LEFT, RIGHT
+STOP, FORWARD = int(Action.STOP), int(Action.MOVE_FORWARD)
 
 
 def confusion(policy, dataset, samples: int, batch: int = 64):
@@ -42,7 +44,7 @@ def confusion(policy, dataset, samples: int, batch: int = 64):
             pred = policy.act(b).view(-1)
             for a, p in zip(b.action.view(-1).tolist(), pred.tolist()):
                 mat[a, p] += 1
-            stop = b.action.view(-1) == 0
+            stop = b.action.view(-1) == STOP
             if stop.any():
                 last = b.landmark_valid.long().sum(1).clamp(min=1) - 1  # the goal landmark's slot
                 vis = b.current_boxes_valid[torch.arange(len(last)), last]
@@ -51,10 +53,10 @@ def confusion(policy, dataset, samples: int, batch: int = 64):
 
 
 def stop_at_start_ne(data_root: Path, split: str) -> dict[str, float]:
-    path = data_root / "episodes" / f"{split}.json.gz"
-    with gzip.open(path, "rt") as f:
-        episodes = json.load(f)["episodes"]
-    return {e["episode_id"]: math.dist(e["start_position"], e["goals"][0]["position"]) for e in episodes}
+    """NE of an agent that calls STOP at once: the start-goal distance of every episode."""
+    from finevln.data.reader import open_dataset
+
+    return {e.episode_id: math.dist(e.start_position, e.goal_position) for e in open_dataset(data_root, split).episodes}
 
 
 def main() -> int:
@@ -67,6 +69,7 @@ def main() -> int:
     import torch
 
     from finevln.config import from_dict
+    from finevln.eval.evaluator import load_results
     from finevln.train.checkpoint import load_model_weights, resolve_checkpoint
     from finevln.train.config import ExperimentConfig
     from finevln.train.loop import make_policy
@@ -87,26 +90,26 @@ def main() -> int:
             continue
         mat, goal_visible = confusion(policy, ds, args.samples)
         recall = {a: float(mat[i, i] / mat[i].sum()) if mat[i].sum() else float("nan") for i, a in enumerate(ACTIONS)}
-        false_stop = float(mat[1, 0] / mat[1].sum()) if mat[1].sum() else float("nan")
+        false_stop = float(mat[FORWARD, STOP] / mat[FORWARD].sum()) if mat[FORWARD].sum() else float("nan")
         print(f"## {name}: teacher-forced greedy actions ({int(mat.sum())} frames)\n")
         print("| expert \\ policy | " + " | ".join(ACTIONS) + " | recall |")
         print("|---|" + "---|" * (len(ACTIONS) + 1))
         for i, a in enumerate(ACTIONS):
             print(f"| {a} | " + " | ".join(str(int(v)) for v in mat[i]) + f" | {100 * recall[a]:.0f}% |")
         print(f"\naccuracy {100 * float(mat.diag().sum() / mat.sum()):.1f}% (FORWARD share "
-              f"{100 * float(mat[1].sum() / mat.sum()):.1f}%); STOP said on {100 * false_stop:.1f}% of FORWARD frames\n")
+              f"{100 * float(mat[FORWARD].sum() / mat.sum()):.1f}%); STOP said on {100 * false_stop:.1f}% of FORWARD frames\n")
         out[name] = {"confusion": mat.tolist(), "recall": recall, "false_stop_per_forward": false_stop}
         if name == "train":
-            survive = (1 - false_stop) ** (mat[1].sum() / max(1, mat[0].sum())) if mat[0].sum() else float("nan")
+            # one STOP per demonstration: FORWARD frames per STOP frame = FORWARD steps of a mean episode
+            survive = (1 - false_stop) ** (mat[FORWARD].sum() / mat[STOP].sum()) if mat[STOP].sum() else float("nan")
             seen = sum(goal_visible) / len(goal_visible) if goal_visible else float("nan")
             print(f"chance of no false STOP over the FORWARD steps of a mean episode: {100 * float(survive):.0f}%")
             print(f"goal landmark visible (detector box) on {100 * seen:.0f}% of {len(goal_visible)} STOP frames\n")
             out["no_false_stop_per_episode"] = float(survive)
             out["goal_visible_at_stop"] = seen
     eval_dir = Path(args.eval_dir) if args.eval_dir else Path(args.run) / "eval_val_unseen"
-    files = sorted(eval_dir.glob("episodes.rank*.jsonl"))
-    if files:
-        rows = [json.loads(line) for f in files for line in f.read_text().splitlines() if line.strip()]
+    rows = load_results(eval_dir) if eval_dir.is_dir() else []
+    if rows:
         floor = stop_at_start_ne(Path(cfg.data.root), "val_unseen")
         ne = sum(r["NE"] for r in rows) / len(rows)
         ne0 = sum(floor[r["episode_id"]] for r in rows if r["episode_id"] in floor) / len(rows)

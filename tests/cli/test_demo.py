@@ -4,7 +4,10 @@ and plots written, and a rerun reuses everything."""
 
 import argparse
 import json
+import subprocess
+import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -53,10 +56,6 @@ def test_demo_runs_the_chain_and_reuses_it(tiny_data, tmp_path, capsys):
 
     # scripts/diagnose_policy.py on the demo's baseline: confusion over the sampled frames, the
     # closed-loop episodes the demo evaluated, the stop-at-start floor
-    import subprocess
-    import sys
-    from pathlib import Path
-
     (run,) = (out / "runs").glob("baseline-*")
     script = Path(__file__).resolve().parents[2] / "scripts" / "diagnose_policy.py"
     proc = subprocess.run([sys.executable, str(script), str(run), "--samples", "40"], capture_output=True, text=True,

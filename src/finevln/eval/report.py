@@ -206,15 +206,21 @@ def episode_paired_table(diffs: list[dict[str, Any]], metrics: Sequence[str] = P
     return "\n".join(lines)
 
 
-def recovery_share(rows: list[dict[str, Any]], policy: str, high: int = 100, low: int = 70, method: str = "fine") -> float:
-    """Share of the baseline's SR lost from ``high`` to ``low`` budget that ``method`` recovers."""
+def sr_loss_and_gain(rows: list[dict[str, Any]], policy: str, high: int = 100, low: int = 70,
+                     method: str = "fine") -> tuple[float, float]:
+    """(SR the baseline loses from ``high`` to ``low`` budget, ``method``'s SR minus the
+    baseline's at ``low``), from mean SR over seeds (fractions; NaN where a row is missing)."""
 
     def mean_sr(m: str, b: int) -> float:
         vals = [float(r["SR"]) for r in rows if r["policy"] == policy and r["method"] == m and int(r["budget"]) == b]
         return float(np.mean(vals)) if vals else math.nan
 
-    lost = mean_sr("baseline", high) - mean_sr("baseline", low)
-    gained = mean_sr(method, low) - mean_sr("baseline", low)
+    return mean_sr("baseline", high) - mean_sr("baseline", low), mean_sr(method, low) - mean_sr("baseline", low)
+
+
+def recovery_share(rows: list[dict[str, Any]], policy: str, high: int = 100, low: int = 70, method: str = "fine") -> float:
+    """Share of the baseline's SR lost from ``high`` to ``low`` budget that ``method`` recovers."""
+    lost, gained = sr_loss_and_gain(rows, policy, high, low, method)
     if math.isnan(lost) or math.isnan(gained) or lost <= 0:
         return math.nan
     return gained / lost
@@ -278,13 +284,10 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) ->
         for policy in sorted({r["policy"] for r in rows}):
             for method in methods:
                 share = recovery_share(rows, policy, method=method)
-                sr = {(m, b): [float(r["SR"]) for r in rows if r["policy"] == policy and r["method"] == m
-                               and int(r["budget"]) == b] for m in ("baseline", method) for b in (100, 70)}
-                mean = {k: 100 * float(np.mean(v)) if v else math.nan for k, v in sr.items()}
-                lost, gained = mean[("baseline", 100)] - mean[("baseline", 70)], mean[(method, 70)] - mean[("baseline", 70)]
+                lost, gained = sr_loss_and_gain(rows, policy, method=method)
                 txt = "n/a (baseline lost no SR)" if math.isnan(share) else f"{100 * share:.0f}%"
-                parts.append(f"- {policy}, {method}: {txt} (the baseline lost {lost:.1f} SR points from 100% to 70%; "
-                             f"{method} at 70% is {gained:+.1f} points from the baseline; a share of a loss smaller "
+                parts.append(f"- {policy}, {method}: {txt} (the baseline lost {100 * lost:.1f} SR points from 100% to 70%; "
+                             f"{method} at 70% is {100 * gained:+.1f} points from the baseline; a share of a loss smaller "
                              "than the seed-to-seed spread means little)")
         parts.append("")
     if len(budgets) > 1:
