@@ -21,8 +21,8 @@ def _steps_worker(args: tuple[int, int, int, int]) -> tuple[int, float, float]:
     seed, steps, width, height = args
     import numpy as np
 
-    from finevln.envs.houses import generate_house
-    from finevln.envs.miniworld_env import EnvConfig, MiniWorldNavEnv
+    from finevln.envs.miniworld.houses import generate_house
+    from finevln.envs.miniworld.env import EnvConfig, MiniWorldNavEnv
 
     env = MiniWorldNavEnv(EnvConfig(width=width, height=height, max_steps=10**9))
     spec = generate_house(f"bench{seed}", seed)
@@ -53,7 +53,7 @@ def steps_per_second(workers: int, steps: int, width: int, height: int) -> tuple
 
 
 def episodes_per_minute(episodes: int, width: int, height: int, workers: int) -> tuple[float, float]:
-    from finevln.data.generate import GenerateConfig, generate_dataset
+    from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
 
     houses = max(1, episodes // 8)
     cfg = GenerateConfig(train_houses=houses, train_episodes_per_house=episodes // houses, val_seen_episodes=0,

@@ -31,7 +31,7 @@ def main() -> None:
     try:
         data = args.data
         if data is None:
-            from finevln.data.generate import GenerateConfig, generate_dataset
+            from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
 
             data = tmp / "data"
             generate_dataset(data, GenerateConfig.tiny(width=96, height=96, val_unseen_houses=2,

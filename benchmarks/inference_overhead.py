@@ -119,7 +119,7 @@ def small_llama(device, dtype):
 
 def random_batch(dims, batch: int, instruction_tokens: int = 32):
     """A NavBatch with the embedded default's shapes (inference needs no targets)."""
-    from finevln.data.batch import NavBatch
+    from finevln.core.batch import NavBatch
 
     g = torch.Generator().manual_seed(0)
     B, S, Np, Th, C = batch, dims.num_slots, dims.num_patches, dims.history_frames, dims.chunk
@@ -145,7 +145,7 @@ def embedded_policy_overhead(reps: int, warmup: int, policy_name: str = "discret
     from pathlib import Path
 
     from finevln.train.config import load_experiment
-    from finevln.train.data import DataDims
+    from finevln.core.batch import DataDims
     from finevln.train.loop import make_policy
 
     base = Path(__file__).resolve().parents[1] / "experiments" / f"base_{policy_name}.yaml"

@@ -7,8 +7,8 @@ episode and per frame; (3) the speed-up of running the frozen teachers once per 
 (what ``prepare`` does) over recomputing them for every (step, slot) sample that needs a
 future frame (the naive per-sample way), on the same episodes.
 
-Data: ``--data DIR`` (a ``finevln generate`` directory, read with ``finevln.data.reader``),
-else a few procedural houses from ``finevln.envs.houses`` with scripted routes that scan
+Data: ``--data DIR`` (a ``finevln generate`` directory, read with ``finevln.datasets.reader``),
+else a few procedural houses from ``finevln.envs.miniworld.houses`` with scripted routes that scan
 the room and walk (96 x 96 frames, the default resolution). f_enc: ``--vision-tower DIR``
 (pretrained), else the default ``VisionTowerConfig`` with random weights (the same compute).
 
@@ -33,8 +33,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from finevln.data.episodes import Demonstration, Episode  # noqa: E402
-from finevln.envs.base import Action  # noqa: E402
+from finevln.core.episodes import Demonstration, Episode  # noqa: E402
+from finevln.core.actions import Action  # noqa: E402
 
 F, L, R, S = int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT), int(Action.STOP)
 
@@ -63,8 +63,9 @@ class Timed:
 def scripted_demos(root: Path, episodes: int, seed: int = 0):
     """Demonstrations in procedural houses: turn on the spot, walk, turn, walk (collisions
     are handled by the env). Returns (env, demos)."""
-    from finevln.envs import make_env, save_scene
-    from finevln.envs.houses import generate_house
+    from finevln.envs import make_env
+    from finevln.datasets.scenes import save_scene
+    from finevln.envs.miniworld.houses import generate_house
 
     rng = np.random.default_rng(seed)
     env = make_env(root, 96, 96)
@@ -107,14 +108,15 @@ class ListSource:
 
 
 def components(tower_dir: str | None, env, totals: dict, world_model: bool):
-    from finevln.data.counterfactuals import SimulatorWorldModel
-    from finevln.data.detection import SimulatorDetector
-    from finevln.data.geometry import DepthGeometryTeacher
-    from finevln.data.parsing import GroundTruthParser
-    from finevln.data.prepare import Components
-    from finevln.data.teachers import VisionTowerTeacher
-    from finevln.data.text import MiniLMTextEncoder, load_tokenizer
-    from finevln.vision.tower import VisionTower, VisionTowerConfig, load_vision_tower
+    from finevln.backbones.embedded.processor import EmbeddedProcessor
+    from finevln.prepare.counterfactuals import SimulatorWorldModel
+    from finevln.prepare.detection import SimulatorDetector
+    from finevln.prepare.geometry import DepthGeometryTeacher
+    from finevln.prepare.parsing import GroundTruthParser
+    from finevln.prepare.pipeline import Components
+    from finevln.prepare.teachers import VisionTowerTeacher
+    from finevln.encoders.text import MiniLMTextEncoder, load_tokenizer
+    from finevln.encoders.vision.tower import VisionTower, VisionTowerConfig, load_vision_tower
 
     if tower_dir:
         tower, ident = load_vision_tower(tower_dir), f"pretrained:{tower_dir}"
@@ -127,7 +129,8 @@ def components(tower_dir: str | None, env, totals: dict, world_model: bool):
         detector=Timed(SimulatorDetector(), "detect_batch", "detector", totals),
         semantic=Timed(VisionTowerTeacher(tower, identity=ident), "encode", "f_enc", totals),
         geometry=Timed(DepthGeometryTeacher(), "patch_features", "f_geo", totals),
-        text_encoder=Timed(MiniLMTextEncoder(), "encode", "minilm", totals), tokenizer=load_tokenizer(),
+        text_encoder=Timed(MiniLMTextEncoder(), "encode", "minilm", totals),
+        processor=EmbeddedProcessor(128, tokenizer=load_tokenizer(), tower=tower),
         world_model=Timed(SimulatorWorldModel(env), "rollout", "world_model", totals) if world_model else None,
         identities={"parser": "gt"})
     return comps, tower
@@ -136,7 +139,7 @@ def components(tower_dir: str | None, env, totals: dict, world_model: bool):
 def per_sample_recompute(demos, store_dir: Path, split: str, semantic, geometry, max_slots: int):
     """Teacher cost the naive way: every step re-encodes the future frames its slots and its
     positive need (one teacher call per sample), vs once per frame (one call per episode)."""
-    from finevln.data.store import SplitStore, read_chunk
+    from finevln.prepare.store import SplitStore, read_chunk
 
     store = SplitStore(store_dir, split)
     t0 = time.perf_counter()
@@ -175,13 +178,13 @@ def main() -> int:
                     help="episodes for the once-per-frame vs per-sample teacher comparison (the naive way is slow)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    from finevln.data.parsing import ParserConfig
-    from finevln.data.prepare import PrepareConfig, prepare_split
+    from finevln.prepare.parsing import ParserConfig
+    from finevln.prepare.pipeline import PrepareConfig, prepare_split
 
     work = Path(tempfile.mkdtemp(prefix="prepare_bench_"))
     t0 = time.perf_counter()
     if args.data:
-        from finevln.data.reader import open_dataset
+        from finevln.datasets.reader import open_dataset
         from finevln.envs import make_env
 
         ds = open_dataset(args.data, args.split)
@@ -217,7 +220,7 @@ def main() -> int:
     naive = demos[: args.naive_episodes]
     once, once_frames, per_sample, sample_frames = per_sample_recompute(naive, work / "store_wm", args.split, sem, geo, 18)
     store_bytes = results["with_world_model"]["store_bytes"]
-    from finevln.data.loader import PreparedDataset, collate
+    from finevln.train.datasets.store import PreparedDataset, collate
 
     ds = PreparedDataset(work / "store_wm", args.split, num_slots=10, history=8, chunk=8)
     order = np.random.default_rng(0).permutation(len(ds))

@@ -34,7 +34,8 @@ def setup(policy: str, method: str, args: argparse.Namespace):
 
     from finevln.fine.schedule import loss_weights
     from finevln.train.config import load_experiment
-    from finevln.train.data import DataDims, random_nav_batch
+    from finevln.core.batch import DataDims
+    from finevln.train.datasets.base import random_nav_batch
     from finevln.train.distributed import DistInfo
     from finevln.train.loop import autocast_for, build_optimizer, make_policy, train_step
 
@@ -42,7 +43,7 @@ def setup(policy: str, method: str, args: argparse.Namespace):
     cfg = load_experiment(CONFIGS[policy], overrides)
     device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()) else "cpu")
     if args.store:
-        from finevln.data.loader import PreparedDataset, collate
+        from finevln.train.datasets.store import PreparedDataset, collate
 
         ds = PreparedDataset(args.store, "train", num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames,
                              chunk=cfg.chunk, with_fine=method == "fine")

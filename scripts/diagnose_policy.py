@@ -27,7 +27,7 @@ import json
 import math
 from pathlib import Path
 
-from finevln.envs.base import Action
+from finevln.core.actions import Action
 
 ACTIONS = tuple(a.name.removeprefix("MOVE_").removeprefix("TURN_") for a in Action)  # STOP, FORWARD, LEFT, RIGHT
 STOP, FORWARD = int(Action.STOP), int(Action.MOVE_FORWARD)
@@ -106,7 +106,7 @@ def input_reliance(policy, dataset, samples: int, batch: int = 64) -> dict[str, 
 
 def stop_at_start_ne(data_root: Path, split: str) -> dict[str, float]:
     """NE of an agent that calls STOP at once: the start-goal distance of every episode."""
-    from finevln.data.reader import open_dataset
+    from finevln.datasets.reader import open_dataset
 
     return {e.episode_id: math.dist(e.start_position, e.goal_position) for e in open_dataset(data_root, split).episodes}
 
@@ -120,12 +120,12 @@ def main() -> int:
 
     import torch
 
-    from finevln.config import from_dict
+    from finevln.core.config import from_dict
     from finevln.eval.evaluator import load_results
     from finevln.train.checkpoint import load_model_weights, resolve_checkpoint
     from finevln.train.config import ExperimentConfig
     from finevln.train.loop import make_policy
-    from finevln.train.sources import build_datasets
+    from finevln.train.datasets import build_datasets
 
     torch.set_num_threads(1)
     ckpt = resolve_checkpoint(args.run)

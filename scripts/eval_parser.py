@@ -4,7 +4,7 @@
                                   [--url http://127.0.0.1:8000 --model NAME] [--show-errors 10]
 
 Prints a Markdown table, then one JSON line. The matching rule (head-noun match, in mention
-order) and the order metrics are documented in ``finevln.data.parsing.metrics``.
+order) and the order metrics are documented in ``finevln.prepare.parsing.metrics``.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import json
 import sys
 from pathlib import Path
 
-from finevln.data.parsing import ParserConfig, build_parser
-from finevln.data.parsing.metrics import match_in_order, score_parser
+from finevln.prepare.parsing import ParserConfig, build_parser
+from finevln.prepare.parsing.metrics import match_in_order, score_parser
 
 DEFAULT_GOLD = Path(__file__).resolve().parents[1] / "tests" / "data" / "r2r_landmarks.jsonl"
 

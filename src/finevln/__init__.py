@@ -10,4 +10,6 @@ Subpackages:
     cli        the `finevln` command
 """
 
-__version__ = "0.1.0"
+from finevln.core.version import __version__
+
+__all__ = ["__version__"]

@@ -40,9 +40,9 @@ def ensure_data(data_root: str | Path, overrides: list[str] | None = None, worke
     """Generate the embedded benchmark into ``data_root`` (a rerun skips finished episodes);
     ``preset="tiny"`` starts from ``GenerateConfig.tiny()`` (seconds, for smoke runs),
     ``preset="one_room"`` from ``GenerateConfig.one_room()`` (the easier single-room variant)."""
-    from finevln.config import apply_overrides, from_dict, to_dict
-    from finevln.data.generate import PRESETS as GENERATE_PRESETS
-    from finevln.data.generate import GenerateConfig, generate_dataset
+    from finevln.core.config import apply_overrides, from_dict, to_dict
+    from finevln.envs.miniworld.generate import PRESETS as GENERATE_PRESETS
+    from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
 
     start = GENERATE_PRESETS["default" if preset == "embedded" else preset]()
     raw = apply_overrides(to_dict(start), [f"workers={workers}", *(overrides or [])])
@@ -55,9 +55,9 @@ def ensure_data(data_root: str | Path, overrides: list[str] | None = None, worke
 def _prepare_shard(data_root: str, store: str, split: str, raw: dict, shard: tuple[int, int], progress: bool) -> dict:
     import torch
 
-    from finevln.config import from_dict
-    from finevln.data.prepare import PrepareConfig, build_components, prepare_split
-    from finevln.data.reader import open_dataset
+    from finevln.core.config import from_dict
+    from finevln.prepare.pipeline import PrepareConfig, build_components, prepare_split
+    from finevln.datasets.reader import open_dataset
 
     torch.set_num_threads(1)
     config = from_dict(PrepareConfig, raw, "prepare")
@@ -71,10 +71,10 @@ def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ..
     """Prepare each split (resumable: finished episodes are kept, the rest is done); with
     ``workers`` > 1, that many shard processes side by side (one thread each; the progress bar
     follows shard 0, the last shard to finish writes the manifest)."""
-    from finevln.config import apply_overrides, from_dict, to_dict
-    from finevln.data.prepare import PrepareConfig
-    from finevln.data.reader import open_dataset
-    from finevln.data.store import SplitStore
+    from finevln.core.config import apply_overrides, from_dict, to_dict
+    from finevln.prepare.pipeline import PrepareConfig
+    from finevln.datasets.reader import open_dataset
+    from finevln.prepare.store import SplitStore
 
     store = Path(store)
     raw: dict[str, Any] = {"parser": {"name": parser}}
@@ -112,9 +112,9 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
                     log: Callable[[str], None] = print, preset: str = "embedded") -> PipelineResult:
     """``preset="tiny"``: a few 64 x 64 episodes and a small, briefly pretrained tower (a smoke
     run of the whole chain in about a minute; the numbers mean nothing)."""
-    from finevln.data.budgets import budget_file, ensure_budgets
-    from finevln.data.reader import open_dataset
-    from finevln.vision.views import TqdmProgress, ensure_vision_tower
+    from finevln.datasets.budgets import budget_file, ensure_budgets
+    from finevln.datasets.reader import open_dataset
+    from finevln.encoders.vision.views import TqdmProgress, ensure_vision_tower
 
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is unknown; known: {', '.join(PRESETS)}")
@@ -131,8 +131,8 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
     try:
         kw: dict[str, Any] = {}
         if preset == "tiny":
-            from finevln.vision.pretrain import PretrainConfig
-            from finevln.vision.tower import VisionTowerConfig
+            from finevln.encoders.vision.pretrain import PretrainConfig
+            from finevln.encoders.vision.tower import VisionTowerConfig
 
             kw = dict(tower_cfg=VisionTowerConfig(width=64, depth=2, heads=4, stem_channels=(16, 32)),
                       cfg=PretrainConfig(num_views=192, val_views=32, epochs=1, batch_size=32, warmup_steps=2))

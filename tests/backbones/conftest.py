@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from finevln.train.data import DataDims
+from finevln.core.batch import DataDims
 
 
 @pytest.fixture(autouse=True)

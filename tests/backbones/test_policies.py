@@ -6,10 +6,10 @@ import torch
 from finevln.backbones import BACKBONES, Backbone, FinePolicy, build_backbone, build_policy
 from finevln.backbones.base import causal_context_mask, real_positions
 from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig
-from finevln.backbones.continuous import relative_waypoints, waypoint_to_motion
-from finevln.backbones.discrete import rebalance_weights
-from finevln.config import ConfigError, from_dict
-from finevln.train.data import random_nav_batch
+from finevln.core.motion import relative_waypoints, waypoint_to_motion
+from finevln.backbones.discrete.modeling import rebalance_weights
+from finevln.core.config import ConfigError, from_dict
+from finevln.train.datasets.base import random_nav_batch
 
 from backbone_helpers import tiny_backbone, tiny_fine
 
@@ -197,13 +197,14 @@ def test_waypoints_and_controller_by_hand():
 
 
 def test_bad_input_is_named(dims):
-    with pytest.raises(ConfigError, match="known backbones: discrete, continuous"):
-        from_dict(BackboneConfig, {"name": "transformer"})
+    from finevln.train.config import ExperimentConfig
+
+    with pytest.raises(ConfigError, match="known backbones: " + ", ".join(sorted(BACKBONES))):
+        from_dict(ExperimentConfig, {"backbone": {"name": "transformer"}})
     with pytest.raises(ConfigError, match="known fields"):
         from_dict(BackboneConfig, {"vlm": {"hidden": 3}})
     with pytest.raises(ConfigError, match="rebalance"):
         DiscreteHeadConfig(rebalance="upsample")
-    assert set(BACKBONES) == {"discrete", "continuous"}
     backbone = build_backbone(tiny_backbone("discrete", chunk=2), dims.feature_dim, dims.grid_hw)
     batch = random_nav_batch(dims, 2, with_fine=False)
     batch.current_features = batch.current_features[:, :5]
@@ -223,7 +224,7 @@ def test_bad_input_is_named(dims):
 
 
 def test_frozen_minilm_word_embeddings_stay_out_of_checkpoints_and_optimizer(dims):
-    from finevln.data.text import load_tokenizer
+    from finevln.encoders.text import load_tokenizer
 
     cfg = tiny_backbone("discrete", text_embedding="minilm_frozen", vocab_size=30522)
     backbone = build_backbone(cfg, dims.feature_dim, dims.grid_hw)
@@ -242,7 +243,7 @@ def test_frozen_minilm_word_embeddings_stay_out_of_checkpoints_and_optimizer(dim
 
 
 def test_contextual_minilm_instruction_states_are_frozen_contextual_and_cached(dims):
-    from finevln.data.text import load_tokenizer
+    from finevln.encoders.text import load_tokenizer
 
     cfg = tiny_backbone("discrete", text_embedding="minilm_contextual", vocab_size=30522)
     backbone = build_backbone(cfg, dims.feature_dim, dims.grid_hw)
@@ -271,7 +272,9 @@ def test_contextual_minilm_instruction_states_are_frozen_contextual_and_cached(d
 
 
 def test_fit_to_data_sets_class_weights_and_waypoint_statistics(dims):
-    from finevln.train.data import SyntheticDataConfig, SyntheticDataset, trajectory_statistics
+    from finevln.core.statistics import trajectory_statistics
+    from finevln.train.config import SyntheticDataConfig
+    from finevln.train.datasets.base import SyntheticDataset
 
     data = SyntheticDataset(SyntheticDataConfig(num_episodes=3, episode_length=10, feature_dim=16, grid=4, text_dim=16),
                             num_slots=3, history_frames=2, chunk=4)

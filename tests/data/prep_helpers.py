@@ -9,8 +9,8 @@ import math
 import numpy as np
 import torch
 
-from finevln.data.episodes import Demonstration, Episode
-from finevln.envs.base import FORWARD_STEP_M, TURN_STEP_DEG, Action, Observation
+from finevln.core.episodes import Demonstration, Episode
+from finevln.core.actions import FORWARD_STEP_M, TURN_STEP_DEG, Action, Observation
 
 F, L, R, S = int(Action.MOVE_FORWARD), int(Action.TURN_LEFT), int(Action.TURN_RIGHT), int(Action.STOP)
 
@@ -122,9 +122,9 @@ def record_demo(env, episode: Episode, actions: list[int] = ROUTE, names: tuple[
 
 
 def tiny_tower(seed: int = 0, width: int = 16):
-    """A random-weight finevln.vision tower on 32 px frames, 8x8 grid, as f_enc."""
-    from finevln.data.teachers import VisionTowerTeacher
-    from finevln.vision.tower import VisionTower, VisionTowerConfig
+    """A random-weight finevln.encoders.vision tower on 32 px frames, 8x8 grid, as f_enc."""
+    from finevln.prepare.teachers import VisionTowerTeacher
+    from finevln.encoders.vision.tower import VisionTower, VisionTowerConfig
 
     torch.manual_seed(seed)
     cfg = VisionTowerConfig(image_size=32, grid=8, width=width, depth=1, heads=2, stem_channels=(4, 8))
@@ -170,33 +170,35 @@ _TEXT: dict = {}
 def minilm():
     """The real MiniLM encoder and tokenizer, loaded once per test session."""
     if not _TEXT:
-        from finevln.data.text import MiniLMTextEncoder, load_tokenizer
+        from finevln.encoders.text import MiniLMTextEncoder, load_tokenizer
 
         _TEXT["encoder"], _TEXT["tokenizer"] = MiniLMTextEncoder(), load_tokenizer()
     return _TEXT["encoder"], _TEXT["tokenizer"]
 
 
 def toy_components(world_model: bool = True, semantic=None):
-    from finevln.data.counterfactuals import SimulatorWorldModel
-    from finevln.data.detection import SimulatorDetector
-    from finevln.data.geometry import DepthGeometryTeacher
-    from finevln.data.parsing import GroundTruthParser
-    from finevln.data.prepare import Components
+    from finevln.prepare.counterfactuals import SimulatorWorldModel
+    from finevln.prepare.detection import SimulatorDetector
+    from finevln.prepare.geometry import DepthGeometryTeacher
+    from finevln.prepare.parsing import GroundTruthParser
+    from finevln.backbones.embedded.processor import EmbeddedProcessor
+    from finevln.prepare.pipeline import Components
 
     encoder, tokenizer = minilm()
     gt = GroundTruthParser()
     return Components(
         parse=lambda ep: gt.parse(ep.instruction, ep), detector=SimulatorDetector(),
         semantic=semantic or tiny_tower(), geometry=DepthGeometryTeacher(), text_encoder=encoder,
-        tokenizer=tokenizer, world_model=SimulatorWorldModel(ToyEnv()) if world_model else None,
+        processor=EmbeddedProcessor(128, tokenizer=tokenizer), world_model=SimulatorWorldModel(ToyEnv()) if world_model else None,
         identities={"parser": "gt-v1"})
 
 
 def miniworld_house(root, hw: tuple[int, int] = (32, 32), seed: int = 3):
     """A real embedded-benchmark house (``finevln.envs``), saved under ``root``, its MiniWorld
     env, an episode starting in room 0 and the entity names (sorted by id, as the env's)."""
-    from finevln.envs import make_env, save_scene
-    from finevln.envs.houses import generate_house
+    from finevln.envs import make_env
+    from finevln.datasets.scenes import save_scene
+    from finevln.envs.miniworld.houses import generate_house
 
     spec = generate_house("h0", seed)
     save_scene(root, spec)

@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from finevln.data.budgets import budget_file, ensure_budgets, load_budget, make_budgets
+from finevln.datasets.budgets import budget_file, ensure_budgets, load_budget, make_budgets
 
 
 def episodes(n_scenes=5, per_scene=(1, 2, 3, 7, 12)):

@@ -1,19 +1,9 @@
 import numpy as np
 import pytest
 
-from finevln.config import ConfigError
-from finevln.data.counterfactuals import (
-    CounterfactualConfig,
-    RolloutContext,
-    SimulatorWorldModel,
-    WorldModel,
-    build_world_model,
-    counterfactual_actions,
-    episode_counterfactual_frames,
-    heading_flip,
-    simulator_redetect,
-)
-from finevln.data.targets import box_patches
+from finevln.core.config import ConfigError
+from finevln.prepare.counterfactuals import CounterfactualConfig, RolloutContext, SimulatorWorldModel, WorldModel, build_world_model, counterfactual_actions, episode_counterfactual_frames, heading_flip, simulator_redetect
+from finevln.prepare.targets import box_patches
 
 from prep_helpers import F, L, R, ROUTE, S, ToyEnv, make_episode, record_demo
 
@@ -132,8 +122,8 @@ def test_config_and_table_errors():
 
 @pytest.mark.sim
 def test_miniworld_world_model_branches_after_divergence(tmp_path):
-    from finevln.data.detection import SimulatorDetector
-    from finevln.data.prepare import detector_redetect
+    from finevln.prepare.detection import SimulatorDetector
+    from finevln.prepare.pipeline import detector_redetect
 
     from prep_helpers import MW_ROUTE, miniworld_house
 

@@ -2,21 +2,10 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.config import ConfigError
-from finevln.data.detection import (
-    Box,
-    DetectionFrame,
-    Detector,
-    DetectorConfig,
-    GroundingDinoDetector,
-    SimulatorDetector,
-    build_caption,
-    build_detector,
-    match_entities,
-    phrase_token_spans,
-)
-from finevln.data.episodes import Demonstration, Episode
-from finevln.envs.base import Observation
+from finevln.core.config import ConfigError
+from finevln.prepare.detection import Box, DetectionFrame, Detector, DetectorConfig, GroundingDinoDetector, SimulatorDetector, build_caption, build_detector, match_entities, phrase_token_spans
+from finevln.core.episodes import Demonstration, Episode
+from finevln.core.actions import Observation
 
 NAMES = ("red box", "blue box", "office chair", "plant")
 
@@ -118,7 +107,7 @@ def tiny_dino(tmp_path_factory):
         from transformers import GroundingDinoImageProcessorPil as ImageProcessor
     except ImportError:  # older transformers
         from transformers import GroundingDinoImageProcessor as ImageProcessor
-    from finevln.data.text import load_tokenizer
+    from finevln.encoders.text import load_tokenizer
 
     torch.manual_seed(0)
     torch.set_num_threads(1)

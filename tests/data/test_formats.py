@@ -10,10 +10,10 @@ import math
 import numpy as np
 import pytest
 
-from finevln.data import lerobot as lr
-from finevln.data.episodes import Episode
-from finevln.data.reader import EpisodeNotFoundError, open_dataset
-from finevln.data.vlnce import build_vocab, episode_record, parse_episode, quaternion_to_yaw, read_split, write_split, yaw_to_quaternion
+from finevln.datasets import lerobot as lr
+from finevln.core.episodes import Episode
+from finevln.datasets.reader import EpisodeNotFoundError, open_dataset
+from finevln.datasets.vlnce import build_vocab, episode_record, parse_episode, quaternion_to_yaw, read_split, write_split, yaw_to_quaternion
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.3, math.pi / 2, -2.5, math.pi - 1e-3])

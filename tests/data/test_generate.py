@@ -9,12 +9,12 @@ import json
 import numpy as np
 import pytest
 
-from finevln.config import ConfigError, from_dict
-from finevln.data import lerobot as lr
-from finevln.data.generate import SPLITS, GenerateConfig, generate_dataset, plan_units, record_path
-from finevln.data.reader import open_dataset
-from finevln.envs import default_success_distance
-from finevln.envs.base import Action
+from finevln.core.config import ConfigError, from_dict
+from finevln.datasets import lerobot as lr
+from finevln.envs.miniworld.generate import SPLITS, GenerateConfig, generate_dataset, plan_units, record_path
+from finevln.datasets.reader import open_dataset
+from finevln.datasets.vlnce import default_success_distance
+from finevln.core.actions import Action
 from finevln.eval.metrics import episode_metrics
 
 pytestmark = pytest.mark.sim
@@ -118,7 +118,7 @@ def test_rerun_resumes_without_redoing_or_tearing(tiny_root, tmp_path, monkeypat
     # simulate an interruption in the middle of that episode: its record and parquet are gone
     record_path(root, victim).unlink()
     parquet.unlink()
-    from finevln.data import generate_worker
+    from finevln.envs.miniworld import generate_worker
 
     calls = []
     real = generate_worker._run

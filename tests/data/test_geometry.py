@@ -2,17 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.config import ConfigError
-from finevln.data.geometry import (
-    DEPTH_CHANNELS,
-    DepthGeometryTeacher,
-    GeometryTeacher,
-    GeometryTeacherConfig,
-    VGGTGeometryTeacher,
-    build_geometry_teacher,
-    vggt_input_size,
-    vggt_tokens_to_grid,
-)
+from finevln.core.config import ConfigError
+from finevln.prepare.geometry import DEPTH_CHANNELS, DepthGeometryTeacher, GeometryTeacher, GeometryTeacherConfig, VGGTGeometryTeacher, build_geometry_teacher, vggt_input_size, vggt_tokens_to_grid
 
 H = W = 48
 K = np.array([[40.0, 0, (W - 1) / 2], [0, 40.0, (H - 1) / 2], [0, 0, 1]])

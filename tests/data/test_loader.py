@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.backbones.continuous import relative_waypoints
-from finevln.data.batch import NavBatch
-from finevln.data.geometry import DepthGeometryTeacher
-from finevln.data.loader import PreparedDataset, collate, collate_with_frames, derangement, relative_trajectory
-from finevln.data.parsing import ParserConfig
-from finevln.data.prepare import PrepareConfig, prepare_split
-from finevln.data.store import SplitStore, read_chunk
-from finevln.data.targets import TargetConfig
-from finevln.data.teachers import CachedTargetProvider, OnlineTargetProvider, TargetProvider
+from finevln.core.motion import relative_waypoints
+from finevln.core.batch import NavBatch
+from finevln.prepare.geometry import DepthGeometryTeacher
+from finevln.train.datasets.store import PreparedDataset, collate, collate_with_frames, derangement
+from finevln.prepare.parsing import ParserConfig
+from finevln.prepare.pipeline import PrepareConfig, prepare_split
+from finevln.prepare.store import SplitStore, read_chunk
+from finevln.prepare.targets import TargetConfig
+from finevln.prepare.teachers import CachedTargetProvider, OnlineTargetProvider, TargetProvider
 
 from prep_helpers import F, L, ToySource, tiny_tower, toy_components, toy_episodes
 
@@ -59,7 +59,7 @@ def test_shapes_and_values(store):
     assert last["stop"] == 1.0 and last["action_chunk"].tolist() == [0, -100, -100, -100, -100]
     assert not last["trajectory_mask"].any()
     # The trainer's collate gives the same batch (the dataset satisfies its NavDataset).
-    from finevln.train.data import collate_samples
+    from finevln.train.datasets.base import collate_samples
     theirs = collate_samples([ds[i] for i in (0, 3, 17, 20, len(ds) - 1)])
     assert torch.equal(theirs.instruction_ids, batch.instruction_ids) and torch.equal(theirs.fine.positive, f.positive)
     # Instruction ids padded with 0 and masked.
@@ -93,12 +93,18 @@ def test_budget_subset(store):
 def test_trajectory_matches_the_policy_convention():
     yaws = np.array([math.pi / 2] * 3 + [math.pi / 2 + math.radians(15)] * 2)
     pos = np.array([[0, 0, 0], [0, 0, -0.25], [0, 0, -0.5], [0, 0, -0.5], [0, 0, -0.5]], float)
-    traj, mask = relative_trajectory(pos, yaws, 0, 6)
+    traj, mask = relative_waypoints(pos, yaws, 0, 6)
     assert np.allclose(traj[:2], [[0.25, 0, 0], [0.5, 0, 0]], atol=1e-6)
     assert np.isclose(traj[2, 2], math.radians(15)) and mask.tolist() == [True] * 4 + [False] * 2
-    ref, ref_mask = relative_waypoints(pos, yaws, 1, 6)
-    got, got_mask = relative_trajectory(pos, yaws, 1, 6)
-    assert np.allclose(got, ref, atol=1e-6) and np.array_equal(got_mask, ref_mask)
+    got, got_mask = relative_waypoints(pos, yaws, 1, 6)
+    for i in range(6):  # each waypoint by hand: the displacement projected on forward and left at t = 1
+        j = 1 + 1 + i
+        if j >= len(pos):
+            assert not got_mask[i] and not got[i].any()
+            continue
+        d = pos[j, [0, 2]] - pos[1, [0, 2]]
+        fwd, left = np.array([math.cos(yaws[1]), -math.sin(yaws[1])]), np.array([-math.sin(yaws[1]), -math.cos(yaws[1])])
+        assert got_mask[i] and np.allclose(got[i], [d @ fwd, d @ left, yaws[j] - yaws[1]], atol=1e-6)
 
 
 def test_shuffled_future_placebo_draws_targets_from_another_episode(store):
@@ -140,7 +146,7 @@ def test_online_targets_equal_cached_targets(store):
 
 
 def test_trainer_store_dataset_reads_it(store):
-    from finevln.train.demos import StoreDataset
+    from finevln.train.datasets.demos import StoreDataset
 
     out, _ = store
     ds = StoreDataset(PreparedDataset(out, "train", num_slots=2, history=3, chunk=4))

@@ -6,24 +6,11 @@ from pathlib import Path
 
 import pytest
 
-from finevln.config import ConfigError
-from finevln.data.episodes import Episode
-from finevln.data.parsing import (
-    PARSERS,
-    CachedParser,
-    GroundTruthParser,
-    LandmarkParser,
-    LLMParser,
-    LLMParserError,
-    ParseCache,
-    ParserConfig,
-    RuleBasedParser,
-    build_parser,
-    head_noun,
-    normalize_phrase,
-)
-from finevln.data.parsing.llm import PROMPT_VERSION, chat_completions_url, parse_answer
-from finevln.data.parsing.metrics import match_in_order, score_parser
+from finevln.core.config import ConfigError
+from finevln.core.episodes import Episode
+from finevln.prepare.parsing import PARSERS, CachedParser, GroundTruthParser, LandmarkParser, LLMParser, LLMParserError, ParseCache, ParserConfig, RuleBasedParser, build_parser, head_noun, normalize_phrase
+from finevln.prepare.parsing.llm import PROMPT_VERSION, chat_completions_url, parse_answer
+from finevln.prepare.parsing.metrics import match_in_order, score_parser
 
 GOLD = Path(__file__).with_name("r2r_landmarks.jsonl")
 

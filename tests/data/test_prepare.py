@@ -4,11 +4,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from finevln.data.counterfactuals import CounterfactualConfig, counterfactual_actions
-from finevln.data.parsing import ParserConfig
-from finevln.data.prepare import PrepareConfig, prepare_split, shard_block
-from finevln.data.store import SplitStore, StoreError, read_chunk
-from finevln.data.targets import TargetConfig, pool_patches
+from finevln.prepare.counterfactuals import CounterfactualConfig, counterfactual_actions
+from finevln.prepare.parsing import ParserConfig
+from finevln.prepare.pipeline import PrepareConfig, prepare_split, shard_block
+from finevln.prepare.store import SplitStore, StoreError, read_chunk
+from finevln.prepare.targets import TargetConfig, pool_patches
 
 from prep_helpers import ToySource, tiny_tower, toy_components, toy_episodes
 
@@ -147,8 +147,8 @@ def test_detector_failure_is_a_counted_skip_and_endpoint_down_aborts(tmp_path):
 
 @pytest.mark.sim
 def test_prepare_on_a_miniworld_house(tmp_path):
-    from finevln.data.counterfactuals import SimulatorWorldModel
-    from finevln.data.store import check_store
+    from finevln.prepare.counterfactuals import SimulatorWorldModel
+    from finevln.prepare.store import check_store
 
     from prep_helpers import MW_ROUTE, miniworld_house, record_demo
 
@@ -176,9 +176,9 @@ def test_cli_config_flags_and_shards(tmp_path, monkeypatch):
     import argparse
 
     from finevln.cli.prepare import add_arguments, build_config, parse_shard
-    from finevln.config import ConfigError
-    from finevln.data.prepare import hashed_config
-    from finevln.config import to_dict
+    from finevln.core.config import ConfigError
+    from finevln.prepare.pipeline import hashed_config
+    from finevln.core.config import to_dict
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -205,8 +205,8 @@ def test_malformed_llm_answer_is_a_counted_skip(tmp_path):
     import json as _json
     import threading
 
-    from finevln.data.parsing import LLMParser
-    from finevln.data.prepare import parse_with
+    from finevln.prepare.parsing import LLMParser
+    from finevln.prepare.pipeline import parse_with
 
     class Garbage(http.server.BaseHTTPRequestHandler):
         def do_POST(self):

@@ -12,9 +12,9 @@ from finevln.cli import main
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    from finevln.data.generate import GenerateConfig, generate_dataset
-    from finevln.vision.pretrain import save_tower
-    from finevln.vision.tower import VisionTower, VisionTowerConfig
+    from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
+    from finevln.encoders.vision.pretrain import save_tower
+    from finevln.encoders.vision.tower import VisionTower, VisionTowerConfig
 
     root = tmp_path_factory.mktemp("tiny")
     generate_dataset(root, GenerateConfig.tiny(), progress=False)
@@ -30,7 +30,7 @@ def _tree(path):
 
 @pytest.mark.sim
 def test_prepare_cli_resumes_checks_and_reads_back(data, tmp_path, capsys):
-    from finevln.data.loader import PreparedDataset, collate
+    from finevln.train.datasets.store import PreparedDataset, collate
 
     out = tmp_path / "store"
     base = ["prepare", "--data", str(data), "--out", str(out), "--split", "train", "--no-progress"]

@@ -4,18 +4,10 @@ import shutil
 import numpy as np
 import pytest
 
-from finevln.data.parsing import ParserConfig
-from finevln.data.prepare import PrepareConfig, prepare_split
-from finevln.data.store import (
-    CHUNK_ARRAYS,
-    SplitStore,
-    StoreError,
-    check_store,
-    chunk_stem,
-    encode_chunk,
-    read_chunk,
-)
-from finevln.data.targets import TargetConfig
+from finevln.prepare.parsing import ParserConfig
+from finevln.prepare.pipeline import PrepareConfig, prepare_split
+from finevln.prepare.store import CHUNK_ARRAYS, SplitStore, StoreError, check_store, chunk_stem, encode_chunk, read_chunk
+from finevln.prepare.targets import TargetConfig
 
 from prep_helpers import ToySource, toy_components, toy_episodes
 

@@ -1,17 +1,8 @@
 import numpy as np
 import pytest
 
-from finevln.config import ConfigError
-from finevln.data.targets import (
-    TargetConfig,
-    box_patches,
-    episode_targets,
-    future_step,
-    implicit_slots,
-    pool_patches,
-    reach_frames,
-    select_future_frames,
-)
+from finevln.core.config import ConfigError
+from finevln.prepare.targets import TargetConfig, box_patches, episode_targets, future_step, implicit_slots, pool_patches, reach_frames, select_future_frames
 
 
 def _visible(n, frames):

@@ -1,15 +1,8 @@
 import pytest
 import torch
 
-from finevln.config import ConfigError
-from finevln.data.text import (
-    MiniLMTextEncoder,
-    TextEncoder,
-    TextEncoderConfig,
-    build_text_encoder,
-    load_tokenizer,
-    load_word_embeddings,
-)
+from finevln.core.config import ConfigError
+from finevln.encoders.text import MiniLMTextEncoder, TextEncoder, TextEncoderConfig, build_text_encoder, load_tokenizer, load_word_embeddings
 
 
 @pytest.fixture(scope="module")

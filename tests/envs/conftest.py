@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from finevln.envs.houses import HouseConfig, generate_house
+from finevln.envs.miniworld.houses import HouseConfig, generate_house
 
 
 @pytest.fixture(scope="session")

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from finevln.data.episodes import Episode
-from finevln.envs import NavEnv
-from finevln.envs.base import Action
-from finevln.envs.grid import OccupancyGrid
-from finevln.envs.scene import DoorwaySpec, EntitySpec, RoomSpec, SceneSpec
+from finevln.core.episodes import Episode
+from finevln.envs.base import NavEnv
+from finevln.core.actions import Action
+from finevln.envs.miniworld.grid import OccupancyGrid
+from finevln.datasets.scenes import DoorwaySpec, EntitySpec, RoomSpec, SceneSpec
 
 pytestmark = pytest.mark.sim
 

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from finevln.config import ConfigError, from_dict
-from finevln.envs.grid import OccupancyGrid, polyline_length, smooth_path, wall_segments
-from finevln.envs.houses import HouseConfig, generate_house
-from finevln.envs.scene import CATEGORIES, SceneSpec, load_scene, save_scene
+from finevln.core.config import ConfigError, from_dict
+from finevln.envs.miniworld.grid import OccupancyGrid, polyline_length, smooth_path, wall_segments
+from finevln.envs.miniworld.houses import HouseConfig, generate_house
+from finevln.datasets.scenes import CATEGORIES, SceneSpec, load_scene, save_scene
 
 
 def test_house_is_seeded_and_valid(small_house):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from finevln.envs.scene import CATEGORIES
-from finevln.envs.views import NUM_SEMANTIC_CLASSES, SEMANTIC_CLASSES, sample_random_views
+from finevln.datasets.scenes import CATEGORIES
+from finevln.envs.miniworld.views import NUM_SEMANTIC_CLASSES, SEMANTIC_CLASSES, sample_random_views
 
 
 def test_class_table():
@@ -47,7 +47,7 @@ def test_topdown_draws_rooms_landmarks_and_paths(small_house):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from finevln.envs.topdown import draw_topdown
+    from finevln.envs.miniworld.topdown import draw_topdown
 
     fig, ax = plt.subplots()
     lm = [e.entity_id for e in small_house.landmarks()[:2]]

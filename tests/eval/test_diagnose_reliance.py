@@ -7,7 +7,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from finevln.train.data import SyntheticDataConfig, SyntheticDataset
+from finevln.train.config import SyntheticDataConfig
+from finevln.train.datasets.base import SyntheticDataset
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "diagnose_policy.py"
 

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.sim
 
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory):
-    from finevln.data.generate import GenerateConfig, generate_dataset
+    from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
 
     root = tmp_path_factory.mktemp("evaldata")
     generate_dataset(root, GenerateConfig.tiny(val_unseen_episodes_per_house=3), progress=False)
@@ -92,7 +92,7 @@ def test_unknown_split_and_bad_checkpoint_are_clear(tiny_root, tmp_path, capsys)
 
 
 def _episodes(root: Path, split: str = "val_unseen"):
-    from finevln.data.reader import open_dataset
+    from finevln.datasets.reader import open_dataset
 
     return open_dataset(root, split).episodes
 

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from finevln.config import ConfigError
+from finevln.core.config import ConfigError
 from finevln.eval.reproduce import known_experiments, load_row, load_spec
 
 ROOT = Path(__file__).resolve().parents[2] / "experiments"
@@ -63,7 +63,7 @@ def test_summary_rows_from_several_processes_are_merged(tmp_path):
     import multiprocessing as mp
 
     from finevln.eval.reproduce import add_summary_row
-    from finevln.utils.io import read_json
+    from finevln.core.io import read_json
 
     path = tmp_path / "summary.json"
     ctx = mp.get_context("fork")

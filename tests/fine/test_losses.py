@@ -7,13 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from finevln.fine.losses import (
-    counterfactual_frame_indices,
-    explicit_loss,
-    implicit_infonce,
-    infonce_negative_mask,
-    pool_region,
-)
+from finevln.fine.losses import counterfactual_frame_indices, explicit_loss, implicit_infonce, infonce_negative_mask, pool_region
 
 torch.set_num_threads(1)
 

@@ -4,7 +4,7 @@ a tiny random-weight Hugging Face Llama."""
 import pytest
 import torch
 
-from finevln.data.batch import FineTargets
+from finevln.core.batch import FineTargets
 from finevln.fine import FineConfig, FineInference, FineModule
 
 torch.set_num_threads(1)
@@ -252,7 +252,7 @@ def test_standardized_targets_make_lexp_invariant_to_teacher_scale():
 
 
 def test_teacher_statistics_come_from_valid_future_patches_only():
-    from finevln.train.data import teacher_statistics
+    from finevln.core.statistics import teacher_statistics
 
     g = torch.Generator().manual_seed(0)
     samples = []

@@ -2,7 +2,7 @@
 
 import pytest
 
-from finevln.config import ConfigError, from_dict
+from finevln.core.config import ConfigError, from_dict
 from finevln.fine import FineConfig, loss_weights, uses_counterfactuals
 
 

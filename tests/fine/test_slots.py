@@ -3,12 +3,7 @@
 import pytest
 import torch
 
-from finevln.fine.geometry import (
-    box_encoding_dim,
-    boxes_to_patch_mask,
-    patch_boxes,
-    sinusoidal_box_encoding,
-)
+from finevln.fine.geometry import box_encoding_dim, boxes_to_patch_mask, patch_boxes, sinusoidal_box_encoding
 from finevln.fine.implicit import QueryPool
 from finevln.fine.slots import LandmarkSlots, LocationToken, ObjectAwareEncoder, pack_landmarks
 

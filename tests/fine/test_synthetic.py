@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from finevln.data.batch import FineTargets
+from finevln.core.batch import FineTargets
 from finevln.fine import FineConfig, FineModule, boxes_to_patch_mask, for_multihead_attention, pool_region
 
 B, S, H, DT, DF, DS, DG, GRID = 16, 2, 32, 8, 16, 16, 8, (4, 4)

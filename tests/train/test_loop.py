@@ -4,10 +4,11 @@ import json
 import pytest
 import torch
 
-from finevln.config import ConfigError
+from finevln.core.config import ConfigError
 from finevln.train.checkpoint import latest_checkpoint
 from finevln.train.config import load_experiment
-from finevln.train.data import SyntheticDataConfig, SyntheticDataset, collate_samples
+from finevln.train.config import SyntheticDataConfig
+from finevln.train.datasets.base import SyntheticDataset, collate_samples
 from finevln.train.loop import BatchStream, NonFiniteLossError, lr_factor, train
 from finevln.train.distributed import DistInfo
 
@@ -114,7 +115,11 @@ def test_data_shapes_disagreeing_with_the_config_are_refused(tmp_path):
     with pytest.raises(ConfigError, match="known data sources"):
         tiny(tmp_path, "data.source=lmdb")
     with pytest.raises(ConfigError, match="lr_vision"):
-        tiny(tmp_path, "train.lr_vision=1e-5")
+        tiny(tmp_path, "train.lr_vision=-1")
+    # the embedded policies have no trainable vision encoder: a vision rate is refused when the
+    # optimiser is built from the backbone's own parameter groups
+    with pytest.raises(ConfigError, match="lr_vision=1e-05: the discrete backbone has no trainable vision encoder"):
+        train(tiny(tmp_path, "train.lr_vision=1e-5"), resume=False)
 
 
 def test_synthetic_samples_collate_into_a_navbatch():

@@ -16,13 +16,13 @@ MOTION = {0: None, 1: (0.25, 0.0), 2: (0.0, math.radians(15)), 3: (0.0, -math.ra
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    from finevln.data.generate import GenerateConfig, generate_dataset
-    from finevln.data.reader import open_dataset
-    from finevln.envs.houses import HouseConfig
-    from finevln.envs.routes import RouteConfig
-    from finevln.vision.pretrain import PretrainConfig
-    from finevln.vision.tower import VisionTowerConfig
-    from finevln.vision.views import ensure_vision_tower
+    from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
+    from finevln.datasets.reader import open_dataset
+    from finevln.envs.miniworld.houses import HouseConfig
+    from finevln.envs.miniworld.routes import RouteConfig
+    from finevln.encoders.vision.pretrain import PretrainConfig
+    from finevln.encoders.vision.tower import VisionTowerConfig
+    from finevln.encoders.vision.views import ensure_vision_tower
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("embedded")
@@ -44,7 +44,7 @@ def world(tmp_path_factory):
 
 def overfit(world, tmp_path, name, steps, fine=False, episodes=None, batch_size=32):
     from finevln.train.config import load_experiment
-    from finevln.train.demos import DemonstrationDataset
+    from finevln.train.datasets.demos import DemonstrationDataset
     from finevln.train.loop import train
 
     root, tower, demos = world
@@ -71,7 +71,7 @@ def replay(run_dir, world, episodes=None, teacher_forced=False):
     env executes the expert's action whatever the agent said (the agent still keeps its own
     history of rendered frames)."""
     from finevln.envs import make_env
-    from finevln.train.agent import PolicyAgent
+    from finevln.eval.agent import PolicyAgent
 
     root, _tower, demos = world
     demos = demos if episodes is None else [demos[i] for i in episodes]
@@ -136,7 +136,7 @@ def test_fine_trains_on_real_targets_and_acts_through_its_export(world, tmp_path
     assert data.dims.has_fine_targets and result.last["w_e"] > 0
     assert math.isfinite(result.last["L_exp"]) and result.last["L_exp"] > 0 and math.isfinite(result.last["L_imp"])
     from finevln.fine.module import FineInference
-    from finevln.train.agent import PolicyAgent
+    from finevln.eval.agent import PolicyAgent
 
     agent = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=world[0] / "vision_tower")
     assert isinstance(agent.policy.fine, FineInference)  # no SGAD, no P_imp at inference
@@ -146,10 +146,10 @@ def test_fine_trains_on_real_targets_and_acts_through_its_export(world, tmp_path
 def test_training_reads_the_prepared_store_under_a_budget(world, tmp_path):
     """``data.source=store``: prepare the tiny train split, draw the budgets next to the data,
     train FINE from the store for a few steps (the loader's samples and collate)."""
-    from finevln.config import from_dict
-    from finevln.data.budgets import budget_file, load_budget
-    from finevln.data.prepare import PrepareConfig, build_components, prepare_split
-    from finevln.data.reader import open_dataset
+    from finevln.core.config import from_dict
+    from finevln.datasets.budgets import budget_file, load_budget
+    from finevln.prepare.pipeline import PrepareConfig, build_components, prepare_split
+    from finevln.datasets.reader import open_dataset
     from finevln.train.config import load_experiment
     from finevln.train.loop import train
 
@@ -179,7 +179,7 @@ def test_detector_at_inference_feeds_the_location_token(world, tmp_path):
     test time, the same boxes prepare gives training (here: the demonstration's visible boxes);
     by default (the paper) the agent feeds no boxes."""
     from finevln.envs import make_env
-    from finevln.train.agent import PolicyAgent
+    from finevln.eval.agent import PolicyAgent
 
     root, _tower, demos = world
     result, _ = overfit(world, tmp_path, "discrete", steps=2, fine=True)

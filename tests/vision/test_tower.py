@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.config import ConfigError
-from finevln.vision.pretrain import PretrainConfig, cached_tower, data_hash, patch_targets, pretrain_tower, save_tower
-from finevln.vision.tower import VisionTower, VisionTowerConfig, load_vision_tower
+from finevln.core.config import ConfigError
+from finevln.encoders.vision.pretrain import PretrainConfig, cached_tower, data_hash, patch_targets, pretrain_tower, save_tower
+from finevln.encoders.vision.tower import VisionTower, VisionTowerConfig, load_vision_tower
 
 TINY = VisionTowerConfig(image_size=32, grid=4, width=32, depth=1, heads=4, stem_channels=(8, 16), num_classes=4)
 COLOURS = np.array([[200, 40, 40], [40, 200, 40], [40, 40, 200], [200, 200, 40]], np.uint8)

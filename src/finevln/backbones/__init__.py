@@ -8,13 +8,20 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from finevln.backbones.base import Backbone, Context
-from finevln.backbones.continuous import ContinuousPolicy
-from finevln.backbones.discrete import DiscretePolicy
+from finevln.backbones.base import Backbone, Context, Processor
+from finevln.backbones.embedded.processor import EmbeddedProcessor
+from finevln.backbones.continuous.modeling import ContinuousPolicy
+from finevln.backbones.discrete.modeling import DiscretePolicy
 from finevln.backbones.policy import FinePolicy, PolicyOutput
 
 if TYPE_CHECKING:
     from finevln.backbones.config import BackboneConfig
+
+# Processors by name (episode + observation -> a backbone's inputs); a prepared store records
+# which one made its instruction ids (prepare.processor).
+PROCESSORS: dict[str, type] = {
+    "embedded": EmbeddedProcessor,  # MiniLM WordPiece ids + f_enc features (both embedded policies)
+}
 
 BACKBONES: dict[str, type] = {
     "discrete": DiscretePolicy,  # NaVILA class: STOP / FORWARD / LEFT / RIGHT
@@ -24,7 +31,7 @@ BACKBONES: dict[str, type] = {
 
 def build_backbone(cfg: "BackboneConfig", feature_dim: int, grid_hw: tuple[int, int]):
     if cfg.name not in BACKBONES:
-        raise ValueError(f"unknown backbone {cfg.name!r}; known backbones: {', '.join(BACKBONES)}")
+        raise ValueError(f"unknown backbone {cfg.name!r}; known backbones: {', '.join(sorted(BACKBONES))}")
     return BACKBONES[cfg.name](cfg, feature_dim, tuple(grid_hw))
 
 
@@ -42,5 +49,5 @@ def build_policy(cfg: "BackboneConfig", fine_cfg, *, feature_dim: int, grid_hw: 
     return FinePolicy(backbone, fine)
 
 
-__all__ = ["BACKBONES", "Backbone", "Context", "ContinuousPolicy", "DiscretePolicy", "FinePolicy",
+__all__ = ["BACKBONES", "PROCESSORS", "Backbone", "Context", "EmbeddedProcessor", "Processor", "ContinuousPolicy", "DiscretePolicy", "FinePolicy",
            "PolicyOutput", "build_backbone", "build_policy"]

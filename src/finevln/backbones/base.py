@@ -16,8 +16,16 @@ Eq. (fine_action): a_t ~ D_theta(. | h_t, E~exp_t, e~imp_t). A backbone therefor
    action head D_theta, conditioned on h_t and, when FINE is attached, on the processed FINE
    tokens; with ``fine_tokens=None`` it sees only h_t (the plain backbone).
 
-A real VLM adapter implements the same five methods; nothing in ``FinePolicy`` or the
-trainer depends on which backbone it drives.
+5. what is backbone-specific around the model: ``action_chunk(cfg)`` (C of the batch),
+   ``extend_positions`` (how FINE's S + 1 tokens extend the position ids: (B, L) for 1-D
+   rotary models, (3, B, L) for Qwen2.5-VL's multimodal rotary index), ``to_command`` (the
+   head's decision -> an environment command), ``parameter_groups`` ("lm", and "vision" for a
+   trainable vision encoder, each with its own learning rate) and ``processor(cfg)`` (episode +
+   observation -> inputs: tokenizer, frame encoding, the f_enc that gives FINE's semantic targets).
+
+A real VLM adapter implements the same methods; nothing in ``FinePolicy``, the trainer, the
+preparation pipeline or the agent depends on which backbone it drives (no ``if name == ...``
+outside the ``BACKBONES`` table).
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
-from finevln.data.batch import NavBatch
+from finevln.core.batch import NavBatch
 
 
 @dataclass
@@ -74,6 +82,39 @@ class Backbone(Protocol):
     def act(self, h_t: torch.Tensor, fine_tokens: torch.Tensor | None) -> Any:
         """Inference-time decision from the head (see each backbone)."""
 
+    @classmethod
+    def action_chunk(cls, cfg: Any) -> int:
+        """C, the number of future actions / waypoints the head is trained on (a ``BackboneConfig``)."""
+
+    @classmethod
+    def processor(cls, cfg: Any, **kwargs: Any) -> "Processor":
+        """The processor for this backbone's inputs (``kwargs``: tokenizer, tower, ...)."""
+
+    def extend_positions(self, position_ids: torch.Tensor, extra: int) -> torch.Tensor:
+        """Position ids for ``extra`` tokens appended after the context."""
+
+    def to_command(self, decision: Any) -> "int | tuple[float, float, bool]":
+        """``act``'s output for one sample -> a discrete ``Action`` id for ``NavEnv.step`` or
+        ``(forward_m, turn_rad, stop)`` for ``NavEnv.move``."""
+
+    def parameter_groups(self) -> dict[str, list[torch.nn.Parameter]]:
+        """Trainable parameters by learning-rate group: "lm" (everything trained at lr_lm) and,
+        for a backbone with a trainable vision encoder, "vision" (lr_vision; 0 freezes it)."""
+
+
+@runtime_checkable
+class Processor(Protocol):
+    """Episode + observation -> a backbone's inputs. Preparation, the in-memory data source and
+    the agent call it, so what training sees and what the agent feeds cannot drift apart."""
+
+    name: str
+    tokenizer_identity: str  # recorded in the prepared store; a store of another processor is refused
+
+    def instruction_ids(self, instruction: str) -> list[int]: ...
+
+    def frame_features(self, rgb: Any) -> torch.Tensor:
+        """(N, H, W, 3) uint8 -> (N, Np, Df) features the backbone reads (f_enc for the embedded ones)."""
+
 
 def causal_context_mask(valid: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(B, L) bool real-token mask -> (B, 1, L, L) additive causal mask with padding.
@@ -97,7 +138,16 @@ def real_positions(valid: torch.Tensor) -> torch.Tensor:
 
 
 def extend_positions(position_ids: torch.Tensor, extra: int) -> torch.Tensor:
-    """Positions for ``extra`` tokens appended after the context: continue after the last."""
-    last = position_ids.max(dim=1, keepdim=True).values
+    """Positions for ``extra`` tokens appended after the context, placed as text positions:
+    continue after the largest position of each sample. (B, L) -> (B, L + extra); a
+    multimodal rotary index (3, B, L) (Qwen2.5-VL's temporal / height / width) -> (3, B, L + extra),
+    the three components equal on the new tokens as on any text token."""
     steps = torch.arange(1, extra + 1, device=position_ids.device, dtype=position_ids.dtype)
-    return torch.cat([position_ids, last + steps[None]], dim=1)
+    if position_ids.ndim == 2:
+        last = position_ids.max(dim=1, keepdim=True).values  # (B, 1)
+        return torch.cat([position_ids, last + steps[None]], dim=1)
+    if position_ids.ndim == 3:
+        last = position_ids.amax(dim=(0, 2))  # (B,)
+        new = (last[:, None] + steps[None]).unsqueeze(0).expand(position_ids.shape[0], -1, -1)
+        return torch.cat([position_ids, new], dim=2)
+    raise ValueError(f"position ids of shape {tuple(position_ids.shape)}: expected (B, L) or (3, B, L)")

@@ -15,8 +15,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from finevln.backbones.base import Backbone, extend_positions
-from finevln.data.batch import NavBatch
+from finevln.backbones.base import Backbone
+from finevln.core.batch import NavBatch
 
 
 @dataclass
@@ -53,7 +53,7 @@ class FinePolicy(nn.Module):
         n = tokens.shape[1]
         inputs = torch.cat([ctx.inputs_embeds, tokens.to(ctx.inputs_embeds.dtype)], dim=1)
         mask = self.fine.extend_attention_mask(ctx.mask4d)  # token isolation, (B, 1, Lc+n, Lc+n)
-        hidden = self.backbone.run_lm(inputs, mask, extend_positions(ctx.position_ids, n))
+        hidden = self.backbone.run_lm(inputs, mask, self.backbone.extend_positions(ctx.position_ids, n))
         context_hidden, fine_hidden = hidden[:, : ctx.length], hidden[:, ctx.length :]
         return self.backbone.query_states(context_hidden, ctx), fine_hidden
 
@@ -75,16 +75,17 @@ class FinePolicy(nn.Module):
         return self.backbone.act(h_t, fine_tokens, **kwargs)
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
-        """Trainable parameters by learning-rate group: "lm" (the backbone) and "fine" (FINE's
-        modules and the head's FINE readout). The frozen vision tower is not part of the policy."""
-        fine_ids = set()
-        if self.fine is not None:
-            fine_ids |= {id(p) for p in self.fine.parameters()}
+        """Trainable parameters by learning-rate group: the backbone's own groups ("lm", and
+        "vision" where it has a trainable vision encoder) and "fine" (FINE's modules and the
+        head's FINE readout, which the backbone owns but trains at FINE's rate)."""
         readout = getattr(self.backbone, "fine_readout", None)
-        if readout is not None:
-            fine_ids |= {id(p) for p in readout.parameters()}
-        groups: dict[str, list[nn.Parameter]] = {"lm": [], "fine": []}
-        for p in self.parameters():
-            if p.requires_grad:
-                groups["fine" if id(p) in fine_ids else "lm"].append(p)
+        readout_ids = {id(p) for p in readout.parameters()} if readout is not None else set()
+        groups: dict[str, list[nn.Parameter]] = {}
+        fine: list[nn.Parameter] = []
+        for name, params in self.backbone.parameter_groups().items():
+            groups[name] = [p for p in params if id(p) not in readout_ids]
+            fine += [p for p in params if id(p) in readout_ids]
+        if self.fine is not None:
+            fine += [p for p in self.fine.parameters() if p.requires_grad]
+        groups["fine"] = fine
         return groups

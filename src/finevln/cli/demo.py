@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from finevln.pipeline import ensure_pipeline
     from finevln.train.config import load_experiment
     from finevln.train.loop import train
-    from finevln.utils.io import atomic_write_json, atomic_write_text
+    from finevln.core.io import atomic_write_json, atomic_write_text
 
     started = time.time()
     tiny = getattr(args, "preset", "embedded") == "tiny"
@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     configs = {}
     from dataclasses import replace
 
-    from finevln.config import config_hash, to_dict
+    from finevln.core.config import config_hash, to_dict
 
     for name, extra in methods.items():
         cfg = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
 def _train_one(cfg_dict: dict, threads: int) -> dict:
     import torch
 
-    from finevln.config import from_dict
+    from finevln.core.config import from_dict
     from finevln.train.config import ExperimentConfig
     from finevln.train.loop import train
 
@@ -141,7 +141,7 @@ def _train_all(configs: dict, parallel: bool) -> dict[str, dict]:
     follows the runs' metrics.csv. A rerun resumes each from its last checkpoint."""
     from dataclasses import replace
 
-    from finevln.config import to_dict
+    from finevln.core.config import to_dict
 
     if not parallel or len(configs) < 2:
         return {name: _train_one(to_dict(cfg), 0) for name, cfg in configs.items()}

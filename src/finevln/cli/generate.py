@@ -22,8 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace):
-    from finevln.config import _deep_merge, apply_overrides, from_dict, load_yaml, to_dict
-    from finevln.data.generate import PRESETS, GenerateConfig
+    from finevln.core.config import _deep_merge, apply_overrides, from_dict, load_yaml, to_dict
+    from finevln.envs.miniworld.generate import PRESETS, GenerateConfig
 
     data = to_dict(PRESETS[args.preset]())
     if args.config:
@@ -33,8 +33,8 @@ def build_config(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from finevln.config import ConfigError
-    from finevln.data.generate import generate_dataset
+    from finevln.core.config import ConfigError
+    from finevln.envs.miniworld.generate import generate_dataset
 
     try:
         cfg = build_config(args)

@@ -53,8 +53,8 @@ def parse_shard(text: str | None) -> tuple[int, int]:
 
 
 def build_config(args: argparse.Namespace):
-    from finevln.config import apply_overrides, from_dict, load_yaml
-    from finevln.data.prepare import PrepareConfig
+    from finevln.core.config import apply_overrides, from_dict, load_yaml
+    from finevln.prepare.pipeline import PrepareConfig
 
     data: dict = {}
     if args.config:
@@ -76,7 +76,7 @@ def build_config(args: argparse.Namespace):
 
 
 def _check(store: str) -> int:
-    from finevln.data.store import check_store
+    from finevln.prepare.store import check_store
 
     results = check_store(store)
     bad = 0
@@ -98,9 +98,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.data or not args.out:
         print("finevln prepare: --data and --out are required (or --check STORE)", file=sys.stderr)
         return 2
-    from finevln.config import ConfigError
-    from finevln.data.prepare import build_components, prepare_split
-    from finevln.data.store import StoreError
+    from finevln.core.config import ConfigError
+    from finevln.prepare.pipeline import build_components, prepare_split
+    from finevln.prepare.store import StoreError
 
     try:
         config = build_config(args)
@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as e:
         print(f"finevln prepare: {e}", file=sys.stderr)
         return 2
-    from finevln.data.reader import open_dataset
+    from finevln.datasets.reader import open_dataset
 
     summary = {}
     env = None

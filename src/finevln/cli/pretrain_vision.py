@@ -27,10 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from finevln.config import ConfigError
-    from finevln.vision.pretrain import PretrainConfig
-    from finevln.vision.tower import VisionTowerConfig
-    from finevln.vision.views import TqdmProgress, ensure_vision_tower
+    from finevln.core.config import ConfigError
+    from finevln.encoders.vision.pretrain import PretrainConfig
+    from finevln.encoders.vision.tower import VisionTowerConfig
+    from finevln.encoders.vision.views import TqdmProgress, ensure_vision_tower
 
     try:
         cfg = PretrainConfig()

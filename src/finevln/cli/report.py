@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from finevln.eval.report import write_report
-    from finevln.utils.io import read_json
+    from finevln.core.io import read_json
 
     for d in args.results:
         path = Path(d) / "summary.json"

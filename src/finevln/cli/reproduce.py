@@ -49,7 +49,7 @@ def _job(kwargs: dict, job: int) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from finevln.config import ConfigError
+    from finevln.core.config import ConfigError
     from finevln.eval.reproduce import known_experiments, run_experiment
 
     if not args.experiment:

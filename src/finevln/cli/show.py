@@ -29,10 +29,10 @@ def render_episode(data_root: str | Path, split: str, episode_id: str | None, ou
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    from finevln.data.reader import open_dataset
-    from finevln.envs import default_success_distance
-    from finevln.envs.topdown import draw_topdown, entity_colour
-    from finevln.utils.io import atomic_path
+    from finevln.datasets.reader import open_dataset
+    from finevln.datasets.vlnce import default_success_distance
+    from finevln.envs.miniworld.topdown import draw_topdown, entity_colour
+    from finevln.core.io import atomic_path
 
     if frames < 1:
         raise ValueError(f"--frames must be >= 1, got {frames}")

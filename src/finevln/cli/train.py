@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from finevln.config import ConfigError, to_dict
+    from finevln.core.config import ConfigError, to_dict
     from finevln.train.config import load_experiment
 
     try:

@@ -1,58 +1,45 @@
-"""Navigation environments: the ``NavEnv`` protocol (``base``) and the embedded benchmark,
-procedural MiniWorld houses built from JSON scene specs (``scene``, ``houses``,
-``miniworld_env``), its shortest-path expert and instruction generator, random views for the
-vision tower and top-down drawing.
+"""Navigation environments: the ``NavEnv`` protocol (``base``) and ``ENVS``, the one table of
+environments (name -> class). ``make_env`` builds one by name for every caller (the evaluator,
+preparation's simulator world model, the vision tower's views, the generator).
+
+- ``miniworld``: the embedded benchmark (``envs/miniworld/``: procedural MiniWorld houses,
+  their shortest-path expert, instruction generator, random views and generator).
 
 Importing this package does not start OpenGL; the first env does.
 """
 
 from __future__ import annotations
 
-import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from finevln.envs.base import Action, NavEnv, Observation
-from finevln.envs.miniworld_env import EnvConfig, EnvState, MiniWorldNavEnv, camera_intrinsics, camera_pose, make_env
-from finevln.envs.scene import SceneSpec, load_scene, save_scene
-from finevln.envs.topdown import draw_topdown
-from finevln.envs.views import NUM_SEMANTIC_CLASSES, SEMANTIC_CLASSES, sample_random_views
+from finevln.core.config import ConfigError
+from finevln.envs.base import NavEnv
+from finevln.envs.miniworld.env import MiniWorldNavEnv
 
-# The embedded houses' success threshold (README, "Benchmark"): rooms are 3.6-5.6 m wide, so
-# VLN-CE's 3.0 m would accept stopping almost anywhere in the goal's room or the next one.
-EMBEDDED_SUCCESS_DISTANCE = 1.5
-VLNCE_SUCCESS_DISTANCE = 3.0  # R2R-CE / RxR-CE
+ENVS: dict[str, type] = {
+    "miniworld": MiniWorldNavEnv,  # the embedded benchmark (offline, EGL)
+}
 
 
-def default_success_distance(data_root: str | Path) -> float:
-    """The threshold a data root was made for: ``dataset.json``'s ``success_distance`` (the
-    generator writes it), else VLN-CE's 3.0 m."""
-    meta = Path(data_root) / "dataset.json"
-    if meta.exists():
-        try:
-            return float(json.loads(meta.read_text())["success_distance"])
-        except (KeyError, ValueError, TypeError) as e:
-            raise ValueError(f"{meta}: no valid 'success_distance' ({e})") from e
-    return VLNCE_SUCCESS_DISTANCE
+@dataclass(frozen=True)
+class EnvSection:
+    """The ``env:`` section of an experiment config: which environment evaluates the policy."""
+
+    name: str = "miniworld"  # a key of ENVS
+
+    def __post_init__(self) -> None:
+        if self.name not in ENVS:
+            raise ConfigError(f"env.name={self.name!r} is unknown; known environments: {', '.join(sorted(ENVS))}")
 
 
-__all__ = [
-    "Action",
-    "EMBEDDED_SUCCESS_DISTANCE",
-    "EnvConfig",
-    "EnvState",
-    "NUM_SEMANTIC_CLASSES",
-    "SEMANTIC_CLASSES",
-    "MiniWorldNavEnv",
-    "NavEnv",
-    "Observation",
-    "SceneSpec",
-    "VLNCE_SUCCESS_DISTANCE",
-    "camera_intrinsics",
-    "camera_pose",
-    "default_success_distance",
-    "draw_topdown",
-    "load_scene",
-    "make_env",
-    "sample_random_views",
-    "save_scene",
-]
+def make_env(data_root: str | Path | None = None, *, name: str = "miniworld", **kwargs: Any) -> NavEnv:
+    """An environment of ``ENVS[name]`` over the episodes and scenes under ``data_root``;
+    ``kwargs`` are the env's own options (e.g. ``width``, ``height``, ``max_steps``)."""
+    if name not in ENVS:
+        raise ConfigError(f"unknown environment {name!r}; known environments: {', '.join(sorted(ENVS))}")
+    return ENVS[name].from_data_root(data_root, **kwargs)
+
+
+__all__ = ["ENVS", "EnvSection", "NavEnv", "make_env"]

@@ -27,8 +27,8 @@ from typing import Any, Iterable, Protocol
 
 import numpy as np
 
-from finevln.envs.base import Action, Observation
-from finevln.utils.io import atomic_write_json
+from finevln.core.actions import Action, Observation
+from finevln.core.io import atomic_write_json
 
 
 class Agent(Protocol):
@@ -57,7 +57,7 @@ class AgentSpec:
 
     def build(self, data_root: str, split: str) -> Agent:
         if self.kind == "checkpoint":
-            from finevln.train.agent import PolicyAgent
+            from finevln.eval.agent import PolicyAgent
 
             return PolicyAgent.from_checkpoint(self.path, device=self.device,
                                                detector_at_inference=self.detector_at_inference)
@@ -70,7 +70,7 @@ class ExpertAgent:
     """Replays the demonstration's actions (the benchmark's shortest-path expert)."""
 
     def __init__(self, data_root: str, split: str):
-        from finevln.data.reader import open_dataset
+        from finevln.datasets.reader import open_dataset
 
         self._dataset = open_dataset(data_root, split)
         self._actions: list[int] = []
@@ -187,7 +187,7 @@ def _worker_init(data_root: str, split: str, spec: AgentSpec, env_kwargs: dict[s
     import torch
 
     torch.set_num_threads(1)
-    from finevln.data.reader import open_dataset
+    from finevln.datasets.reader import open_dataset
     from finevln.envs import make_env
 
     _WORKER["dataset"] = open_dataset(data_root, split)
@@ -266,8 +266,8 @@ def evaluate(
 ) -> dict[str, Any]:
     """Evaluate ``spec`` on ``split``; returns (and writes) the aggregate of this rank's
     episodes, or of all ranks' once every rank's file is complete (rank 0 writes it)."""
-    from finevln.data.reader import open_dataset
-    from finevln.envs import default_success_distance
+    from finevln.datasets.reader import open_dataset
+    from finevln.datasets.vlnce import default_success_distance
 
     rank = int(os.environ.get("RANK", 0)) if rank is None else rank
     world_size = int(os.environ.get("WORLD_SIZE", 1)) if world_size is None else world_size
@@ -290,7 +290,7 @@ def evaluate(
         "exact_dtw": settings.exact_dtw})
     previous = read_jsonl(results_path)
     if results_path.exists():  # drop a torn last line so new records start on a fresh line
-        from finevln.utils.io import atomic_write_text
+        from finevln.core.io import atomic_write_text
 
         atomic_write_text(results_path, "".join(json.dumps(r) + "\n" for r in previous))
     done = {r["episode_id"] for r in previous}

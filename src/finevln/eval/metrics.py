@@ -1,7 +1,7 @@
 """VLN-CE metrics as VLN-CE / habitat-lab compute them (FACTS.md), as pure functions.
 
 d is the geodesic distance to the goal; ``success_distance`` (d_th) is 3.0 m on R2R-CE and
-``finevln.envs.EMBEDDED_SUCCESS_DISTANCE`` on the embedded houses.
+``finevln.envs.miniworld.EMBEDDED_SUCCESS_DISTANCE`` on the embedded houses.
 
 - NE: d at the end of the episode.
 - SR: the agent called STOP and d < d_th (strict).
@@ -21,38 +21,20 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from finevln.core.motion import as_path, moved_points
+
 METRIC_KEYS = ("NE", "OS", "SR", "SPL", "nDTW", "sDTW", "path_length")
-
-
-def _as_path(points: Any, name: str) -> np.ndarray:
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3 or len(arr) == 0:
-        raise ValueError(f"{name} must be a non-empty (N, 3) array of [x, y, z] points, got shape {arr.shape}")
-    return arr
-
-
-def moved_points(path: Any) -> np.ndarray:
-    """Keep a point only when it differs from the last kept one (VLN-CE's nDTW rule)."""
-    p = _as_path(path, "path")
-    keep = np.ones(len(p), dtype=bool)
-    last = p[0]
-    for i in range(1, len(p)):
-        if np.array_equal(p[i], last):
-            keep[i] = False
-        else:
-            last = p[i]
-    return p[keep]
 
 
 def path_length(path: Any) -> float:
     """Summed Euclidean displacement between consecutive points."""
-    p = _as_path(path, "path")
+    p = as_path(path, "path")
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
 def dtw_exact(a: Any, b: Any) -> float:
     """Exact dynamic time warping cost with Euclidean point distance (anti-diagonal DP)."""
-    a, b = _as_path(a, "a"), _as_path(b, "b")
+    a, b = as_path(a, "a"), as_path(b, "b")
     n, m = len(a), len(b)
     cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
     acc = np.full((n + 1, m + 1), np.inf)
@@ -73,7 +55,7 @@ def dtw_fast(a: Any, b: Any, radius: int = 1) -> float:
         raise ImportError("exact_dtw=False needs the fastdtw package (pip install 'finevln[fastdtw]')") from e
     from scipy.spatial.distance import euclidean
 
-    distance, _ = fastdtw(_as_path(a, "a"), _as_path(b, "b"), radius=radius, dist=euclidean)
+    distance, _ = fastdtw(as_path(a, "a"), as_path(b, "b"), radius=radius, dist=euclidean)
     return float(distance)
 
 
@@ -82,7 +64,7 @@ def ndtw(agent_path: Any, reference_path: Any, success_distance: float = 3.0, ex
     if success_distance <= 0:
         raise ValueError(f"success_distance must be > 0, got {success_distance}")
     p = moved_points(agent_path)
-    r = _as_path(reference_path, "reference_path")
+    r = as_path(reference_path, "reference_path")
     d = dtw_exact(p, r) if exact_dtw else dtw_fast(p, r)
     return float(math.exp(-d / (len(r) * success_distance)))
 
@@ -112,7 +94,7 @@ def episode_metrics(
     """
     if success_distance <= 0:
         raise ValueError(f"success_distance must be > 0, got {success_distance}")
-    path = _as_path(agent_path, "agent_path")
+    path = as_path(agent_path, "agent_path")
     d = np.asarray(distances_to_goal, dtype=np.float64).reshape(-1)
     if len(d) == 0:
         raise ValueError("distances_to_goal is empty")

@@ -89,10 +89,10 @@ def trajectories(data_root: str | Path, split: str, episode_ids: Sequence[str], 
                  path: str | Path) -> Path:
     """Top-down maps: rooms, landmarks, the reference path and the start (``draw_topdown``), with
     each agent's trajectory from its evaluation records (``trajectory`` = [[x, z], ...])."""
-    from finevln.data.reader import open_dataset
-    from finevln.envs import default_success_distance
-    from finevln.envs.scene import load_scene
-    from finevln.envs.topdown import draw_topdown
+    from finevln.datasets.reader import open_dataset
+    from finevln.datasets.vlnce import default_success_distance
+    from finevln.datasets.scenes import load_scene
+    from finevln.envs.miniworld.topdown import draw_topdown
 
     plt = _plt()
     dataset = open_dataset(data_root, split)

@@ -152,7 +152,7 @@ def collect_episodes(rows: list[dict[str, Any]], cache: str | Path | None = None
 def write_episodes(episodes: dict[str, dict[str, dict[str, float]]], path: str | Path) -> Path:
     import json
 
-    from finevln.utils.io import atomic_write_text
+    from finevln.core.io import atomic_write_text
 
     lines = [json.dumps({"run": run, "episode_id": e, **m}, sort_keys=True)
              for run in sorted(episodes) for e, m in sorted(episodes[run].items())]
@@ -299,7 +299,7 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) ->
         drawn = tuple(m for m in (*BASELINE_METHODS, *methods) if any(r["method"] == m for r in rows))
         budget_curve(rows, out / "budget_curve.png", methods=drawn)  # every method of the table
         parts += ["![SR vs budget](budget_curve.png)", ""]
-    from finevln.utils.io import atomic_write_text
+    from finevln.core.io import atomic_write_text
 
     atomic_write_text(out / "report.md", "\n".join(parts))
     return out / "report.md"

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from finevln.config import ConfigError, apply_overrides, from_dict, load_yaml
-from finevln.utils.io import atomic_write_json, read_json
+from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml
+from finevln.core.io import atomic_write_json, read_json
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parents[3] / "experiments"
 ROW_FIELDS = ("policy", "budget", "method")
@@ -82,7 +82,7 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
     share (the 100% baseline of the budget table and of the branch ablation) trains once."""
     from dataclasses import replace
 
-    from finevln.config import config_hash
+    from finevln.core.config import config_hash
     from finevln.train.config import ExperimentConfig
 
     raw = load_yaml(path)

@@ -8,13 +8,7 @@ Attach ``FineModule`` to a backbone: it makes the S + 1 extra tokens (Eqs. (slot
 
 from finevln.fine.config import FineConfig
 from finevln.fine.geometry import boxes_to_patch_mask, patch_boxes, sinusoidal_box_encoding
-from finevln.fine.losses import (
-    counterfactual_frame_indices,
-    explicit_loss,
-    implicit_infonce,
-    infonce_negative_mask,
-    pool_region,
-)
+from finevln.fine.losses import counterfactual_frame_indices, explicit_loss, implicit_infonce, infonce_negative_mask, pool_region
 from finevln.fine.mask import for_multihead_attention, isolation_mask
 from finevln.fine.module import FineInference, FineModule
 from finevln.fine.schedule import LossWeights, loss_weights, uses_counterfactuals

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from finevln.config import ConfigError
+from finevln.core.config import ConfigError
 
 SLOT_INITS = ("text_rank", "random")
 TARGET_PROJECTIONS = ("linear", "identity")

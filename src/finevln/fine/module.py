@@ -27,7 +27,7 @@ import copy
 import torch
 from torch import nn
 
-from finevln.data.batch import FineTargets
+from finevln.core.batch import FineTargets
 from finevln.fine.config import FineConfig
 from finevln.fine.implicit import ImplicitProjector, QueryPool, TargetProjector
 from finevln.fine.losses import explicit_loss, implicit_infonce
@@ -212,10 +212,10 @@ class FineModule(nn.Module):
 
     def fit_to_data(self, dataset) -> None:
         """Before training: the teacher statistics of ``dataset`` (when targets are standardised
-        and the dataset carries cached targets; see ``train.data.teacher_statistics``)."""
+        and the dataset carries cached targets; see ``finevln.core.statistics.teacher_statistics``)."""
         if not (self.cfg.trains_aux and self.cfg.standardize_targets):
             return
-        from finevln.train.data import teacher_statistics
+        from finevln.core.statistics import teacher_statistics
 
         stats = teacher_statistics(dataset)
         if stats is not None:

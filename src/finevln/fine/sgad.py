@@ -16,12 +16,7 @@ import torch
 from torch import nn
 
 from finevln.fine.blocks import FeedForward
-from finevln.fine.geometry import (
-    box_encoding_dim,
-    boxes_to_patch_mask,
-    patch_boxes,
-    sinusoidal_box_encoding,
-)
+from finevln.fine.geometry import box_encoding_dim, boxes_to_patch_mask, patch_boxes, sinusoidal_box_encoding
 
 
 class SGAD(nn.Module):

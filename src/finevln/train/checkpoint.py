@@ -19,8 +19,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from finevln.config import to_dict
-from finevln.utils.io import atomic_path, atomic_write_json, read_json
+from finevln.core.config import to_dict
+from finevln.core.io import atomic_path, atomic_write_json, read_json
 
 MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"

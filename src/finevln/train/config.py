@@ -3,14 +3,15 @@ dotted overrides, resolved into frozen dataclasses: data, backbone, fine, train.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from finevln.backbones import BACKBONES
 from finevln.backbones.config import BackboneConfig
-from finevln.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
+from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
 from finevln.fine.config import FineConfig
-from finevln.train.data import SyntheticDataConfig
+from finevln.train.datasets import DATA_SOURCES
 
 PRECISIONS = ("auto", "fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
@@ -22,7 +23,9 @@ class TrainConfig:
     epochs: float = 2.0
     batch_size: int = 32  # global batch: split evenly over torchrun ranks
     lr_lm: float = 5e-4  # language model, projector, embeddings, action head
-    lr_vision: float = 0.0  # the vision tower is frozen; features are precomputed once per frame
+    # the backbone's vision encoder (its "vision" parameter group); 0 = frozen. The embedded policies
+    # read f_enc features computed once per frame and have no such group (paper: 5e-6 for Qwen2.5-VL)
+    lr_vision: float = 0.0
     lr_fine: float = 5e-4  # FINE's modules and the head's FINE readout
     warmup_steps: int = 50  # linear warm-up, then cosine decay to min_lr_ratio * peak
     min_lr_ratio: float = 0.1
@@ -52,9 +55,8 @@ class TrainConfig:
         for name in ("lr_lm", "lr_fine"):
             if not getattr(self, name) > 0:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
-        if self.lr_vision != 0.0:
-            bad("lr_vision", "the vision tower is frozen in this trainer: batches carry f_enc features computed "
-                "once per frame, not pixels; keep 0 (fine-tuning the tower needs an online pixel loader)")
+        if self.lr_vision < 0:
+            bad("lr_vision", f"must be >= 0 (0 = the vision encoder stays frozen), got {self.lr_vision}")
         if self.warmup_steps < 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
             bad("warmup_steps", "warmup_steps must be >= 0 and min_lr_ratio in [0, 1]")
         if self.weight_decay < 0 or self.grad_clip < 0:
@@ -73,8 +75,32 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class SyntheticDataConfig:
+    """A synthetic task for trainer tests and benchmarks, not a stand-in for the benchmark:
+    random frozen features per frame, and expert actions that are a fixed random linear
+    function of the current frame's mean feature (so a policy can learn them)."""
+
+    num_episodes: int = 16
+    episode_length: int = 20  # frames per episode (T + 1), the last action is STOP
+    feature_dim: int = 32
+    grid: int = 4
+    instruction_tokens: int = 12
+    text_dim: int = 384
+    geometric_dim: int = 4
+    counterfactuals: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name != "seed" and getattr(self, f.name) < (0 if f.name == "counterfactuals" else 1):
+                raise ValueError(f"data.synthetic.{f.name} must be positive, got {getattr(self, f.name)}")
+        if self.episode_length < 2:
+            raise ValueError("data.synthetic.episode_length must be >= 2")
+
+
+@dataclass(frozen=True)
 class DataConfig:
-    source: str = "demonstrations"  # a key of finevln.train.sources.DATA_SOURCES
+    source: str = "demonstrations"  # a key of finevln.train.datasets.DATA_SOURCES
     root: str = "data/embedded"  # demonstrations directory (VLN-CE episodes + LeRobot trajectories)
     split: str = "train"
     val_split: str = "val_seen"  # "" = no validation loss
@@ -87,8 +113,6 @@ class DataConfig:
     synthetic: SyntheticDataConfig = field(default_factory=SyntheticDataConfig)
 
     def __post_init__(self) -> None:
-        from finevln.train.sources import DATA_SOURCES
-
         if self.source not in DATA_SOURCES:
             raise ConfigError(f"data.source={self.source!r} is unknown; known data sources: {', '.join(DATA_SOURCES)}")
         if self.future_offset < 1 or self.max_episodes < 0:
@@ -116,16 +140,17 @@ class ExperimentConfig:
     def __post_init__(self) -> None:
         if not self.name or "/" in self.name:
             raise ConfigError(f"name must be a non-empty string without '/', got {self.name!r}")
+        if self.backbone.name not in BACKBONES:
+            raise ConfigError(f"backbone.name={self.backbone.name!r} is unknown; known backbones: "
+                              f"{', '.join(sorted(BACKBONES))}")
 
     def run_dir(self) -> Path:
         return Path(self.output_dir) if self.output_dir else Path("runs") / self.name
 
     @property
     def chunk(self) -> int:
-        """C of the batch: the discrete head's chunk or the trajectory head's."""
-        if self.backbone.name == "continuous":
-            return self.backbone.continuous.chunk
-        return self.backbone.discrete.chunk_size
+        """C of the batch: the backbone's action chunk (the discrete head's or the trajectory head's)."""
+        return BACKBONES[self.backbone.name].action_chunk(self.backbone)
 
 
 def load_experiment(path: str | Path | None = None, overrides: list[str] | None = None,

@@ -8,7 +8,7 @@ import csv
 import io
 from pathlib import Path
 
-from finevln.utils.io import atomic_write_text
+from finevln.core.io import atomic_write_text
 
 
 class RunLogger:

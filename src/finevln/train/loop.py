@@ -22,19 +22,16 @@ import torch
 from torch.utils.data import DistributedSampler
 
 from finevln.backbones import FinePolicy, build_policy
-from finevln.config import ConfigError, to_dict
-from finevln.data.batch import NavBatch
+from finevln.core.config import ConfigError, to_dict
+from finevln.core.batch import NavBatch
 from finevln.fine.schedule import LossWeights, loss_weights
-from finevln.train.checkpoint import (
-    latest_checkpoint, load_model_weights, load_rank_state, rng_state, save_checkpoint, set_rng_state,
-)
+from finevln.train.checkpoint import latest_checkpoint, load_model_weights, load_rank_state, rng_state, save_checkpoint, set_rng_state
 from finevln.train.config import ExperimentConfig, config_differences
-from finevln.train.data import DataDims, NavDataset, collate_samples
-from finevln.train.distributed import (
-    DistInfo, any_rank, barrier, cleanup_distributed, mean_across_ranks, setup_distributed,
-)
+from finevln.core.batch import DataDims
+from finevln.train.datasets.base import NavDataset, collate_samples
+from finevln.train.distributed import DistInfo, any_rank, barrier, cleanup_distributed, mean_across_ranks, setup_distributed
 from finevln.train.logger import RunLogger
-from finevln.utils.io import atomic_write_json, read_json
+from finevln.core.io import atomic_write_json, read_json
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -99,9 +96,20 @@ def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.dev
     """AdamW with separate learning rates for the language model and for FINE; weight decay on
     matrices only (biases, norms and single vectors are not decayed)."""
     t = cfg.train
+    rates = {"lm": t.lr_lm, "vision": t.lr_vision, "fine": t.lr_fine}
+    named = policy.parameter_groups()
+    if t.lr_vision > 0 and not named.get("vision"):
+        raise ConfigError(f"train.lr_vision={t.lr_vision}: the {cfg.backbone.name} backbone has no trainable vision "
+                          "encoder (the embedded policies read f_enc features computed once per frame); set it to 0")
     groups = []
-    for name, params in policy.parameter_groups().items():
-        lr = t.lr_lm if name == "lm" else t.lr_fine
+    for name, params in named.items():
+        if name not in rates:
+            raise ConfigError(f"the backbone reports a parameter group {name!r}; known groups: {', '.join(rates)}")
+        lr = rates[name]
+        if lr == 0:  # a frozen group (lr_vision = 0): no optimiser state, no gradients
+            for p in params:
+                p.requires_grad_(False)
+            continue
         decay = [p for p in params if p.ndim >= 2]
         no_decay = [p for p in params if p.ndim < 2]
         groups += [{"name": f"{name}", "params": decay, "lr": lr, "weight_decay": t.weight_decay},
@@ -208,7 +216,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
     run_dir = cfg.run_dir()
     try:
         if datasets is None:
-            from finevln.train.sources import build_datasets
+            from finevln.train.datasets import build_datasets
 
             datasets = build_datasets(cfg)
         train_set, val_set = datasets

@@ -1,0 +1,199 @@
+"""``PolicyAgent``: a trained checkpoint acting in a ``NavEnv`` (what the evaluator drives).
+
+It keeps its own frame history, runs the frozen vision tower on each new frame once, and uses
+only FINE's inference export (``export_for_inference()``: landmark slots, OAE, QPool and the
+S + 1 tokens; no SGAD, no P_imp, no teachers, no world model), never anything that depends on
+the future. ``act`` returns a discrete action id, or ``(forward_m, turn_rad, stop)`` for the
+continuous policy (its first waypoint through the waypoint controller).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from finevln.core.config import from_dict
+from finevln.core.batch import NavBatch
+from finevln.core.actions import Observation
+from finevln.train.checkpoint import META_FILE, load_model_weights, resolve_checkpoint
+from finevln.train.config import ExperimentConfig
+from finevln.core.batch import DataDims
+
+
+class PolicyAgent:
+    def __init__(self, policy: Any, cfg: ExperimentConfig, dims: DataDims, tower: Any, *, tokenizer: Any = None,
+                 text_encoder: Any = None, landmark_parser: str = "gt", device: str | torch.device = "cpu",
+                 detector_at_inference: bool = False) -> None:
+        self.device = torch.device(device)
+        self.policy = policy.to(self.device).eval()
+        self.cfg, self.dims, self.tower = cfg, dims, tower.to(self.device).eval()
+        # the backbone's own processor: the same instruction ids and frame features as in training
+        self.processor = policy.backbone.processor(cfg.backbone, tokenizer=tokenizer, tower=self.tower)
+        self.fine = policy.fine
+        if self.fine is not None and text_encoder is None and self.fine.num_explicit:
+            from finevln.encoders.text import MiniLMTextEncoder
+
+            text_encoder = MiniLMTextEncoder()
+        self.text_encoder = text_encoder
+        self.landmark_parser = landmark_parser
+        self._parser = None
+        # l_t at test time: the learned no-box token (the paper), unless the run was trained
+        # with fine.location_token_at_inference or detector_at_inference asks for detections
+        has_slots = self.fine is not None and bool(self.fine.num_explicit)
+        if detector_at_inference and not has_slots:
+            raise ValueError("detector_at_inference: this checkpoint has no FINE landmark slots (a baseline or an "
+                             "implicit-only run), so there is no location token to feed")
+        self.detect_boxes = has_slots and (cfg.fine.location_token_at_inference or detector_at_inference)
+        core = getattr(self.fine, "core", self.fine)  # FineInference (exported) or a live FineModule's core
+        if self.detect_boxes and not core.cfg.location_token_at_inference:
+            from dataclasses import replace
+
+            core.cfg = replace(core.cfg, location_token_at_inference=True)
+        self._detector = None
+        self.entity_names: dict[int, str] = {}
+        self.phrases: list[str] = []
+        self.history: deque[torch.Tensor] = deque(maxlen=max(1, dims.history_frames))
+        self._episode = None
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", tower_dir: str | Path | None = None,
+                        **kwargs: Any) -> "PolicyAgent":
+        """``kwargs`` go to the constructor (e.g. ``detector_at_inference=True``)."""
+        from finevln.train.loop import make_policy
+        from finevln.encoders.vision.tower import load_vision_tower
+
+        ckpt = resolve_checkpoint(path)
+        cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
+        meta = json.loads((ckpt / META_FILE).read_text())
+        d = dict(meta["dims"])
+        d["grid_hw"] = tuple(d["grid_hw"])
+        dims = DataDims(**d)
+        policy = make_policy(cfg, dims)
+        load_model_weights(policy, ckpt)
+        if policy.fine is not None:
+            policy.fine = policy.fine.export_for_inference()  # training-only parts dropped
+        tower = load_vision_tower(tower_dir or cfg.data.tower_dir(), device=device)
+        if tower.feature_dim != dims.feature_dim or tuple(tower.grid_hw) != dims.grid_hw:
+            raise ValueError(f"{ckpt}: trained on {dims.grid_hw} patches of width {dims.feature_dim}, but the vision tower "
+                             f"gives {tower.grid_hw} x {tower.feature_dim}; pass the tower it was trained with")
+        return cls(policy, cfg, dims, tower, landmark_parser=meta.get("landmark_parser", "gt"), device=device, **kwargs)
+
+    # --- episode state --------------------------------------------------------------------
+    def _parse(self, episode: Any) -> list[str]:
+        if self._parser is None:
+            from finevln.prepare.parsing import ParserConfig, build_parser
+
+            self._parser = build_parser(ParserConfig(name=self.landmark_parser))
+        return [str(p) for p in self._parser.parse(episode.instruction, episode)]
+
+    def reset(self, episode: Any, landmark_phrases: Sequence[str] | None = None) -> None:
+        """Start an episode: tokenise the instruction, parse and encode its landmark phrases
+        (the parse is the one FINE keeps at inference), clear the frame history."""
+        self._episode = episode
+        ids = self.processor.instruction_ids(episode.instruction)
+        self.instruction_ids = torch.as_tensor(ids, dtype=torch.long, device=self.device)[None]
+        s = self.dims.num_slots
+        self.landmark_text = torch.zeros(1, s, self.dims.text_dim, device=self.device)
+        self.landmark_valid = torch.zeros(1, s, dtype=torch.bool, device=self.device)
+        self.landmark_ids: list[int] = []
+        if self.fine is not None and self.fine.num_explicit:
+            phrases = list(landmark_phrases) if landmark_phrases is not None else self._parse(episode)
+            phrases = phrases[:s]
+            self.phrases = phrases
+            if phrases:
+                self.landmark_text[0, : len(phrases)] = self.text_encoder.encode(phrases).to(self.device)
+                self.landmark_valid[0, : len(phrases)] = True
+            if landmark_phrases is None and self.landmark_parser == "gt":
+                self.landmark_ids = [int(i) for i in getattr(episode, "landmark_ids", ())][:s]
+        self.history.clear()
+
+    def _store_detector(self) -> Any:
+        """The detector the training store was prepared with (its recorded settings), if known."""
+        from finevln.prepare.detection import DetectorConfig, build_detector
+        from finevln.core.io import read_json
+
+        path = self.cfg.data.store_dir() / self.cfg.data.split / "store_config.json"
+        try:
+            raw = read_json(path)["config"]["detector"]
+        except (OSError, KeyError, ValueError):
+            return None
+        return build_detector(from_dict(DetectorConfig, raw, "detector"))
+
+    def set_scene_entities(self, names_by_id: dict[int, str]) -> None:
+        """The current scene's {entity id: name} (the evaluator calls this after each reset); the
+        simulator detector matches the parsed phrases against these names."""
+        self.entity_names = dict(names_by_id)
+
+    def _current_boxes(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
+        """l_t's boxes: only with ``detect_boxes`` (the paper drops the detector at test time);
+        then the simulator's boxes of the ground-truth landmarks (gt parser), or the simulator
+        detector's boxes of the parsed phrases, as ``finevln prepare`` made them for training."""
+        s = self.dims.num_slots
+        boxes = torch.zeros(1, s, 4, device=self.device)
+        valid = torch.zeros(1, s, dtype=torch.bool, device=self.device)
+        if not self.detect_boxes:
+            return boxes, valid
+        h, w = obs.rgb.shape[:2]
+        if not self.landmark_ids:
+            if not self.phrases:
+                return boxes, valid
+            from finevln.prepare.detection import DetectionFrame, SimulatorDetector
+
+            if not self.entity_names:
+                raise RuntimeError("detecting landmarks at test time needs the scene's entity names "
+                                   "(set_scene_entities; the evaluator passes them for the embedded env)")
+            self._detector = self._detector or self._store_detector() or SimulatorDetector()
+            found = self._detector.detect(DetectionFrame.from_observation(obs, self.entity_names), self.phrases)
+            for j, box in enumerate(found):
+                if box is not None:
+                    b = np.array([box.x0, box.y0, box.x1, box.y1], np.float32) / np.array([w, h, w, h], np.float32)
+                    boxes[0, j] = torch.from_numpy(b.clip(0, 1))
+                    valid[0, j] = True
+            return boxes, valid
+        cols = {int(e): i for i, e in enumerate(obs.entity_ids)}
+        for j, ent in enumerate(self.landmark_ids):
+            if ent in cols and bool(obs.visible[cols[ent]]):
+                b = np.asarray(obs.boxes[cols[ent]], dtype=np.float32) / np.array([w, h, w, h], np.float32)
+                boxes[0, j] = torch.from_numpy(b.clip(0, 1))
+                valid[0, j] = True
+        return boxes, valid
+
+    def observe_batch(self, obs: Observation) -> NavBatch:
+        """The inference batch (B = 1) for the current observation; updates the history after."""
+        if self._episode is None:
+            raise RuntimeError("call reset(episode) before act(obs)")
+        feats = self.processor.frame_features(np.asarray(obs.rgb)[None]).to(self.device)  # X_t (1, Np, Df), once per frame
+        th, np_, df = self.dims.history_frames, self.dims.num_patches, self.dims.feature_dim
+        hist = torch.zeros(1, th, np_, df, device=self.device)
+        hmask = torch.zeros(1, th, dtype=torch.bool, device=self.device)
+        past = list(self.history)[-th:] if th else []
+        if past:
+            hist[0, th - len(past):] = torch.stack(past)
+            hmask[0, th - len(past):] = True
+        boxes, boxes_valid = self._current_boxes(obs)
+        c = max(1, self.dims.chunk)
+        batch = NavBatch(
+            instruction_ids=self.instruction_ids, instruction_mask=torch.ones_like(self.instruction_ids, dtype=torch.bool),
+            history_features=hist, history_mask=hmask, current_features=feats,
+            landmark_text=self.landmark_text, landmark_valid=self.landmark_valid,
+            current_boxes=boxes, current_boxes_valid=boxes_valid,
+            action=torch.zeros(1, dtype=torch.long, device=self.device),
+            action_chunk=torch.zeros(1, c, dtype=torch.long, device=self.device),
+            trajectory=torch.zeros(1, c, 3, device=self.device),
+            trajectory_mask=torch.zeros(1, c, dtype=torch.bool, device=self.device),
+            stop=torch.zeros(1, device=self.device), episode_index=torch.zeros(1, dtype=torch.long, device=self.device),
+            step_index=torch.zeros(1, dtype=torch.long, device=self.device),
+        )
+        if th:
+            self.history.append(feats[0])
+        return batch
+
+    @torch.no_grad()
+    def act(self, obs: Observation) -> int | tuple[float, float, bool]:
+        batch = self.observe_batch(obs)
+        return self.policy.backbone.to_command(self.policy.act(batch))

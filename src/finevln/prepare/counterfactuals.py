@@ -1,0 +1,312 @@
+"""Same-scene counterfactual negatives (Sec. "Same-scene counterfactuals", Implementation
+details): a world model W is rolled out for H = 10 steps from o_t with the demonstrated next
+actions, the last 2 of them heading-flipped; only frames after the divergence are kept, the
+landmark j(i) is re-detected in them, and f_enc is pooled over its box.
+
+Indexing. Frame ``u`` is the observation before action ``u``. The demonstrated actions after
+``t`` are ``a_t .. a_{t+n-1}`` with ``n = min(H, T - t)`` (the final STOP is never rolled
+out, so near the end of an episode the rollout is shorter). The last ``f = min(2, n)`` of
+them are flipped. The two trajectories share every frame up to ``t_div = t + n - f`` (the
+observation before the first flipped action; in the brief's wording the first *diverged*
+frame is ``t_div + 1 = t + H - 2 + 1``), and we keep the frames ``t~`` with
+``t~ > max(t, t_div)``: at most ``f = 2`` frames per anchor, so ``K = 2``. A kept frame that
+is bit-identical to the demonstrated frame of the same index (a flipped action that changed
+nothing, e.g. a blocked move) is dropped as a near-duplicate and counted.
+
+Heading flip (``heading_flip``): TURN_LEFT <-> TURN_RIGHT. MOVE_FORWARD has no heading to
+flip in VLN-CE's discrete action set (there is no backward step); it becomes a turn,
+``forward_flip`` = "left" (default) or "right", so the counterfactual leaves the route.
+
+``WorldModel`` fits both the simulator (restores a snapshot: the state at ``t`` is the
+episode start plus the demonstrated actions, ``RolloutContext.past_actions``) and a learned
+action-conditioned video model, which reads ``RolloutContext.context_frames`` (the last
+observations up to o_t) and generates frames for the actions. A learned model must be
+trained on the *training split only* (the paper fine-tunes NanoWM on R2R-CE train), so that
+negatives never leak validation scenes; its ``identity`` goes into the store's manifest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from finevln.core.config import ConfigError
+from finevln.core.episodes import Episode
+from finevln.core.actions import Action
+
+CF_REASONS = (
+    "rollouts",
+    "negatives",
+    "anchor_without_positive",
+    "no_future_actions",
+    "identical_to_demonstration",
+    "not_detected",
+)
+
+
+@dataclass(frozen=True)
+class CounterfactualConfig:
+    horizon: int = 10  # H
+    num_flipped: int = 2  # the last 2 actions are heading-flipped
+    forward_flip: Literal["left", "right"] = "left"
+    max_negatives: int = 2  # K: frames kept per anchor (the latest ones when more)
+    drop_identical: bool = True  # drop rollout frames equal to the demonstrated frame
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ConfigError(f"counterfactual.horizon (H) must be >= 1, got {self.horizon}")
+        if not 1 <= self.num_flipped <= self.horizon:
+            raise ConfigError(
+                f"counterfactual.num_flipped must be in [1, horizon={self.horizon}], got {self.num_flipped}"
+            )
+        if self.forward_flip not in ("left", "right"):
+            raise ConfigError(
+                f"counterfactual.forward_flip={self.forward_flip!r} is unknown; known: left, right"
+            )
+        if self.max_negatives < 1:
+            raise ConfigError(f"counterfactual.max_negatives (K) must be >= 1, got {self.max_negatives}")
+
+
+def heading_flip(action: int, forward_flip: str = "left") -> int:
+    """LEFT <-> RIGHT; FORWARD -> the ``forward_flip`` turn; STOP stays STOP."""
+    a = Action(int(action))
+    if a == Action.TURN_LEFT:
+        return int(Action.TURN_RIGHT)
+    if a == Action.TURN_RIGHT:
+        return int(Action.TURN_LEFT)
+    if a == Action.MOVE_FORWARD:
+        return int(Action.TURN_LEFT if forward_flip == "left" else Action.TURN_RIGHT)
+    return int(a)
+
+
+def counterfactual_actions(
+    actions: np.ndarray, t: int, config: CounterfactualConfig
+) -> tuple[np.ndarray, int]:
+    """The perturbed action sequence from step ``t`` and ``keep_from``: the rollout frames
+    produced by ``actions[keep_from:]`` are the ones after divergence. ``n = 0`` near the end."""
+    last = len(actions) - 1  # T: a_T is STOP
+    n = max(0, min(config.horizon, last - t))
+    seq = np.asarray(actions[t : t + n], dtype=np.int64).copy()
+    f = min(config.num_flipped, n)
+    for i in range(n - f, n):
+        seq[i] = heading_flip(int(seq[i]), config.forward_flip)
+    return seq, n - f
+
+
+@dataclass
+class RolloutContext:
+    """Where a rollout starts: o_t of one demonstration."""
+
+    episode: Episode
+    step: int  # t
+    past_actions: np.ndarray  # (t,) a_0..a_{t-1}: the simulator replays them to reach o_t
+    context_frames: np.ndarray | None = None  # (c, H, W, 3) uint8 o_{t-c+1..t}, learned models
+
+
+@dataclass
+class Rollout:
+    """Frames produced by ``actions[keep_from:]``: ``rgb[i]`` is frame ``steps[i]``."""
+
+    rgb: np.ndarray  # (n, H, W, 3) uint8
+    steps: np.ndarray  # (n,) int64 absolute frame index t~
+    boxes: np.ndarray | None = None  # (n, E, 4) simulator instance boxes (re-detection)
+    visible: np.ndarray | None = None  # (n, E) bool
+    entity_ids: np.ndarray | None = None  # (E,)
+
+
+@runtime_checkable
+class WorldModel(Protocol):
+    """An action-conditioned rollout model: the simulator, or a learned video model."""
+
+    @property
+    def identity(self) -> str: ...
+
+    def rollout(self, context: RolloutContext, actions: np.ndarray, keep_from: int = 0) -> Rollout:
+        """Apply ``actions`` from o_t; return the frames after ``actions[keep_from:]``."""
+
+
+class SimulatorWorldModel:
+    """The simulator as W (the embedded benchmark): restores the env state at
+    ``t + keep_from`` and steps the remaining actions. States along the demonstrated prefix
+    are snapshotted once per episode (one replay), so each anchor costs
+    ``len(actions) - keep_from`` simulator steps.
+
+    ``env_factory((H, W)) -> NavEnv`` instead of ``env`` builds the env on the first rollout,
+    at the resolution of the demonstration's frames (``RolloutContext.context_frames``)."""
+
+    def __init__(self, env: Any = None, identity: str = "simulator", *,
+                 env_factory: Callable[[tuple[int, int]], Any] | None = None) -> None:
+        if env is None and env_factory is None:
+            raise TypeError("SimulatorWorldModel needs a NavEnv (env=) or an env_factory")
+        if env is not None:
+            self._check(env)
+        self.env = env
+        self._factory = env_factory
+        self._identity = identity
+        self._episode_id: str | None = None
+        self._replayed: list[int] = []  # actions replayed from the episode start
+        self._states: list[Any] = []  # _states[u] = snapshot at frame u of that replay
+
+    @staticmethod
+    def _check(env: Any) -> None:
+        for name in ("reset", "step", "snapshot", "restore"):
+            if not callable(getattr(env, name, None)):
+                raise TypeError(f"SimulatorWorldModel needs a NavEnv with {name}(); got {type(env).__name__}")
+
+    @property
+    def identity(self) -> str:
+        return self._identity
+
+    def _state_after(self, episode: Episode, prefix: np.ndarray) -> Any:
+        prefix = [int(a) for a in prefix]
+        if self._episode_id != episode.episode_id or not self._states:
+            self.env.reset(episode)
+            self._episode_id, self._replayed, self._states = episode.episode_id, [], [self.env.snapshot()]
+        shared = 0
+        while shared < min(len(prefix), len(self._replayed)) and prefix[shared] == self._replayed[shared]:
+            shared += 1
+        if shared == len(prefix):
+            return self._states[shared]
+        self.env.restore(self._states[shared])
+        del self._replayed[shared:], self._states[shared + 1 :]
+        for a in prefix[shared:]:
+            self.env.step(a)
+            self._replayed.append(a)
+            self._states.append(self.env.snapshot())
+        return self._states[-1]
+
+    def rollout(self, context: RolloutContext, actions: np.ndarray, keep_from: int = 0) -> Rollout:
+        actions = np.asarray(actions, dtype=np.int64)
+        if self.env is None:
+            if context.context_frames is None or not len(context.context_frames):
+                raise ValueError("SimulatorWorldModel(env_factory=...) needs context frames to pick the resolution")
+            self.env = self._factory(tuple(int(v) for v in context.context_frames.shape[1:3]))
+            self._check(self.env)
+        prefix = np.concatenate([np.asarray(context.past_actions, np.int64), actions[:keep_from]])
+        self.env.restore(self._state_after(context.episode, prefix))
+        rgb, boxes, visible, ids = [], [], [], None
+        for a in actions[keep_from:]:
+            obs = self.env.step(int(a))
+            rgb.append(np.asarray(obs.rgb))
+            boxes.append(np.asarray(obs.boxes, np.float32))
+            visible.append(np.asarray(obs.visible, bool))
+            ids = np.asarray(obs.entity_ids)
+        steps = context.step + keep_from + 1 + np.arange(len(rgb), dtype=np.int64)
+        if not rgb:
+            return Rollout(rgb=np.zeros((0, 1, 1, 3), np.uint8), steps=steps)
+        return Rollout(np.stack(rgb), steps, np.stack(boxes), np.stack(visible), ids)
+
+
+# Re-detection of landmark j(i) in rollout frames: (rollout, phrase, entity_id) ->
+# (boxes (n, 4) pixel xyxy, visible (n,) bool).
+Redetector = Callable[[Rollout, str, "int | None"], "tuple[np.ndarray, np.ndarray]"]
+
+
+def simulator_redetect(rollout: Rollout, phrase: str, entity_id: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """The simulator's instance boxes of the landmark's entity in the rollout frames."""
+    n = len(rollout.rgb)
+    if rollout.boxes is None or rollout.entity_ids is None or entity_id is None:
+        raise ValueError(
+            f"landmark {phrase!r}: simulator re-detection needs instance boxes in the rollout and the "
+            "landmark's entity id; use a learned-model re-detector (a Detector on the frames) instead"
+        )
+    hit = np.nonzero(np.asarray(rollout.entity_ids) == int(entity_id))[0]
+    if len(hit) == 0:
+        return np.zeros((n, 4), np.float32), np.zeros(n, bool)
+    return rollout.boxes[:, hit[0]], rollout.visible[:, hit[0]]
+
+
+@dataclass
+class EpisodeCounterfactuals:
+    frames: np.ndarray  # (F, H, W, 3) uint8 kept rollout frames of the whole episode
+    patch_mask: np.ndarray  # (F, Np) bool the re-detected box of j(i) on the patch grid
+    slot_index: np.ndarray  # (T+1, K) int32 index into frames, -1 = no negative
+    frame_step: np.ndarray  # (T+1, K) int32 t~ of each negative, -1 = none
+    counts: dict[str, int]
+
+
+def episode_counterfactual_frames(
+    demo_actions: np.ndarray,
+    demo_rgb: np.ndarray,
+    episode: Episode,
+    implicit_slot: np.ndarray,
+    positive_frame: np.ndarray,
+    phrases: list[str],
+    entity_ids: list[int | None],
+    world_model: WorldModel,
+    redetect: Redetector,
+    patches_of: Callable[[np.ndarray], np.ndarray],
+    config: CounterfactualConfig,
+    context_len: int = 1,
+) -> EpisodeCounterfactuals:
+    """Roll out every anchor of one demonstration that has a positive; keep the re-detected
+    post-divergence frames (pooling f_enc over them is the caller's, batched once)."""
+    n_frames, K = len(demo_actions), config.max_negatives
+    counts = dict.fromkeys(CF_REASONS, 0)
+    slot_index = np.full((n_frames, K), -1, np.int32)
+    frame_step = np.full((n_frames, K), -1, np.int32)
+    frames, masks = [], []
+    for t in range(n_frames):
+        j = int(implicit_slot[t])
+        if j < 0 or positive_frame[t] < 0:
+            counts["anchor_without_positive"] += 1
+            continue
+        actions, keep_from = counterfactual_actions(demo_actions, t, config)
+        if len(actions) == 0:
+            counts["no_future_actions"] += 1
+            continue
+        context = RolloutContext(
+            episode=episode,
+            step=t,
+            past_actions=np.asarray(demo_actions[:t], np.int64),
+            context_frames=demo_rgb[max(0, t - context_len + 1) : t + 1] if demo_rgb is not None else None,
+        )
+        roll = world_model.rollout(context, actions, keep_from)
+        counts["rollouts"] += 1
+        boxes, visible = redetect(roll, phrases[j], entity_ids[j])
+        patch = patches_of(np.asarray(boxes))  # (n, Np)
+        keep = []
+        for i, step in enumerate(roll.steps):
+            if config.drop_identical and demo_rgb is not None and step < n_frames and np.array_equal(
+                roll.rgb[i], demo_rgb[step]
+            ):
+                counts["identical_to_demonstration"] += 1
+                continue
+            if not (visible[i] and patch[i].any()):
+                counts["not_detected"] += 1
+                continue
+            keep.append(i)
+        for k, i in enumerate(keep[-K:]):
+            slot_index[t, k] = len(frames)
+            frame_step[t, k] = int(roll.steps[i])
+            frames.append(roll.rgb[i])
+            masks.append(patch[i])
+        counts["negatives"] += len(keep[-K:])
+    h, w = (demo_rgb.shape[1:3] if demo_rgb is not None and len(demo_rgb) else (1, 1))
+    return EpisodeCounterfactuals(
+        frames=np.stack(frames) if frames else np.zeros((0, h, w, 3), np.uint8),
+        patch_mask=np.stack(masks) if masks else patches_of(np.zeros((0, 4), np.float32)),
+        slot_index=slot_index,
+        frame_step=frame_step,
+        counts=counts,
+    )
+
+
+WORLD_MODELS: dict[str, str] = {
+    # name -> what it is; built by ``build_world_model`` (explicit, no registration).
+    "simulator": "SimulatorWorldModel: the embedded benchmark's NavEnv with snapshot/restore",
+    "none": "no counterfactual negatives (phase 2 then uses cross-episode negatives only)",
+}
+
+
+def build_world_model(name: str, env: Any = None, env_factory: Callable[[tuple[int, int]], Any] | None = None
+                      ) -> WorldModel | None:
+    if name not in WORLD_MODELS:
+        raise ConfigError(f"world model {name!r} is unknown; known world models: {', '.join(WORLD_MODELS)}")
+    if name == "none":
+        return None
+    if env is None and env_factory is None:
+        raise ValueError("the simulator world model needs an environment (make_env of the data root)")
+    return SimulatorWorldModel(env, env_factory=env_factory)

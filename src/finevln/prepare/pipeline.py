@@ -1,0 +1,396 @@
+"""The preparation pipeline: demonstrations -> prepared store (``finevln prepare``).
+
+Per episode: parse the instruction's landmarks -> detect them in every frame -> pick the
+future frame of every (step, slot) (``targets.py``) -> run the frozen teachers once per
+frame (f_enc: policy input and semantic targets; f_geo: geometric targets) -> pool the
+positive y -> counterfactual rollouts (``counterfactuals.py``), re-detected with the same
+detector and pooled with the same f_enc -> tokenise the instruction, embed the phrases c_j ->
+one chunk, written atomically (``store.py``).
+
+Resumable (finished episodes are skipped on rerun, the result is byte-identical),
+shardable (``shard=(i, N)`` takes the i-th contiguous block of the split's episodes; under
+torchrun the CLI uses RANK / WORLD_SIZE), and every problem with one episode (no landmark,
+more landmarks than slots, never visible, nothing detected, a corrupt frame, a malformed
+parser answer) is a counted skip or flag, never a crash that loses finished work.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from finevln.backbones import PROCESSORS
+from finevln.core.config import ConfigError, config_hash, to_dict
+from finevln.prepare.counterfactuals import WORLD_MODELS, CounterfactualConfig, Redetector, WorldModel, build_world_model, episode_counterfactual_frames
+from finevln.prepare.detection import DetectorConfig
+from finevln.core.episodes import Demonstration, Episode
+from finevln.prepare.geometry import GeometryTeacherConfig
+from finevln.prepare.parsing import ParserConfig
+from finevln.prepare.store import SplitStore, code_version
+from finevln.prepare.targets import TargetConfig, box_patches, episode_targets, pool_patches
+from finevln.prepare.teachers import SemanticTeacher, encode_frames
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    targets: TargetConfig = field(default_factory=TargetConfig)
+    counterfactual: CounterfactualConfig = field(default_factory=CounterfactualConfig)
+    parser: ParserConfig = field(default_factory=ParserConfig)  # rules | llm | gt
+    detector: DetectorConfig = field(default_factory=DetectorConfig)  # simulator | grounding_dino
+    geometry: GeometryTeacherConfig = field(default_factory=GeometryTeacherConfig)  # depth | vggt
+    world_model: str = "simulator"  # finevln.prepare.counterfactuals.WORLD_MODELS: simulator | none
+    vision_tower: str | None = None  # f_enc: pretrained tower folder; None: <data>/vision_tower
+    max_instruction_tokens: int = 128
+    teacher_batch_size: int = 64
+    # the backbone processor whose instruction ids the store holds (finevln.backbones.PROCESSORS)
+    processor: str = "embedded"
+
+    def __post_init__(self) -> None:
+        if self.processor not in PROCESSORS:
+            raise ConfigError(f"prepare.processor={self.processor!r} is unknown; known processors: "
+                              f"{', '.join(sorted(PROCESSORS))}")
+        if self.world_model not in WORLD_MODELS:
+            raise ConfigError(f"prepare.world_model={self.world_model!r} is unknown; known: {', '.join(WORLD_MODELS)}")
+        if self.max_instruction_tokens < 2:
+            raise ConfigError(f"prepare.max_instruction_tokens must be >= 2, got {self.max_instruction_tokens}")
+        if self.teacher_batch_size < 1:
+            raise ConfigError(f"prepare.teacher_batch_size must be >= 1, got {self.teacher_batch_size}")
+
+
+class DemonstrationSource(Protocol):
+    """What ``finevln.datasets.reader.open_dataset(root, split)`` returns."""
+
+    @property
+    def episodes(self) -> Sequence[Episode]: ...
+
+    def demonstration(self, episode_id: str) -> Demonstration: ...
+
+
+@dataclass
+class Components:
+    """The plug-ins of one preparation run (built by name, or handed in by tests)."""
+
+    parse: Callable[[Episode], list[str]]  # landmark phrases in mention order
+    detector: Any  # finevln.prepare.detection.Detector
+    semantic: SemanticTeacher  # f_enc
+    geometry: Any  # finevln.prepare.geometry.GeometryTeacher
+    text_encoder: Any  # finevln.encoders.text.TextEncoder (c_j)
+    processor: Any  # the backbone's processor (finevln.backbones.base.Processor): instruction ids
+    world_model: WorldModel | None = None
+    identities: dict[str, str] = field(default_factory=dict)
+    recoverable: tuple[type[BaseException], ...] = (ValueError, OSError, KeyError, IndexError)
+
+
+def parse_with(parser: Any) -> Callable[[Episode], list[str]]:
+    """``parser.parse(instruction, episode)`` as the pipeline calls it. A parser that counts a
+    failure and returns nothing (the LLM parser with ``on_failure="skip"``) makes the episode
+    a counted ``parser_error`` skip instead of a silent "no landmark"."""
+
+    def parse(episode: Episode) -> list[str]:
+        counter = getattr(parser, "skipped", None)
+        before = sum(counter.values()) if counter is not None else 0
+        out = parser.parse(episode.instruction, episode)
+        if counter is not None and sum(counter.values()) > before:
+            raise EpisodeSkip("parser_error", f"episode {episode.episode_id}: the {parser.name} parser gave no "
+                                              f"valid answer ({dict(counter)})")
+        return list(out)
+
+    return parse
+
+
+@functools.lru_cache(maxsize=1)
+def _minilm() -> Any:
+    """The frozen MiniLM phrase encoder (c_j), loaded once per process (seconds)."""
+    from finevln.encoders.text import MiniLMTextEncoder
+
+    return MiniLMTextEncoder()
+
+
+def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any = None) -> Components:
+    """Every plug-in by name from the config: parser, detector, f_enc (the pretrained vision
+    tower of ``finevln pretrain-vision``), f_geo, MiniLM text encoder and tokenizer, world model
+    (the simulator uses ``env``, else builds one for ``data_root`` on its first rollout, at the
+    demonstrations' resolution; one MiniWorld env per process)."""
+    from finevln.prepare.detection import build_detector
+    from finevln.prepare.geometry import build_geometry_teacher
+    from finevln.prepare.parsing import build_parser
+    from finevln.prepare.teachers import VisionTowerTeacher
+    from finevln.encoders.vision.tower import load_vision_tower, tower_identity
+
+    tower_dir = Path(config.vision_tower) if config.vision_tower else Path(data_root) / "vision_tower"
+    try:
+        tower = load_vision_tower(tower_dir)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{e} (f_enc for prepare: pass --vision-tower DIR or pretrain it first)") from None
+    semantic = VisionTowerTeacher(tower, identity=f"vision-tower@{tower_identity(tower_dir)}")
+    if tuple(semantic.grid_hw) != tuple(config.targets.grid_hw):
+        raise ConfigError(f"the vision tower in {tower_dir} has a {semantic.grid_hw} patch grid but "
+                          f"targets.grid_hw is {config.targets.grid_hw}: set targets.grid_hw to match")
+    parser = build_parser(config.parser)
+    def make(hw: tuple[int, int]) -> Any:
+        from finevln.envs import make_env
+
+        return make_env(data_root, width=hw[1], height=hw[0])
+
+    world_model = build_world_model(config.world_model, env, env_factory=make) if config.world_model != "none" else None
+    processor = PROCESSORS[config.processor](config.max_instruction_tokens, tower=tower)
+    return Components(
+        parse=parse_with(parser), detector=build_detector(config.detector), semantic=semantic,
+        geometry=build_geometry_teacher(config.geometry), text_encoder=_minilm(),
+        processor=processor, world_model=world_model,
+        identities={"parser": f"{parser.name}@{parser.version}", "tokenizer": processor.tokenizer_identity},
+    )
+
+
+@dataclass
+class PrepareReport:
+    split_dir: Path
+    done_before: int = 0  # episodes found finished (resumed run)
+    prepared: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+    bytes_written: int = 0
+    frames: int = 0
+    manifest: dict | None = None  # set when this run completed the split
+
+
+class EpisodeSkip(Exception):
+    """An episode that cannot be prepared: ``reason`` is the counted category."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason, self.detail = reason, detail
+
+
+def shard_block(episodes: Sequence[str], shard: tuple[int, int]) -> list[str]:
+    """The i-th of N contiguous blocks (houses stay together: fewer scene rebuilds)."""
+    i, n = shard
+    if not (n >= 1 and 0 <= i < n):
+        raise ConfigError(f"shard {i}/{n}: need 0 <= i < N")
+    per, extra = divmod(len(episodes), n)
+    start = i * per + min(i, extra)
+    return list(episodes[start : start + per + (1 if i < extra else 0)])
+
+
+def detect_landmarks(detector: Any, demo: Demonstration, phrases: list[str]) -> tuple[np.ndarray, np.ndarray, list[int | None]]:
+    """Boxes ``(T+1, M, 4)``, visibility ``(T+1, M)`` and, per phrase, the simulator entity
+    it matched most often (``None`` for detectors without entity ids)."""
+    from finevln.prepare.detection import DetectionFrame
+
+    n, m = demo.num_frames, len(phrases)
+    boxes, visible = np.zeros((n, m, 4), np.float32), np.zeros((n, m), bool)
+    if m == 0:
+        return boxes, visible, []
+    with_rgb = getattr(detector, "name", "") != "simulator"
+    frames = [DetectionFrame.from_demonstration(demo, t, with_rgb=with_rgb) for t in range(n)]
+    sources: list[dict[int, int]] = [{} for _ in range(m)]
+    for t, found in enumerate(detector.detect_batch(frames, phrases)):
+        for j, box in enumerate(found):
+            if box is not None:
+                boxes[t, j], visible[t, j] = box.as_array(), True
+                for s in box.sources:
+                    sources[j][s] = sources[j].get(s, 0) + 1
+    entity = [max(c, key=lambda k: (c[k], -k)) if c and getattr(detector, "name", "") == "simulator" else None
+              for c in sources]
+    return boxes, visible, entity
+
+
+def detector_redetect(detector: Any, demo: Demonstration) -> Redetector:
+    """Re-detection of landmark j(i) in rollout frames with the episode's own detector."""
+    from finevln.prepare.detection import DetectionFrame
+
+    names = dict(zip((int(i) for i in demo.entity_ids), demo.entity_names))
+
+    def redetect(rollout, phrase: str, entity_id: int | None) -> tuple[np.ndarray, np.ndarray]:
+        n = len(rollout.rgb)
+        frames = []
+        for i in range(n):
+            ids = None if rollout.entity_ids is None else tuple(int(e) for e in rollout.entity_ids)
+            frames.append(DetectionFrame(
+                rgb=rollout.rgb[i], boxes=None if rollout.boxes is None else rollout.boxes[i],
+                visible=None if rollout.visible is None else rollout.visible[i], entity_ids=ids,
+                entity_names=None if ids is None else tuple(names.get(e, f"entity {e}") for e in ids),
+                source=f"episode {demo.episode.episode_id} counterfactual frame {int(rollout.steps[i])}"))
+        boxes, visible = np.zeros((n, 4), np.float32), np.zeros(n, bool)
+        for i, (box,) in enumerate(detector.detect_batch(frames, [phrase]) if n else []):
+            if box is not None:
+                boxes[i], visible[i] = box.as_array(), True
+        return boxes, visible
+
+    return redetect
+
+
+def _frames(demo: Demonstration) -> tuple[np.ndarray, np.ndarray]:
+    eid = demo.episode.episode_id
+    try:
+        rgb, depth = np.asarray(demo.rgb), np.asarray(demo.depth)
+    except (OSError, ValueError, KeyError, EOFError) as e:
+        raise EpisodeSkip("corrupt_frames", f"episode {eid}: frames cannot be read ({e})") from e
+    n = demo.num_frames
+    if rgb.ndim != 4 or rgb.shape[0] != n or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise EpisodeSkip("corrupt_frames", f"episode {eid}: RGB is {rgb.dtype}{list(rgb.shape)}, expected uint8 [{n}, H, W, 3]")
+    if depth.shape != rgb.shape[:3] or not np.isfinite(depth).all():
+        raise EpisodeSkip("corrupt_frames", f"episode {eid}: depth {list(depth.shape)} does not match RGB or is not finite")
+    for name in ("positions", "yaws", "boxes", "visible"):
+        if len(getattr(demo, name)) != n:
+            raise EpisodeSkip("bad_demonstration", f"episode {eid}: {name} has {len(getattr(demo, name))} rows for {n} frames")
+    return rgb, depth
+
+
+def prepare_episode(demo: Demonstration, comps: Components, config: PrepareConfig) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Every array of one chunk (``store.CHUNK_ARRAYS``) and its metadata."""
+    tc = config.targets
+    S, K, Np = tc.max_slots, config.counterfactual.max_negatives, tc.num_patches
+    episode = demo.episode
+    rgb, depth = _frames(demo)
+    try:
+        phrases_all = [str(p) for p in comps.parse(episode)]
+    except comps.recoverable as e:
+        raise EpisodeSkip("parser_error", f"episode {episode.episode_id}: landmark parser failed ({e})") from e
+    phrases = phrases_all[:S]
+    image_hw = (int(rgb.shape[1]), int(rgb.shape[2]))
+    try:
+        boxes, visible, entity_ids = detect_landmarks(comps.detector, demo, phrases)
+    except comps.recoverable as e:
+        raise EpisodeSkip("detector_error", f"episode {episode.episode_id}: detector failed ({e})") from e
+    tg = episode_targets(boxes, visible, image_hw, tc, num_phrases=len(phrases_all))
+
+    semantic = encode_frames(comps.semantic, rgb, config.teacher_batch_size)  # once per frame
+    geometric = np.asarray(comps.geometry.patch_features(rgb, depth, demo.intrinsics, tc.grid_hw), np.float32)
+    if semantic.shape[1] != Np or geometric.shape[1] != Np:
+        raise ConfigError(f"teachers give {semantic.shape[1]} / {geometric.shape[1]} patches; targets.grid_hw "
+                          f"{tc.grid_hw} has {Np}: configure the same patch grid")
+    pos_src = np.clip(tg.positive_frame, 0, None)
+    positive = pool_patches(semantic[pos_src], tg.positive_patch_mask)  # y (T+1, Ds); zeros if none
+
+    n = demo.num_frames
+    counterfactual = np.zeros((n, K, semantic.shape[2]), np.float32)
+    cf_valid, cf_step = np.zeros((n, K), bool), np.full((n, K), -1, np.int32)
+    cf_counts: dict[str, int] = {}
+    if comps.world_model is not None and phrases:
+        ecf = episode_counterfactual_frames(
+            demo.actions, rgb, episode, tg.implicit_slot, tg.positive_frame, phrases, entity_ids,
+            comps.world_model, detector_redetect(comps.detector, demo),
+            lambda b: box_patches(b, image_hw, tc.grid_hw, tc.min_patch_coverage), config.counterfactual)
+        pooled = pool_patches(encode_frames(comps.semantic, ecf.frames, config.teacher_batch_size), ecf.patch_mask)
+        ok = ecf.slot_index >= 0
+        counterfactual[ok] = pooled[ecf.slot_index[ok]]
+        cf_valid, cf_step, cf_counts = ok, ecf.frame_step, ecf.counts
+
+    ids = comps.processor.instruction_ids(episode.instruction)
+    text = np.zeros((S, int(comps.text_encoder.dim)), np.float32)
+    if phrases:
+        text[: len(phrases)] = np.asarray(comps.text_encoder.encode(phrases), np.float32)
+    reach = np.full(S, -1, np.int32)
+    reach[: len(tg.reach_frame)] = tg.reach_frame
+    flags = {"no_landmark": int(not phrases_all), "landmarks_beyond_max_slots": int(len(phrases_all) > S),
+             "no_detection_at_all": int(bool(phrases) and not visible.any())}
+    arrays = {
+        "semantic": semantic, "geometric": geometric, "actions": demo.actions, "positions": demo.positions,
+        "yaws": demo.yaws, "instruction_ids": np.asarray(ids), "landmark_text": text,
+        "landmark_valid": tg.landmark_valid, "reach_frame": reach, "future_frame": tg.future_frame,
+        "future_patch_mask": tg.future_patch_mask, "future_box": tg.future_box, "current_box": tg.current_box,
+        "current_box_valid": tg.current_box_valid, "implicit_slot": tg.implicit_slot,
+        "positive_frame": tg.positive_frame, "positive_patch_mask": tg.positive_patch_mask, "positive": positive,
+        "counterfactual": counterfactual, "counterfactual_valid": cf_valid, "counterfactual_step": cf_step,
+    }
+    meta = {"num_frames": n, "image_hw": list(image_hw), "phrases": phrases, "phrases_parsed": phrases_all,
+            "entity_ids": entity_ids, "target_stats": tg.stats.to_dict(), "counterfactual_counts": cf_counts,
+            "episode_counts": flags, "scene_id": episode.scene_id}
+    return arrays, meta
+
+
+# Settings that change how the work is done but not its result: left out of the config hash,
+# so that resuming with another batch size, device, timeout or cache path is allowed.
+OPERATIONAL = {"teacher_batch_size": None, "parser": ("cache", "timeout_s", "retries", "backoff_s", "api_key_env",
+               "on_failure"), "detector": ("device", "batch_size"), "geometry": ("device", "batch_size")}
+
+
+def hashed_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in cfg.items()}
+    for key, sub in OPERATIONAL.items():
+        if sub is None:
+            out.pop(key, None)
+        else:
+            for name in sub:
+                out.get(key, {}).pop(name, None)
+    return out
+
+
+def store_record(config: PrepareConfig, comps: Components, data_root: str | Path, episodes: list[str]) -> dict[str, Any]:
+    identities = dict(sorted(comps.identities.items()))
+    identities.setdefault("semantic_teacher", comps.semantic.identity)
+    identities.setdefault("geometry_teacher", str(getattr(comps.geometry, "identity", type(comps.geometry).__name__)))
+    identities.setdefault("detector", str(getattr(comps.detector, "identity", type(comps.detector).__name__)))
+    identities.setdefault("text_encoder", str(getattr(comps.text_encoder, "identity", type(comps.text_encoder).__name__)))
+    identities.setdefault("world_model", comps.world_model.identity if comps.world_model is not None else "none")
+    cfg = to_dict(config)
+    return {
+        "config": cfg,
+        "config_hash": config_hash({"config": hashed_config(cfg), "identities": identities}),
+        "identities": identities,
+        "code_version": code_version(),
+        "data_root": str(data_root),
+        "dims": {"max_slots": config.targets.max_slots, "num_patches": config.targets.num_patches,
+                 "grid_hw": list(config.targets.grid_hw), "semantic_dim": int(comps.semantic.dim),
+                 "geometric_dim": int(comps.geometry.dim), "text_dim": int(comps.text_encoder.dim),
+                 "max_negatives": config.counterfactual.max_negatives},
+        "episodes": episodes,
+    }
+
+
+def prepare_split(
+    source: DemonstrationSource,
+    out: str | Path,
+    split: str,
+    config: PrepareConfig,
+    comps: Components,
+    *,
+    data_root: str | Path = "",
+    shard: tuple[int, int] = (0, 1),
+    progress: bool = True,
+    max_episodes: int | None = None,
+    retry_skipped: bool = False,
+) -> PrepareReport:
+    """Prepare this shard's episodes of ``split`` into ``out/split``; write the manifest if the
+    split is then complete. ``max_episodes`` stops early (the rest is done by a rerun);
+    ``retry_skipped`` prepares again the episodes recorded as skipped (e.g. after fixing an
+    LLM endpoint or a corrupt file)."""
+    all_ids = [e.episode_id for e in source.episodes]
+    if len(set(all_ids)) != len(all_ids):
+        raise ValueError(f"{data_root or 'source'}: split {split!r} has duplicate episode ids")
+    store = SplitStore(out, split)
+    record = store.begin(store_record(config, comps, data_root, all_ids))
+    mine = shard_block(all_ids, shard)
+    if retry_skipped:
+        for episode_id in mine:
+            if store.skip_path(episode_id).exists() and not store.chunk_path(episode_id).exists():
+                store.skip_path(episode_id).unlink()
+    todo = [e for e in mine if not store.is_done(e)]
+    report = PrepareReport(split_dir=store.dir, done_before=len(mine) - len(todo))
+    if max_episodes is not None:
+        todo = todo[:max_episodes]
+    from tqdm import tqdm
+
+    bar = tqdm(todo, desc=f"prepare {split} shard {shard[0]}/{shard[1]}", unit="ep", disable=not progress)
+    for episode_id in bar:
+        try:
+            try:
+                demo = source.demonstration(episode_id)
+            except (OSError, ValueError, KeyError) as e:
+                raise EpisodeSkip("unreadable_demonstration", f"episode {episode_id}: {e}") from e
+            arrays, meta = prepare_episode(demo, comps, config)
+        except EpisodeSkip as skip:
+            store.write_skip(episode_id, skip.reason, skip.detail)
+            report.skipped[skip.reason] = report.skipped.get(skip.reason, 0) + 1
+            bar.write(f"skipped {skip.detail}") if progress else None
+            continue
+        meta["config_hash"] = record["config_hash"]
+        report.bytes_written += store.write_episode(episode_id, arrays, meta)
+        report.prepared += 1
+        report.frames += int(meta["num_frames"])
+    report.manifest = store.finalize()
+    return report

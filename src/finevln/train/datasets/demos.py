@@ -1,0 +1,229 @@
+"""The two data sources built from a demonstrations directory:
+
+- ``StoreDataset``: the prepared store (``finevln prepare``) through ``finevln.train.datasets.store``;
+  the source of record for every reported run.
+- ``DemonstrationDataset``: built in memory from the demonstrations and the frozen vision tower,
+  with the same library functions the preparation uses (future-frame selection
+  ``episode_targets``, ``pool_patches``, the depth geometry teacher), ground-truth landmark
+  phrases and the simulator's boxes, and no counterfactual negatives. f_enc runs once per
+  frame. For quick runs and tests before a store exists.
+
+Both restrict the training split to the configured budget (``budgets_<split>.json``, written
+next to the data on first use) so baseline and FINE read the identical subset.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from finevln.datasets.budgets import ensure_budgets, load_budget
+from finevln.core.episodes import Demonstration
+from finevln.core.actions import Action
+from finevln.core.batch import DataDims
+from finevln.train.datasets.base import Sample, action_chunk, collate_samples, count_actions, history_window
+
+
+
+def budget_episode_ids(cfg: Any, episodes: Sequence[Any]) -> list[str] | None:
+    """Episode ids of ``cfg.data.budget`` (None = all), drawing the split file if needed."""
+    if not cfg.data.budget:
+        return None
+    ensure_budgets(cfg.data.root, [(e.episode_id, e.scene_id) for e in episodes], split=cfg.data.split)
+    return load_budget(cfg.data.root, cfg.data.budget, split=cfg.data.split)
+
+
+class StoreDataset:
+    """``NavDataset`` view of ``finevln.train.datasets.store.PreparedDataset`` (its samples, collate,
+    ``data_dims()`` and ``action_counts()``), plus the parser the store was prepared with."""
+
+    def __init__(self, prepared: Any) -> None:
+        from finevln.train.datasets.store import collate
+
+        self.prepared = prepared
+        parser = prepared.manifest.get("config", {}).get("parser", "rules")  # a ParserConfig dict
+        self.landmark_parser = str(parser.get("name", "rules") if isinstance(parser, dict) else parser)
+        self._collate = collate
+        self.dims = prepared.data_dims
+
+    def __len__(self) -> int:
+        return len(self.prepared)
+
+    def __getitem__(self, index: int) -> dict:
+        return self.prepared[index]
+
+    def collate(self, samples: list) -> Any:
+        return self._collate(samples)
+
+    def action_counts(self) -> torch.Tensor:
+        return self.prepared.action_counts()
+
+
+def build_store_datasets(cfg: Any):
+    from finevln.train.datasets.store import PreparedDataset
+    from finevln.prepare.store import SplitStore
+
+    with_fine = cfg.fine.enabled and cfg.fine.trains_aux
+    store = cfg.data.store_dir()
+    ids = None
+    if cfg.data.budget:
+        from finevln.datasets.reader import open_dataset
+
+        ids = budget_episode_ids(cfg, open_dataset(cfg.data.root, cfg.data.split).episodes)
+        have = set(e["episode_id"] for e in SplitStore(store, cfg.data.split).manifest()["episodes"])
+        missing = [e for e in ids if e not in have]
+        if missing:
+            print(f"finevln train: {len(missing)} of {len(ids)} {cfg.data.budget} episodes were skipped by prepare "
+                  f"(see {store}/{cfg.data.split}/manifest.json); training on the other {len(ids) - len(missing)}",
+                  file=sys.stderr)
+            ids = [e for e in ids if e in have]
+    if cfg.data.max_episodes:
+        base = ids if ids is not None else [e["episode_id"] for e in SplitStore(store, cfg.data.split).manifest()["episodes"]]
+        ids = list(base)[: cfg.data.max_episodes]
+    kw = dict(num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
+              shuffled_future=cfg.fine.shuffled_future and with_fine, with_fine=with_fine, seed=cfg.train.seed)
+    train = StoreDataset(PreparedDataset(store, cfg.data.split, episode_ids=ids, **kw))
+    val = None
+    if cfg.data.val_split and (store / cfg.data.val_split / "manifest.json").is_file():
+        kw["shuffled_future"] = False
+        val = StoreDataset(PreparedDataset(store, cfg.data.val_split, **kw))
+    return train, val
+
+
+class DemonstrationDataset:
+    """In-memory ``NavDataset`` from demonstrations (see the module docstring)."""
+
+    def __init__(self, demos: Sequence[Demonstration], tower: Any, *, num_slots: int, history_frames: int,
+                 chunk: int, future_offset: int = 10, max_instruction_tokens: int = 64, with_fine: bool = True,
+                 processor: Any = None, text_encoder: Any = None, geometry: Any = None) -> None:
+        from finevln.prepare.targets import TargetConfig, episode_targets, pool_patches
+
+        if not demos:
+            raise ValueError("no demonstrations to train on")
+        if processor is None:  # the embedded policies' processor (MiniLM ids, f_enc features)
+            from finevln.backbones.embedded.processor import EmbeddedProcessor
+
+            processor = EmbeddedProcessor(max_instruction_tokens, tower=tower)
+        if text_encoder is None:
+            from finevln.encoders.text import MiniLMTextEncoder
+
+            text_encoder = MiniLMTextEncoder()
+        if geometry is None and with_fine:
+            from finevln.prepare.geometry import build_geometry_teacher
+
+            geometry = build_geometry_teacher()
+        grid = tuple(tower.grid_hw)
+        self.landmark_parser = "gt"  # ground-truth phrases, simulator boxes
+        self.num_slots, self.history_frames, self.chunk, self.with_fine = num_slots, history_frames, chunk, with_fine
+        self.dims = DataDims(feature_dim=tower.feature_dim, grid_hw=grid, text_dim=int(text_encoder.dim),
+                             semantic_dim=tower.feature_dim, geometric_dim=int(geometry.dim) if geometry else 1,
+                             num_slots=num_slots, history_frames=history_frames, chunk=chunk, has_fine_targets=with_fine)
+        target_cfg = TargetConfig(future_offset=future_offset, max_slots=num_slots, grid_hw=grid)
+        self.episodes: list[dict[str, Any]] = []
+        for demo in demos:
+            ep = demo.episode
+            rgb = np.asarray(demo.rgb)
+            if len(rgb) != demo.num_frames:
+                raise ValueError(f"episode {ep.episode_id}: {len(rgb)} frames but {demo.num_frames} actions")
+            feats = processor.frame_features(rgb).to(torch.float16)  # f_enc once per frame
+            ids = processor.instruction_ids(ep.instruction)
+            columns = {int(e): i for i, e in enumerate(demo.entity_ids)}
+            lm_cols = [columns[i] for i in ep.landmark_ids if i in columns]
+            names = [ep.landmark_names[k] for k, i in enumerate(ep.landmark_ids) if i in columns] \
+                if ep.landmark_names else [demo.entity_names[c] for c in lm_cols]
+            boxes = demo.boxes[:, lm_cols] if lm_cols else np.zeros((demo.num_frames, 0, 4), np.float32)
+            visible = demo.visible[:, lm_cols] if lm_cols else np.zeros((demo.num_frames, 0), bool)
+            targets = episode_targets(boxes, visible, rgb.shape[1:3], target_cfg, num_phrases=len(names))
+            text = torch.zeros(num_slots, self.dims.text_dim)
+            if names:
+                text[: min(num_slots, len(names))] = text_encoder.encode(names[:num_slots])
+            record = dict(features=feats, actions=np.asarray(demo.actions, np.int64), positions=demo.positions,
+                          yaws=demo.yaws, instruction=torch.as_tensor(ids, dtype=torch.long), text=text,
+                          targets=targets, episode_id=ep.episode_id)
+            if with_fine:
+                record["geometric"] = torch.from_numpy(
+                    geometry.patch_features(rgb, np.asarray(demo.depth), demo.intrinsics, grid)).to(torch.float16)
+                pos_frames = np.clip(targets.positive_frame, 0, None)
+                record["positive"] = torch.from_numpy(pool_patches(feats.float().numpy()[pos_frames],
+                                                                   targets.positive_patch_mask))
+            self.episodes.append(record)
+        self.index = [(e, t) for e, r in enumerate(self.episodes) for t in range(len(r["actions"]))]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def collate(self, samples: list[Sample]):
+        return collate_samples(samples)
+
+    def action_counts(self) -> torch.Tensor:
+        return count_actions([r["actions"] for r in self.episodes])
+
+    def __getitem__(self, index: int) -> Sample:
+        from finevln.core.motion import relative_waypoints
+
+        e, t = self.index[index]
+        r = self.episodes[e]
+        tg = r["targets"]
+        hist, hmask = history_window(r["features"], t, self.history_frames)
+        traj, tmask = relative_waypoints(r["positions"], r["yaws"], t, self.chunk)
+        sample = {
+            "instruction_ids": r["instruction"], "instruction_mask": torch.ones(len(r["instruction"]), dtype=torch.bool),
+            "history_features": hist, "history_mask": hmask, "current_features": r["features"][t].float(),
+            "landmark_text": r["text"], "landmark_valid": torch.from_numpy(tg.landmark_valid.copy()),
+            "current_boxes": torch.from_numpy(tg.current_box[t].copy()),
+            "current_boxes_valid": torch.from_numpy(tg.current_box_valid[t].copy()),
+            "action": torch.tensor(int(r["actions"][t])), "action_chunk": action_chunk(r["actions"], t, self.chunk),
+            "trajectory": torch.from_numpy(traj), "trajectory_mask": torch.from_numpy(tmask),
+            "stop": torch.tensor(float(r["actions"][t] == Action.STOP)),
+            "episode_index": torch.tensor(e), "step_index": torch.tensor(t),
+        }
+        if self.with_fine:
+            frames = tg.future_frame[t]
+            ok = frames >= 0
+            src = np.clip(frames, 0, None)
+            sample.update({
+                "fine.future_patch_mask": torch.from_numpy(tg.future_patch_mask[t] & ok[:, None]),
+                "fine.future_semantic": r["features"][src].float() * torch.from_numpy(ok)[:, None, None],
+                "fine.future_geometric": r["geometric"][src].float() * torch.from_numpy(ok)[:, None, None],
+                "fine.future_box": torch.from_numpy(tg.future_box[t].copy()),
+                "fine.positive": r["positive"][t], "fine.positive_valid": torch.tensor(bool(tg.positive_frame[t] >= 0)),
+                "fine.episode_index": torch.tensor(e),
+                "fine.counterfactual": torch.zeros(0, self.dims.semantic_dim),
+                "fine.counterfactual_valid": torch.zeros(0, dtype=torch.bool),
+            })
+        return sample
+
+
+def build_demonstration_datasets(cfg: Any):
+    from finevln.datasets.reader import open_dataset
+    from finevln.encoders.vision.tower import load_vision_tower
+
+    tower = load_vision_tower(cfg.data.tower_dir())
+    with_fine = cfg.fine.enabled and cfg.fine.trains_aux
+    kw = dict(num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
+              future_offset=cfg.data.future_offset, max_instruction_tokens=cfg.backbone.vlm.max_instruction_tokens,
+              with_fine=with_fine)
+    from finevln.backbones import BACKBONES
+    from finevln.encoders.text import MiniLMTextEncoder
+
+    kw.update(processor=BACKBONES[cfg.backbone.name].processor(cfg.backbone, tower=tower), text_encoder=MiniLMTextEncoder())
+
+    def demos_of(split: str, ids: list[str] | None) -> list[Demonstration]:
+        ds = open_dataset(cfg.data.root, split)
+        wanted = ids if ids is not None else [e.episode_id for e in ds.episodes]
+        if cfg.data.max_episodes:
+            wanted = wanted[: cfg.data.max_episodes]
+        return [ds.demonstration(i) for i in wanted]
+
+    train_eps = open_dataset(cfg.data.root, cfg.data.split).episodes
+    train = DemonstrationDataset(demos_of(cfg.data.split, budget_episode_ids(cfg, train_eps)), tower, **kw)
+    val = None
+    if cfg.data.val_split:
+        try:
+            val = DemonstrationDataset(demos_of(cfg.data.val_split, None), tower, **kw)
+        except FileNotFoundError:
+            val = None
+    return train, val
