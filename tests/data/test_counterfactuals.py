@@ -17,11 +17,12 @@ def test_counterfactual_actions_flip_the_last_two_and_shorten_at_the_end():
     actions = np.array([F] * 12 + [S])  # T = 12
     cfg = CounterfactualConfig(horizon=10, num_flipped=2)
     seq, keep_from = counterfactual_actions(actions, 0, cfg)
-    assert seq.tolist() == [F] * 8 + [L, L] and keep_from == 8
+    # t_div = t + H - k + 1 = 9; only frame 10 (produced by action 9) is after it
+    assert seq.tolist() == [F] * 8 + [L, L] and keep_from == 9
     seq, keep_from = counterfactual_actions(actions, 5, cfg)  # only 7 actions before STOP
-    assert len(seq) == 7 and seq[-2:].tolist() == [L, L] and keep_from == 5 and S not in seq
-    seq, keep_from = counterfactual_actions(actions, 11, cfg)
-    assert seq.tolist() == [L] and keep_from == 0
+    assert len(seq) == 7 and seq[-2:].tolist() == [L, L] and keep_from == 6 and S not in seq
+    seq, keep_from = counterfactual_actions(actions, 11, cfg)  # one flipped action: nothing after t_div
+    assert seq.tolist() == [L] and keep_from == 1
     seq, _ = counterfactual_actions(actions, 12, cfg)
     assert len(seq) == 0
 
@@ -41,8 +42,8 @@ def test_simulator_world_model_replays_bit_identically_and_branches():
     # The flipped rollout keeps only frames after divergence and they differ from the demo.
     seq, keep_from = counterfactual_actions(demo.actions, t, CounterfactualConfig())
     cf = wm.rollout(ctx, seq, keep_from)
-    t_div = t + len(seq) - 2
-    assert cf.steps.tolist() == [t_div + 1, t_div + 2]
+    t_div = t + len(seq) - 2 + 1  # the paper's t + H - k + 1
+    assert cf.steps.tolist() == [t_div + 1]
     for i, s in enumerate(cf.steps):
         assert not np.array_equal(cf.rgb[i], demo.rgb[s])
     # Deterministic, whatever order anchors come in (cached states and fresh replays agree).
@@ -83,7 +84,11 @@ def test_episode_counterfactuals_only_after_divergence_and_none_when_undetected(
     none = episode_counterfactual_frames(demo.actions, demo.rgb, demo.episode, slot, positive, ["green key"], [13],
                                          SimulatorWorldModel(ToyEnv()), simulator_redetect, _patches, cfg)
     assert none.counts["negatives"] == 0 and (none.slot_index == -1).all()
-    assert none.counts["not_detected"] == 2 * none.counts["rollouts"] - none.counts["identical_to_demonstration"]
+    rolled = 0  # post-divergence frames over all rollouts
+    for t in range(n - 3):
+        seq, keep_from = counterfactual_actions(demo.actions, t, cfg)
+        rolled += len(seq) - keep_from
+    assert none.counts["not_detected"] == rolled - none.counts["identical_to_demonstration"]
     assert none.patch_mask.shape == (0, 64)
     # Determinism of the whole episode.
     twice = episode_counterfactual_frames(demo.actions, demo.rgb, demo.episode, slot, positive, ["red box"], [11],
@@ -141,7 +146,9 @@ def test_miniworld_world_model_branches_after_divergence(tmp_path):
     out = episode_counterfactual_frames(
         demo.actions, demo.rgb, episode, slot, positive, [names[0]], [None], wm,
         detector_redetect(SimulatorDetector(), demo), _patches, CounterfactualConfig())
-    assert out.counts["negatives"] > 0 and out.counts["rollouts"] == n - 1
+    # every anchor but the last two rolls out (the last action is STOP; one action left cannot
+    # reach a frame after t_div)
+    assert out.counts["negatives"] > 0 and out.counts["rollouts"] == n - 2
     for step in range(n):
         _, keep_from = counterfactual_actions(demo.actions, step, CounterfactualConfig())
         for k in np.nonzero(out.slot_index[step] >= 0)[0]:

@@ -40,7 +40,7 @@ def test_shapes_and_values(store):
     assert batch.action_chunk.shape == (B, 5) and batch.trajectory.shape == (B, 5, 3)
     f = batch.fine
     assert f.future_patch_mask.shape == (B, 2, Np) and f.future_semantic.shape == (B, 2, Np, Df)
-    assert f.future_geometric.shape == (B, 2, Np, 16) and f.counterfactual.shape == (B, 2, Df)
+    assert f.future_geometric.shape == (B, 2, Np, 16) and f.counterfactual.shape == (B, 1, Df)  # K = 1 (k = 2)
     assert f.positive.shape == (B, Df) and f.positive_valid.dtype == torch.bool
     # Left-padded history: step 0 has none, step 3 has 3 real frames at the end.
     assert not batch.history_mask[0].any() and batch.history_mask[1].tolist() == [False, True, True, True]

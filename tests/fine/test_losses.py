@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from finevln.fine.losses import counterfactual_frame_indices, explicit_loss, implicit_infonce, infonce_negative_mask, pool_region
+from finevln.fine.losses import explicit_loss, implicit_infonce, infonce_negative_mask
 
 torch.set_num_threads(1)
 
@@ -206,27 +206,6 @@ def test_no_positive_gives_zero_with_graph():
     assert loss.item() == 0.0
     loss.backward()
     assert torch.all(z.grad == 0)
-
-
-def test_counterfactual_frames_only_after_divergence():
-    assert counterfactual_frame_indices(5) == [15]  # H = 10, k = 2: t_div = t + 9
-    for t in range(0, 30, 7):
-        for horizon in (1, 4, 10):
-            for flipped in range(horizon + 1):
-                frames = counterfactual_frame_indices(t, horizon, flipped)
-                t_div = t + horizon - flipped + 1
-                assert all(f > max(t, t_div) and f <= t + horizon for f in frames)
-                assert len(frames) == max(0, flipped - 1)
-    assert counterfactual_frame_indices(3, 10, 0) == []
-    with pytest.raises(ValueError):
-        counterfactual_frame_indices(0, 10, 11)
-
-
-def test_pool_region():
-    f = torch.arange(12.0).view(1, 4, 3)
-    m = torch.tensor([[True, False, True, False]])
-    assert torch.equal(pool_region(f, m), torch.tensor([[3.0, 4.0, 5.0]]))
-    assert torch.equal(pool_region(f, torch.zeros(1, 4, dtype=torch.bool)), torch.zeros(1, 3))
 
 
 def test_mean_reduction_divides_each_term_by_its_width():

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from finevln.fine.geometry import box_encoding_dim, boxes_to_patch_mask, patch_boxes, sinusoidal_box_encoding
+from finevln.fine.geometry import box_encoding_dim, patch_boxes, sinusoidal_box_encoding
 from finevln.fine.implicit import QueryPool
 from finevln.fine.slots import LandmarkSlots, LocationToken, ObjectAwareEncoder, pack_landmarks
 
@@ -97,11 +97,6 @@ def test_geometry():
     pb = patch_boxes((2, 3))
     assert pb.shape == (6, 4)
     torch.testing.assert_close(pb[4], torch.tensor([1 / 3, 0.5, 2 / 3, 1.0]))  # row 1, col 1
-    m = boxes_to_patch_mask(torch.tensor([[0.0, 0.0, 0.6, 0.4]]), torch.tensor([True]), (2, 3))
-    assert m.tolist() == [[True, True, False, False, False, False]]
-    tiny = boxes_to_patch_mask(torch.tensor([0.9, 0.9, 0.91, 0.91]), torch.tensor(True), (2, 3))
-    assert tiny.tolist() == [False] * 5 + [True]  # never empty for a detected box
-    assert not boxes_to_patch_mask(torch.rand(4, 4), torch.zeros(4, dtype=torch.bool), (2, 3)).any()
     pe = sinusoidal_box_encoding(torch.rand(2, 5, 4), 3)
     assert pe.shape == (2, 5, box_encoding_dim(3)) and pe.abs().max() <= 1
     with pytest.raises(ValueError, match="xyxy"):

@@ -8,7 +8,8 @@ import torch
 from torch import nn
 
 from finevln.core.batch import FineTargets
-from finevln.fine import FineConfig, FineModule, boxes_to_patch_mask, for_multihead_attention, pool_region
+from finevln.core.regions import box_patch_mask, pool_region
+from finevln.fine import FineConfig, FineModule, for_multihead_attention
 
 B, S, H, DT, DF, DS, DG, GRID = 16, 2, 32, 8, 16, 16, 8, (4, 4)
 NP = GRID[0] * GRID[1]
@@ -32,7 +33,7 @@ class World:
         boxes = torch.cat([corners, corners + 0.5], -1)
         boxes[:, 0] = CENTRE  # slot 0's landmark: the positive's region (j(i) = 0)
         valid = torch.ones(B, S, dtype=torch.bool)
-        mask = boxes_to_patch_mask(boxes, valid, GRID)  # B_{t+, j}
+        mask = box_patch_mask(boxes, valid, GRID)  # B_{t+, j}
         # s_{j,p} = f_j(X_t) + layout_p: the landmark's future appearance is a function of the
         # current view (its global content), laid out over the patches of its future box.
         u = x.mean(1) * math.sqrt(NP)  # (B, Df), unit variance

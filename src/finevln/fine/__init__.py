@@ -7,8 +7,8 @@ Attach ``FineModule`` to a backbone: it makes the S + 1 extra tokens (Eqs. (slot
 """
 
 from finevln.fine.config import FineConfig
-from finevln.fine.geometry import boxes_to_patch_mask, patch_boxes, sinusoidal_box_encoding
-from finevln.fine.losses import counterfactual_frame_indices, explicit_loss, implicit_infonce, infonce_negative_mask, pool_region
+from finevln.fine.geometry import patch_boxes, sinusoidal_box_encoding
+from finevln.fine.losses import explicit_loss, implicit_infonce, infonce_negative_mask
 from finevln.fine.mask import for_multihead_attention, isolation_mask
 from finevln.fine.module import FineInference, FineModule
 from finevln.fine.schedule import LossWeights, loss_weights, uses_counterfactuals
@@ -19,8 +19,6 @@ __all__ = [
     "FineInference",
     "FineModule",
     "LossWeights",
-    "boxes_to_patch_mask",
-    "counterfactual_frame_indices",
     "explicit_loss",
     "for_multihead_attention",
     "implicit_infonce",
@@ -29,7 +27,6 @@ __all__ = [
     "loss_weights",
     "pack_landmarks",
     "patch_boxes",
-    "pool_region",
     "sinusoidal_box_encoding",
     "uses_counterfactuals",
 ]

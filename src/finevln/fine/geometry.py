@@ -1,5 +1,6 @@
 """Boxes and patch grids: the sinusoidal encoding PE(B) used by the location token l_t and
-by SGAD's spatial conditioning, and the patch sets B_{t+, j} of a box on the f_enc grid.
+by SGAD's spatial conditioning, and the patch boxes of the f_enc grid. The patch set B_{t+, j}
+of a box is ``finevln.core.regions.box_patch_mask`` (one rule, shared with preparation).
 
 Conventions: boxes are normalised ``xyxy`` in [0, 1] (x right, y down, image frame); the
 patch grid is ``(grid_h, grid_w)`` and patch ``p = row * grid_w + col`` (row-major, the
@@ -42,25 +43,3 @@ def patch_boxes(grid_hw: tuple[int, int], device=None, dtype=torch.float32) -> t
     return torch.stack(
         [c / grid_w, r / grid_h, (c + 1) / grid_w, (r + 1) / grid_h], dim=-1
     ).reshape(-1, 4)
-
-
-def boxes_to_patch_mask(
-    boxes: torch.Tensor, valid: torch.Tensor, grid_hw: tuple[int, int]
-) -> torch.Tensor:
-    """B_{t+, j}: which patches a box covers. (..., 4), (...) bool -> (..., Np) bool.
-
-    A patch is covered when its centre lies inside the box; a valid box too small to contain
-    any centre still covers the one patch holding its own centre, so a detected landmark
-    never yields an empty set. Invalid boxes cover nothing.
-    """
-    grid_h, grid_w = grid_hw
-    pb = patch_boxes(grid_hw, device=boxes.device, dtype=boxes.dtype)
-    cx = (pb[:, 0] + pb[:, 2]) / 2
-    cy = (pb[:, 1] + pb[:, 3]) / 2
-    b = boxes.unsqueeze(-2)  # (..., 1, 4)
-    inside = (cx >= b[..., 0]) & (cx <= b[..., 2]) & (cy >= b[..., 1]) & (cy <= b[..., 3])
-    centre_x = ((boxes[..., 0] + boxes[..., 2]) / 2).clamp(0, 1 - 1e-6)
-    centre_y = ((boxes[..., 1] + boxes[..., 3]) / 2).clamp(0, 1 - 1e-6)
-    own = (centre_y * grid_h).long() * grid_w + (centre_x * grid_w).long()  # (...)
-    own_mask = torch.nn.functional.one_hot(own, grid_h * grid_w).bool()
-    return (inside | own_mask) & valid.unsqueeze(-1)

@@ -5,8 +5,7 @@ future frames and features they may see.
 - ``implicit_infonce``: Eq. (infonce) with the per-anchor negative sets of
   Eq. (negative_sets): cross-episode futures (never the anchor's own episode) plus, in
   phase 2, that anchor's own world-model counterfactuals.
-- ``counterfactual_frame_indices``: the rollout frames t~ > max(t, t_div) of Eq. (negatives).
-- ``pool_region``: Pool(f_enc(o) | B), Eq. (implicit_positive).
+- Pool(f | B) and the counterfactual frame rule are ``finevln.core.regions`` (shared with preparation).
 """
 
 from __future__ import annotations
@@ -131,23 +130,3 @@ def implicit_infonce(
     per_anchor = torch.logsumexp(logits, dim=1) - pos_logit.squeeze(1)  # -log softmax_pos
     per_anchor = torch.where(valid, per_anchor, torch.zeros((), dtype=z.dtype, device=z.device))
     return per_anchor.sum() / valid.sum().clamp(min=1).to(z.dtype)
-
-
-def counterfactual_frame_indices(t: int, horizon: int = 10, flipped: int = 2) -> list[int]:
-    """Rollout frames admitted as counterfactual negatives, Eq. (negatives).
-
-    The world model rolls out ``horizon`` steps from o_t (frames t+1 .. t+horizon) with the
-    trailing ``flipped`` actions perturbed, so the prefix up to t_div = t + H - k + 1 matches
-    the demonstration; only frames t~ > max(t, t_div) are kept (paper: H = 10, k = 2).
-    """
-    if horizon < 1 or not 0 <= flipped <= horizon:
-        raise ValueError(f"need horizon >= 1 and 0 <= flipped <= horizon, got {horizon}, {flipped}")
-    t_div = t + horizon - flipped + 1
-    return [tt for tt in range(t + 1, t + horizon + 1) if tt > max(t, t_div)]
-
-
-def pool_region(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Pool(f | B): mean of (..., Np, D) features over the patches of mask (..., Np); an
-    empty region pools to zeros (callers mark it invalid)."""
-    w = mask.to(features.dtype).unsqueeze(-1)
-    return (features * w).sum(dim=-2) / w.sum(dim=-2).clamp(min=1)

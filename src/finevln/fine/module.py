@@ -289,7 +289,8 @@ class FineModule(nn.Module):
             return self._zero(tokens)
         # SGAD runs only on the slots in V_t (the others would be masked out anyway); the
         # predictions are scattered back so Eq. (lexp) normalises per sample and per slot.
-        s_pred, g_pred = self.sgad(tokens[b_idx, j_idx].float(), targets.future_box[b_idx, j_idx].float())
+        s_pred, g_pred = self.sgad(tokens[b_idx, j_idx].float(), targets.future_box[b_idx, j_idx].float(),
+                                   targets.future_patch_mask[b_idx, j_idx])
 
         def full(pred: torch.Tensor | None, width: int) -> torch.Tensor | None:
             if pred is None:

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from finevln.fine.blocks import FeedForward
-from finevln.fine.geometry import box_encoding_dim, boxes_to_patch_mask, patch_boxes, sinusoidal_box_encoding
+from finevln.fine.geometry import box_encoding_dim, patch_boxes, sinusoidal_box_encoding
 
 
 class SGAD(nn.Module):
@@ -57,17 +57,15 @@ class SGAD(nn.Module):
         return self.grid_hw[0] * self.grid_hw[1]
 
     def forward(
-        self, tokens: torch.Tensor, future_box: torch.Tensor
+        self, tokens: torch.Tensor, future_box: torch.Tensor, future_patches: torch.Tensor
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """tokens (N, H) processed landmark tokens, future_box (N, 4) normalised xyxy
+        """tokens (N, H) processed landmark tokens, future_box (N, 4) normalised xyxy, future_patches
+        (N, Np) bool B_{t+, j} (the patch set of the targets, ``core.regions.box_patch_mask``)
         -> s_hat (N, Np, Ds) or None, g_hat (N, Np, Dg) or None."""
-        n = tokens.shape[0]
         dtype = tokens.dtype
         token = self.token_in(tokens)  # (N, w)
         box = self.box_embed(sinusoidal_box_encoding(future_box.to(dtype), self.num_freqs))  # (N, w)
-        inside = boxes_to_patch_mask(
-            future_box.to(dtype), torch.ones(n, dtype=torch.bool, device=tokens.device), self.grid_hw
-        )  # (N, Np)
+        inside = future_patches.bool()  # (N, Np): the same set the masked MSE averages over
         queries = (
             self.pos_embed(self.patch_code.to(dtype)).unsqueeze(0)
             + box.unsqueeze(1)

@@ -6,10 +6,11 @@ landmark j(i) is re-detected in them, and f_enc is pooled over its box.
 Indexing. Frame ``u`` is the observation before action ``u``. The demonstrated actions after
 ``t`` are ``a_t .. a_{t+n-1}`` with ``n = min(H, T - t)`` (the final STOP is never rolled
 out, so near the end of an episode the rollout is shorter). The last ``f = min(2, n)`` of
-them are flipped. The two trajectories share every frame up to ``t_div = t + n - f`` (the
-observation before the first flipped action; in the brief's wording the first *diverged*
-frame is ``t_div + 1 = t + H - 2 + 1``), and we keep the frames ``t~`` with
-``t~ > max(t, t_div)``: at most ``f = 2`` frames per anchor, so ``K = 2``. A kept frame that
+them are flipped. As the paper has it, t_div = t + H - k + 1 (t + n - f + 1 here) and only
+frames ``t~ > max(t, t_div)`` are kept (``finevln.core.regions.post_divergence_frames``, the
+one rule): frame t+10 at H = 10, k = 2, so ``K = 1``. (An earlier version also kept t+9, the
+first frame produced by a flipped action; its landmark features were near-duplicates of the
+positive, cosine 0.88-0.92 in standardised f_enc space.) A kept frame that
 is bit-identical to the demonstrated frame of the same index (a flipped action that changed
 nothing, e.g. a blocked move) is dropped as a near-duplicate and counted.
 
@@ -33,6 +34,7 @@ from typing import Any, Callable, Literal, Protocol, runtime_checkable
 import numpy as np
 
 from finevln.core.config import ConfigError
+from finevln.core.regions import post_divergence_frames
 from finevln.core.episodes import Episode
 from finevln.core.actions import Action
 
@@ -51,7 +53,9 @@ class CounterfactualConfig:
     horizon: int = 10  # H
     num_flipped: int = 2  # the last 2 actions are heading-flipped
     forward_flip: Literal["left", "right"] = "left"
-    max_negatives: int = 2  # K: frames kept per anchor (the latest ones when more)
+    # K: frames kept per anchor (the latest ones when more); with k flipped actions at most
+    # k - 1 frames lie after t_div (post_divergence_frames), so 1 at the paper's k = 2
+    max_negatives: int = 1
     drop_identical: bool = True  # drop rollout frames equal to the demonstrated frame
 
     def __post_init__(self) -> None:
@@ -92,7 +96,8 @@ def counterfactual_actions(
     f = min(config.num_flipped, n)
     for i in range(n - f, n):
         seq[i] = heading_flip(int(seq[i]), config.forward_flip)
-    return seq, n - f
+    kept = post_divergence_frames(t, n, f)  # action i produces frame t + i + 1
+    return seq, (kept.start - t - 1) if len(kept) else n
 
 
 @dataclass
@@ -254,7 +259,7 @@ def episode_counterfactual_frames(
             counts["anchor_without_positive"] += 1
             continue
         actions, keep_from = counterfactual_actions(demo_actions, t, config)
-        if len(actions) == 0:
+        if len(actions) <= keep_from:  # no frame after t_div (the episode ends too soon)
             counts["no_future_actions"] += 1
             continue
         context = RolloutContext(

@@ -42,7 +42,9 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+import torch
 
+from finevln.core.regions import box_patch_mask, pool_region
 from finevln.core.config import ConfigError
 
 SLOT_REASONS = ("supervised", "beyond_M", "never_detected", "not_visible_after_t_plus")
@@ -192,29 +194,12 @@ def box_area(boxes: np.ndarray) -> np.ndarray:
 def box_patches(
     boxes: np.ndarray, image_hw: tuple[int, int], grid_hw: tuple[int, int], min_coverage: float
 ) -> np.ndarray:
-    """``B``: the patches a pixel xyxy box covers. ``boxes (..., 4)`` -> ``(..., Np)`` bool.
-
-    A patch counts when the box covers at least ``min_coverage`` of its area; a non-empty
-    box always gets at least the patch it overlaps most; an empty box gets none."""
+    """``B`` of pixel xyxy boxes: ``boxes (..., 4)`` -> ``(..., Np)`` bool, through the one rule
+    ``finevln.core.regions.box_patch_mask`` (area coverage >= ``min_coverage``, at least the
+    most-overlapped patch of a non-empty box)."""
     h, w = image_hw
-    gh, gw = grid_hw
-    b = clip_boxes(boxes, image_hw)
-    lead = b.shape[:-1]
-    b = b.reshape(-1, 4)
-    ys = np.arange(gh + 1) * (h / gh)
-    xs = np.arange(gw + 1) * (w / gw)
-    ov_x = np.clip(np.minimum(b[:, 2:3], xs[None, 1:]) - np.maximum(b[:, 0:1], xs[None, :-1]), 0, None)
-    ov_y = np.clip(np.minimum(b[:, 3:4], ys[None, 1:]) - np.maximum(b[:, 1:2], ys[None, :-1]), 0, None)
-    inter = (ov_y[:, :, None] * ov_x[:, None, :]).reshape(len(b), gh * gw)  # (N, Np), row-major
-    coverage = inter / ((h / gh) * (w / gw))
-    mask = coverage >= min_coverage - 1e-9
-    nonempty = box_area(b) > 0
-    need_one = nonempty & ~mask.any(axis=1)
-    if need_one.any():
-        rows = np.nonzero(need_one)[0]
-        mask[rows, np.argmax(inter[rows], axis=1)] = True
-    mask &= nonempty[:, None]
-    return mask.reshape(*lead, gh * gw)
+    b = torch.from_numpy(clip_boxes(boxes, image_hw) / np.array([w, h, w, h], np.float64))
+    return box_patch_mask(b, None, grid_hw, min_coverage).numpy()
 
 
 def normalise_boxes(boxes: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
@@ -361,10 +346,8 @@ def episode_targets(
 
 
 def pool_patches(features: np.ndarray, patch_mask: np.ndarray) -> np.ndarray:
-    """``Pool(f | B)``: mean of the patch features inside the box (Eq. implicit_positive).
-    ``features (..., Np, D)``, ``patch_mask (..., Np)`` -> ``(..., D)`` float32; zeros where the
-    mask is empty. Computed in float32 whatever the storage dtype."""
-    f = np.asarray(features, dtype=np.float32)
-    w = np.asarray(patch_mask, dtype=np.float32)
-    count = w.sum(axis=-1, keepdims=True)
-    return (np.einsum("...p,...pd->...d", w, f) / np.maximum(count, 1.0)).astype(np.float32)
+    """``Pool(f | B)`` (Eq. implicit_positive) on numpy arrays, through the one
+    ``finevln.core.regions.pool_region``: ``features (..., Np, D)``, ``patch_mask (..., Np)`` ->
+    ``(..., D)`` float32; zeros where the mask is empty."""
+    f = torch.from_numpy(np.asarray(features, dtype=np.float32))
+    return pool_region(f, torch.from_numpy(np.asarray(patch_mask, dtype=bool))).numpy().astype(np.float32)

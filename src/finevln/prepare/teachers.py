@@ -25,6 +25,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from finevln.core.regions import pool_region
 from finevln.core.batch import FineTargets, NavBatch
 
 
@@ -126,12 +127,6 @@ class CachedTargetProvider:
         return batch.fine
 
 
-def masked_mean(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Pool over the box patches: ``(..., Np, D)``, ``(..., Np)`` -> ``(..., D)``; zeros if empty."""
-    w = mask.to(features.dtype)
-    return torch.einsum("...p,...pd->...d", w, features) / w.sum(-1, keepdim=True).clamp_min(1.0)
-
-
 class OnlineTargetProvider:
     """Runs the frozen teachers on the batch's future frames (each distinct frame once)."""
 
@@ -165,7 +160,7 @@ class OnlineTargetProvider:
         future_geometric = pad(geo)[safe] * slot_ok[..., None, None]
         pos_ok = fut.positive_frame >= 0
         pos_safe = torch.where(pos_ok, fut.positive_frame, torch.full_like(fut.positive_frame, n_frames))
-        positive = masked_mean(pad(sem)[pos_safe], fut.positive_patch_mask & pos_ok[:, None])
+        positive = pool_region(pad(sem)[pos_safe], fut.positive_patch_mask & pos_ok[:, None])
         return FineTargets(
             future_patch_mask=fut.future_patch_mask & slot_ok[..., None],
             future_semantic=future_semantic,
