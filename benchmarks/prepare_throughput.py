@@ -109,7 +109,7 @@ class ListSource:
 
 def components(tower_dir: str | None, env, totals: dict, world_model: bool):
     from finevln.backbones.embedded.processor import EmbeddedProcessor
-    from finevln.prepare.counterfactuals import SimulatorWorldModel
+    from finevln.worldmodels import SimulatorWorldModel
     from finevln.prepare.detection import SimulatorDetector
     from finevln.prepare.geometry import DepthGeometryTeacher
     from finevln.prepare.parsing import GroundTruthParser

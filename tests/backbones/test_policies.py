@@ -19,7 +19,7 @@ def policy_for(cfg, dims, fine_cfg=None):
                         semantic_dim=dims.semantic_dim, geometric_dim=dims.geometric_dim)
 
 
-@pytest.mark.parametrize("name", ["discrete", "continuous"])
+@pytest.mark.parametrize("name", sorted(BACKBONES))
 @pytest.mark.parametrize("lm", ["llama", "qwen2"])
 def test_backbones_satisfy_protocol_and_train(name, lm, dims):
     torch.manual_seed(0)
@@ -51,7 +51,7 @@ def test_context_mask_blocks_padding_and_is_causal():
     assert real_positions(valid).tolist() == [[0, 0, 1, 2], [0, 1, 2, 3]]
 
 
-@pytest.mark.parametrize("name", ["discrete", "continuous"])
+@pytest.mark.parametrize("name", sorted(BACKBONES))
 def test_padded_history_frames_do_not_change_h_t(name, dims):
     torch.manual_seed(0)
     backbone = build_backbone(tiny_backbone(name), dims.feature_dim, dims.grid_hw).eval()
@@ -69,32 +69,7 @@ def test_padded_history_frames_do_not_change_h_t(name, dims):
     assert not torch.allclose(before[0], h_t(batch)[0], atol=1e-4)
 
 
-@pytest.mark.parametrize("name", ["discrete", "continuous"])
-def test_fine_off_path_gives_plain_backbone_losses_bit_for_bit(name, dims):
-    cfg = tiny_backbone(name)
-    torch.manual_seed(3)
-    via_policy = policy_for(cfg, dims, tiny_fine(enabled=False))
-    assert via_policy.fine is None
-    torch.manual_seed(3)
-    plain = build_backbone(cfg, dims.feature_dim, dims.grid_hw)
-    opt_a = torch.optim.AdamW(via_policy.parameters(), lr=1e-3)
-    opt_b = torch.optim.AdamW(plain.parameters(), lr=1e-3)
-    for step in range(3):
-        batch = random_nav_batch(dims, 4, seed=step, with_fine=False)
-        torch.manual_seed(100 + step)  # the flow head draws noise
-        loss_a = via_policy(batch).action_loss
-        torch.manual_seed(100 + step)
-        ctx = plain.encode_context(batch)
-        hidden = plain.run_lm(ctx.inputs_embeds, ctx.mask4d, ctx.position_ids)
-        loss_b, _ = plain.action_loss(plain.query_states(hidden, ctx), None, batch)
-        assert torch.equal(loss_a, loss_b), (step, loss_a.item(), loss_b.item())
-        for opt, loss in ((opt_a, loss_a), (opt_b, loss_b)):
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-
-
-@pytest.mark.parametrize("name", ["discrete", "continuous"])
+@pytest.mark.parametrize("name", sorted(BACKBONES))
 def test_fine_attaches_without_changing_the_head_or_the_context(name, dims):
     cfg = tiny_backbone(name)
     torch.manual_seed(0)

@@ -177,7 +177,7 @@ def minilm():
 
 
 def toy_components(world_model: bool = True, semantic=None):
-    from finevln.prepare.counterfactuals import SimulatorWorldModel
+    from finevln.worldmodels import SimulatorWorldModel
     from finevln.prepare.detection import SimulatorDetector
     from finevln.prepare.geometry import DepthGeometryTeacher
     from finevln.prepare.parsing import GroundTruthParser

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from finevln.core.config import ConfigError
-from finevln.prepare.counterfactuals import CounterfactualConfig, RolloutContext, SimulatorWorldModel, WorldModel, build_world_model, counterfactual_actions, episode_counterfactual_frames, heading_flip, simulator_redetect
+from finevln.prepare.counterfactuals import CounterfactualConfig, counterfactual_actions, episode_counterfactual_frames, heading_flip, simulator_redetect
+from finevln.worldmodels import RolloutContext, SimulatorWorldModel, WorldModel, build_world_model
 from finevln.prepare.targets import box_patches
 
 from prep_helpers import F, L, R, ROUTE, S, ToyEnv, make_episode, record_demo
@@ -117,7 +118,11 @@ def test_config_and_table_errors():
         CounterfactualConfig(horizon=1, num_flipped=2)
     with pytest.raises(ConfigError, match="known world models"):
         build_world_model("nanowm")
-    assert build_world_model("none") is None
+    from finevln.prepare.pipeline import PrepareConfig
+
+    assert PrepareConfig(world_model="none").world_model == "none"  # no world model: cross-episode negatives only
+    with pytest.raises(ConfigError, match="known: simulator, none"):
+        PrepareConfig(world_model="nanowm")
     with pytest.raises(TypeError, match="NavEnv with reset"):
         SimulatorWorldModel(object())
     with pytest.raises(ValueError, match="entity id"):

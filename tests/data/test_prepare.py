@@ -147,7 +147,7 @@ def test_detector_failure_is_a_counted_skip_and_endpoint_down_aborts(tmp_path):
 
 @pytest.mark.sim
 def test_prepare_on_a_miniworld_house(tmp_path):
-    from finevln.prepare.counterfactuals import SimulatorWorldModel
+    from finevln.worldmodels import SimulatorWorldModel
     from finevln.prepare.store import check_store
 
     from prep_helpers import MW_ROUTE, miniworld_house, record_demo

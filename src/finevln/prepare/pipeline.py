@@ -25,7 +25,8 @@ import numpy as np
 
 from finevln.backbones import PROCESSORS
 from finevln.core.config import ConfigError, config_hash, to_dict
-from finevln.prepare.counterfactuals import WORLD_MODELS, CounterfactualConfig, Redetector, WorldModel, build_world_model, episode_counterfactual_frames
+from finevln.prepare.counterfactuals import CounterfactualConfig, Redetector, episode_counterfactual_frames
+from finevln.worldmodels import WORLD_MODELS, WorldModel, build_world_model
 from finevln.prepare.detection import DetectorConfig
 from finevln.core.episodes import Demonstration, Episode
 from finevln.prepare.geometry import GeometryTeacherConfig
@@ -42,7 +43,7 @@ class PrepareConfig:
     parser: ParserConfig = field(default_factory=ParserConfig)  # rules | llm | gt
     detector: DetectorConfig = field(default_factory=DetectorConfig)  # simulator | grounding_dino
     geometry: GeometryTeacherConfig = field(default_factory=GeometryTeacherConfig)  # depth | vggt
-    world_model: str = "simulator"  # finevln.prepare.counterfactuals.WORLD_MODELS: simulator | none
+    world_model: str = "simulator"  # a key of finevln.worldmodels.WORLD_MODELS, or "none"
     vision_tower: str | None = None  # f_enc: pretrained tower folder; None: <data>/vision_tower
     max_instruction_tokens: int = 128
     teacher_batch_size: int = 64
@@ -53,8 +54,9 @@ class PrepareConfig:
         if self.processor not in PROCESSORS:
             raise ConfigError(f"prepare.processor={self.processor!r} is unknown; known processors: "
                               f"{', '.join(sorted(PROCESSORS))}")
-        if self.world_model not in WORLD_MODELS:
-            raise ConfigError(f"prepare.world_model={self.world_model!r} is unknown; known: {', '.join(WORLD_MODELS)}")
+        if self.world_model != "none" and self.world_model not in WORLD_MODELS:
+            raise ConfigError(f"prepare.world_model={self.world_model!r} is unknown; known: "
+                              f"{', '.join(sorted(WORLD_MODELS))}, none")
         if self.max_instruction_tokens < 2:
             raise ConfigError(f"prepare.max_instruction_tokens must be >= 2, got {self.max_instruction_tokens}")
         if self.teacher_batch_size < 1:

@@ -276,10 +276,16 @@ class MiniWorldNavEnv:
 
     def move(self, forward_m: float, turn_rad: float) -> Observation:
         """Turn by ``turn_rad`` (positive = left), then move ``forward_m`` (sliding along walls
-        on contact, like FORWARD)."""
+        on contact, like FORWARD). A long move is made in sub-steps of at most one FORWARD step,
+        each collision-checked: checking only the end point let a 1 m move jump through a wall
+        (the contract test in tests/contracts found it); a move of one FORWARD step or less is one
+        sub-step, as before."""
         self._check_running()
         self.world.agent.dir = wrap_angle(self.world.agent.dir + float(turn_rad))
-        self._forward(float(forward_m))
+        forward_m = float(forward_m)
+        parts = max(1, math.ceil(abs(forward_m) / self.config.forward_step_m - 1e-9))
+        for _ in range(parts):
+            self._forward(forward_m / parts)
         return self._advance()
 
     def stop(self) -> Observation:
