@@ -174,6 +174,46 @@ def test_training_reads_the_prepared_store_under_a_budget(world, tmp_path):
         open_dataset(root, "train").demonstration(load_budget(root, "D30")[0]).actions)
 
 
+def test_online_targets_equal_the_cached_ones_and_train(world, tmp_path):
+    """``data.targets=online``: the frozen teachers run on each batch's future frames inside the
+    data pipeline (OnlineTargetProvider) and give the targets prepare cached."""
+    from finevln.core.config import from_dict
+    from finevln.datasets.reader import open_dataset
+    from finevln.prepare.pipeline import PrepareConfig, build_components, prepare_split
+    from finevln.train.config import load_experiment
+    from finevln.train.datasets import build_datasets
+    from finevln.train.loop import train
+
+    root, tower, _demos = world
+    store = tmp_path / "prepared"
+    config = from_dict(PrepareConfig, {"parser": {"name": "gt"}, "world_model": "none",
+                                       "targets": {"grid_hw": list(tower.grid_hw), "max_slots": 3}}, "prepare")
+    prepare_split(open_dataset(root, "train"), store, "train", config, build_components(config, root), data_root=root)
+    common = [f"output_dir={tmp_path / 'run'}", "data.source=store", f"data.root={root}", f"data.store={store}",
+              "data.val_split=", "data.budget=", "backbone.vlm.hidden_size=32", "backbone.vlm.num_layers=1",
+              "backbone.vlm.history_frames=2", "backbone.vlm.history_tokens=1", "fine.num_slots=3",
+              "fine.sgad_width=32", "fine.sgad_depth=1", "fine.contrastive_dim=16", "train.steps=2",
+              "train.batch_size=4", "train.progress=false", "train.log_every=1"]
+    cached, _ = build_datasets(load_experiment(None, common, data={"name": "cached"}))
+    online_cfg = load_experiment(None, common + ["data.targets=online"], data={"name": "online"})
+    online, _ = build_datasets(online_cfg)
+    idx = [0, 3, len(cached) - 1]
+    a = cached.collate([cached[i] for i in idx]).fine
+    b = online.collate([online[i] for i in idx]).fine
+    for name in ("future_patch_mask", "future_box", "positive_valid", "episode_index"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    for name in ("future_semantic", "future_geometric", "positive"):
+        assert torch.allclose(getattr(a, name).float(), getattr(b, name).float(), atol=2e-3), name
+    from finevln.core.statistics import teacher_statistics
+
+    want, got = teacher_statistics(cached), teacher_statistics(online)  # standardisation sees the same targets
+    assert want is not None and got is not None
+    for k in want:
+        assert torch.allclose(want[k], got[k], atol=2e-3), k
+    result = train(online_cfg, resume=False)
+    assert result.steps == 2 and result.last["L_exp"] > 0
+
+
 def test_detector_at_inference_feeds_the_location_token(world, tmp_path):
     """``detector_at_inference``: l_t gets the simulator detector's boxes of the parsed phrases at
     test time, the same boxes prepare gives training (here: the demonstration's visible boxes);

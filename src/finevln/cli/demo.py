@@ -50,6 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from finevln.cli.eval import metrics_table
     from finevln.eval import plots
+    from finevln.eval.reproduce import EXPERIMENTS_DIR
     from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate, load_results
     from finevln.pipeline import ensure_pipeline
     from finevln.train.config import load_experiment
@@ -67,9 +68,7 @@ def run(args: argparse.Namespace) -> int:
     say(f"1-3/6 data, vision tower, budgets, prepared store in {args.data}")
     pipe = ensure_pipeline(args.data, workers=args.workers, log=say, preset="tiny" if tiny else "embedded")
 
-    base = Path(__file__).resolve().parents[3] / "experiments" / f"base_{args.policy}.yaml"
-    if not base.is_file():
-        base = Path("experiments") / f"base_{args.policy}.yaml"
+    base = EXPERIMENTS_DIR / f"base_{args.policy}.yaml"
     methods = {"baseline": ["fine.enabled=false"], "FINE": ["fine.enabled=true"]}
     preset_overrides = list(TINY_OVERRIDES) if tiny else []
     runs: dict[str, Path] = {}

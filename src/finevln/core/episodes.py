@@ -28,7 +28,7 @@ class Entity:
 
 @dataclass(frozen=True)
 class Episode:
-    """One VLN-CE style episode (fields as in FACTS.md, plus the simulator's extras)."""
+    """One VLN-CE style episode (fields as in docs/formats.md, plus the simulator's extras)."""
 
     episode_id: str
     trajectory_id: str

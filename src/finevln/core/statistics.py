@@ -39,15 +39,17 @@ def teacher_statistics(dataset: Any, max_samples: int = 2048, min_std: float = 1
     patches B_{t+, j} of the valid slots of up to ``max_samples`` samples spread evenly over
     the (training) dataset (deterministic); ``None`` when the samples carry no cached targets.
     FINE standardises both teachers with them (``fine.standardize_targets``) so that the two
-    terms of Eq. (lexp) and L_action start on comparable scales."""
+    terms of Eq. (lexp) and L_action start on comparable scales. A dataset whose samples carry
+    frames instead of targets (online teachers) gives its targets through ``target_sample(i)``."""
     n = len(dataset)
     if n == 0:
         raise ValueError("teacher statistics of an empty dataset")
     picks = np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(np.int64))
     acc: dict[str, list[torch.Tensor]] = {}
     count = 0.0
+    sample = getattr(dataset, "target_sample", dataset.__getitem__)
     for i in picks:
-        s = dataset[int(i)]
+        s = sample(int(i))
         if "fine.future_semantic" not in s:
             return None
         mask = s["fine.future_patch_mask"].bool()  # (S, Np)

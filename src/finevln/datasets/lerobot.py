@@ -1,4 +1,4 @@
-"""Trajectories in the LeRobot v2.1 layout of InternData-N1 (FACTS.md), one folder per scene:
+"""Trajectories in the LeRobot v2.1 layout of InternData-N1 (docs/formats.md), one folder per scene:
 
     <scene_dir>/meta/info.json              codebase_version v2.1, fps, features, path templates
     <scene_dir>/meta/episodes.jsonl         {"episode_index", "length", "tasks": [instruction]}

@@ -5,7 +5,7 @@ Two layouts are recognised:
 - finevln / VLN-CE (what ``finevln generate`` writes): ``<root>/episodes/{split}.json.gz``
   (+ ``_gt``), trajectories in ``<root>/trajectories/<split>/<scene_id>/`` (LeRobot v2.1),
   scenes in ``<root>/scenes/<scene_id>.json``.
-- InternData-N1 (LeRobot v2.1, FACTS.md): ``<root>/<split>/<scene>/meta/episodes.jsonl`` with
+- InternData-N1 (LeRobot v2.1, docs/formats.md): ``<root>/<split>/<scene>/meta/episodes.jsonl`` with
   data and per-frame images; every instruction of a trajectory (``tasks`` joined by
   ``<INSTRUCTION_SEP>``) becomes one episode ``<scene>/<index>/<k>`` sharing its frames. There
   are no entity boxes (empty arrays), no geodesic distances (the path length stands in) and

@@ -1,4 +1,4 @@
-"""VLN-CE episode files (FACTS.md): ``{split}.json.gz`` = ``{"episodes": [...],
+"""VLN-CE episode files (docs/formats.md): ``{split}.json.gz`` = ``{"episodes": [...],
 "instruction_vocab": {"word_list": [...]}}`` and ``{split}_gt.json.gz`` = ``{episode_id:
 {"locations": [[x, y, z], ...], "actions": [...], ...}}``.
 

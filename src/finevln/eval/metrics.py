@@ -1,4 +1,4 @@
-"""VLN-CE metrics as VLN-CE / habitat-lab compute them (FACTS.md), as pure functions.
+"""VLN-CE metrics as VLN-CE / habitat-lab compute them (docs/formats.md), as pure functions.
 
 d is the geodesic distance to the goal; ``success_distance`` (d_th) is 3.0 m on R2R-CE and
 ``finevln.envs.miniworld.EMBEDDED_SUCCESS_DISTANCE`` on the embedded houses.

@@ -26,7 +26,9 @@ from typing import Any, Callable
 from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml
 from finevln.core.io import atomic_write_json, read_json
 
-EXPERIMENTS_DIR = Path(__file__).resolve().parents[3] / "experiments"
+# The experiment configs ship inside the package (package data), so a wheel install finds them;
+# the repository's top-level ``experiments`` is a link to this folder.
+EXPERIMENTS_DIR = Path(__file__).resolve().parents[1] / "resources" / "experiments"
 ROW_FIELDS = ("policy", "budget", "method")
 
 

@@ -251,7 +251,7 @@ class DepthGeometryTeacher:
 
 
 # ---------------------------------------------------------------------------------------
-# VGGT (facebook/VGGT-1B): FACTS.md gives the token layout.
+# VGGT (facebook/VGGT-1B): docs/formats.md gives the token layout.
 
 VGGT_PATCH = 14
 VGGT_WIDTH = 518

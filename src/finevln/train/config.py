@@ -110,11 +110,19 @@ class DataConfig:
     landmarks: str = "gt"  # landmark phrases for the in-memory source: the episode's ground truth
     future_offset: int = 10  # k of t+ = min(t + k, T)
     max_episodes: int = 0  # 0 = all (a cap for quick runs and tests)
+    # FINE's targets from a prepared store: "cached" = the teacher features prepare stored;
+    # "online" = the frozen teachers run on each batch's future frames inside the data pipeline
+    # (OnlineTargetProvider), for data sets too large to cache teacher features (R2R-CE at 518 px)
+    targets: str = "cached"
     synthetic: SyntheticDataConfig = field(default_factory=SyntheticDataConfig)
 
     def __post_init__(self) -> None:
         if self.source not in DATA_SOURCES:
             raise ConfigError(f"data.source={self.source!r} is unknown; known data sources: {', '.join(DATA_SOURCES)}")
+        if self.targets not in ("cached", "online"):
+            raise ConfigError(f"data.targets={self.targets!r} is not one of ['cached', 'online']")
+        if self.targets == "online" and self.source != "store":
+            raise ConfigError("data.targets=online reads future frames through a prepared store: set data.source=store")
         if self.future_offset < 1 or self.max_episodes < 0:
             raise ConfigError("data.future_offset must be >= 1 and data.max_episodes >= 0")
         if self.landmarks != "gt":

@@ -40,14 +40,20 @@ class StoreDataset:
     """``NavDataset`` view of ``finevln.train.datasets.store.PreparedDataset`` (its samples, collate,
     ``data_dims()`` and ``action_counts()``), plus the parser the store was prepared with."""
 
-    def __init__(self, prepared: Any) -> None:
-        from finevln.train.datasets.store import collate
+    def __init__(self, prepared: Any, provider: Any = None) -> None:
+        from finevln.train.datasets.store import collate, collate_with_frames
 
         self.prepared = prepared
+        self.provider = provider  # an OnlineTargetProvider when the samples carry future frames
+        self._collate_frames = collate_with_frames
         parser = prepared.manifest.get("config", {}).get("parser", "rules")  # a ParserConfig dict
         self.landmark_parser = str(parser.get("name", "rules") if isinstance(parser, dict) else parser)
         self._collate = collate
         self.dims = prepared.data_dims
+        if provider is not None:  # the provider completes every batch's FineTargets
+            from dataclasses import replace
+
+            self.dims = replace(self.dims, has_fine_targets=True)
 
     def __len__(self) -> int:
         return len(self.prepared)
@@ -55,8 +61,20 @@ class StoreDataset:
     def __getitem__(self, index: int) -> dict:
         return self.prepared[index]
 
+    def target_sample(self, index: int) -> dict:
+        """Sample ``index`` with its FINE targets as ``fine.<field>`` (for the teacher statistics)."""
+        if self.provider is None:
+            return self[index]
+        fine = self.collate([self[index]]).fine
+        return {f"fine.{name}": getattr(fine, name)[0] for name in ("future_patch_mask", "future_semantic",
+                                                                     "future_geometric")}
+
     def collate(self, samples: list) -> Any:
-        return self._collate(samples)
+        if self.provider is None:
+            return self._collate(samples)
+        batch, frames = self._collate_frames(samples)
+        batch.fine = self.provider.targets(batch, frames)  # frozen teachers on this batch's future frames
+        return batch
 
     def action_counts(self) -> torch.Tensor:
         return self.prepared.action_counts()
@@ -85,12 +103,34 @@ def build_store_datasets(cfg: Any):
         ids = list(base)[: cfg.data.max_episodes]
     kw = dict(num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
               shuffled_future=cfg.fine.shuffled_future and with_fine, with_fine=with_fine, seed=cfg.train.seed)
-    train = StoreDataset(PreparedDataset(store, cfg.data.split, episode_ids=ids, **kw))
+    provider = None
+    if with_fine and cfg.data.targets == "online":
+        kw["targets"] = "frames"
+        provider = online_provider(cfg, store)
+    train = StoreDataset(PreparedDataset(store, cfg.data.split, episode_ids=ids, **kw), provider)
     val = None
     if cfg.data.val_split and (store / cfg.data.val_split / "manifest.json").is_file():
         kw["shuffled_future"] = False
-        val = StoreDataset(PreparedDataset(store, cfg.data.val_split, **kw))
+        val = StoreDataset(PreparedDataset(store, cfg.data.val_split, **kw), provider)
     return train, val
+
+
+def online_provider(cfg: Any, store: Any) -> Any:
+    """``OnlineTargetProvider`` with the teachers the store was prepared with: f_enc = the vision
+    tower of ``data.vision_tower``, f_geo = the store's recorded geometry-teacher settings."""
+    from finevln.core.config import from_dict
+    from finevln.core.io import read_json
+    from finevln.encoders.vision.tower import load_vision_tower
+    from finevln.prepare.geometry import GeometryTeacherConfig, build_geometry_teacher
+    from finevln.prepare.teachers import OnlineTargetProvider, VisionTowerTeacher
+
+    path = store / cfg.data.split / "store_config.json"
+    try:
+        geometry = from_dict(GeometryTeacherConfig, read_json(path)["config"]["geometry"], "geometry")
+    except (OSError, KeyError, ValueError) as e:
+        raise ValueError(f"{path}: no geometry-teacher settings for data.targets=online ({e})") from None
+    tower = load_vision_tower(cfg.data.tower_dir())
+    return OnlineTargetProvider(VisionTowerTeacher(tower, identity="vision-tower"), build_geometry_teacher(geometry))
 
 
 class DemonstrationDataset:
