@@ -59,6 +59,10 @@ def test_simulator_detector_from_observation_and_errors():
                       np.zeros(3), 0.0, np.array([[1, 1, 4, 4]], np.float32), np.array([True]), np.array([13]))  # fmt: skip
     frame = DetectionFrame.from_observation(obs, {13: "office chair"})
     assert SimulatorDetector().detect(frame, ["chair"])[0].sources == (13,)
+    # a real camera's observation has no instance boxes: the frame is image-only, nothing is found
+    camera = Observation(obs.rgb, obs.depth, obs.pose, obs.intrinsics, obs.position, 0.0)
+    assert not camera.has_instance_boxes and obs.has_instance_boxes
+    assert SimulatorDetector().detect(DetectionFrame.from_observation(camera, {}), ["chair"]) == [None]
     with pytest.raises(KeyError, match=r"\[13\]"):
         DetectionFrame.from_observation(obs, {})
     with pytest.raises(ValueError, match="needs instance boxes"):

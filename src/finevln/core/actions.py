@@ -39,7 +39,14 @@ class Observation:
     intrinsics: np.ndarray  # (3, 3) float64 pinhole K
     position: np.ndarray  # (3,) float64 agent base [x, y, z]
     yaw: float  # radians
-    boxes: np.ndarray  # (E, 4) float32 pixel xyxy of every named entity; zeros where not visible
-    visible: np.ndarray  # (E,) bool, entity visible (occlusion-tested) in this frame
-    entity_ids: np.ndarray  # (E,) int64, ids matching Episode.entities / scene entities
+    # Simulator-only fields (None from a real robot or an env without instance masks): the boxes of
+    # every named entity, which the simulator detector and the simulator world model read.
+    boxes: np.ndarray | None = None  # (E, 4) float32 pixel xyxy of every named entity; zeros where not visible
+    visible: np.ndarray | None = None  # (E,) bool, entity visible (occlusion-tested) in this frame
+    entity_ids: np.ndarray | None = None  # (E,) int64, ids matching Episode.entities / scene entities
     step: int = 0
+
+    @property
+    def has_instance_boxes(self) -> bool:
+        """Whether the simulator's per-entity boxes came with this observation."""
+        return self.boxes is not None and self.visible is not None and self.entity_ids is not None

@@ -155,6 +155,9 @@ class PolicyAgent:
                     boxes[0, j] = torch.from_numpy(b.clip(0, 1))
                     valid[0, j] = True
             return boxes, valid
+        if not obs.has_instance_boxes:
+            raise RuntimeError("the gt landmark parser reads the simulator's entity boxes, which this observation "
+                               "lacks (a real camera): use a prepared parser (rules, llm) and a detector")
         cols = {int(e): i for i, e in enumerate(obs.entity_ids)}
         for j, ent in enumerate(self.landmark_ids):
             if ent in cols and bool(obs.visible[cols[ent]]):

@@ -83,6 +83,9 @@ class DetectionFrame:
 
     @classmethod
     def from_observation(cls, obs: Observation, names_by_id: Mapping[int, str], source: str = "") -> "DetectionFrame":
+        if not obs.has_instance_boxes:  # a real camera: image-only detectors (Grounding DINO) still work
+            return cls(rgb=obs.rgb, boxes=np.zeros((0, 4), np.float32), visible=np.zeros(0, bool), entity_ids=(),
+                       entity_names=(), source=source or f"observation step {obs.step}")
         ids = tuple(int(i) for i in obs.entity_ids)
         missing = [i for i in ids if i not in names_by_id]
         if missing:

@@ -74,10 +74,13 @@ class SimulatorWorldModel:
         for a in actions[keep_from:]:
             obs = self.env.step(int(a))
             rgb.append(np.asarray(obs.rgb))
-            boxes.append(np.asarray(obs.boxes, np.float32))
-            visible.append(np.asarray(obs.visible, bool))
-            ids = np.asarray(obs.entity_ids)
+            if obs.has_instance_boxes:  # an env without instance boxes gives frames only (re-detect on them)
+                boxes.append(np.asarray(obs.boxes, np.float32))
+                visible.append(np.asarray(obs.visible, bool))
+                ids = np.asarray(obs.entity_ids)
         steps = context.step + keep_from + 1 + np.arange(len(rgb), dtype=np.int64)
         if not rgb:
             return Rollout(rgb=np.zeros((0, 1, 1, 3), np.uint8), steps=steps)
+        if not boxes:
+            return Rollout(np.stack(rgb), steps)
         return Rollout(np.stack(rgb), steps, np.stack(boxes), np.stack(visible), ids)
