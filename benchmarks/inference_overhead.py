@@ -51,6 +51,9 @@ def fine_inputs(cfg: FineConfig, batch, num_visual, grid, text_dim, feature_dim,
         landmark_valid=torch.arange(s).unsqueeze(0).expand(batch, -1) < 3,  # M = 3 landmarks
         visual_tokens=torch.randn(batch, num_visual, hidden, generator=g),
         frozen_features=torch.randn(batch, grid[0] * grid[1], feature_dim, generator=g),
+        # l_t: the detector's boxes at every observation (the compiled paper keeps the detector)
+        current_boxes=torch.rand(batch, s, 2, 2, generator=g).sort(dim=2).values.reshape(batch, s, 4),
+        current_boxes_valid=torch.arange(s).unsqueeze(0).expand(batch, -1) < 3,
     )
     return {k: v.to(device=device, dtype=dtype if v.is_floating_point() else v.dtype) for k, v in out.items()}
 

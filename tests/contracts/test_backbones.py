@@ -13,7 +13,7 @@ from finevln.core.actions import NUM_ACTIONS
 from finevln.fine import FineConfig
 from finevln.train.datasets.base import random_nav_batch
 
-from conftest import BACKBONE_CASES, DIMS, ENV_CASES
+from contract_cases import BACKBONE_CASES, DIMS, ENV_CASES
 
 NAMES = sorted(BACKBONES)
 FINE = FineConfig(num_slots=3, sgad_width=32, sgad_depth=1, contrastive_dim=16)

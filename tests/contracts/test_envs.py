@@ -13,7 +13,7 @@ import pytest
 from finevln.core.actions import Action, Observation
 from finevln.envs import ENVS, NavEnv
 
-from conftest import ENV_CASES
+from contract_cases import ENV_CASES
 
 pytestmark = pytest.mark.sim
 NAMES = sorted(ENVS)

@@ -11,7 +11,7 @@ import pytest
 from finevln.core.actions import Action
 from finevln.worldmodels import WORLD_MODELS, RolloutContext, WorldModel, build_world_model
 
-from conftest import ENV_CASES
+from contract_cases import ENV_CASES
 
 pytestmark = pytest.mark.sim
 NAMES = sorted(WORLD_MODELS)

@@ -4,6 +4,8 @@ a tiny random-weight Hugging Face Llama."""
 import pytest
 import torch
 
+from finevln.core.config import ConfigError
+
 from finevln.core.batch import FineTargets
 from finevln.fine import FineConfig, FineInference, FineModule
 
@@ -144,9 +146,9 @@ def test_export_strips_training_parts_and_matches_eval_tokens():
     x = inputs()
     with torch.no_grad():
         torch.testing.assert_close(exported.make_tokens(**x), m.make_tokens(**x), rtol=0, atol=0)
-        # paper default: no detector at inference, so boxes are ignored and l_t is "no box"
-        no_boxes = {k: v for k, v in x.items() if not k.startswith("current_boxes")}
-        torch.testing.assert_close(exported.make_tokens(**no_boxes), m.make_tokens(**x), rtol=0, atol=0)
+        # the compiled paper keeps the detector's l_t at inference: the export reads the boxes
+        no_boxes = dict(x, current_boxes_valid=torch.zeros(B, S, dtype=torch.bool))
+        assert not torch.allclose(exported.make_tokens(**no_boxes), exported.make_tokens(**x))
     pad = torch.ones(B, 6, dtype=torch.bool)
     assert torch.equal(exported.extend_attention_mask(pad, causal=True), m.extend_attention_mask(pad, causal=True))
     # the weights round-trip through a fresh FineInference
@@ -157,27 +159,30 @@ def test_export_strips_training_parts_and_matches_eval_tokens():
 
 
 def test_location_token_train_vs_inference():
-    m = make()
     x = inputs()
     no_boxes = dict(x, current_boxes_valid=torch.zeros(B, S, dtype=torch.bool))
+    # the paper (default): l_t from the detector at every observation, in training and at test time
+    m = make()
     with torch.no_grad():
         train_with, train_without = m.make_tokens(**x), m.make_tokens(**no_boxes)
     assert not torch.allclose(train_with[0, :S], train_without[0, :S])  # boxes used in training
     torch.testing.assert_close(train_with[:, S:], train_without[:, S:])  # implicit token never sees boxes
+    exported = m.export_for_inference()
     m.eval()
     with torch.no_grad():
-        torch.testing.assert_close(m.make_tokens(**x), train_without)
-    keep = make(location_token_at_inference=True)
-    exported = keep.export_for_inference()
-    keep.eval()
-    with torch.no_grad():
-        torch.testing.assert_close(exported.make_tokens(**x), keep.make_tokens(**x))
+        torch.testing.assert_close(exported.make_tokens(**x), m.make_tokens(**x))
         assert not torch.allclose(exported.make_tokens(**x), exported.make_tokens(**no_boxes))
-    with pytest.raises(ValueError, match="location_token_at_inference"):
+    with pytest.raises(ValueError, match="location_token_at_inference"):  # a detector must run at test time
         exported.make_tokens(x["landmark_text"], x["landmark_valid"], x["visual_tokens"], x["frozen_features"])
-    dropped = make(box_dropout=1.0)
+    # the no-detector variant: trained with the no-box token, tested with it (train = test)
+    with pytest.raises(ConfigError, match="box_dropout=1.0"):
+        FineConfig(**{**SMALL, "location_token_at_inference": False})
+    none = make(location_token_at_inference=False, box_dropout=1.0)
     with torch.no_grad():
-        torch.testing.assert_close(dropped.make_tokens(**x), dropped.make_tokens(**no_boxes))
+        torch.testing.assert_close(none.make_tokens(**x), none.make_tokens(**no_boxes))  # training: no box
+        blind = none.export_for_inference()
+        torch.testing.assert_close(blind.make_tokens(x["landmark_text"], x["landmark_valid"], x["visual_tokens"],
+                                                     x["frozen_features"]), none.eval().make_tokens(**no_boxes))
 
 
 def test_bad_shapes_name_the_input():

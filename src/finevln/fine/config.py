@@ -54,10 +54,11 @@ class FineConfig:
     explicit_reduction: str = "mean"
     temperature: float = 0.07  # lambda, Eq. (infonce)
     contrastive_dim: int = 128  # d_e, width of z_t = P_imp(e~imp_t)
-    # How the pooled teacher feature y (width Ds) reaches the d_e space of z for the cosine
-    # of Eq. (infonce): "linear" = a learned training-only projection of the detached target,
-    # "identity" = compare in the teacher space directly (needs contrastive_dim == Ds).
-    target_projection: str = "linear"
+    # How z and the pooled teacher feature y meet in the cosine of Eq. (infonce):
+    # "identity" (the paper: s(z, y) with y itself) = P_imp maps the implicit token into y's
+    # space (width Ds; contrastive_dim is then unused); "linear" = both go to a d_e =
+    # contrastive_dim space, y through a learned training-only projection of the detached target.
+    target_projection: str = "identity"
     isolation_mask: bool = True  # Sec. Training and Inference: block exp <-> imp attention
     slot_init: str = "text_rank"  # "text_rank" = Eq. (slots); "random" = learned free queries
     world_model_negatives: bool = True  # H_cf of Eq. (negative_sets) in phase 2
@@ -70,13 +71,20 @@ class FineConfig:
     sgad_width: int = 128  # SGAD model width
     sgad_heads: int = 4  # SGAD attention heads (must divide sgad_width)
     box_encoding_freqs: int = 8  # sinusoidal frequencies per box coordinate, PE(B)
-    # The paper discards Grounding DINO at inference, so by default the location token l_t is
-    # the learned "no box" token whenever the module is in eval mode / exported. Set True to
-    # keep feeding detected boxes at inference (a detector must then run at test time).
-    location_token_at_inference: bool = False
-    # Train-time probability of replacing l_t by the "no box" token per sample, to close the
-    # train/inference gap of the default above. 0 = faithful to the paper.
+    # The compiled paper: "at each observation, Grounding DINO localizes the corresponding objects
+    # and provides a location cue l_t", and inference removes only the future observations and
+    # the supervision modules: the detector runs at every observation, at training and test time
+    # (True). False = the no-detector variant: l_t is the learned "no box" token at test time,
+    # which must then be trained with box_dropout = 1.0 so that training equals testing.
+    location_token_at_inference: bool = True
+    # Train-time probability of replacing l_t by the "no box" token per sample. 0 = the paper;
+    # 1.0 = the no-detector variant (with location_token_at_inference = False).
     box_dropout: float = 0.0
+    # Gradient balance (the paper gives no value; docs/fine.md): the auxiliary gradient that
+    # reaches the shared backbone (through the processed FINE tokens) is scaled so that its norm
+    # is at most aux_grad_ratio x the action term's, measured every train.grad_norm_every steps;
+    # the training-only heads (SGAD, P_imp) still get their full gradient. 0 = off (unscaled).
+    aux_grad_ratio: float = 1.0
     phase_split: float = 0.5  # fraction of training in phase 1 (paper: first half)
 
     def __post_init__(self) -> None:
@@ -113,6 +121,12 @@ class FineConfig:
             bad("mlp_ratio", f"must be > 0, got {self.mlp_ratio}")
         if not 0.0 <= self.box_dropout <= 1.0:
             bad("box_dropout", f"is a probability in [0, 1], got {self.box_dropout}")
+        if self.enabled and self.explicit and not self.location_token_at_inference and self.box_dropout < 1.0:
+            bad("box_dropout", f"location_token_at_inference=false (the no-detector variant) tests with the "
+                f"no-box token, so train with it too: set fine.box_dropout=1.0 (got {self.box_dropout}), or keep "
+                "the detector at test time (fine.location_token_at_inference=true, the paper)")
+        if self.aux_grad_ratio < 0:
+            bad("aux_grad_ratio", f"must be >= 0 (0 = off), got {self.aux_grad_ratio}")
         if not 0.0 <= self.phase_split <= 1.0:
             bad("phase_split", f"is a fraction of training in [0, 1], got {self.phase_split}")
 

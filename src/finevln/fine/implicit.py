@@ -51,7 +51,7 @@ class TargetProjector(nn.Module):
         elif kind == "identity":
             if semantic_dim != contrastive_dim:
                 raise ValueError(
-                    f"fine.target_projection='identity' needs fine.contrastive_dim == the "
+                    f"target_projection='identity' compares z with y itself: z must have the "
                     f"semantic teacher width {semantic_dim}, got {contrastive_dim}")
         else:
             raise ValueError(f"unknown target projection {kind!r}; known: ['linear', 'identity']")

@@ -15,9 +15,14 @@ Backbone usage (one training step)::
     context_h, exp_h, imp_h = fine.split_outputs(hidden)
     losses = fine.aux_losses(hidden[:, -fine.num_tokens:], b.fine, phase, b.landmark_valid)
 
-Location token at inference: the paper discards Grounding DINO at test time, so unless
-``location_token_at_inference`` is set, a module in eval mode (and every export) feeds the
-learned "no box" token as l_t and ignores ``current_boxes``.
+Location token at inference: the compiled paper keeps Grounding DINO's location cue l_t at every
+observation, so by default (``location_token_at_inference``) an exported module reads
+``current_boxes`` at test time as in training; the no-detector variant
+(``location_token_at_inference=False`` with ``box_dropout=1.0``) feeds the learned "no box" token.
+
+Gradient balance: ``aux_grad_scale`` (set by the trainer from measured gradient norms,
+``fine.aux_grad_ratio``) scales the gradient of L_exp and L_imp where it enters the backbone
+(the processed FINE tokens), never the training-only heads' own gradient.
 """
 
 from __future__ import annotations
@@ -44,6 +49,29 @@ def _check(t: torch.Tensor | None, name: str, shape: tuple) -> None:
     if t.ndim != len(shape) or any(e is not None and s != e for s, e in zip(t.shape, shape)):
         want = "(" + ", ".join("*" if e is None else str(e) for e in shape) + ")"
         raise ValueError(f"FINE input {name} has shape {tuple(t.shape)}, expected {want}")
+
+
+class _ScaleGradient(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, scale: float) -> torch.Tensor:
+        ctx.scale = scale
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        return grad * ctx.scale, None
+
+
+def scale_gradient(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """Identity forward; the gradient flowing back through ``x`` is multiplied by ``scale``."""
+    return _ScaleGradient.apply(x, float(scale))
+
+
+def training_only_parameters(module: nn.Module) -> list[nn.Parameter]:
+    """The parameters of FINE's training-only heads (SGAD, P_imp, the target projection): what
+    the inference export drops."""
+    return [p for name in ("sgad", "p_imp", "target_proj") if getattr(module, name, None) is not None
+            for p in getattr(module, name).parameters()]
 
 
 def _count(module: nn.Module | None) -> int:
@@ -173,8 +201,14 @@ class FineModule(nn.Module):
                              geometric_dim if cfg.geometric_target else None, self.grid_hw,
                              cfg.sgad_width, cfg.sgad_depth, cfg.sgad_heads, cfg.box_encoding_freqs)
         if cfg.trains_aux and cfg.implicit:
-            self.p_imp = ImplicitProjector(hidden_size, cfg.contrastive_dim)
-            self.target_proj = TargetProjector(semantic_dim, cfg.contrastive_dim, cfg.target_projection)
+            # Eq. (implicit_positive): z = P_imp(e~imp) is compared with y itself (identity) or,
+            # as an option, both live in a learned d_e space (linear)
+            width = semantic_dim if cfg.target_projection == "identity" else cfg.contrastive_dim
+            self.p_imp = ImplicitProjector(hidden_size, width)
+            self.target_proj = TargetProjector(semantic_dim, width, cfg.target_projection)
+        # gradient balance: set by the trainer from measured gradient norms; saved with the
+        # weights so a resumed run continues with the same scale (training-only: not exported)
+        self.register_buffer("aux_grad_scale", torch.ones(()))
         # Teacher statistics (fine.standardize_targets): refitted on the training set before
         # every (resumed) run, deterministically, so not saved (inference never uses them);
         # identity until fitted.
@@ -251,6 +285,9 @@ class FineModule(nn.Module):
         n, s = self.num_tokens, self.core.num_explicit
         _check(processed_tokens, "processed_tokens", (None, n, self.hidden_size))
         batch = processed_tokens.shape[0]
+        scale = float(self.aux_grad_scale)
+        if scale != 1.0:  # gradient balance: only what flows back into the backbone
+            processed_tokens = scale_gradient(processed_tokens, scale)
         out = {"exp": None, "imp": None}
         if self.sgad is not None and targets is not None:
             out["exp"] = self._explicit(processed_tokens[:, :s], targets, landmark_valid)

@@ -32,6 +32,13 @@ class TrainConfig:
     weight_decay: float = 0.01
     betas: tuple[float, ...] = (0.9, 0.95)
     grad_clip: float = 1.0
+    # "per_group": clip the shared model (backbone and FINE's token initialisers) and FINE's
+    # training-only heads (SGAD, P_imp) separately, each to grad_clip, so the heads' large
+    # gradients never shrink the action's; "global": one norm over everything
+    grad_clip_mode: str = "per_group"
+    # every N steps: the gradient norm of each weighted loss term into the shared backbone
+    # (logged as gn_action, gn_exp, gn_imp; sets FINE's aux gradient scale, fine.aux_grad_ratio)
+    grad_norm_every: int = 50
     seed: int = 0
     precision: str = "auto"  # auto = bf16 autocast on a GPU that supports it, else fp32
     device: str = "auto"
@@ -59,8 +66,14 @@ class TrainConfig:
             bad("lr_vision", f"must be >= 0 (0 = the vision encoder stays frozen), got {self.lr_vision}")
         if self.warmup_steps < 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
             bad("warmup_steps", "warmup_steps must be >= 0 and min_lr_ratio in [0, 1]")
-        if self.weight_decay < 0 or self.grad_clip < 0:
-            bad("weight_decay", "weight_decay and grad_clip must be >= 0 (grad_clip 0 = off)")
+        if self.weight_decay < 0:
+            bad("weight_decay", f"must be >= 0, got {self.weight_decay}")
+        if self.grad_clip < 0:
+            bad("grad_clip", f"must be >= 0 (0 = off), got {self.grad_clip}")
+        if self.grad_clip_mode not in ("per_group", "global"):
+            bad("grad_clip_mode", f"{self.grad_clip_mode!r} is not one of ['per_group', 'global']")
+        if self.grad_norm_every < 0:
+            bad("grad_norm_every", f"must be >= 0 (0 = never measure), got {self.grad_norm_every}")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             bad("betas", f"must be two numbers in [0, 1), got {list(self.betas)}")
         if self.precision not in PRECISIONS:

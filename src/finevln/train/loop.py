@@ -24,6 +24,7 @@ from torch.utils.data import DistributedSampler
 from finevln.backbones import FinePolicy, build_policy
 from finevln.core.config import ConfigError, to_dict
 from finevln.core.batch import NavBatch
+from finevln.fine.module import training_only_parameters
 from finevln.fine.schedule import LossWeights, loss_weights
 from finevln.train.checkpoint import latest_checkpoint, load_model_weights, load_rank_state, rng_state, save_checkpoint, set_rng_state
 from finevln.train.config import ExperimentConfig, config_differences
@@ -155,11 +156,25 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
         what = ", ".join(f"L_{n} = {float(terms[n].detach())}" for n in bad) or "a loss term on another rank"
         raise NonFiniteLossError(f"step {step + 1}: non-finite loss ({what}); stopped, the last good checkpoint is kept")
     # Eq. (total): L_total = w_a L_action + w_e L_exp + w_i L_imp
-    loss = weights.w_a * out.action_loss + weights.w_e * out.aux["exp"] + weights.w_i * out.aux["imp"]
+    weighted = {"action": weights.w_a * out.action_loss, "exp": weights.w_e * out.aux["exp"],
+                "imp": weights.w_i * out.aux["imp"]}
+    loss = weighted["action"] + weighted["exp"] + weighted["imp"]
+    policy = model.module if hasattr(model, "module") else model
+    balance: dict[str, float] = {}
+    every = cfg.train.grad_norm_every
+    if every and policy.fine is not None and (step % every == 0) and (weights.w_e or weights.w_i):
+        balance = balance_aux_gradient(policy, weighted, cfg.fine.aux_grad_ratio, info)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    limit = cfg.train.grad_clip if cfg.train.grad_clip > 0 else float("inf")
+    heads = {id(p) for p in training_only_parameters(policy.fine)} if policy.fine is not None else set()
     params = [p for g in optimizer.param_groups for p in g["params"]]
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip if cfg.train.grad_clip > 0 else float("inf"))
+    if cfg.train.grad_clip_mode == "per_group" and heads:
+        head_norm = torch.nn.utils.clip_grad_norm_([p for p in params if id(p) in heads], limit)
+        grad_norm = torch.nn.utils.clip_grad_norm_([p for p in params if id(p) not in heads], limit)
+        balance["grad_norm_heads"] = float(head_norm)
+    else:
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, limit)
     if any_rank(not bool(torch.isfinite(grad_norm)), info):
         raise NonFiniteLossError(f"step {step + 1}: non-finite gradient norm ({float(grad_norm)}); stopped, the last "
                                  "good checkpoint is kept")
@@ -168,9 +183,41 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
     scheduler.step()
     metrics = {"loss": float(loss.detach()), "L_action": float(out.action_loss.detach()), "L_exp": float(out.aux["exp"].detach()),
                "L_imp": float(out.aux["imp"].detach()), "w_a": weights.w_a, "w_e": weights.w_e, "w_i": weights.w_i,
-               "phase": weights.phase, "grad_norm": float(grad_norm), **lrs}
+               "phase": weights.phase, "grad_norm": float(grad_norm), **lrs, **balance}
     metrics.update({k: float(v) for k, v in out.parts.items()})
     return metrics
+
+
+def term_gradient_norms(terms: dict[str, torch.Tensor], params: list[torch.nn.Parameter]) -> dict[str, float]:
+    """The gradient norm of each loss term with respect to ``params``, without touching
+    ``.grad`` (the step's own backward follows on the same graph)."""
+    out = {}
+    for name, term in terms.items():
+        if not term.requires_grad:
+            out[name] = 0.0
+            continue
+        grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+        out[name] = math.sqrt(sum(float((g.float() ** 2).sum()) for g in grads if g is not None))
+    return out
+
+
+def balance_aux_gradient(policy: FinePolicy, weighted: dict[str, torch.Tensor], ratio: float,
+                         info: DistInfo) -> dict[str, float]:
+    """Measure each weighted term's gradient norm into the shared backbone (gn_action, gn_exp,
+    gn_imp, before any scaling) and, with ``ratio`` > 0, set FINE's aux gradient scale so that
+    the auxiliary gradient into the backbone is at most ``ratio`` x the action's:
+    s = min(1, ratio * gn_action / (gn_exp + gn_imp)). Averaged over ranks, so every rank
+    scales alike; it holds until the next measurement."""
+    shared = [p for p in policy.backbone.parameters() if p.requires_grad]
+    scale = float(policy.fine.aux_grad_scale)
+    norms = term_gradient_norms(weighted, shared)
+    raw = {"gn_action": norms["action"], "gn_exp": norms["exp"] / max(scale, 1e-12),
+           "gn_imp": norms["imp"] / max(scale, 1e-12)}
+    raw = mean_across_ranks(raw, info)
+    aux = raw["gn_exp"] + raw["gn_imp"]
+    if ratio > 0 and aux > 0:
+        policy.fine.aux_grad_scale.fill_(min(1.0, ratio * raw["gn_action"] / aux))
+    return {**raw, "aux_grad_scale": float(policy.fine.aux_grad_scale)}
 
 
 @torch.no_grad()
@@ -290,7 +337,8 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
             metrics = train_step(model, batch, optimizer, scheduler, weights, step, cfg, info, autocast)
             window_samples += cfg.train.batch_size
             bar.update(1)
-            if (step + 1) % cfg.train.log_every == 0 or step == start_step or step + 1 == total_steps:
+            measured = "gn_action" in metrics  # gradient-norm steps are always logged
+            if (step + 1) % cfg.train.log_every == 0 or step == start_step or step + 1 == total_steps or measured:
                 metrics = mean_across_ranks(metrics, info)
                 elapsed = max(1e-9, time.time() - window_start)
                 metrics.update({"epoch": (step + 1) / stream.batches_per_epoch, "samples_per_s": window_samples / elapsed})

@@ -1,0 +1,63 @@
+"""Cases for the contract tests (tests/contracts/): one small, fast configuration per table
+entry. A new entry of ``BACKBONES``, ``ENVS`` or ``WORLD_MODELS`` must add its case here; the
+contract tests fail for an entry that has none (so adding an entry adds its tests)."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+
+from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig, TrajectoryHeadConfig, VLMConfig
+from finevln.core.batch import DataDims
+from finevln.core.episodes import Episode
+
+DIMS = DataDims(feature_dim=16, grid_hw=(4, 4), text_dim=16, semantic_dim=16, geometric_dim=4, num_slots=3,
+                history_frames=2, chunk=4, has_fine_targets=True)
+
+
+def _tiny_vlm() -> VLMConfig:
+    return VLMConfig(hidden_size=32, num_layers=2, num_heads=4, history_frames=2, history_tokens=1,
+                     text_embedding="learned", vocab_size=30522, max_instruction_tokens=32)
+
+
+# backbone name -> a tiny BackboneConfig
+BACKBONE_CASES = {
+    "discrete": lambda: BackboneConfig(name="discrete", vlm=_tiny_vlm(),
+                                       discrete=DiscreteHeadConfig(chunk_size=1, rebalance="none")),
+    "continuous": lambda: BackboneConfig(name="continuous", vlm=_tiny_vlm(),
+                                         continuous=TrajectoryHeadConfig(chunk=4, width=32, cond_dim=32, layers=1)),
+}
+
+
+def miniworld_case(tmp_path):
+    """(env, episode) in a small generated house saved under a data root."""
+    from finevln.datasets.scenes import save_scene
+    from finevln.envs import make_env
+    from finevln.envs.miniworld.grid import OccupancyGrid
+    from finevln.envs.miniworld.houses import HouseConfig, generate_house
+
+    house = generate_house("contract_house", seed=7, cfg=HouseConfig(min_rooms=2, max_rooms=2, min_landmarks=4,
+                                                                        max_landmarks=4))
+    save_scene(tmp_path, house)
+    cells = OccupancyGrid.build(house, margin=0.2).free_cells()
+    start, goal = cells[len(cells) // 3], cells[-1]
+    episode = Episode(episode_id="c0", trajectory_id="c0", scene_id=house.scene_id, split="test",
+                      instruction="walk to the far room and stop", start_position=(float(start[0]), 0.0, float(start[1])),
+                      start_yaw=0.3, goal_position=(float(goal[0]), 0.0, float(goal[1])), goal_radius=1.5,
+                      reference_path=((float(start[0]), 0.0, float(start[1])), (float(goal[0]), 0.0, float(goal[1]))),
+                      geodesic_distance=0.0)
+    return make_env(tmp_path, name="miniworld", width=64, height=64), episode
+
+
+# env name -> (importable?, case factory tmp_path -> (env, episode))
+ENV_CASES = {
+    "miniworld": (lambda: True, miniworld_case),
+    # habitat: needs habitat-sim and Matterport3D scenes; its case is added with the adapter
+}
+
+
+def has_module(name: str) -> bool:
+    return importlib.util.find_spec(name) is not None
