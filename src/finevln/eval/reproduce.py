@@ -15,9 +15,6 @@ command once all have finished to pick up rows whose shared run another experime
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +22,7 @@ from typing import Any, Callable
 
 from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml
 from finevln.core.io import atomic_write_json, read_json
+from finevln.core.locks import flock as _flock
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parents[3] / "experiments"
 ROW_FIELDS = ("policy", "budget", "method")
@@ -98,27 +96,6 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
     key = config_hash(replace(cfg, output_dir=""))
     cfg = replace(cfg, name=f"run-{key}", output_dir=str(Path(runs_dir) / key))
     return {**row, "row": path.stem}, cfg
-
-
-@contextlib.contextmanager
-def _flock(path: Path, blocking: bool = True):
-    """An exclusive ``flock`` on ``path`` (created if missing): yields True once held, or,
-    with ``blocking=False``, False at once when another process holds it (released when the
-    block ends or the process dies)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
-        except BlockingIOError:
-            yield False
-            return
-        try:
-            yield True
-        finally:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-    finally:
-        os.close(fd)
 
 
 def _read_summary(summary_path: Path) -> list[dict[str, Any]]:
