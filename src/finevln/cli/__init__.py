@@ -5,8 +5,11 @@ when their command runs, so ``finevln --help`` stays fast."""
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
+import traceback
 
 COMMANDS: dict[str, str] = {
     "demo": "finevln.cli.demo",
@@ -44,8 +47,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def expected_error(e: BaseException) -> bool:
+    """Errors a user can act on: finevln's own (``FinevlnError``, ``ConfigError``), the OS's
+    (missing file, no space left, read-only or forbidden output, an endpoint that refuses the
+    connection: all ``OSError``) and ``ValueError``, which finevln raises for bad data with the
+    file and episode named. Anything else is a bug and keeps its traceback."""
+    from finevln.core.errors import FinevlnError
+
+    return isinstance(e, (FinevlnError, OSError, ValueError))
+
+
+def one_line(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.errno and e.strerror:  # raised by the OS: name the file and what to do
+        where = f"{e.filename}: " if e.filename else ""
+        hint = {errno.ENOSPC: "; free some space and rerun the same command (finished work is kept)",
+                errno.EROFS: "; choose a writable output directory",
+                errno.EACCES: "; choose an output directory you may write to"}.get(e.errno or 0, "")
+        return f"{where}{e.strerror}{hint}"
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def debug_enabled(argv: list[str]) -> bool:
+    return "--debug" in argv or os.environ.get("FINEVLN_DEBUG", "") not in ("", "0")
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Dispatch to a command. Expected errors (``expected_error``) print one line, ``finevln
+    COMMAND: <message>``, and exit 2; ``--debug`` (anywhere on the line) or ``FINEVLN_DEBUG=1``
+    shows their traceback too."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = debug_enabled(argv)
+    argv = [a for a in argv if a != "--debug"]
     parser = build_parser()
     if not argv or argv[0] in ("-h", "--help"):
         parser.print_help()
@@ -62,12 +94,20 @@ def main(argv: list[str] | None = None) -> int:
         raise
     sub = argparse.ArgumentParser(prog=f"finevln {name}", description=getattr(module, "HELP", SUMMARIES[name]))
     module.add_arguments(sub)
+    sub.add_argument("--debug", action="store_true", help="show the traceback of an error (or set FINEVLN_DEBUG=1)")
     args = sub.parse_intermixed_args(argv[1:])
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
         print("interrupted; finished work is kept, rerun the same command to resume", file=sys.stderr)
         return 130
+    except Exception as e:
+        if not expected_error(e):
+            raise
+        if debug:
+            traceback.print_exc()
+        print(f"finevln {name}: {one_line(e)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

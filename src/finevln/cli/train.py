@@ -16,6 +16,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("config", help="experiment YAML (experiments/*.yaml)")
     parser.add_argument("overrides", nargs="*", help="dotted overrides, e.g. train.steps=200 fine.enabled=false")
     parser.add_argument("--no-resume", action="store_true", help="start from scratch even if checkpoints exist")
+    parser.add_argument("--wait", action="store_true",
+                        help="if another process is training this run, wait for it and then resume (default: refuse)")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
 
 
@@ -34,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from finevln.train.loop import NonFiniteLossError, train
 
     try:
-        result = train(cfg, resume=not args.no_resume)
+        result = train(cfg, resume=not args.no_resume, wait=args.wait)
     except (ConfigError, NonFiniteLossError, FileNotFoundError) as e:
         print(f"finevln train: {e}", file=sys.stderr)
         return 1

@@ -23,6 +23,19 @@ class ConfigError(ValueError):
     """A config value that cannot be used; the message says which field and what to fix."""
 
 
+def differing_fields(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """``"field: OLD there, NEW now"`` for every dotted field whose value differs."""
+    out = []
+    for key in sorted(set(old) | set(new), key=str):
+        a, b = old.get(key, "<unset>"), new.get(key, "<unset>")
+        name = f"{prefix}{key}"
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differing_fields(a, b, name + ".")
+        elif a != b:
+            out.append(f"{name}: {a!r} there, {b!r} now")
+    return out
+
+
 def _is_dataclass_type(tp: Any) -> bool:
     return isinstance(tp, type) and dataclasses.is_dataclass(tp)
 

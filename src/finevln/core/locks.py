@@ -25,6 +25,12 @@ from finevln.core.errors import FinevlnError
 LOCK_NAME = ".finevln.lock"
 
 
+def rank_lock_name(rank: int) -> str:
+    """Rank 0 (and a single process) holds ``.finevln.lock``; under torchrun each further rank
+    holds its own, so two launches of the same job collide rank by rank."""
+    return LOCK_NAME if rank == 0 else f".finevln.rank{rank}.lock"
+
+
 class LockedError(FinevlnError):
     """Another live process holds the output directory's lock."""
 

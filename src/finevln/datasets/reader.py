@@ -29,13 +29,14 @@ from finevln.datasets import lerobot as lr
 from finevln.core.episodes import Demonstration, Episode
 from finevln.datasets.vlnce import parse_episode, read_split
 from finevln.core.motion import moved_points  # VLN-CE's gt locations: positions that moved
+from finevln.core.errors import FinevlnError
 
 INSTRUCTION_SEP = "<INSTRUCTION_SEP>"
 _POSE = re.compile(r"^pose\.(\d+)cm_(-?\d+)deg$")
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes -> OpenCV
 
 
-class EpisodeNotFoundError(KeyError):
+class EpisodeNotFoundError(FinevlnError, KeyError):
     def __str__(self) -> str:  # KeyError would quote the whole message
         return str(self.args[0])
 

@@ -57,10 +57,14 @@ class TrainConfig:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
         if self.lr_vision < 0:
             bad("lr_vision", f"must be >= 0 (0 = the vision encoder stays frozen), got {self.lr_vision}")
-        if self.warmup_steps < 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
-            bad("warmup_steps", "warmup_steps must be >= 0 and min_lr_ratio in [0, 1]")
-        if self.weight_decay < 0 or self.grad_clip < 0:
-            bad("weight_decay", "weight_decay and grad_clip must be >= 0 (grad_clip 0 = off)")
+        if self.warmup_steps < 0:
+            bad("warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            bad("min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
+        if self.weight_decay < 0:
+            bad("weight_decay", f"must be >= 0, got {self.weight_decay}")
+        if self.grad_clip < 0:
+            bad("grad_clip", f"must be >= 0 (0 = no clipping), got {self.grad_clip}")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             bad("betas", f"must be two numbers in [0, 1), got {list(self.betas)}")
         if self.precision not in PRECISIONS:

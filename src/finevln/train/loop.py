@@ -32,9 +32,10 @@ from finevln.train.datasets.base import NavDataset, collate_samples
 from finevln.train.distributed import DistInfo, any_rank, barrier, cleanup_distributed, mean_across_ranks, setup_distributed
 from finevln.train.logger import RunLogger
 from finevln.core.io import atomic_write_json, read_json
+from finevln.core.errors import FinevlnError
 
 
-class NonFiniteLossError(FloatingPointError):
+class NonFiniteLossError(FinevlnError, FloatingPointError):
     """A loss term became NaN or infinite; training stopped, the last good checkpoint is kept."""
 
 
@@ -207,14 +208,24 @@ class TrainResult:
 
 
 def train(cfg: ExperimentConfig, *, resume: bool = True,
-          datasets: tuple[NavDataset, NavDataset | None] | None = None) -> TrainResult:
-    """Train ``cfg``; ``datasets`` overrides the configured data source (train, val)."""
+          datasets: tuple[NavDataset, NavDataset | None] | None = None, wait: bool = False) -> TrainResult:
+    """Train ``cfg``; ``datasets`` overrides the configured data source (train, val).
+
+    Each rank holds an exclusive lock on the run directory while it trains, so a second
+    ``finevln train`` on the same run is refused (``LockedError`` naming the holder's pid) or,
+    with ``wait``, waits for the first to finish and then resumes from its checkpoint."""
+
     from tqdm.auto import tqdm
+
+    from finevln.core.locks import output_lock, rank_lock_name
 
     info = setup_distributed(cfg.train.device)
     device = info.device
     run_dir = cfg.run_dir()
+    locks = contextlib.ExitStack()
     try:
+        locks.enter_context(output_lock(run_dir, f"finevln train {cfg.name} (rank {info.rank})", wait=wait,
+                                        name=rank_lock_name(info.rank), log=print))
         if datasets is None:
             from finevln.train.datasets import build_datasets
 
@@ -309,4 +320,5 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         logger.close()
         return TrainResult(run_dir=run_dir, steps=total_steps, checkpoint=path, last=last, eval=eval_metrics)
     finally:
+        locks.close()
         cleanup_distributed()

@@ -156,8 +156,11 @@ def _check_config(root: Path, cfg: GenerateConfig) -> None:
     if path.exists():
         old = read_json(path)
         if old.get("config_hash") != h:
+            from finevln.core.config import differing_fields
+
+            fields = differing_fields(old.get("config", {}), cfg.identity())
             raise ConfigError(
-                f"{root} was generated with a different config (hash {old.get('config_hash')} vs {h}; the "
+                f"{root} was generated with a different config ({'; '.join(fields) or 'fields unrecorded'}; the "
                 "embedded default changed in finevln 0.2: 60 houses x 12 episodes of 2-3 rooms); use another data "
                 "directory (finevln generate --out, finevln demo --data), or delete the folder to start over"
             )

@@ -27,6 +27,7 @@ from collections import Counter
 from typing import Literal
 
 from finevln.prepare.parsing.rules import dedupe_consecutive
+from finevln.core.errors import FinevlnError
 
 SYSTEM_PROMPT = "You extract navigation landmarks from route instructions. You answer with JSON only."
 
@@ -43,7 +44,7 @@ USER_PROMPT = (
 PROMPT_VERSION = "llm-v1-" + hashlib.sha256((SYSTEM_PROMPT + USER_PROMPT).encode()).hexdigest()[:8]
 
 
-class LLMParserError(RuntimeError):
+class LLMParserError(FinevlnError, RuntimeError):
     """The endpoint could not give a valid landmark list after all retries."""
 
 
