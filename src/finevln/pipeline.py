@@ -32,19 +32,17 @@ class PipelineResult:
     seconds: dict[str, float]
 
 
-PRESETS = ("embedded", "tiny", "one_room")
-
-
 def ensure_data(data_root: str | Path, overrides: list[str] | None = None, workers: int = 2,
                 log: Callable[[str], None] = print, preset: str = "embedded") -> None:
     """Generate the embedded benchmark into ``data_root`` (a rerun skips finished episodes);
     ``preset="tiny"`` starts from ``GenerateConfig.tiny()`` (seconds, for smoke runs),
     ``preset="one_room"`` from ``GenerateConfig.one_room()`` (the easier single-room variant)."""
     from finevln.core.config import apply_overrides, from_dict, to_dict
-    from finevln.envs.miniworld.generate import PRESETS as GENERATE_PRESETS
-    from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
+    from finevln.envs.miniworld.generate import PRESETS, GenerateConfig, generate_dataset
 
-    start = GENERATE_PRESETS["default" if preset == "embedded" else preset]()
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is unknown; known: {', '.join(PRESETS)}")
+    start = PRESETS[preset]()
     raw = apply_overrides(to_dict(start), [f"workers={workers}", *(overrides or [])])
     summary = generate_dataset(data_root, from_dict(GenerateConfig, raw, "generate"), progress=True)
     for split, s in summary["splits"].items():
@@ -115,6 +113,8 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
     from finevln.datasets.budgets import budget_file, ensure_budgets
     from finevln.datasets.reader import open_dataset
     from finevln.encoders.vision.views import TqdmProgress, ensure_vision_tower
+
+    from finevln.envs.miniworld.generate import PRESETS
 
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is unknown; known: {', '.join(PRESETS)}")

@@ -78,3 +78,25 @@ def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
     monkeypatch.setattr(show, "run", bug)
     with pytest.raises(TypeError):
         main(["show", "--data", str(tmp_path)])
+
+
+@pytest.mark.parametrize("argv", [["eval", "--expert", "--data", "d", "--limit", "-1"],
+                                  ["eval", "--expert", "--data", "d", "--workers", "0"],
+                                  ["eval", "--expert", "--data", "d", "--success-distance", "nan"],
+                                  ["demo", "--eval-limit", "-2"], ["reproduce", "x", "--jobs", "0"],
+                                  ["prepare", "--max-episodes", "-1"]])
+def test_bad_numbers_are_refused_with_the_range(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and argv[-2] in err and (">= " in err or "> 0" in err)
+
+
+def test_zero_means_no_limit_in_every_command():
+    from finevln.cli import command_parser
+
+    for name, flag in [("eval", "--limit"), ("demo", "--eval-limit"), ("reproduce", "--eval-limit"),
+                       ("prepare", "--max-episodes")]:
+        parser = command_parser(name)
+        action = next(a for a in parser._actions if flag in a.option_strings)
+        assert action.type("0") == 0 and "0 = all" in action.help, (name, flag)

@@ -203,9 +203,11 @@ def test_cli_generate_and_show(tmp_path, capsys):
     with Image.open(png) as im:
         assert im.format == "PNG" and im.size[0] > 600 and im.size[1] > 500
     assert main(["generate", "--out", str(tmp_path / "bad"), "--preset", "tiny", "width=-1"]) == 2
-    assert "width" in capsys.readouterr().out
-    with pytest.raises(KeyError, match="no-such-episode"):
-        main(["show", "--data", str(out), "--split", "train", "--episode", "no-such-episode"])
+    assert "width" in capsys.readouterr().err
+    # an unknown episode is one line naming it (exit 2), not a traceback
+    assert main(["show", "--data", str(out), "--split", "train", "--episode", "no-such-episode"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "no-such-episode" in err[0]
 
 
 def test_cli_config_layers(tmp_path):

@@ -47,6 +47,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def command_parser(name: str, module=None) -> argparse.ArgumentParser:
+    """The argument parser of one command (what ``finevln NAME ...`` parses with)."""
+    module = module or importlib.import_module(COMMANDS[name])
+    sub = argparse.ArgumentParser(prog=f"finevln {name}", description=getattr(module, "HELP", SUMMARIES[name]))
+    module.add_arguments(sub)
+    sub.add_argument("--debug", action="store_true", help="show the traceback of an error (or set FINEVLN_DEBUG=1)")
+    return sub
+
+
 def expected_error(e: BaseException) -> bool:
     """Errors a user can act on: finevln's own (``FinevlnError``, ``ConfigError``), the OS's
     (missing file, no space left, read-only or forbidden output, an endpoint that refuses the
@@ -64,7 +73,8 @@ def one_line(e: BaseException) -> str:
                 errno.EROFS: "; choose a writable output directory",
                 errno.EACCES: "; choose an output directory you may write to"}.get(e.errno or 0, "")
         return f"{where}{e.strerror}{hint}"
-    return " ".join(str(e).split()) or type(e).__name__
+    text = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)  # KeyError's str() is a repr
+    return " ".join(text.split()) or type(e).__name__
 
 
 def debug_enabled(argv: list[str]) -> bool:
@@ -92,10 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"finevln {name}: not available in this version", file=sys.stderr)
             return 2
         raise
-    sub = argparse.ArgumentParser(prog=f"finevln {name}", description=getattr(module, "HELP", SUMMARIES[name]))
-    module.add_arguments(sub)
-    sub.add_argument("--debug", action="store_true", help="show the traceback of an error (or set FINEVLN_DEBUG=1)")
-    args = sub.parse_intermixed_args(argv[1:])
+    args = command_parser(name, module).parse_intermixed_args(argv[1:])
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:

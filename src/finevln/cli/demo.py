@@ -15,6 +15,8 @@ Every step is cached: a rerun (or a rerun after an interruption) continues where
 from __future__ import annotations
 
 import argparse
+
+from finevln.cli.numbers import LIMIT, count, positive_float, positive_int  # noqa: F401
 import time
 from pathlib import Path
 
@@ -36,14 +38,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", default="discrete", choices=("discrete", "continuous"),
                         help="policy class: discrete (NaVILA-like) or continuous (InternVLA-N1-like)")
     parser.add_argument("--budget", default="D100", help="demonstration budget: D100, D70 or D30 (default D100)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=2,
+    parser.add_argument("--seed", type=count, default=0, help="training seed, >= 0 (default 0)")
+    parser.add_argument("--workers", type=positive_int, default=2,
                         help="processes for generation, evaluation, and training (baseline and FINE train side by "
                              "side, one thread each, when >= 2)")
-    parser.add_argument("--preset", default="embedded", choices=("embedded", "tiny"),
-                        help="embedded: the default benchmark; tiny: a few 64x64 episodes and a small tower, a "
-                             "one-minute smoke run of the chain with a tiny policy, whose numbers mean nothing")
-    parser.add_argument("--eval-limit", type=int, default=0, help="evaluate only N val_unseen episodes (0 = all)")
+    from finevln.envs.miniworld.generate import DEFAULT_PRESET, PRESET_HELP, PRESETS
+
+    parser.add_argument("--preset", default=DEFAULT_PRESET, choices=list(PRESETS),
+                        help=f"{PRESET_HELP}; tiny also trains a tiny policy (default {DEFAULT_PRESET}; data in "
+                             "data/<preset>, outputs in outputs/demo-<preset> unless given)")
+    parser.add_argument("--eval-limit", type=LIMIT, default=0, help="evaluate only the first N >= 0 val_unseen episodes (0 = all, the default)")
     parser.add_argument("overrides", nargs="*", help="section.field=value overrides for both training runs")
 
 
@@ -57,15 +61,16 @@ def run(args: argparse.Namespace) -> int:
     from finevln.core.io import atomic_write_json, atomic_write_text
 
     started = time.time()
-    tiny = getattr(args, "preset", "embedded") == "tiny"
-    args.data = args.data or ("data/tiny" if tiny else "data/embedded")
-    args.out = args.out or ("outputs/demo-tiny" if tiny else "outputs/demo")
+    preset = getattr(args, "preset", "embedded")
+    tiny = preset == "tiny"
+    args.data = args.data or f"data/{preset}"
+    args.out = args.out or ("outputs/demo" if preset == "embedded" else f"outputs/demo-{preset}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     say = lambda m: print(f"[demo {time.time() - started:6.0f}s] {m}", flush=True)  # noqa: E731
 
     say(f"1-3/6 data, vision tower, budgets, prepared store in {args.data}")
-    pipe = ensure_pipeline(args.data, workers=args.workers, log=say, preset="tiny" if tiny else "embedded")
+    pipe = ensure_pipeline(args.data, workers=args.workers, log=say, preset=preset)
 
     base = Path(__file__).resolve().parents[3] / "experiments" / f"base_{args.policy}.yaml"
     if not base.is_file():

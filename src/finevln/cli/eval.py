@@ -7,6 +7,8 @@ continues from ``OUT/episodes.rank*.jsonl``); under torchrun each rank takes its
 from __future__ import annotations
 
 import argparse
+
+from finevln.cli.numbers import LIMIT, count, positive_float, positive_int  # noqa: F401
 import json
 import sys
 from pathlib import Path
@@ -19,10 +21,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="val_unseen", help="split to evaluate (default val_unseen)")
     parser.add_argument("--data", help="data directory (default: the one the checkpoint was trained on)")
     parser.add_argument("--out", help="output directory (default: RUN/eval_<split>)")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes, one env each (default 2)")
-    parser.add_argument("--limit", type=int, help="evaluate only the first N episodes (sorted by scene, id)")
-    parser.add_argument("--max-steps", type=int, help="step limit per episode (default: 500 as VLN-CE, 150 for the embedded houses)")
-    parser.add_argument("--success-distance", type=float, help="success threshold in metres (default: the data's)")
+    parser.add_argument("--workers", type=positive_int, default=2, help="worker processes, one env each, >= 1 (default 2)")
+    parser.add_argument("--limit", type=LIMIT, default=0, help="evaluate only the first N >= 0 episodes (sorted by scene, id; 0 = all, the default)")
+    parser.add_argument("--max-steps", type=positive_int, help="step limit per episode, >= 1 (default: 500 as VLN-CE, 150 for the embedded houses)")
+    parser.add_argument("--success-distance", type=positive_float, help="success threshold in metres, > 0 (default: the data's)")
     parser.add_argument("--fastdtw", action="store_true", help="approximate DTW as VLN-CE's default (exact otherwise)")
     parser.add_argument("--expert", action="store_true", help="evaluate the recorded expert actions")
     parser.add_argument("--detector-at-inference", action="store_true",
@@ -78,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         settings = EvalSettings(max_steps=args.max_steps, success_distance=args.success_distance,
                                 exact_dtw=not args.fastdtw)
         summary = evaluate(data_root, args.split, out, spec, workers=args.workers, settings=settings,
-                           limit=args.limit, progress=not args.no_progress)
+                           limit=args.limit or None, progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as e:
         print(f"finevln eval: {e}", file=sys.stderr)
         return 2

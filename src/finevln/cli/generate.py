@@ -1,4 +1,4 @@
-"""``finevln generate --out DIR [--config YAML] [--preset tiny] [key=value ...]``"""
+"""``finevln generate --out DIR [--config YAML] [--preset embedded|tiny|one_room] [key=value ...]``"""
 
 from __future__ import annotations
 
@@ -15,8 +15,10 @@ HELP = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="data root to write (or resume)")
     parser.add_argument("--config", help="YAML with GenerateConfig fields")
-    parser.add_argument("--preset", choices=["default", "tiny"], default="default",
-                        help="starting values before --config and overrides (tiny: seconds, 64x64)")
+    from finevln.envs.miniworld.generate import DEFAULT_PRESET, PRESET_HELP, PRESETS
+
+    parser.add_argument("--preset", choices=list(PRESETS), default=DEFAULT_PRESET,
+                        help=f"starting values before --config and overrides ({PRESET_HELP})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("overrides", nargs="*", help="dotted overrides, e.g. train_houses=4 width=128")
 
@@ -33,14 +35,9 @@ def build_config(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from finevln.core.config import ConfigError
     from finevln.envs.miniworld.generate import generate_dataset
 
-    try:
-        cfg = build_config(args)
-    except ConfigError as e:
-        print(f"finevln generate: {e}")
-        return 2
+    cfg = build_config(args)  # a ConfigError is one line on stderr, exit 2 (finevln.cli.main)
     summary = generate_dataset(args.out, cfg, progress=not args.no_progress)
     for split, s in summary["splits"].items():
         failed = sum(s["failed"].values())

@@ -8,6 +8,8 @@ block of the episodes; the shard that finishes last writes the manifest.
 from __future__ import annotations
 
 import argparse
+
+from finevln.cli.numbers import LIMIT, count, positive_float, positive_int  # noqa: F401
 import json
 import os
 import sys
@@ -33,9 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vggt-checkpoint", help="local VGGT checkpoint for --geometry vggt")
     parser.add_argument("--world-model", help="counterfactual world model: simulator | none (default simulator)")
     parser.add_argument("--vision-tower", help="pretrained vision tower folder (default DATA/vision_tower)")
-    parser.add_argument("--max-slots", type=int, help="slots stored per step (default 18)")
+    parser.add_argument("--max-slots", type=positive_int, help="slots stored per step, >= 1 (default 18)")
     parser.add_argument("--shard", help="i/N: prepare the i-th of N blocks of episodes")
-    parser.add_argument("--max-episodes", type=int, help="stop after this many episodes (rerun to continue)")
+    parser.add_argument("--max-episodes", type=LIMIT, default=0, help="stop after N >= 0 episodes (rerun to continue; 0 = all, the default)")
     parser.add_argument("--retry-skipped", action="store_true", help="prepare the skipped episodes again")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--check", metavar="STORE", help="verify the integrity of a prepared store and exit")
@@ -119,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"{args.data}: split {split!r} has no episodes")
             comps = build_components(config, args.data, env=env)
             report = prepare_split(source, args.out, split, config, comps, data_root=Path(args.data).resolve(),
-                                   shard=shard, progress=not args.no_progress, max_episodes=args.max_episodes,
+                                   shard=shard, progress=not args.no_progress, max_episodes=args.max_episodes or None,
                                    retry_skipped=args.retry_skipped)
             env = getattr(comps.world_model, "env", None) or env  # one simulator per process, reused
         except (ConfigError, StoreError, FileNotFoundError, ValueError, KeyError) as e:

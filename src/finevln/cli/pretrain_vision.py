@@ -5,6 +5,8 @@ once. Later runs with the same houses and settings reuse ``DIR/vision_tower``.""
 from __future__ import annotations
 
 import argparse
+
+from finevln.cli.numbers import LIMIT, count, positive_float, positive_int  # noqa: F401
 import json
 import sys
 
@@ -14,13 +16,13 @@ HELP = __doc__
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="data directory written by finevln generate")
     parser.add_argument("--out", default=None, help="output directory (default: DATA/vision_tower)")
-    parser.add_argument("--views", type=int, default=None, help="training views (default 3000)")
-    parser.add_argument("--val-views", type=int, default=None, help="held-out views for the accuracy (default 300)")
-    parser.add_argument("--epochs", type=int, default=None)
-    parser.add_argument("--batch-size", type=int, default=None)
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--width", type=int, default=None, help="tower width Df (default 128)")
-    parser.add_argument("--depth", type=int, default=None, help="transformer layers (default 4)")
+    parser.add_argument("--views", type=positive_int, default=None, help="training views, >= 1 (default 3000)")
+    parser.add_argument("--val-views", type=positive_int, default=None, help="held-out views for the accuracy, >= 1 (default 300)")
+    parser.add_argument("--epochs", type=positive_int, default=None, help=">= 1")
+    parser.add_argument("--batch-size", type=positive_int, default=None, help=">= 1")
+    parser.add_argument("--seed", type=count, default=None, help=">= 0")
+    parser.add_argument("--width", type=positive_int, default=None, help="tower width Df, >= 1 (default 128)")
+    parser.add_argument("--depth", type=positive_int, default=None, help="transformer layers, >= 1 (default 4)")
     parser.add_argument("--force", action="store_true", help="retrain even if a matching tower is cached")
 
 

@@ -14,6 +14,8 @@ several invocations in different terminals share them the same way."""
 from __future__ import annotations
 
 import argparse
+
+from finevln.cli.numbers import LIMIT, count, positive_float, positive_int  # noqa: F401
 import sys
 
 HELP = __doc__
@@ -26,15 +28,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rows", help="comma-separated row names (default: all)")
     parser.add_argument("--results", help="results directory (default results/<EXPERIMENT>)")
     parser.add_argument("--runs", default="runs/reproduce", help="where the runs go (default runs/reproduce)")
-    parser.add_argument("--eval-limit", type=int, help="evaluate only the first N episodes of the split")
+    parser.add_argument("--eval-limit", type=LIMIT, help="evaluate only the first N >= 0 episodes of the split (0 = all; default: the experiment's eval_limit)")
     parser.add_argument("--prepare", action="store_true",
                         help="first make the data the rows read (generate, vision tower, budgets, store) if missing")
     parser.add_argument("--data", default="data/embedded", help="data root for --prepare (default data/embedded)")
-    parser.add_argument("--preset", default="embedded", choices=("embedded", "one_room"),
+    from finevln.envs.miniworld.generate import DEFAULT_PRESET, PRESETS
+
+    parser.add_argument("--preset", default=DEFAULT_PRESET, choices=list(PRESETS),
                         help="benchmark variant --prepare generates (default embedded; one_room: the single-room "
                              "variant of experiments/budget_table_one_room)")
     parser.add_argument("--experiments", help="folder of experiment folders (default: the repository's experiments/)")
-    parser.add_argument("--jobs", type=int, default=1,
+    parser.add_argument("--jobs", type=positive_int, default=1,
                         help="worker processes side by side, one torch thread each (default 1; use the number of cores)")
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+
+from finevln.cli.numbers import LIMIT, count, positive_float, positive_int  # noqa: F401
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="train")
     parser.add_argument("--episode", help="episode id (default: the split's first)")
     parser.add_argument("--out", help="PNG path (default: <data>/show/<episode>.png)")
-    parser.add_argument("--frames", type=int, default=6, help="number of frames in the strip")
+    parser.add_argument("--frames", type=positive_int, default=6, help="number of frames in the strip, >= 1 (default 6)")
 
 
 def render_episode(data_root: str | Path, split: str, episode_id: str | None, out: str | Path | None, frames: int = 6) -> Path:

@@ -111,7 +111,13 @@ class GenerateConfig:
         return d
 
 
-PRESETS = {"default": GenerateConfig, "tiny": GenerateConfig.tiny, "one_room": GenerateConfig.one_room}
+# The one presets table behind every ``--preset`` (generate, demo, reproduce) and
+# ``ensure_pipeline(preset=...)``. The default is called "embedded" everywhere: it is the
+# embedded benchmark of the README and of data/embedded.
+PRESETS = {"embedded": GenerateConfig, "tiny": GenerateConfig.tiny, "one_room": GenerateConfig.one_room}
+DEFAULT_PRESET = "embedded"
+PRESET_HELP = ("embedded: the default benchmark (60 + 5 houses of 2-3 rooms); tiny: a few 64x64 episodes, a "
+               "seconds-long smoke run whose numbers mean nothing; one_room: the easier single-room variant")
 
 
 @dataclass(frozen=True)
