@@ -116,3 +116,99 @@ def test_resume_refuses_other_settings(tiny_root, tmp_path):
                  settings=EvalSettings(max_steps=40))
     summary = evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=2, progress=False)
     assert summary["episodes"] == 2  # the same settings resume
+
+
+def _copy_with_other_content(root: Path, dest: Path, keep: int = 2) -> Path:
+    """A copy of ``root`` whose val_unseen keeps the first ``keep`` episode ids, with other
+    content (the goal moved), as issue 13's data set B."""
+    import gzip
+    import shutil
+
+    shutil.copytree(root, dest)
+    path = dest / "episodes" / "val_unseen.json.gz"
+    data = json.loads(gzip.decompress(path.read_bytes()))
+    data["episodes"] = sorted(data["episodes"], key=lambda e: (e["scene_id"], e["episode_id"]))[:keep]
+    for ep in data["episodes"]:
+        ep["goals"][0]["position"][0] += 0.5
+    path.write_bytes(gzip.compress(json.dumps(data).encode()))
+    return dest
+
+
+def test_another_data_root_with_the_same_ids_is_refused_naming_the_data(tiny_root, tmp_path):
+    evaluate(tiny_root, "val_unseen", tmp_path / "out", AgentSpec("expert"), workers=1, progress=False)
+    other = _copy_with_other_content(tiny_root, tmp_path / "B")
+    with pytest.raises(ValueError, match="data_sha256"):
+        evaluate(other, "val_unseen", tmp_path / "out", AgentSpec("expert"), workers=1, progress=False)
+    fresh = evaluate(other, "val_unseen", tmp_path / "fresh", AgentSpec("expert"), workers=1, progress=False)
+    assert fresh["episodes"] == fresh["episodes_expected"] == 2
+
+
+def test_limit_after_a_full_run_counts_only_the_selected_episodes(tiny_root, tmp_path):
+    full = evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, progress=False)
+    assert full["episodes"] == 3
+    two = evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=2, progress=False)
+    assert two["episodes"] == two["episodes_expected"] == 2 and two["episodes_missing"] == []
+    assert json.loads((tmp_path / "metrics.json").read_text())["episodes"] == 2
+    assert evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=0,
+                    progress=False)["episodes"] == 3  # 0 = every episode
+    with pytest.raises(ValueError, match="limit"):
+        evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=-1, progress=False)
+
+
+def test_missing_episodes_make_eval_exit_nonzero_naming_them(tiny_root, tmp_path, monkeypatch, capsys):
+    from finevln.cli import main
+
+    real = evaluator._worker_run
+    victim = sorted(e.episode_id for e in _episodes(tiny_root))[0]
+
+    def always_crash(episode_id, settings, threshold):
+        if episode_id == victim:
+            os._exit(3)
+        return real(episode_id, settings, threshold)
+
+    monkeypatch.setattr(evaluator, "_worker_run", always_crash)
+    rc = main(["eval", "--expert", "--data", str(tiny_root), "--out", str(tmp_path), "--workers", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "2 of 3 episodes" in err and victim in err
+
+
+@pytest.fixture(scope="module")
+def synthetic_run(tmp_path_factory):
+    from finevln.train.config import load_experiment
+    from finevln.train.loop import train
+
+    here = tmp_path_factory.mktemp("ckpt")
+    tiny = Path(__file__).resolve().parents[2] / "experiments" / "tiny_discrete.yaml"
+    return train(load_experiment(tiny, [f"output_dir={here}", "train.steps=4"])).run_dir
+
+
+def test_checkpoint_identity_is_its_content_not_its_path(synthetic_run, tiny_root, tmp_path, monkeypatch):
+    from finevln.eval.evaluator import check_resume_settings, evaluation_identity
+    from finevln.train.checkpoint import resolve_checkpoint
+
+    settings = EvalSettings(max_steps=10)
+    ckpt = resolve_checkpoint(synthetic_run)
+    monkeypatch.chdir(ckpt.parent)
+    ways = [str(synthetic_run), str(ckpt), ckpt.name, os.path.relpath(synthetic_run)]
+    ids = [evaluation_identity(tiny_root, "val_unseen", AgentSpec("checkpoint", w), settings, 1.5) for w in ways]
+    assert all(i == ids[0] for i in ids)
+    check_resume_settings(tmp_path, 0, ids[0])
+    check_resume_settings(tmp_path, 0, ids[-1])  # the demo's run dir vs the CLI's checkpoint dir: same evaluation
+
+
+def test_checkpoint_not_fitting_its_config_is_one_error_before_any_worker(synthetic_run, tiny_root, tmp_path, capsys):
+    import shutil
+
+    from finevln.cli import main
+    from finevln.train.checkpoint import resolve_checkpoint
+
+    bad = tmp_path / "bad"
+    shutil.copytree(resolve_checkpoint(synthetic_run), bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["backbone"]["vlm"]["num_layers"] += 1
+    (bad / "config.json").write_text(json.dumps(cfg))
+    out = tmp_path / "out"
+    rc = main(["eval", str(bad), "--data", str(tiny_root), "--out", str(out), "--no-progress"])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert rc == 2 and len(err) == 1 and "does not fit" in err[0] and "missing" in err[0] and "unexpected" in err[0]
+    assert not list(out.glob("episodes.rank*.jsonl")) and not (out / "metrics.json").exists()

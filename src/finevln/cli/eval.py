@@ -31,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="feed FINE's location token with simulator detections of the parsed landmarks at test "
                              "time (the paper discards the detector: a diagnostic of the train/test gap of l_t); "
                              "results go to RUN/eval_<split>_detector by default")
+    parser.add_argument("--wait", action="store_true",
+                        help="if another process is evaluating into the same output directory, wait for it (default: refuse)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -80,15 +82,20 @@ def run(args: argparse.Namespace) -> int:
         settings = EvalSettings(max_steps=args.max_steps, success_distance=args.success_distance,
                                 exact_dtw=not args.fastdtw)
         summary = evaluate(data_root, args.split, out, spec, workers=args.workers, settings=settings,
-                           limit=args.limit or None, progress=not args.no_progress)
+                           limit=args.limit or None, progress=not args.no_progress, wait=args.wait)
     except (FileNotFoundError, ValueError) as e:
         print(f"finevln eval: {e}", file=sys.stderr)
         return 2
     print(metrics_table([("agent", summary)]))
     print(f"\nper-episode results and trajectories: {out}/episodes.rank*.jsonl; aggregate: {out}/metrics.json")
-    if summary.get("episodes_failed"):
-        print(f"warning: {summary['episodes_failed']} episode(s) failed after retries; see {out}/failed.rank*.jsonl",
+    missing = summary.get("episodes_missing") or []
+    if missing or summary["episodes"] != summary["episodes_expected"]:
+        # never a table over fewer episodes than asked for with exit status 0
+        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        print(f"finevln eval: incomplete: {summary['episodes']} of {summary['episodes_expected']} episodes have a "
+              f"result; missing: {shown} (errors in {out}/failed.rank*.jsonl; rerun the same command to retry)",
               file=sys.stderr)
+        return 1
     return 0
 
 

@@ -25,6 +25,34 @@ from finevln.train.config import ExperimentConfig
 from finevln.core.batch import DataDims
 
 
+def load_checkpoint_policy(path: str | Path) -> tuple[Path, Any, dict, DataDims, Any]:
+    """(checkpoint dir, config, meta, dims, policy with the weights loaded). Raises a one-line
+    ``ValueError`` naming the missing and unexpected keys when the weights do not fit the model
+    built from the checkpoint's config."""
+    from finevln.train.loop import make_policy
+
+    ckpt = resolve_checkpoint(path)
+    cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
+    meta = json.loads((ckpt / META_FILE).read_text())
+    d = dict(meta["dims"])
+    d["grid_hw"] = tuple(d["grid_hw"])
+    dims = DataDims(**d)
+    policy = make_policy(cfg, dims)
+    try:
+        load_model_weights(policy, ckpt)
+    except RuntimeError as e:  # a shape mismatch: torch's message lists every tensor; keep the first
+        first = next((line.strip() for line in str(e).splitlines() if "size mismatch" in line), str(e).splitlines()[0])
+        raise ValueError(f"{ckpt / 'model.safetensors'}: does not fit the model built from its config ({first})") from None
+    return ckpt, cfg, meta, dims, policy
+
+
+def check_checkpoint(path: str | Path) -> None:
+    """Build the policy of a checkpoint once and load its weights: what eval (in the parent,
+    before any worker starts), serve and export call so an incompatible checkpoint is one
+    clear error instead of every worker crashing."""
+    load_checkpoint_policy(path)
+
+
 class PolicyAgent:
     def __init__(self, policy: Any, cfg: ExperimentConfig, dims: DataDims, tower: Any, *, tokenizer: Any = None,
                  text_encoder: Any = None, landmark_parser: str = "gt", device: str | torch.device = "cpu",
@@ -64,17 +92,9 @@ class PolicyAgent:
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", tower_dir: str | Path | None = None,
                         **kwargs: Any) -> "PolicyAgent":
         """``kwargs`` go to the constructor (e.g. ``detector_at_inference=True``)."""
-        from finevln.train.loop import make_policy
         from finevln.encoders.vision.tower import load_vision_tower
 
-        ckpt = resolve_checkpoint(path)
-        cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
-        meta = json.loads((ckpt / META_FILE).read_text())
-        d = dict(meta["dims"])
-        d["grid_hw"] = tuple(d["grid_hw"])
-        dims = DataDims(**d)
-        policy = make_policy(cfg, dims)
-        load_model_weights(policy, ckpt)
+        ckpt, cfg, meta, dims, policy = load_checkpoint_policy(path)
         if policy.fine is not None:
             policy.fine = policy.fine.export_for_inference()  # training-only parts dropped
         tower = load_vision_tower(tower_dir or cfg.data.tower_dir(), device=device)

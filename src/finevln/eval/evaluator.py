@@ -263,19 +263,67 @@ def evaluate(
     world_size: int | None = None,
     limit: int | None = None,
     progress: bool = True,
+    wait: bool = False,
 ) -> dict[str, Any]:
     """Evaluate ``spec`` on ``split``; returns (and writes) the aggregate of this rank's
-    episodes, or of all ranks' once every rank's file is complete (rank 0 writes it)."""
+    episodes, or of all ranks' once every rank's file is complete (rank 0 writes it).
+
+    ``limit``: the first N episodes (sorted by scene, id); None or 0 = all (0 means "no limit"
+    in every command). The aggregate covers exactly the selected episodes: ``episodes`` equals
+    ``episodes_expected`` unless some have no result, which ``episodes_missing`` lists. The
+    output directory is locked while this runs (``wait``: wait for another holder)."""
+    from finevln.core.locks import output_lock, rank_lock_name
+
+    rank = int(os.environ.get("RANK", 0)) if rank is None else rank
+    out = Path(out_dir)
+    with output_lock(out, f"finevln eval {split} (rank {rank})", wait=wait, name=rank_lock_name(rank), log=print):
+        return _evaluate(data_root, split, out, spec, workers=workers, settings=settings, env_kwargs=env_kwargs,
+                         rank=rank, world_size=world_size, limit=limit, progress=progress)
+
+
+def _sha256_files(paths: Iterable[Path]) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for path in paths:
+        h.update(path.name.encode() + b"\0")
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def evaluation_identity(data_root: str | os.PathLike, split: str, spec: AgentSpec, settings: EvalSettings,
+                        success_distance: float) -> dict[str, Any]:
+    """Everything that determines an episode's numbers: the checkpoint's content (weights and
+    config, not its path: a run given by a relative or an absolute path, or by its run or its
+    checkpoint directory, is the same evaluation), the split's episode files, the step limit,
+    the success distance, the DTW variant and the detector setting. Two evaluations with the
+    same identity give the same per-episode records, so one may resume the other."""
+    from finevln.train.checkpoint import CONFIG_FILE, MODEL_FILE, resolve_checkpoint
+
+    episodes_dir = Path(data_root) / "episodes"
+    data_files = [p for p in (episodes_dir / f"{split}.json.gz", episodes_dir / f"{split}_gt.json.gz") if p.exists()]
+    identity = {"split": split, "agent": spec.kind, "data_sha256": _sha256_files(data_files)}
+    if spec.kind == "checkpoint":
+        ckpt = resolve_checkpoint(spec.path)
+        identity["checkpoint_sha256"] = _sha256_files([ckpt / MODEL_FILE, ckpt / CONFIG_FILE])
+    identity.update(detector_at_inference=spec.detector_at_inference, max_steps=settings.max_steps,
+                    success_distance=success_distance, exact_dtw=settings.exact_dtw)
+    return identity
+
+
+def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings, env_kwargs, rank, world_size,
+              limit, progress) -> dict[str, Any]:
     from finevln.datasets.reader import open_dataset
     from finevln.datasets.vlnce import default_success_distance
 
-    rank = int(os.environ.get("RANK", 0)) if rank is None else rank
     world_size = int(os.environ.get("WORLD_SIZE", 1)) if world_size is None else world_size
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if limit is not None and limit < 0:
+        raise ValueError(f"limit must be >= 0 (0 = every episode), got {limit}")
     dataset = open_dataset(data_root, split)
     episodes = sorted(dataset.episodes, key=lambda e: (e.scene_id, e.episode_id))
-    if limit is not None:
+    if limit:
         episodes = episodes[:limit]
     mine = shard_episodes(episodes, rank, world_size)
     results_path = out / f"episodes.rank{rank}.jsonl"
@@ -284,10 +332,14 @@ def evaluate(
         from dataclasses import replace
 
         settings = replace(settings, max_steps=default_max_steps(data_root, split))
-    check_resume_settings(out, rank, {
-        "split": split, "agent": spec.kind, "checkpoint": spec.path, "detector_at_inference": spec.detector_at_inference,
-        "max_steps": settings.max_steps, "success_distance": settings.success_distance or threshold,
-        "exact_dtw": settings.exact_dtw})
+    identity = evaluation_identity(data_root, split, spec, settings, settings.success_distance or threshold)
+    check_resume_settings(out, rank, identity)
+    if spec.kind == "checkpoint":
+        # once, here, before any worker starts: weights that do not fit their config are one
+        # clear error (naming missing / unexpected keys), not every worker crashing in turn
+        from finevln.eval.agent import check_checkpoint
+
+        check_checkpoint(spec.path)
     previous = read_jsonl(results_path)
     if results_path.exists():  # drop a torn last line so new records start on a fresh line
         from finevln.core.io import atomic_write_text
@@ -351,9 +403,17 @@ def evaluate(
     failed_path = out / f"failed.rank{rank}.jsonl"
     finished = {r["episode_id"] for r in read_jsonl(results_path)}
     atomic_write_json(failed_path, [{"episode_id": k, "error": v} for k, v in failures.items() if k not in finished])
-    rows = _gather(out, world_size) if rank == 0 else read_jsonl(results_path)
+    # exactly the episodes this evaluation selects: rows another selection left in the
+    # directory (a full run before a --limit run) are not counted
+    selected = [e.episode_id for e in (episodes if rank == 0 else mine)]
+    by_id = {r["episode_id"]: r for r in (_gather(out, world_size) if rank == 0 else read_jsonl(results_path))}
+    rows = [by_id[eid] for eid in selected if eid in by_id]
+    missing = [eid for eid in selected if eid not in by_id]
     summary = aggregate(rows)
     summary.update(
+        identity=identity,
+        limit=int(limit or 0),
+        episodes_missing=missing,
         split=split,
         agent=spec.kind,
         checkpoint=spec.path,
@@ -361,7 +421,7 @@ def evaluate(
         success_distance=settings.success_distance or threshold,
         max_steps=settings.max_steps,
         dtw="exact" if settings.exact_dtw else "fastdtw",
-        episodes_expected=len(episodes) if rank == 0 else len(mine),
+        episodes_expected=len(selected),
         episodes_failed=sum(len(_read_failed(out / f"failed.rank{r}.jsonl")) for r in range(world_size)) if rank == 0 else len(failures),
     )
     if rank == 0:
@@ -369,21 +429,31 @@ def evaluate(
     return summary
 
 
-def check_resume_settings(out: Path, rank: int, settings: dict[str, Any]) -> None:
-    """Record what an evaluation in ``out`` is (agent, checkpoint, step limit, threshold, DTW,
-    detector at inference) and refuse to continue one made with other settings, so a resumed
-    progress file never mixes two kinds of rollouts. Directories from before this check (no
-    record) are adopted."""
+def check_resume_settings(out: Path, rank: int, identity: dict[str, Any]) -> None:
+    """Record the identity (``evaluation_identity``) of the evaluation in ``out`` and refuse to
+    continue one with another identity, naming the differing fields, so a resumed progress
+    file never mixes two kinds of rollouts or two data sets. The episode selection (``limit``)
+    is deliberately not part of this check: an episode's record does not depend on which other
+    episodes are selected, so ``--limit 2`` after a full run reuses its first two records (and
+    the summary covers those two only). A record from before content identities (it names the
+    checkpoint by path and not the data) cannot be verified and is refused."""
     path = out / f"settings.rank{rank}.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        diffs = [f"{k}: {old.get(k)!r} there, {v!r} now" for k, v in settings.items() if k in old and old[k] != v]
+    if path.exists() or any(out.glob("episodes.rank*.jsonl")):
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError):
+            old = {}
+        unverifiable = [k for k in ("data_sha256", "checkpoint_sha256") if k in identity and k not in old]
+        if unverifiable:
+            raise ValueError(f"{out}: holds episode results whose {' and '.join(unverifiable)} were not recorded "
+                             "(made by an older finevln or with a lost settings file), so they cannot be checked "
+                             "against this evaluation; use another output directory (--out) or delete it")
+        diffs = [f"{k}: {old.get(k)!r} there, {v!r} now" for k, v in identity.items() if old.get(k) != v]
         if diffs:
-            raise ValueError(f"{out}: holds an evaluation made with other settings ({'; '.join(diffs)}); "
+            raise ValueError(f"{out}: holds an evaluation with another identity ({'; '.join(diffs)}); "
                              "use another output directory (--out) or delete it")
-        if all(k in old for k in settings):
-            return
-    atomic_write_json(path, settings)
+        return
+    atomic_write_json(path, identity)
 
 
 def _read_failed(path: Path) -> list[dict[str, Any]]:
