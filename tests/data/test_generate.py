@@ -238,3 +238,40 @@ def test_one_room_preset_makes_single_room_one_landmark_episodes(tmp_path):
         for e in open_dataset(tmp_path, split).episodes:
             path = sum(float(np.linalg.norm(np.subtract(a, b))) for a, b in zip(e.reference_path, e.reference_path[1:]))
             assert 2.5 - 0.3 <= path <= 8.0 + 1.0, (e.episode_id, path)
+
+
+def test_a_failed_frame_write_leaves_no_temporary_file(tmp_path):
+    """A full disk (here: a file-size limit, the same failed write) while writing a frame."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import resource, signal
+        from pathlib import Path
+        from finevln.datasets.lerobot import _replace_into
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (0, resource.RLIM_INFINITY))
+        try:
+            _replace_into(Path({str(tmp_path)!r}) / "frame.png", b"x" * 4096)
+        except OSError as e:
+            print("failed", e.errno)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.startswith("failed"), out.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_rerun_removes_temporary_files_of_a_dead_writer(tmp_path):
+    import subprocess
+    import sys
+
+    cfg = GenerateConfig.tiny(train_houses=1, train_episodes_per_house=1, val_seen_episodes=0, val_unseen_houses=0)
+    generate_dataset(tmp_path, cfg, progress=False)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / "episodes" / f".train.json.gz.{int(dead.stdout)}.tmp"
+    stale.write_bytes(b"")
+    live = tmp_path / "episodes" / ".train.json.gz.1.abcd.tmp"  # pid 1 (init) is alive
+    live.write_bytes(b"")
+    generate_dataset(tmp_path, cfg, progress=False)
+    assert not stale.exists() and live.exists()

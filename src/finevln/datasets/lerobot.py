@@ -76,8 +76,12 @@ def _replace_into(path: Path, data: bytes) -> None:
     frames, are fsynced."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:  # a full disk leaves no (zero-byte) temporary behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_frames(scene_dir: Path, episode_index: int, rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray] | None,

@@ -181,6 +181,9 @@ def generate_dataset(root: str | Path, cfg: GenerateConfig = GenerateConfig(), p
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
+    from finevln.core.io import clean_stale_tmp
+
+    clean_stale_tmp(root)  # leftovers of a killed run or a full disk
     _check_config(root, cfg)
     for sid, (_, seed) in scene_ids(cfg).items():
         if not scene_path(root, sid).exists():
