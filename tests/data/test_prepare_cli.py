@@ -65,3 +65,40 @@ def test_prepare_cli_wrong_layout_and_missing_tower(data, tmp_path, capsys):
     assert main(["prepare", "--data", str(data), "--out", str(tmp_path / "s"), "--split", "val_seen",
                  "--vision-tower", str(tmp_path / "no_tower"), "--no-progress"]) == 1
     assert "pretrain" in capsys.readouterr().err
+
+
+@pytest.mark.sim
+def test_skipped_episode_is_named_once_and_in_the_summary(data, tmp_path, capsys):
+    import shutil
+
+    from finevln.datasets import lerobot as lr
+    from finevln.datasets.reader import open_dataset
+
+    root = tmp_path / "data"
+    shutil.copytree(data, root)
+    ds = open_dataset(root, "train")
+    victim = ds.episodes[0].episode_id
+    traj = ds._trajectories[victim]
+    lr.parquet_path(traj.scene_dir, traj.episode_index).write_bytes(b"not a parquet file")
+    out = tmp_path / "store"
+    assert main(["prepare", "--data", str(root), "--out", str(out), "--split", "train", "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out.strip().splitlines()[-1])
+    assert summary["train"]["skipped_episodes"] == [victim]
+    assert f"skipped {victim}" in captured.err
+    skip = next((out / "train").rglob("*.skip.json"))
+    detail = json.loads(skip.read_text())["detail"]
+    assert detail.startswith(f"episode {victim}: ") and detail.count("episode ") == 1, detail
+
+
+def test_second_unsharded_prepare_is_refused_naming_the_pid(data, tmp_path, capsys):
+    import os
+
+    from finevln.core.locks import output_lock
+
+    out = tmp_path / "store"
+    with output_lock(out / "train", "finevln prepare train (test holder)"):
+        rc = main(["prepare", "--data", str(data), "--out", str(out), "--split", "train", "--no-progress"])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert rc == 2 and len(err) == 1 and f"pid {os.getpid()}" in err[0]
+    assert not list((out / "train").rglob("*.npz"))

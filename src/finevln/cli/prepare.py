@@ -39,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shard", help="i/N: prepare the i-th of N blocks of episodes")
     parser.add_argument("--max-episodes", type=LIMIT, default=0, help="stop after N >= 0 episodes (rerun to continue; 0 = all, the default)")
     parser.add_argument("--retry-skipped", action="store_true", help="prepare the skipped episodes again")
+    parser.add_argument("--wait", action="store_true",
+                        help="if another unsharded prepare is writing this split, wait for it (default: refuse)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--check", metavar="STORE", help="verify the integrity of a prepared store and exit")
 
@@ -122,16 +124,20 @@ def run(args: argparse.Namespace) -> int:
             comps = build_components(config, args.data, env=env)
             report = prepare_split(source, args.out, split, config, comps, data_root=Path(args.data).resolve(),
                                    shard=shard, progress=not args.no_progress, max_episodes=args.max_episodes or None,
-                                   retry_skipped=args.retry_skipped)
+                                   retry_skipped=args.retry_skipped, wait=args.wait)
             env = getattr(comps.world_model, "env", None) or env  # one simulator per process, reused
         except (ConfigError, StoreError, FileNotFoundError, ValueError, KeyError) as e:
             print(f"finevln prepare: {e}", file=sys.stderr)
             return 1
         summary[split] = {"dir": str(report.split_dir), "prepared": report.prepared, "done_before": report.done_before,
-                          "skipped": report.skipped, "frames": report.frames, "bytes": report.bytes_written,
+                          "skipped": report.skipped, "skipped_episodes": report.skipped_episodes, "frames": report.frames, "bytes": report.bytes_written,
                           "complete": report.manifest is not None}
         state = "complete, manifest written" if report.manifest else "this shard done; other episodes pending"
         print(f"{split}: {report.prepared} prepared, {report.done_before} already done, "
               f"{sum(report.skipped.values())} skipped -> {report.split_dir} ({state})", file=sys.stderr)
+        if report.skipped_episodes:
+            names = report.skipped_episodes
+            print(f"{split}: skipped {', '.join(names[:20])}" + (f" and {len(names) - 20} more" if len(names) > 20 else "")
+                  + f" (reasons in the *.skip.json files under {report.split_dir})", file=sys.stderr)
     print(json.dumps(summary))
     return 0

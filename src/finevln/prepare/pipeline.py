@@ -152,9 +152,19 @@ class PrepareReport:
     done_before: int = 0  # episodes found finished (resumed run)
     prepared: int = 0
     skipped: dict[str, int] = field(default_factory=dict)
+    skipped_episodes: list[str] = field(default_factory=list)  # ids skipped by this run, in order
     bytes_written: int = 0
     frames: int = 0
     manifest: dict | None = None  # set when this run completed the split
+
+
+def episode_detail(episode_id: str, error: BaseException | str) -> str:
+    """``episode X: <problem>``, once: the reader's messages already start with the episode."""
+    text = str(error.args[0]) if isinstance(error, KeyError) and error.args else str(error)
+    for prefix in (f"episode {episode_id}: ", f"episode {episode_id!r}: "):
+        if text.startswith(prefix):
+            text = text[len(prefix):]
+    return f"episode {episode_id}: {text}"
 
 
 class EpisodeSkip(Exception):
@@ -342,7 +352,22 @@ def store_record(config: PrepareConfig, comps: Components, data_root: str | Path
     }
 
 
-def prepare_split(
+def prepare_split(source: DemonstrationSource, out: str | Path, split: str, config: PrepareConfig,
+                  comps: Components, *, shard: tuple[int, int] = (0, 1), wait: bool = False,
+                  **kwargs: Any) -> PrepareReport:
+    """``_prepare_split`` under a lock: an unsharded run holds ``out/split`` exclusively, so a
+    second unsharded prepare of the same split is refused (``LockedError`` naming the holder's
+    pid) or, with ``wait``, waits and then finds the work done. Shards of one run write
+    disjoint episodes and are not locked against each other."""
+    if shard[1] != 1:
+        return _prepare_split(source, out, split, config, comps, shard=shard, **kwargs)
+    from finevln.core.locks import output_lock
+
+    with output_lock(Path(out) / split, f"finevln prepare {split}", wait=wait, log=print):
+        return _prepare_split(source, out, split, config, comps, shard=shard, **kwargs)
+
+
+def _prepare_split(
     source: DemonstrationSource,
     out: str | Path,
     split: str,
@@ -381,11 +406,12 @@ def prepare_split(
             try:
                 demo = source.demonstration(episode_id)
             except (OSError, ValueError, KeyError) as e:
-                raise EpisodeSkip("unreadable_demonstration", f"episode {episode_id}: {e}") from e
+                raise EpisodeSkip("unreadable_demonstration", episode_detail(episode_id, e)) from e
             arrays, meta = prepare_episode(demo, comps, config)
         except EpisodeSkip as skip:
             store.write_skip(episode_id, skip.reason, skip.detail)
             report.skipped[skip.reason] = report.skipped.get(skip.reason, 0) + 1
+            report.skipped_episodes.append(episode_id)
             bar.write(f"skipped {skip.detail}") if progress else None
             continue
         meta["config_hash"] = record["config_hash"]
