@@ -180,3 +180,39 @@ def test_lerobot_writer_layout(tmp_path):
     assert info["codebase_version"] == "v2.1" and info["total_frames"] == 3
     assert lr.read_jsonl(scene / "meta" / "episodes.jsonl") == [{"episode_index": 5, "length": 3, "tasks": ["go"]}]
     assert not list(scene.rglob("*.tmp"))
+
+
+# habitat-lab 0.3.3 VLNEpisode's fields (issue 13): the keys its VLNDatasetV1.from_json
+# accepts in an episode; written here because habitat-lab cannot be installed in CI.
+HABITAT_VLNEPISODE_FIELDS = {"episode_id", "scene_id", "scene_dataset_config", "additional_obj_config_paths",
+                             "start_position", "start_rotation", "info", "goals", "start_room", "shortest_paths",
+                             "reference_path", "instruction", "trajectory_id"}
+
+
+def test_episode_files_hold_only_vlnepisode_fields_and_the_reader_finds_the_extras(tmp_path):
+    ep = _episode()
+    vocab = build_vocab([ep.instruction])
+    extras = {"episode_index": 3, "num_frames": 12, "camera": "cam0", "rgb_format": "jpg",
+              "landmark_phrases": ["the sofa"], "entities": [{"name": "sofa"}]}
+    write_split(tmp_path, "train", [episode_record(ep, {w: i for i, w in enumerate(vocab)}, extras)], {}, vocab)
+    raw = json.loads(gzip.decompress((tmp_path / "episodes" / "train.json.gz").read_bytes()))
+    e = raw["episodes"][0]
+    assert set(e) <= HABITAT_VLNEPISODE_FIELDS, sorted(set(e) - HABITAT_VLNEPISODE_FIELDS)
+    assert e["info"]["start_yaw"] == ep.start_yaw and e["info"]["episode_index"] == 3
+    records, _, path = read_split(tmp_path, "train")
+    assert records[0]["episode_index"] == 3 and records[0]["landmark_phrases"] == ["the sofa"]
+    back = parse_episode(records[0], "train", {}, str(path))
+    assert back.start_yaw == ep.start_yaw and back.landmark_ids == ep.landmark_ids and back.split == ep.split
+
+
+def test_episode_files_in_the_old_layout_still_read(tmp_path):
+    ep = _episode()
+    vocab = build_vocab([ep.instruction])
+    old = episode_record(ep, {w: i for i, w in enumerate(vocab)}, {"episode_index": 5})  # extras at the top level
+    (tmp_path / "episodes").mkdir()
+    (tmp_path / "episodes" / "train.json.gz").write_bytes(
+        gzip.compress(json.dumps({"episodes": [old], "instruction_vocab": {"word_list": vocab}}).encode()))
+    records, _, path = read_split(tmp_path, "train")
+    back = parse_episode(records[0], "train", {}, str(path))
+    assert records[0]["episode_index"] == 5 and back.start_yaw == ep.start_yaw
+    assert back.landmark_names == ep.landmark_names

@@ -6,9 +6,13 @@ Rotation: VLN-CE stores ``start_rotation`` as a quaternion [x, y, z, w] about +y
 agent facing -z at identity. finevln's yaw faces (cos yaw, 0, -sin yaw), so a Habitat
 heading theta (rotation about +y) is yaw = theta + pi / 2.
 
-The embedded benchmark adds extra fields to each episode (ignored by VLN-CE's loader):
-``split``, ``start_yaw`` (exact radians), ``landmark_ids``, ``landmark_names``, ``landmark_phrases``, ``entities``,
-``episode_index`` (the trajectory's index in its scene folder) and ``num_frames``.
+Each episode in a file holds only habitat-lab's ``VLNEpisode`` fields (``VLNEPISODE_FIELDS``),
+so ``habitat.datasets.vln.r2r_vln_dataset.VLNDatasetV1.from_json`` loads the files. The
+embedded benchmark's simulator extras (``split``, ``start_yaw`` (exact radians),
+``landmark_ids``, ``landmark_names``, ``landmark_phrases``, ``entities``, ``episode_index`` (the
+trajectory's index in its scene folder), ``num_frames``, ``camera``, ``rgb_format``) live in the
+episode's ``info`` dict, which VLNEpisode keeps. ``read_split`` lifts them back up, and still
+reads files written before this layout (extras at the episode's top level).
 """
 
 from __future__ import annotations
@@ -76,11 +80,34 @@ def episode_record(ep: Episode, vocab_index: dict[str, int], extras: dict[str, A
     return rec
 
 
+# habitat-lab 0.3.3's VLNEpisode (habitat/tasks/vln/vln.py and its NavigationEpisode base):
+# the only keys its from_json accepts in an episode.
+VLNEPISODE_FIELDS = ("episode_id", "scene_id", "scene_dataset_config", "additional_obj_config_paths",
+                     "start_position", "start_rotation", "info", "goals", "start_room", "shortest_paths",
+                     "reference_path", "instruction", "trajectory_id")
+
+
+def to_vlnepisode(rec: dict[str, Any]) -> dict[str, Any]:
+    """The episode as VLNEpisode accepts it: every other key moved into ``info``."""
+    out = {k: v for k, v in rec.items() if k in VLNEPISODE_FIELDS}
+    extras = {k: v for k, v in rec.items() if k not in VLNEPISODE_FIELDS}
+    out["info"] = {**(rec.get("info") or {}), **extras}
+    return out
+
+
+def from_vlnepisode(rec: dict[str, Any]) -> dict[str, Any]:
+    """finevln's flat record: ``info``'s extras lifted to the top level (a key already at the
+    top level, as in files written before ``to_vlnepisode``, wins)."""
+    info = rec.get("info") if isinstance(rec.get("info"), dict) else {}
+    return {**{k: v for k, v in info.items() if k not in VLNEPISODE_FIELDS}, **rec}
+
+
 def write_split(root: Path, split: str, records: list[dict[str, Any]], gt: dict[str, dict[str, Any]], vocab: list[str]) -> tuple[Path, Path]:
     episodes_path = Path(root) / "episodes" / f"{split}.json.gz"
     gt_path = Path(root) / "episodes" / f"{split}_gt.json.gz"
     atomic_write_json(gt_path, gt, indent=None)
-    atomic_write_json(episodes_path, {"episodes": records, "instruction_vocab": {"word_list": vocab}}, indent=None)
+    atomic_write_json(episodes_path, {"episodes": [to_vlnepisode(r) for r in records],
+                                      "instruction_vocab": {"word_list": vocab}}, indent=None)
     return episodes_path, gt_path
 
 
@@ -138,7 +165,8 @@ def read_split(root: Path, split: str) -> tuple[list[dict[str, Any]], dict[str, 
     gt = read_json(gt_path) if gt_path.exists() else {}
     if not isinstance(gt, dict):
         raise ValueError(f"{gt_path}: expected a mapping episode_id -> {{'locations': ...}}")
-    return data["episodes"], gt, path
+    episodes = [from_vlnepisode(r) if isinstance(r, dict) else r for r in data["episodes"]]
+    return episodes, gt, path
 
 
 VLNCE_SUCCESS_DISTANCE = 3.0  # R2R-CE / RxR-CE
