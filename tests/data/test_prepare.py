@@ -28,7 +28,9 @@ class CountingTeacher:
 
 
 def _tree(path: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+    """The store's artefacts (the output lock of an unsharded run is not one)."""
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*"))
+            if p.is_file() and not p.name.startswith(".finevln")}
 
 
 @pytest.fixture(scope="module")
