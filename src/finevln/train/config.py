@@ -64,12 +64,14 @@ class TrainConfig:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
         if self.lr_vision < 0:
             bad("lr_vision", f"must be >= 0 (0 = the vision encoder stays frozen), got {self.lr_vision}")
-        if self.warmup_steps < 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
-            bad("warmup_steps", "warmup_steps must be >= 0 and min_lr_ratio in [0, 1]")
+        if self.warmup_steps < 0:
+            bad("warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            bad("min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
         if self.weight_decay < 0:
             bad("weight_decay", f"must be >= 0, got {self.weight_decay}")
         if self.grad_clip < 0:
-            bad("grad_clip", f"must be >= 0 (0 = off), got {self.grad_clip}")
+            bad("grad_clip", f"must be >= 0 (0 = no clipping), got {self.grad_clip}")
         if self.grad_clip_mode not in ("per_group", "global"):
             bad("grad_clip_mode", f"{self.grad_clip_mode!r} is not one of ['per_group', 'global']")
         if self.grad_norm_every < 0:

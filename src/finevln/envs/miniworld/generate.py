@@ -111,7 +111,13 @@ class GenerateConfig:
         return d
 
 
-PRESETS = {"default": GenerateConfig, "tiny": GenerateConfig.tiny, "one_room": GenerateConfig.one_room}
+# The one presets table behind every ``--preset`` (generate, demo, reproduce) and
+# ``ensure_pipeline(preset=...)``. The default is called "embedded" everywhere: it is the
+# embedded benchmark of the README and of data/embedded.
+PRESETS = {"embedded": GenerateConfig, "tiny": GenerateConfig.tiny, "one_room": GenerateConfig.one_room}
+DEFAULT_PRESET = "embedded"
+PRESET_HELP = ("embedded: the default benchmark (60 + 5 houses of 2-3 rooms); tiny: a few 64x64 episodes, a "
+               "seconds-long smoke run whose numbers mean nothing; one_room: the easier single-room variant")
 
 
 @dataclass(frozen=True)
@@ -156,8 +162,11 @@ def _check_config(root: Path, cfg: GenerateConfig) -> None:
     if path.exists():
         old = read_json(path)
         if old.get("config_hash") != h:
+            from finevln.core.config import differing_fields
+
+            fields = differing_fields(old.get("config", {}), cfg.identity())
             raise ConfigError(
-                f"{root} was generated with a different config (hash {old.get('config_hash')} vs {h}; the "
+                f"{root} was generated with a different config ({'; '.join(fields) or 'fields unrecorded'}; the "
                 "embedded default changed in finevln 0.2: 60 houses x 12 episodes of 2-3 rooms); use another data "
                 "directory (finevln generate --out, finevln demo --data), or delete the folder to start over"
             )
@@ -172,6 +181,9 @@ def generate_dataset(root: str | Path, cfg: GenerateConfig = GenerateConfig(), p
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
+    from finevln.core.io import clean_stale_tmp
+
+    clean_stale_tmp(root)  # leftovers of a killed run or a full disk
     _check_config(root, cfg)
     for sid, (_, seed) in scene_ids(cfg).items():
         if not scene_path(root, sid).exists():
