@@ -60,3 +60,48 @@ def read_json(path: str | os.PathLike) -> Any:
         return json.loads(raw)
     except (OSError, EOFError, gzip.BadGzipFile, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
+
+
+# --------------------------------------------------------------------------- file manifests
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def file_manifest(directory: str | os.PathLike, exclude: tuple[str, ...] = ()) -> dict[str, dict[str, Any]]:
+    """``{relative posix path: {"bytes", "sha256"}}`` of every file under ``directory``."""
+    root = Path(directory)
+    out: dict[str, dict[str, Any]] = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if p.is_file() and rel not in exclude:
+            out[rel] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+    return out
+
+
+def manifest_mismatches(directory: str | os.PathLike, files: dict[str, dict[str, Any]],
+                        exclude: tuple[str, ...] = ()) -> list[str]:
+    """What differs between ``directory`` and a ``file_manifest`` record: missing, changed
+    (size, then SHA-256) and unlisted files, one readable line each; empty when they match."""
+    root = Path(directory)
+    problems = []
+    for rel, want in sorted(files.items()):
+        p = root / rel
+        if not p.is_file():
+            problems.append(f"{rel}: missing")
+        elif p.stat().st_size != int(want["bytes"]):
+            problems.append(f"{rel}: {p.stat().st_size} bytes, the manifest says {want['bytes']}")
+        elif sha256_file(p) != want["sha256"]:
+            problems.append(f"{rel}: SHA-256 differs from the manifest")
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if p.is_file() and rel not in files and rel not in exclude:
+            problems.append(f"{rel}: not in the manifest")
+    return problems

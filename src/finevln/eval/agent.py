@@ -28,7 +28,7 @@ from finevln.core.batch import DataDims
 class PolicyAgent:
     def __init__(self, policy: Any, cfg: ExperimentConfig, dims: DataDims, tower: Any, *, tokenizer: Any = None,
                  text_encoder: Any = None, landmark_parser: str = "gt", device: str | torch.device = "cpu",
-                 detector_at_inference: bool = False) -> None:
+                 detector_at_inference: bool = False, detector_settings: dict | None = None) -> None:
         self.device = torch.device(device)
         self.policy = policy.to(self.device).eval()
         self.cfg, self.dims, self.tower = cfg, dims, tower.to(self.device).eval()
@@ -55,6 +55,7 @@ class PolicyAgent:
 
             core.cfg = replace(core.cfg, location_token_at_inference=True)
         self._detector = None
+        self.detector_settings = detector_settings  # an export's recorded detector (else the store's)
         self.entity_names: dict[int, str] = {}
         self.phrases: list[str] = []
         self.history: deque[torch.Tensor] = deque(maxlen=max(1, dims.history_frames))
@@ -67,6 +68,14 @@ class PolicyAgent:
         from finevln.train.loop import make_policy
         from finevln.encoders.vision.tower import load_vision_tower
 
+        from finevln.eval.exported import TOWER_DIR, is_export, load_export_policy
+
+        if is_export(path):  # an exported folder: verified against its manifest, its own tower
+            policy, cfg, dims, meta, served = load_export_policy(path)
+            tower = load_vision_tower(tower_dir or Path(path) / TOWER_DIR, device=device)
+            kwargs.setdefault("detector_settings", served.get("detector"))
+            return cls(policy, cfg, dims, tower, landmark_parser=meta.get("landmark_parser", "gt"), device=device,
+                       **kwargs)
         ckpt = resolve_checkpoint(path)
         cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
         meta = json.loads((ckpt / META_FILE).read_text())
@@ -117,6 +126,8 @@ class PolicyAgent:
         from finevln.prepare.detection import DetectorConfig, build_detector
         from finevln.core.io import read_json
 
+        if self.detector_settings:
+            return build_detector(from_dict(DetectorConfig, self.detector_settings, "detector"))
         path = self.cfg.data.store_dir() / self.cfg.data.split / "store_config.json"
         try:
             raw = read_json(path)["config"]["detector"]
@@ -163,8 +174,20 @@ class PolicyAgent:
                 valid[0, j] = True
         return boxes, valid
 
-    def observe_batch(self, obs: Observation) -> NavBatch:
-        """The inference batch (B = 1) for the current observation; updates the history after."""
+    def fork(self) -> "PolicyAgent":
+        """Another agent on the same weights, tower and encoders with its own episode state
+        (frame history, instruction, landmarks): one per served session."""
+        import copy
+
+        other = copy.copy(self)
+        other.history = deque(maxlen=self.history.maxlen)
+        other.entity_names, other.phrases, other._episode = {}, [], None
+        return other
+
+    def observe_batch(self, obs: Observation, boxes: tuple[torch.Tensor, torch.Tensor] | None = None) -> NavBatch:
+        """The inference batch (B = 1) for the current observation; updates the history after.
+        ``boxes``: l_t's (boxes (1, S, 4) normalised xyxy, valid (1, S)) when the caller has them
+        (a robot's own detector); otherwise they come from ``_current_boxes``."""
         if self._episode is None:
             raise RuntimeError("call reset(episode) before act(obs)")
         feats = self.processor.frame_features(np.asarray(obs.rgb)[None]).to(self.device)  # X_t (1, Np, Df), once per frame
@@ -175,7 +198,7 @@ class PolicyAgent:
         if past:
             hist[0, th - len(past):] = torch.stack(past)
             hmask[0, th - len(past):] = True
-        boxes, boxes_valid = self._current_boxes(obs)
+        boxes, boxes_valid = self._current_boxes(obs) if boxes is None else (b.to(self.device) for b in boxes)
         c = max(1, self.dims.chunk)
         batch = NavBatch(
             instruction_ids=self.instruction_ids, instruction_mask=torch.ones_like(self.instruction_ids, dtype=torch.bool),
@@ -194,6 +217,9 @@ class PolicyAgent:
         return batch
 
     @torch.no_grad()
-    def act(self, obs: Observation) -> int | tuple[float, float, bool]:
-        batch = self.observe_batch(obs)
+    def decide(self, batch: NavBatch) -> int | tuple[float, float, bool]:
         return self.policy.backbone.to_command(self.policy.act(batch))
+
+    @torch.no_grad()
+    def act(self, obs: Observation) -> int | tuple[float, float, bool]:
+        return self.decide(self.observe_batch(obs))

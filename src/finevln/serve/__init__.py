@@ -1,0 +1,1 @@
+"""Deployment: the exported policy folder, its HTTP server and client."""
