@@ -18,6 +18,9 @@ COMMANDS: dict[str, str] = {
     "eval": "finevln.cli.eval",
     "reproduce": "finevln.cli.reproduce",
     "report": "finevln.cli.report",
+    "export": "finevln.cli.export",
+    "serve": "finevln.cli.serve",
+    "drive": "finevln.cli.drive",
 }
 
 SUMMARIES: dict[str, str] = {
@@ -30,6 +33,9 @@ SUMMARIES: dict[str, str] = {
     "eval": "evaluate a checkpoint on a split with the VLN-CE metrics",
     "reproduce": "run the experiments behind one of the paper's tables",
     "report": "turn runs into Markdown tables with confidence intervals and plots",
+    "export": "write a self-contained deployable folder of a trained run (weights, config, parses, tower, manifest)",
+    "serve": "serve an exported policy to robots over HTTP (sessions, step, reset; FastAPI + uvicorn)",
+    "drive": "let the embedded simulator play the robot against a running `finevln serve`",
 }
 
 

@@ -15,7 +15,8 @@ HELP = __doc__
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("checkpoint", nargs="?", help="run directory or checkpoint directory (omit with --expert)")
+    parser.add_argument("checkpoint", nargs="?", help="run directory, checkpoint directory or exported folder "
+                        "(finevln export; refused if it does not match its manifest); omit with --expert")
     parser.add_argument("--split", default="val_unseen", help="split to evaluate (default val_unseen)")
     parser.add_argument("--data", help="data directory (default: the one the checkpoint was trained on)")
     parser.add_argument("--out", help="output directory (default: RUN/eval_<split>)")
@@ -68,7 +69,12 @@ def run(args: argparse.Namespace) -> int:
         data_root = Path(args.data or trained_root)
         spec = AgentSpec("checkpoint", str(ckpt), args.device, detector_at_inference=args.detector_at_inference)
         suffix = "_detector" if args.detector_at_inference else ""
-        out = Path(args.out or ckpt.parent.parent / f"eval_{args.split}{suffix}")
+        from finevln.eval.exported import is_export
+
+        # an exported folder stays as its manifest lists it: its evaluation goes next to it
+        default_out = (ckpt.parent / f"{ckpt.name}_eval_{args.split}{suffix}" if is_export(ckpt)
+                       else ckpt.parent.parent / f"eval_{args.split}{suffix}")
+        out = Path(args.out or default_out)
     splits = known_splits(data_root)
     if args.split not in splits:
         print(f"finevln eval: split {args.split!r} does not exist in {data_root}; known splits: "

@@ -1,0 +1,39 @@
+"""``finevln export RUN --out DIR``: a self-contained deployable folder of a trained run:
+inference weights in safetensors (the backbone and FINE's ``export_for_inference()`` part; no
+SGAD, no P_imp), the resolved config, the parser identity and its cached parses, normalisation
+statistics, the detector settings for l_t, the frozen vision tower, a model card (README.md)
+and a manifest of every file's size and SHA-256. ``finevln eval DIR`` and ``finevln serve DIR``
+load it and refuse a folder that does not match its manifest."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+HELP = __doc__
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", help="run directory or checkpoint directory")
+    parser.add_argument("--out", required=True, help="folder to write (must be empty or absent, unless --force)")
+    parser.add_argument("--data", help="data directory whose instructions to cache parses of (default: the run's)")
+    parser.add_argument("--vision-tower", help="vision tower directory (default: the run's)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out folder")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from finevln.serve.export import export_policy
+
+    try:
+        out = export_policy(args.run, args.out, data_root=args.data, tower_dir=args.vision_tower, force=args.force)
+    except (FileNotFoundError, FileExistsError, ValueError) as e:
+        print(f"finevln export: {e}", file=sys.stderr)
+        return 2
+    manifest = json.loads((out / "manifest.json").read_text())
+    total = sum(f["bytes"] for f in manifest["files"].values())
+    print(f"exported {args.run} -> {out}: {len(manifest['files'])} files, {total / 1e6:.2f} MB; "
+          f"dropped {', '.join(manifest['dropped_training_only']) or 'nothing'}")
+    print(f"serve it: finevln serve {out} --host 127.0.0.1 --port 8000")
+    return 0

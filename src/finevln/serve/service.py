@@ -1,0 +1,299 @@
+"""``PolicyService``: an exported policy behind a session API, without HTTP (the server wraps it;
+the benchmark calls it in-process to measure the HTTP overhead).
+
+Requests and responses are plain JSON-able dicts; images arrive as base64 PNG or JPEG (never a
+pickle or any format that runs code). Every refusal is a ``ServeError`` naming what is wrong.
+Model compute (vision tower + policy) runs under one lock: torch uses its own threads inside
+one call, and sessions never share state because each has its own ``PolicyAgent.fork()``.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+import json
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from finevln.serve.sessions import ServeError, Session, SessionStore
+
+MAX_IMAGE_PIXELS = 4096 * 4096
+
+
+def _field(body: Any, name: str, kinds: tuple[type, ...], required: bool = True) -> Any:
+    if not isinstance(body, dict):
+        raise ServeError(422, "bad_body", f"the body must be a JSON object, got {type(body).__name__}")
+    if name not in body or body[name] is None:
+        if required:
+            raise ServeError(422, "missing_field", f"missing field {name!r}")
+        return None
+    value = body[name]
+    if not isinstance(value, kinds) or isinstance(value, bool) and bool not in kinds:
+        names = " or ".join(k.__name__ for k in kinds)
+        raise ServeError(422, "bad_field", f"field {name!r} must be {names}, got {type(value).__name__}")
+    return value
+
+
+def decode_image(data: str, name: str, *, mode: str) -> np.ndarray:
+    """base64 PNG/JPEG -> ``(H, W, 3) uint8`` (mode "rgb") or ``(H, W) uint16`` (mode "depth")."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        raw = base64.b64decode(data, validate=True)
+    except (binascii.Error, ValueError):
+        raise ServeError(422, "bad_image", f"field {name!r} is not valid base64") from None
+    try:
+        with Image.open(io.BytesIO(raw), formats=["PNG", "JPEG"]) as img:
+            if img.width * img.height > MAX_IMAGE_PIXELS:
+                raise ServeError(422, "bad_image", f"field {name!r}: {img.width}x{img.height} is too large")
+            img.load()
+            if mode == "rgb":
+                return np.array(img.convert("RGB"), dtype=np.uint8)  # writable copy
+            if img.mode not in ("I;16", "I;16B", "I", "L"):
+                raise ServeError(422, "bad_image", f"field {name!r}: depth must be a 16-bit grey PNG in millimetres, "
+                                 f"got mode {img.mode}")
+            return np.array(img, dtype=np.uint16)
+    except ServeError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise ServeError(422, "bad_image", f"field {name!r} is not a readable PNG or JPEG ({type(e).__name__}: {e})") from None
+
+
+def _intrinsics(value: Any) -> list[list[float]] | None:
+    if value is None:
+        return None
+    if isinstance(value, dict):
+        try:
+            fx, fy, cx, cy = (float(value[k]) for k in ("fx", "fy", "cx", "cy"))
+        except (KeyError, TypeError, ValueError):
+            raise ServeError(422, "bad_field", "intrinsics as an object needs numbers fx, fy, cx, cy") from None
+        k = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+    else:
+        try:
+            k = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ServeError(422, "bad_field", "intrinsics must be a 3x3 matrix or {fx, fy, cx, cy}") from None
+        if k.shape != (3, 3):
+            raise ServeError(422, "bad_field", f"intrinsics must be 3x3, got shape {list(k.shape)}")
+        k = k.tolist()
+    if not (k[0][0] > 0 and k[1][1] > 0) or not np.isfinite(np.asarray(k)).all():
+        raise ServeError(422, "bad_field", "intrinsics: focal lengths fx, fy must be positive and finite")
+    return k
+
+
+class PolicyService:
+    def __init__(self, export_dir: str | Path, *, max_sessions: int = 16, idle_timeout_s: float = 300.0,
+                 detector_at_inference: bool = False, device: str = "cpu", clock: Any = time.monotonic) -> None:
+        from finevln.core.version import __version__ as version  # noqa: F401
+        from finevln.eval.agent import PolicyAgent
+        from finevln.eval.exported import PARSES, is_export, verify_export
+
+        export_dir = Path(export_dir)
+        if not is_export(export_dir):
+            raise ValueError(f"{export_dir}: not an exported policy (no finevln manifest.json); make one with "
+                             "`finevln export RUN --out DIR`")
+        self.manifest = verify_export(export_dir)
+        self.dir = export_dir
+        self.agent = PolicyAgent.from_checkpoint(export_dir, device=device, detector_at_inference=detector_at_inference)
+        self.served = json.loads((export_dir / "policy.json").read_text())
+        from finevln.prepare.parsing import ParseCache
+
+        self.parses = ParseCache(export_dir / PARSES)
+        self.parser = self.served["parser"]
+        self.sessions = SessionStore(max_sessions, idle_timeout_s, clock=clock)
+        self.model_lock = threading.Lock()
+        self.started = time.time()
+        self.steps_served = 0
+        size = self.served.get("image_size")
+        self.image_hw = (int(size["height"]), int(size["width"])) if size else None
+        self._detector = None
+
+    # --- read-only endpoints ------------------------------------------------------------------
+    def health(self) -> dict[str, Any]:
+        return {"status": "ok", "sessions": len(self.sessions), "max_sessions": self.sessions.max_sessions,
+                "uptime_s": round(time.time() - self.started, 1), "steps_served": self.steps_served}
+
+    def info(self) -> dict[str, Any]:
+        from finevln.core.version import __version__
+
+        s = self.served
+        return {"finevln_version": __version__, "model": s["model"], "action_space": s["action_space"],
+                "image_size": s.get("image_size"), "intrinsics": s.get("intrinsics"),
+                "history_frames": s.get("history_frames"), "num_slots": s.get("num_slots"),
+                "parser": s["parser"], "location_token": s.get("location_token"),
+                "boxes_used": bool(self.agent.detect_boxes), "detector": (s.get("detector") or {}).get("name"),
+                "idle_timeout_s": self.sessions.idle_timeout_s, "max_sessions": self.sessions.max_sessions,
+                "manifest_files": len(self.manifest["files"])}
+
+    # --- sessions -----------------------------------------------------------------------------
+    def _landmarks(self, instruction: str, given: Any) -> tuple[list[str], str]:
+        if given is not None:
+            if not isinstance(given, list) or not all(isinstance(x, str) and x.strip() for x in given):
+                raise ServeError(422, "bad_field", "options.landmarks must be a list of non-empty strings")
+            return [str(x) for x in given], "client"
+        hit = self.parses.get(instruction, self.parser["name"], self.parser.get("version") or "")
+        if hit is not None:
+            return hit, f"cache ({self.parser['name']})"
+        from finevln.prepare.parsing import ParserConfig, build_parser
+
+        # the gt parser reads the simulator's episode and an llm parser needs its endpoint: an
+        # instruction outside the cache is parsed by the rule-based parser, and the answer says so
+        name = self.parser["name"] if self.parser["name"] == "rules" else "rules"
+        return [str(p) for p in build_parser(ParserConfig(name=name)).parse(instruction)], (
+            "rules" if name == self.parser["name"] else f"rules (fallback: {self.parser['name']} parse not cached)")
+
+    def create(self, body: Any) -> dict[str, Any]:
+        instruction = _field(body, "instruction", (str,))
+        if not instruction.strip():
+            raise ServeError(422, "bad_field", "field 'instruction' is empty")
+        if len(instruction) > 4000:
+            raise ServeError(422, "bad_field", f"field 'instruction' is {len(instruction)} characters; at most 4000")
+        intrinsics = _intrinsics(body.get("intrinsics"))
+        options = _field(body, "options", (dict,), required=False) or {}
+        unknown = sorted(set(options) - {"landmarks"})
+        if unknown:
+            raise ServeError(422, "bad_field", f"unknown option(s) {unknown}; known: landmarks")
+        landmarks, source = self._landmarks(instruction, options.get("landmarks"))
+        warnings = []
+        trained_k = self.served.get("intrinsics")
+        if intrinsics is not None and trained_k is not None:
+            rel = abs(intrinsics[1][1] - trained_k[1][1]) / trained_k[1][1]
+            if rel > 0.1:
+                warnings.append(f"focal length fy={intrinsics[1][1]:.1f} differs from the training camera's "
+                                f"{trained_k[1][1]:.1f} by {100 * rel:.0f}%: expect a field-of-view gap")
+        episode = SimpleNamespace(instruction=instruction, landmark_ids=(), episode_id="served")
+
+        def make(sid: str) -> Session:
+            agent = self.agent.fork()
+            with self.model_lock:  # the text encoder and tokenizer are shared
+                agent.reset(episode, landmark_phrases=landmarks)
+            now = self.sessions.clock()
+            return Session(sid, agent, instruction, landmarks, intrinsics, now, now)
+
+        session = self.sessions.add(make)
+        return {"session_id": session.session_id, "landmarks": session.agent.phrases or landmarks[: self.agent.dims.num_slots],
+                "parse_source": source, "warnings": warnings, "idle_timeout_s": self.sessions.idle_timeout_s}
+
+    def reset(self, sid: str, body: Any = None) -> dict[str, Any]:
+        session = self.sessions.get(sid)
+        body = body or {}
+        with session.lock:
+            instruction = _field(body, "instruction", (str,), required=False) or session.instruction
+            options = _field(body, "options", (dict,), required=False) or {}
+            landmarks, source = (self._landmarks(instruction, options.get("landmarks"))
+                                 if instruction != session.instruction or "landmarks" in options
+                                 else (session.landmarks, "unchanged"))
+            with self.model_lock:
+                session.agent.reset(SimpleNamespace(instruction=instruction, landmark_ids=(), episode_id="served"),
+                                    landmark_phrases=landmarks)
+            session.instruction, session.landmarks, session.steps, session.stopped = instruction, landmarks, 0, False
+        return {"session_id": sid, "landmarks": session.agent.phrases, "parse_source": source}
+
+    def delete(self, sid: str) -> dict[str, Any]:
+        self.sessions.remove(sid)
+        return {"session_id": sid, "deleted": True}
+
+    # --- the step -----------------------------------------------------------------------------
+    def _boxes(self, body: dict[str, Any], session: Session, rgb: np.ndarray) -> tuple[Any, str]:
+        import torch
+
+        s = self.agent.dims.num_slots
+        given = body.get("boxes")
+        if not self.agent.detect_boxes:
+            return None, "ignored (l_t: learned no-box token)" if given else "none (l_t: learned no-box token)"
+        h, w = rgb.shape[:2]
+        boxes, valid = torch.zeros(1, s, 4), torch.zeros(1, s, dtype=torch.bool)
+        if given is not None:
+            if not isinstance(given, list):
+                raise ServeError(422, "bad_field", "field 'boxes' must be a list of {slot or phrase, box: [x0,y0,x1,y1]}")
+            phrases = session.agent.phrases
+            for i, item in enumerate(given):
+                if not isinstance(item, dict) or "box" not in item:
+                    raise ServeError(422, "bad_field", f"boxes[{i}] must be an object with 'box' and 'slot' or 'phrase'")
+                if "slot" in item:
+                    j = item["slot"]
+                    if not isinstance(j, int) or not 0 <= j < len(phrases):
+                        raise ServeError(422, "bad_field", f"boxes[{i}].slot={j!r}: this session has {len(phrases)} landmark slot(s)")
+                elif item.get("phrase") in phrases:
+                    j = phrases.index(item["phrase"])
+                else:
+                    raise ServeError(422, "bad_field", f"boxes[{i}].phrase={item.get('phrase')!r} is not one of {phrases}")
+                try:
+                    b = np.asarray(item["box"], dtype=np.float32).reshape(4)
+                except (TypeError, ValueError):
+                    raise ServeError(422, "bad_field", f"boxes[{i}].box must be 4 numbers x0, y0, x1, y1 in pixels") from None
+                if not np.isfinite(b).all() or b[2] < b[0] or b[3] < b[1]:
+                    raise ServeError(422, "bad_field", f"boxes[{i}].box={b.tolist()} must satisfy x0 <= x1, y0 <= y1")
+                boxes[0, j] = torch.from_numpy((b / np.array([w, h, w, h], np.float32)).clip(0, 1))
+                valid[0, j] = True
+            return (boxes, valid), "client"
+        det = self.served.get("detector") or {}
+        if det.get("name") == "simulator":
+            raise ServeError(422, "boxes_required", "this policy reads detector boxes for l_t, and its configured "
+                             "detector is the embedded simulator's ground truth, which cannot look at a camera image: "
+                             "send 'boxes' from the robot's own detector")
+        from finevln.core.config import from_dict
+        from finevln.prepare.detection import DetectionFrame, DetectorConfig, build_detector
+
+        if self._detector is None:
+            self._detector = build_detector(from_dict(DetectorConfig, det, "detector"))
+        found = self._detector.detect(DetectionFrame.from_image(rgb), session.agent.phrases)
+        for j, box in enumerate(found):
+            if box is not None:
+                b = np.array([box.x0, box.y0, box.x1, box.y1], np.float32) / np.array([w, h, w, h], np.float32)
+                boxes[0, j] = torch.from_numpy(b.clip(0, 1))
+                valid[0, j] = True
+        return (boxes, valid), f"server ({det.get('name')})"
+
+    def step(self, sid: str, body: Any) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        session = self.sessions.get(sid)
+        rgb_b64 = _field(body, "rgb", (str,))
+        depth_b64 = _field(body, "depth", (str,), required=False)
+        rgb = decode_image(rgb_b64, "rgb", mode="rgb")
+        if self.image_hw is not None and rgb.shape[:2] != self.image_hw:
+            raise ServeError(422, "wrong_image_size", f"rgb is {rgb.shape[1]}x{rgb.shape[0]}; this policy expects "
+                             f"{self.image_hw[1]}x{self.image_hw[0]} (width x height, as trained)")
+        depth_used = "none"
+        if depth_b64 is not None:
+            depth = decode_image(depth_b64, "depth", mode="depth")
+            if depth.shape[:2] != rgb.shape[:2]:
+                raise ServeError(422, "wrong_image_size", f"depth is {depth.shape[1]}x{depth.shape[0]}, rgb is "
+                                 f"{rgb.shape[1]}x{rgb.shape[0]}; they must match")
+            depth_used = "accepted, not read by this policy (RGB only)"
+        t_decode = time.perf_counter()
+        with session.lock:
+            if session.stopped:
+                raise ServeError(409, "episode_stopped", f"session {sid!r} already returned stop; POST "
+                                 f"/v1/sessions/{sid}/reset to start a new episode")
+            boxes, box_source = self._boxes(body, session, rgb)
+            with self.model_lock:
+                t_lock = time.perf_counter()
+                batch = session.agent.observe_batch(SimpleNamespace(rgb=rgb), boxes=boxes)
+                t_vision = time.perf_counter()
+                command = session.agent.decide(batch)
+                t_policy = time.perf_counter()
+            session.steps += 1
+            self.steps_served += 1
+            out: dict[str, Any] = {"session_id": sid, "step": session.steps}
+            if isinstance(command, (tuple, list)):
+                forward_m, turn_rad, stop = command
+                out.update(action=None, waypoint={"forward_m": float(forward_m), "turn_rad": float(turn_rad)},
+                           stop=bool(stop))
+            else:
+                from finevln.core.actions import Action
+
+                a = Action(int(command))
+                out.update(action={"id": int(a), "name": a.name.lower()}, waypoint=None, stop=a == Action.STOP)
+            session.stopped = bool(out["stop"])
+        out.update(boxes=box_source, depth=depth_used, latency_ms={
+            "decode": round(1e3 * (t_decode - t0), 3), "queue": round(1e3 * (t_lock - t_decode), 3),
+            "vision": round(1e3 * (t_vision - t_lock), 3), "policy": round(1e3 * (t_policy - t_vision), 3),
+            "server_total": round(1e3 * (time.perf_counter() - t0), 3)})
+        return out
