@@ -54,7 +54,8 @@ def test_lifecycle(start_server):
     assert c.health()["sessions"] == 0
     k = info["intrinsics"]
     warned = c.create_session("go", intrinsics=[[k[0][0] * 2, 0, 32], [0, k[1][1] * 2, 32], [0, 0, 1]])
-    assert "field-of-view" in warned["warnings"][0]
+    assert c.create_session("go", intrinsics={"fx": 83.1, "fy": 83.1, "cx": 48, "cy": 48})["warnings"] == []
+    assert "field of view" in warned["warnings"][0]
 
 
 def test_concurrent_sessions_do_not_mix(start_server, tiny_export):

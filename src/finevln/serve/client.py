@@ -130,7 +130,7 @@ class PolicyClient:
     def create_session(self, instruction: str, *, intrinsics: Any = None, landmarks: list[str] | None = None) -> dict[str, Any]:
         body: dict[str, Any] = {"instruction": instruction}
         if intrinsics is not None:
-            body["intrinsics"] = np.asarray(intrinsics, dtype=float).tolist()
+            body["intrinsics"] = dict(intrinsics) if isinstance(intrinsics, dict) else np.asarray(intrinsics, dtype=float).tolist()
         if landmarks is not None:
             body["options"] = {"landmarks": list(landmarks)}
         return self.request("POST", "/v1/sessions", body)

@@ -87,6 +87,19 @@ def _intrinsics(value: Any) -> list[list[float]] | None:
     return k
 
 
+def check_size(rgb: np.ndarray, trained_hw: tuple[int, int] | None) -> None:
+    """The vision tower resizes every frame to its input size, so any size works whose aspect
+    ratio is the training frames' (a different one would stretch the view); tiny frames are refused."""
+    h, w = rgb.shape[:2]
+    if min(h, w) < 16:
+        raise ServeError(422, "wrong_image_size", f"rgb is {w}x{h}; at least 16 px a side")
+    if trained_hw is not None:
+        th, tw = trained_hw
+        if abs(w / h - tw / th) > 0.01 * tw / th:
+            raise ServeError(422, "wrong_image_size", f"rgb is {w}x{h} (aspect {w / h:.3f}); this policy was trained "
+                             f"on {tw}x{th} frames (aspect {tw / th:.3f}): send that size or one of the same aspect")
+
+
 class PolicyService:
     def __init__(self, export_dir: str | Path, *, max_sessions: int = 16, idle_timeout_s: float = 300.0,
                  detector_at_inference: bool = False, device: str = "cpu", clock: Any = time.monotonic) -> None:
@@ -124,7 +137,7 @@ class PolicyService:
 
         s = self.served
         return {"finevln_version": __version__, "model": s["model"], "action_space": s["action_space"],
-                "image_size": s.get("image_size"), "intrinsics": s.get("intrinsics"),
+                "image_size": s.get("image_size"), "image_size_note": "the trained frame size; other sizes of the same aspect ratio are resized by the vision tower", "intrinsics": s.get("intrinsics"),
                 "history_frames": s.get("history_frames"), "num_slots": s.get("num_slots"),
                 "parser": s["parser"], "location_token": s.get("location_token"),
                 "boxes_used": bool(self.agent.detect_boxes), "detector": (s.get("detector") or {}).get("name"),
@@ -163,10 +176,13 @@ class PolicyService:
         warnings = []
         trained_k = self.served.get("intrinsics")
         if intrinsics is not None and trained_k is not None:
-            rel = abs(intrinsics[1][1] - trained_k[1][1]) / trained_k[1][1]
-            if rel > 0.1:
-                warnings.append(f"focal length fy={intrinsics[1][1]:.1f} differs from the training camera's "
-                                f"{trained_k[1][1]:.1f} by {100 * rel:.0f}%: expect a field-of-view gap")
+            import math
+
+            # the vertical field of view, 2 atan(cy / fy): independent of the resolution sent
+            fov, trained = (math.degrees(2 * math.atan(k[1][2] / k[1][1])) for k in (intrinsics, trained_k))
+            if abs(fov - trained) > 0.1 * trained:
+                warnings.append(f"vertical field of view {fov:.1f} deg (from the intrinsics) differs from the training "
+                                f"camera's {trained:.1f} deg: expect a field-of-view gap")
         episode = SimpleNamespace(instruction=instruction, landmark_ids=(), episode_id="served")
 
         def make(sid: str) -> Session:
@@ -257,9 +273,7 @@ class PolicyService:
         rgb_b64 = _field(body, "rgb", (str,))
         depth_b64 = _field(body, "depth", (str,), required=False)
         rgb = decode_image(rgb_b64, "rgb", mode="rgb")
-        if self.image_hw is not None and rgb.shape[:2] != self.image_hw:
-            raise ServeError(422, "wrong_image_size", f"rgb is {rgb.shape[1]}x{rgb.shape[0]}; this policy expects "
-                             f"{self.image_hw[1]}x{self.image_hw[0]} (width x height, as trained)")
+        check_size(rgb, self.image_hw)
         depth_used = "none"
         if depth_b64 is not None:
             depth = decode_image(depth_b64, "depth", mode="depth")
