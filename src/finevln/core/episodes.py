@@ -45,6 +45,8 @@ class Episode:
     # "gt" parser); empty for data without annotations (R2R-CE).
     landmark_ids: tuple[int, ...] = ()
     landmark_names: tuple[str, ...] = ()
+    # BCP-47 tag of the instruction (RxR-CE: en-US, en-IN, hi-IN, te-IN); "" where unknown
+    language: str = ""
 
 
 @dataclass

@@ -2,9 +2,13 @@
 
 Two layouts are recognised:
 
-- finevln / VLN-CE (what ``finevln generate`` writes): ``<root>/episodes/{split}.json.gz``
-  (+ ``_gt``), trajectories in ``<root>/trajectories/<split>/<scene_id>/`` (LeRobot v2.1),
-  scenes in ``<root>/scenes/<scene_id>.json``.
+- finevln / VLN-CE (what ``finevln generate`` and ``finevln collect`` write):
+  ``<root>/episodes/{split}.json.gz`` (+ ``_gt``), trajectories in
+  ``<root>/trajectories/<split>/<scene_id>/`` (LeRobot v2.1; an episode's ``trajectory_dir``
+  names the folder where the scene id is a path, as Habitat's ``mp3d/<scan>/<scan>.glb``),
+  scenes in ``<root>/scenes/<scene_id>.json``; VLN-CE's own R2R-CE ``{split}/{split}.json.gz``
+  and RxR-CE ``{split}/{split}_{role}.json.gz`` (split ``{split}_{role}``) episode files, which
+  have no trajectories (``vlnce.locate_split``).
 - InternData-N1 (LeRobot v2.1, FACTS.md): ``<root>/<split>/<scene>/meta/episodes.jsonl`` with
   data and per-frame images; every instruction of a trajectory (``tasks`` joined by
   ``<INSTRUCTION_SEP>``) becomes one episode ``<scene>/<index>/<k>`` sharing its frames. There
@@ -27,7 +31,7 @@ import numpy as np
 
 from finevln.datasets import lerobot as lr
 from finevln.core.episodes import Demonstration, Episode
-from finevln.datasets.vlnce import parse_episode, read_split
+from finevln.datasets.vlnce import locate_split, parse_episode, read_split
 from finevln.core.motion import moved_points  # VLN-CE's gt locations: positions that moved
 
 INSTRUCTION_SEP = "<INSTRUCTION_SEP>"
@@ -95,17 +99,17 @@ class Dataset:
 
 def open_dataset(root: str | Path, split: str) -> Dataset:
     root = Path(root)
-    if (root / "episodes" / f"{split}.json.gz").exists():
-        return _open_finevln(root, split)
-    dataset_dir = root / split
-    if dataset_dir.is_dir() and any(dataset_dir.glob("*/meta/episodes.jsonl")):
-        return _open_interndata(root, split)
-    known = sorted({p.name[: -len(".json.gz")] for p in (root / "episodes").glob("*.json.gz") if not p.name.endswith("_gt.json.gz")})
-    known += sorted(p.parent.parent.parent.name for p in root.glob("*/*/meta/episodes.jsonl"))
-    raise FileNotFoundError(
-        f"{root}: no split {split!r}: expected episodes/{split}.json.gz (finevln / VLN-CE) or "
-        f"{split}/<scene>/meta/episodes.jsonl (InternData-N1); splits found: {sorted(set(known)) or 'none'}"
-    )
+    try:
+        locate_split(root, split)
+    except FileNotFoundError as e:
+        if (root / split).is_dir() and any((root / split).glob("*/meta/episodes.jsonl")):
+            return _open_interndata(root, split)
+        interndata = sorted({p.parent.parent.parent.name for p in root.glob("*/*/meta/episodes.jsonl")})
+        if interndata:
+            raise FileNotFoundError(f"{e}; InternData-N1 splits ({split}/<scene>/meta/episodes.jsonl) found: "
+                                    f"{', '.join(interndata)}") from None
+        raise
+    return _open_finevln(root, split)
 
 
 def _open_finevln(root: Path, split: str) -> Dataset:
@@ -116,7 +120,7 @@ def _open_finevln(root: Path, split: str) -> Dataset:
         episodes.append(ep)
         routes[ep.episode_id] = tuple(tuple(map(float, p)) for p in rec.get("reference_path", ()))
         if "episode_index" in rec:
-            scene_dir = root / "trajectories" / split / ep.scene_id
+            scene_dir = root / "trajectories" / split / str(rec.get("trajectory_dir", ep.scene_id))
             trajectories[ep.episode_id] = _Trajectory(scene_dir, int(rec["episode_index"]), rec.get("camera", lr.camera_key()),
                                                       "opencv", rec.get("rgb_format", "jpg"))
     return Dataset(root, split, "finevln", episodes, trajectories, routes)
@@ -227,12 +231,29 @@ def _read_demonstration(episode: Episode, traj: _Trajectory) -> Demonstration:
 def _entity_names(traj: _Trajectory, ids: np.ndarray) -> tuple[str, ...]:
     if len(ids) == 0:
         return ()
-    root = traj.scene_dir.parent.parent.parent  # <root>/trajectories/<split>/<scene>
-    names = _scene_names(str(root), traj.scene_dir.name)
+    names = _meta_entity_names(str(traj.scene_dir))  # a simulator's own scenes (Habitat) list them in meta
+    if not names:
+        root = traj.scene_dir.parent.parent.parent  # <root>/trajectories/<split>/<scene>
+        names = _scene_names(str(root), traj.scene_dir.name)
     missing = [int(i) for i in ids if int(i) not in names]
     if missing:
         raise ValueError(f"{traj.scene_dir}: entity ids {missing} are not in scene {traj.scene_dir.name}")
     return tuple(names[int(i)] for i in ids)
+
+
+@lru_cache(maxsize=64)
+def _meta_entity_names(scene_dir: str) -> dict[int, str]:
+    """``meta/info.json``'s ``entities`` ({id: name}, what ``finevln collect`` writes), or {}."""
+    import json
+
+    info = Path(scene_dir) / "meta" / "info.json"
+    if not info.is_file():
+        return {}
+    try:
+        entities = json.loads(info.read_text()).get("entities") or {}
+        return {int(k): str(v) for k, v in entities.items()}
+    except (ValueError, AttributeError) as e:
+        raise ValueError(f"{info}: bad 'entities' mapping ({e})") from e
 
 
 @lru_cache(maxsize=64)

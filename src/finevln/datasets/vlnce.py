@@ -2,6 +2,15 @@
 "instruction_vocab": {"word_list": [...]}}`` and ``{split}_gt.json.gz`` = ``{episode_id:
 {"locations": [[x, y, z], ...], "actions": [...], ...}}``.
 
+Three directory layouts (``locate_split``):
+
+- finevln: ``<root>/episodes/{split}.json.gz`` (what ``finevln generate`` / ``collect`` write);
+- VLN-CE R2R-CE (``R2R_VLNCE_v1-3_preprocessed``): ``<root>/{split}/{split}.json.gz``;
+- VLN-CE RxR-CE (``RxR_VLNCE_v0``): ``<root>/{split}/{split}_{role}.json.gz``, role ``guide``
+  or ``follower``, no vocab; finevln names such a split ``{split}_{role}`` (the file stem),
+  e.g. ``val_unseen_guide``. RxR instructions carry ``language`` (en-US, en-IN, hi-IN, te-IN),
+  kept on ``Episode.language``; the text is read as UTF-8 unchanged.
+
 Rotation: VLN-CE stores ``start_rotation`` as a quaternion [x, y, z, w] about +y, Habitat's
 agent facing -z at identity. finevln's yaw faces (cos yaw, 0, -sin yaw), so a Habitat
 heading theta (rotation about +y) is yaw = theta + pi / 2.
@@ -123,22 +132,87 @@ def parse_episode(rec: dict[str, Any], split: str, gt: dict[str, Any] | None, wh
             geodesic_distance=float(geo),
             landmark_ids=tuple(int(i) for i in rec.get("landmark_ids", ())),
             landmark_names=tuple(str(n) for n in rec.get("landmark_names", ())),
+            language=str(instr.get("language") or "") if isinstance(instr, dict) else "",
         )
     except (KeyError, IndexError, TypeError, ValueError) as e:
         raise ValueError(f"{here}: missing or bad field ({type(e).__name__}: {e})") from e
 
 
+RXR_ROLES = ("guide", "follower")
+
+
+def _split_files(root: Path, split: str) -> tuple[Path, Path] | None:
+    """(episodes file, gt file) of ``split`` in any of the three layouts, or None."""
+    candidates = [(root / "episodes" / f"{split}.json.gz", root / "episodes" / f"{split}_gt.json.gz"),
+                  (root / split / f"{split}.json.gz", root / split / f"{split}_gt.json.gz")]
+    for role in RXR_ROLES:
+        if split.endswith("_" + role):
+            base = split[: -len(role) - 1]
+            candidates.append((root / base / f"{base}_{role}.json.gz", root / base / f"{base}_{role}_gt.json.gz"))
+    for episodes, gt in candidates:
+        if episodes.is_file():
+            return episodes, gt
+    return None
+
+
+def known_splits(root: str | Path) -> list[str]:
+    """Every split name ``locate_split`` accepts under ``root`` (RxR ones as ``{split}_{role}``)."""
+    root = Path(root)
+    found = {p.name[: -len(".json.gz")] for p in (root / "episodes").glob("*.json.gz") if not p.name.endswith("_gt.json.gz")}
+    for p in root.glob("*/*.json.gz"):
+        stem = p.name[: -len(".json.gz")]
+        if stem.endswith("_gt") or not stem.startswith(p.parent.name):
+            continue
+        rest = stem[len(p.parent.name):]
+        if rest == "" or rest.lstrip("_") in RXR_ROLES:
+            found.add(stem)
+    return sorted(found)
+
+
+def locate_split(root: str | Path, split: str) -> tuple[Path, Path]:
+    """The episode and gt files of ``split``; a clear error for an unknown split or RxR role."""
+    root = Path(root)
+    files = _split_files(root, split)
+    if files is not None:
+        return files
+    known = known_splits(root)
+    base, _, role = split.rpartition("_")
+    roles_here = sorted(s[len(base) + 1:] for s in known if base and s.startswith(base + "_") and s[len(base) + 1:] in RXR_ROLES)
+    if roles_here and role not in RXR_ROLES:
+        raise FileNotFoundError(f"{root}: unknown RxR role {role!r} in split {split!r}; roles are {', '.join(RXR_ROLES)} "
+                                f"(found for {base}: {', '.join(roles_here)})")
+    if (root / split).is_dir() and any((root / split).glob(f"{split}_*.json.gz")):
+        roles = sorted({p.name[len(split) + 1: -len('.json.gz')] for p in (root / split).glob(f"{split}_*.json.gz")} - {"gt"})
+        raise FileNotFoundError(f"{root}: split {split!r} is an RxR-CE split with one file per role; name it "
+                                f"{split}_<role> ({', '.join(f'{split}_{r}' for r in roles if not r.endswith('_gt'))})")
+    raise FileNotFoundError(f"{root}: no split {split!r}: expected episodes/{split}.json.gz (finevln), {split}/{split}.json.gz "
+                            f"(R2R-CE) or <split>/<split>_<role>.json.gz named <split>_<role> (RxR-CE); splits found: "
+                            f"{', '.join(known) or 'none'}")
+
+
 def read_split(root: Path, split: str) -> tuple[list[dict[str, Any]], dict[str, Any], Path]:
     """Raw episode records and the gt dict (empty when there is no gt file)."""
-    path = Path(root) / "episodes" / f"{split}.json.gz"
+    path, gt_path = locate_split(root, split)
     data = read_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
         raise ValueError(f"{path}: expected {{'episodes': [...]}} (VLN-CE format)")
-    gt_path = Path(root) / "episodes" / f"{split}_gt.json.gz"
     gt = read_json(gt_path) if gt_path.exists() else {}
     if not isinstance(gt, dict):
         raise ValueError(f"{gt_path}: expected a mapping episode_id -> {{'locations': ...}}")
     return data["episodes"], gt, path
+
+
+_VERSION = re.compile(r"(R2R_VLNCE|RxR_VLNCE)_(v[0-9][0-9.-]*)")
+
+
+def dataset_version(path: str | Path) -> tuple[str, str] | None:
+    """(family, version) named by a VLN-CE data directory in ``path``, e.g.
+    ``("R2R_VLNCE", "v1-3")`` for ``.../R2R_VLNCE_v1-3_preprocessed/val_unseen``; None if no part names one."""
+    for part in reversed(Path(path).resolve().parts):
+        m = _VERSION.match(part)
+        if m:
+            return m.group(1), m.group(2)
+    return None
 
 
 VLNCE_SUCCESS_DISTANCE = 3.0  # R2R-CE / RxR-CE

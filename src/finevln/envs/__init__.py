@@ -4,8 +4,10 @@ preparation's simulator world model, the vision tower's views, the generator).
 
 - ``miniworld``: the embedded benchmark (``envs/miniworld/``: procedural MiniWorld houses,
   their shortest-path expert, instruction generator, random views and generator).
+- ``habitat``: R2R-CE / RxR-CE on Matterport3D scenes over habitat-sim 0.3.x (``envs/habitat/``;
+  habitat-sim is imported when the first env is built, with an install hint when missing).
 
-Importing this package does not start OpenGL; the first env does.
+Importing this package does not start OpenGL nor import habitat-sim; the first env does.
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ from typing import Any
 
 from finevln.core.config import ConfigError
 from finevln.envs.base import NavEnv
+from finevln.envs.habitat.env import HabitatNavEnv
 from finevln.envs.miniworld.env import MiniWorldNavEnv
 
 ENVS: dict[str, type] = {
     "miniworld": MiniWorldNavEnv,  # the embedded benchmark (offline, EGL)
+    "habitat": HabitatNavEnv,  # R2R-CE / RxR-CE (habitat-sim 0.3.x from conda; needs --scenes)
 }
 
 
