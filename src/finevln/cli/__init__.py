@@ -11,6 +11,7 @@ import sys
 COMMANDS: dict[str, str] = {
     "demo": "finevln.cli.demo",
     "generate": "finevln.cli.generate",
+    "collect": "finevln.cli.collect",
     "show": "finevln.cli.show",
     "pretrain-vision": "finevln.cli.pretrain_vision",
     "prepare": "finevln.cli.prepare",
@@ -23,6 +24,7 @@ COMMANDS: dict[str, str] = {
 SUMMARIES: dict[str, str] = {
     "demo": "run the whole chain on the embedded benchmark: data, vision tower, targets, baseline vs FINE, table and plots",
     "generate": "generate procedural MiniWorld houses, episodes and expert demonstrations",
+    "collect": "collect expert demonstrations in Habitat (R2R-CE / RxR-CE) in the same layout",
     "show": "draw one episode: first-person frames with landmark boxes and a top-down map",
     "pretrain-vision": "pretrain the frozen vision tower on random views of the training houses",
     "prepare": "turn demonstrations into a prepared store of future supervision",

@@ -2,7 +2,11 @@
 inference module: no SGAD, no P_imp, no teachers, no world model) in the embedded houses and
 score it with the VLN-CE metrics. Several worker processes; resumable (kill it and rerun, it
 continues from ``OUT/episodes.rank*.jsonl``); under torchrun each rank takes its own scenes.
-``--expert`` replays the recorded expert instead (validates the benchmark and the metrics)."""
+``--expert`` replays the recorded expert instead (validates the benchmark and the metrics).
+
+Habitat VLN-CE: ``finevln eval RUN --env habitat --task r2r|rxr --scenes DIR --episodes DIR
+--split val_unseen`` (RxR-CE splits are ``{split}_{role}``, e.g. ``val_unseen_guide``; keep
+languages with ``--languages en-US,en-IN``); needs habitat-sim 0.3.x (docs/habitat.md)."""
 
 from __future__ import annotations
 
@@ -29,6 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="feed FINE's location token with simulator detections of the parsed landmarks at test "
                              "time (the paper discards the detector: a diagnostic of the train/test gap of l_t); "
                              "results go to RUN/eval_<split>_detector by default")
+    parser.add_argument("--env", default="miniworld", help="environment of the ENVS table (default miniworld; habitat)")
+    parser.add_argument("--scenes", help="habitat: scene directory (habitat's data/scene_datasets, with mp3d/<scan>/)")
+    parser.add_argument("--episodes", help="habitat: VLN-CE episode directory (e.g. R2R_VLNCE_v1-3_preprocessed)")
+    parser.add_argument("--task", choices=["r2r", "rxr"], default="r2r", help="habitat: R2R-CE or RxR-CE settings")
+    parser.add_argument("--languages", help="keep only these instruction languages, comma-separated (RxR-CE)")
+    parser.add_argument("--habitat-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="habitat: override a HabitatTaskConfig field, e.g. gpu_device_id=1 (repeatable)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -43,13 +54,64 @@ def checkpoint_data_root(checkpoint: str) -> tuple[Path, str]:
 
 
 def known_splits(data_root: str | Path) -> list[str]:
-    return sorted(p.name[: -len(".json.gz")] for p in (Path(data_root) / "episodes").glob("*.json.gz")
-                  if not p.name.endswith("_gt.json.gz"))
+    from finevln.datasets.vlnce import known_splits as splits
+
+    return splits(data_root)
+
+
+def parse_options(items: list[str]) -> dict[str, object]:
+    """``key=value`` strings with YAML-typed values (``gpu_device_id=1``, ``semantic=false``)."""
+    import yaml
+
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--habitat-option {item!r}: expected KEY=VALUE")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def habitat_setup(args: argparse.Namespace, command: str) -> tuple[Path, dict[str, object]]:
+    """(episode directory, env kwargs) for ``--env habitat``, after the checks that need no
+    simulator: habitat-sim importable, directories, split, dataset version, scenes present."""
+    from finevln.datasets.reader import open_dataset
+    from finevln.envs.habitat import require_habitat_sim, task_config
+    from finevln.envs.habitat.episodes import check_dataset_version, check_scenes
+
+    if not args.scenes or not args.episodes:
+        raise ValueError(f"{command} --env habitat needs --scenes DIR and --episodes DIR")
+    options = parse_options(args.habitat_option)
+    cfg = task_config(args.task, **options)  # type: ignore[arg-type]
+    episodes_dir = Path(args.episodes)
+    if not episodes_dir.is_dir():
+        raise FileNotFoundError(f"episode directory {episodes_dir} does not exist")
+    check_dataset_version(episodes_dir, cfg.dataset_version, args.split)
+    check_scenes(open_dataset(episodes_dir, args.split).episodes, args.scenes)
+    require_habitat_sim()
+    return episodes_dir, {"name": "habitat", "scenes_dir": str(args.scenes), "task": args.task, **options}
 
 
 def run(args: argparse.Namespace) -> int:
+    from finevln.core.config import ConfigError
+    from finevln.envs import ENVS
     from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate
 
+    if args.env not in ENVS:
+        print(f"finevln eval: unknown environment {args.env!r}; known environments: {', '.join(sorted(ENVS))}",
+              file=sys.stderr)
+        return 2
+    env_kwargs: dict[str, object] = {}
+    if args.env == "habitat":
+        if args.expert:
+            print("finevln eval: --expert replays recorded demonstrations; for Habitat collect them with "
+                  "`finevln collect --env habitat` and evaluate a policy trained on them", file=sys.stderr)
+            return 2
+        try:
+            args.data, env_kwargs = habitat_setup(args, "finevln eval")
+        except (FileNotFoundError, ValueError, ConfigError, ImportError) as e:
+            print(f"finevln eval: {e}", file=sys.stderr)
+            return 2
     if args.expert:
         if not args.data:
             print("finevln eval: --expert needs --data DIR", file=sys.stderr)
@@ -68,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
         data_root = Path(args.data or trained_root)
         spec = AgentSpec("checkpoint", str(ckpt), args.device, detector_at_inference=args.detector_at_inference)
         suffix = "_detector" if args.detector_at_inference else ""
-        out = Path(args.out or ckpt.parent.parent / f"eval_{args.split}{suffix}")
+        prefix = f"eval_habitat_{args.task}_" if args.env == "habitat" else "eval_"
+        out = Path(args.out or ckpt.parent.parent / f"{prefix}{args.split}{suffix}")
     splits = known_splits(data_root)
     if args.split not in splits:
         print(f"finevln eval: split {args.split!r} does not exist in {data_root}; known splits: "
@@ -77,8 +140,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = EvalSettings(max_steps=args.max_steps, success_distance=args.success_distance,
                                 exact_dtw=not args.fastdtw)
+        languages = tuple(x.strip() for x in args.languages.split(",") if x.strip()) if args.languages else None
         summary = evaluate(data_root, args.split, out, spec, workers=args.workers, settings=settings,
-                           limit=args.limit, progress=not args.no_progress)
+                           env_kwargs=env_kwargs, limit=args.limit, languages=languages, progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as e:
         print(f"finevln eval: {e}", file=sys.stderr)
         return 2

@@ -73,6 +73,7 @@ def episode_record(ep: Episode, vocab_index: dict[str, int], extras: dict[str, A
         "instruction": {
             "instruction_text": ep.instruction,
             "instruction_tokens": [vocab_index.get(w, unk) for w in tokenize(ep.instruction)],
+            **({"language": ep.language} if ep.language else {}),
         },
         "reference_path": [[float(v) for v in p] for p in ep.reference_path],
         "info": {"geodesic_distance": float(ep.geodesic_distance)},

@@ -262,10 +262,14 @@ def evaluate(
     rank: int | None = None,
     world_size: int | None = None,
     limit: int | None = None,
+    languages: tuple[str, ...] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate ``spec`` on ``split``; returns (and writes) the aggregate of this rank's
-    episodes, or of all ranks' once every rank's file is complete (rank 0 writes it)."""
+    episodes, or of all ranks' once every rank's file is complete (rank 0 writes it).
+    ``env_kwargs`` go to ``make_env`` (``name`` picks the ``ENVS`` entry, e.g. ``habitat`` with
+    ``scenes_dir`` and ``task``); ``languages`` keeps only instructions in those languages
+    (RxR-CE's ``LANGUAGES``)."""
     from finevln.datasets.reader import open_dataset
     from finevln.datasets.vlnce import default_success_distance
 
@@ -275,6 +279,12 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     dataset = open_dataset(data_root, split)
     episodes = sorted(dataset.episodes, key=lambda e: (e.scene_id, e.episode_id))
+    if languages:
+        episodes = [e for e in episodes if e.language in set(languages)]
+        if not episodes:
+            found = sorted({e.language or "(none)" for e in dataset.episodes})
+            raise ValueError(f"{data_root} split {split!r}: no episode in languages {', '.join(languages)}; "
+                             f"languages found: {', '.join(found)}")
     if limit is not None:
         episodes = episodes[:limit]
     mine = shard_episodes(episodes, rank, world_size)
@@ -287,7 +297,8 @@ def evaluate(
     check_resume_settings(out, rank, {
         "split": split, "agent": spec.kind, "checkpoint": spec.path, "detector_at_inference": spec.detector_at_inference,
         "max_steps": settings.max_steps, "success_distance": settings.success_distance or threshold,
-        "exact_dtw": settings.exact_dtw})
+        "exact_dtw": settings.exact_dtw, "env": dict(env_kwargs or {}).get("name", "miniworld"),
+        "languages": sorted(languages or ())})
     previous = read_jsonl(results_path)
     if results_path.exists():  # drop a torn last line so new records start on a fresh line
         from finevln.core.io import atomic_write_text
@@ -361,6 +372,7 @@ def evaluate(
         success_distance=settings.success_distance or threshold,
         max_steps=settings.max_steps,
         dtw="exact" if settings.exact_dtw else "fastdtw",
+        env=dict(env_kwargs or {}).get("name", "miniworld"),
         episodes_expected=len(episodes) if rank == 0 else len(mine),
         episodes_failed=sum(len(_read_failed(out / f"failed.rank{r}.jsonl")) for r in range(world_size)) if rank == 0 else len(failures),
     )
