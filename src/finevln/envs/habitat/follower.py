@@ -20,12 +20,12 @@ class WaypointCursor:
 
     def advance(self, position: np.ndarray) -> int:
         """Skip every leading waypoint already within the radius; returns the current index.
-        A later waypoint within reach also passes the ones before it (the route doubles back)."""
+        A later waypoint within reach (the goal included) passes the ones before it."""
         p = np.asarray(position, dtype=np.float64)
         d = np.linalg.norm(self.waypoints[:, [0, 2]] - p[[0, 2]], axis=1)
-        near = np.nonzero(d[self.index: len(self.waypoints) - 1] <= self.radius)[0]
+        near = np.nonzero(d[self.index:] <= self.radius)[0]
         if len(near):
-            self.index += int(near[-1]) + 1
+            self.index = min(self.index + int(near[-1]) + 1, len(self.waypoints) - 1)
         return self.index
 
     def skip(self) -> None:
