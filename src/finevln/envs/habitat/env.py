@@ -22,7 +22,7 @@ import numpy as np
 
 from finevln.core.actions import Action, Observation
 from finevln.core.config import ConfigError
-from finevln.envs.habitat import geometry
+import finevln.envs.habitat.geometry as geometry
 from finevln.envs.habitat.config import (ACTIONS_BY_NAME, HABITAT_ACTIONS, HabitatTaskConfig, require_habitat_sim,
                                          task_config)
 from finevln.envs.habitat.episodes import check_dataset_version, resolve_scene
