@@ -1,7 +1,9 @@
-"""The NavEnv contract, run for every entry of ``finevln.envs.ENVS`` whose simulator is
-importable here (habitat-sim is not installable on CPU CI: its case is skipped with a reason):
-reset, step, move, snapshot / restore bit-identical, geodesic distance, boxes where the env has
-them."""
+"""The NavEnv contract, run for every entry of ``finevln.envs.ENVS`` whose simulator can run
+here (Habitat needs habitat-sim and scenes: its case is skipped with the reason): observations
+(OpenCV camera axes along the heading), reset at the episode start, turns of the env's step,
+discrete and continuous motion (a move longer than one FORWARD step included), geodesic
+distance, snapshot / restore bit-identical, STOP ends the episode and a step after it raises,
+boxes where the env has them."""
 
 from __future__ import annotations
 
@@ -26,12 +28,36 @@ def test_every_env_has_a_contract_case():
 
 @pytest.fixture(params=NAMES)
 def case(request, tmp_path):
-    importable, make = ENV_CASES[request.param]
-    if not importable():
-        pytest.skip(f"the {request.param} simulator is not importable here")
+    why_not, make = ENV_CASES[request.param]
+    reason = why_not()
+    if reason:
+        pytest.skip(reason)
     env, episode = make(tmp_path)
     yield env, episode
     env.close()
+
+
+def _angle(a: float) -> float:
+    return math.remainder(a, 2 * math.pi)
+
+
+def _check_obs(obs: Observation, step: int) -> None:
+    assert isinstance(obs, Observation)
+    h, w = obs.rgb.shape[:2]
+    assert obs.rgb.dtype == np.uint8 and obs.rgb.shape == (h, w, 3)
+    assert obs.depth.dtype == np.float32 and obs.depth.shape == (h, w)
+    assert np.isfinite(obs.depth).all() and (obs.depth >= 0).all()
+    assert obs.pose.shape == (4, 4) and obs.intrinsics.shape == (3, 3)
+    r = obs.pose[:3, :3]
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-5)
+    # OpenCV camera axes: z forward is the agent's heading, y points down
+    np.testing.assert_allclose(r[:, 2], [math.cos(obs.yaw), 0.0, -math.sin(obs.yaw)], atol=1e-4)
+    assert r[1, 1] < -0.99
+    if obs.has_instance_boxes:  # simulator-only fields: where the env has them, they are consistent
+        e = len(obs.entity_ids)
+        assert obs.boxes.shape == (e, 4) and obs.visible.shape == (e,)
+        assert (obs.boxes[~obs.visible] == 0).all()
+    assert obs.step == step
 
 
 def _frame(obs: Observation):
@@ -42,18 +68,17 @@ def test_navenv_contract(case):
     env, episode = case
     assert isinstance(env, NavEnv)
     obs = env.reset(episode)
-    h, w = obs.rgb.shape[:2]
-    assert obs.rgb.dtype == np.uint8 and obs.rgb.shape == (h, w, 3)
-    assert obs.depth.shape == (h, w) and np.isfinite(obs.depth).all() and (obs.depth >= 0).all()
-    assert obs.pose.shape == (4, 4) and obs.intrinsics.shape == (3, 3)
-    assert np.allclose(obs.position[[0, 2]], np.asarray(episode.start_position)[[0, 2]], atol=1e-6)
-    if obs.boxes is not None:  # simulator-only fields: where the env has them, they are consistent
-        assert obs.boxes.shape == (len(obs.entity_ids), 4) and obs.visible.shape == (len(obs.entity_ids),)
+    _check_obs(obs, 0)
+    np.testing.assert_allclose(obs.position[[0, 2]], np.asarray(episode.start_position)[[0, 2]], atol=1e-3)
+    assert abs(_angle(obs.yaw - episode.start_yaw)) < 1e-3
     d0 = env.geodesic_distance()
     assert math.isfinite(d0) and d0 >= float(np.linalg.norm((obs.position - np.asarray(episode.goal_position))[[0, 2]])) - 1e-6
     assert not env.done
 
-    env.step(int(Action.TURN_LEFT))
+    left = env.step(int(Action.TURN_LEFT))
+    _check_obs(left, 1)
+    turn_deg = getattr(getattr(env, "config", None), "turn_step_deg", 15.0)
+    assert abs(_angle(left.yaw - obs.yaw - math.radians(turn_deg))) < 1e-3
     state = env.snapshot()
     plan = [int(Action.MOVE_FORWARD), int(Action.TURN_RIGHT), int(Action.MOVE_FORWARD), int(Action.MOVE_FORWARD)]
     first = [_frame(env.step(a)) for a in plan]
@@ -70,3 +95,5 @@ def test_navenv_contract(case):
 
     env.step(int(Action.STOP))
     assert env.done
+    with pytest.raises(RuntimeError):  # a step after STOP is an error, not a silent no-op
+        env.step(int(Action.MOVE_FORWARD))

@@ -5,6 +5,7 @@ contract tests fail for an entry that has none (so adding an entry adds its test
 from __future__ import annotations
 
 import importlib.util
+import os
 
 import numpy as np
 import pytest
@@ -52,10 +53,34 @@ def miniworld_case(tmp_path):
     return make_env(tmp_path, name="miniworld", width=64, height=64), episode
 
 
-# env name -> (importable?, case factory tmp_path -> (env, episode))
+def habitat_available() -> str | None:
+    """None when a Habitat case can run, else why not."""
+    from finevln.envs.habitat.config import habitat_sim_available
+
+    if not habitat_sim_available():
+        return ("habitat-sim is not importable here (conda-only, no Linux wheel on PyPI); the Habitat env is "
+                "checked by its pure-part tests (tests/envs/test_habitat_*.py)")
+    if not os.environ.get("FINEVLN_HABITAT_SCENES") or not os.environ.get("FINEVLN_HABITAT_EPISODES"):
+        return "habitat-sim is importable but FINEVLN_HABITAT_SCENES / FINEVLN_HABITAT_EPISODES are not set"
+    return None
+
+
+def habitat_case(tmp_path):
+    """(env, episode): the first episode of FINEVLN_HABITAT_SPLIT (default val_unseen) of the VLN-CE
+    episodes in FINEVLN_HABITAT_EPISODES, in the scenes of FINEVLN_HABITAT_SCENES."""
+    from finevln.datasets.reader import open_dataset
+    from finevln.envs import make_env
+
+    episodes = os.environ["FINEVLN_HABITAT_EPISODES"]
+    split = os.environ.get("FINEVLN_HABITAT_SPLIT", "val_unseen")
+    episode = sorted(open_dataset(episodes, split).episodes, key=lambda e: e.episode_id)[0]
+    return make_env(episodes, name="habitat", scenes_dir=os.environ["FINEVLN_HABITAT_SCENES"]), episode
+
+
+# env name -> (None if it can run here else the reason, case factory tmp_path -> (env, episode))
 ENV_CASES = {
-    "miniworld": (lambda: True, miniworld_case),
-    # habitat: needs habitat-sim and Matterport3D scenes; its case is added with the adapter
+    "miniworld": (lambda: None, miniworld_case),
+    "habitat": (habitat_available, habitat_case),
 }
 
 

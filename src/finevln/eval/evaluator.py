@@ -262,6 +262,7 @@ def evaluate(
     rank: int | None = None,
     world_size: int | None = None,
     limit: int | None = None,
+    languages: tuple[str, ...] | None = None,
     progress: bool = True,
     wait: bool = False,
 ) -> dict[str, Any]:
@@ -271,14 +272,18 @@ def evaluate(
     ``limit``: the first N episodes (sorted by scene, id); None or 0 = all (0 means "no limit"
     in every command). The aggregate covers exactly the selected episodes: ``episodes`` equals
     ``episodes_expected`` unless some have no result, which ``episodes_missing`` lists. The
-    output directory is locked while this runs (``wait``: wait for another holder)."""
+    output directory is locked while this runs (``wait``: wait for another holder).
+
+    ``env_kwargs`` go to ``make_env`` (``name`` picks the ``ENVS`` entry, e.g. ``habitat`` with
+    ``scenes_dir`` and ``task``); ``languages`` keeps only instructions in those languages
+    (RxR-CE's ``LANGUAGES``)."""
     from finevln.core.locks import output_lock, rank_lock_name
 
     rank = int(os.environ.get("RANK", 0)) if rank is None else rank
     out = Path(out_dir)
     with output_lock(out, f"finevln eval {split} (rank {rank})", wait=wait, name=rank_lock_name(rank), log=print):
         return _evaluate(data_root, split, out, spec, workers=workers, settings=settings, env_kwargs=env_kwargs,
-                         rank=rank, world_size=world_size, limit=limit, progress=progress)
+                         rank=rank, world_size=world_size, limit=limit, languages=languages, progress=progress)
 
 
 def _sha256_files(paths: Iterable[Path]) -> str:
@@ -294,27 +299,33 @@ def _sha256_files(paths: Iterable[Path]) -> str:
 
 
 def evaluation_identity(data_root: str | os.PathLike, split: str, spec: AgentSpec, settings: EvalSettings,
-                        success_distance: float) -> dict[str, Any]:
+                        success_distance: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Everything that determines an episode's numbers: the checkpoint's content (weights and
     config, not its path: a run given by a relative or an absolute path, or by its run or its
     checkpoint directory, is the same evaluation), the split's episode files, the step limit,
-    the success distance, the DTW variant and the detector setting. Two evaluations with the
+    the success distance, the DTW variant, the detector setting and ``extra`` (the environment,
+    the language filter). Two evaluations with the
     same identity give the same per-episode records, so one may resume the other."""
     from finevln.train.checkpoint import CONFIG_FILE, MODEL_FILE, resolve_checkpoint
 
-    episodes_dir = Path(data_root) / "episodes"
-    data_files = [p for p in (episodes_dir / f"{split}.json.gz", episodes_dir / f"{split}_gt.json.gz") if p.exists()]
+    from finevln.datasets.vlnce import locate_split
+
+    try:  # finevln's layout, or VLN-CE's own R2R-CE / RxR-CE files
+        data_files = [p for p in locate_split(data_root, split) if p.exists()]
+    except FileNotFoundError:  # InternData-N1 trajectories without episode files
+        data_files = []
     identity = {"split": split, "agent": spec.kind, "data_sha256": _sha256_files(data_files)}
     if spec.kind == "checkpoint":
         ckpt = resolve_checkpoint(spec.path)
         identity["checkpoint_sha256"] = _sha256_files([ckpt / MODEL_FILE, ckpt / CONFIG_FILE])
     identity.update(detector_at_inference=spec.detector_at_inference, max_steps=settings.max_steps,
                     success_distance=success_distance, exact_dtw=settings.exact_dtw)
+    identity.update(extra or {})
     return identity
 
 
 def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings, env_kwargs, rank, world_size,
-              limit, progress) -> dict[str, Any]:
+              limit, languages, progress) -> dict[str, Any]:
     from finevln.datasets.reader import open_dataset
     from finevln.datasets.vlnce import default_success_distance
 
@@ -323,6 +334,12 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
         raise ValueError(f"limit must be >= 0 (0 = every episode), got {limit}")
     dataset = open_dataset(data_root, split)
     episodes = sorted(dataset.episodes, key=lambda e: (e.scene_id, e.episode_id))
+    if languages:
+        episodes = [e for e in episodes if e.language in set(languages)]
+        if not episodes:
+            found = sorted({e.language or "(none)" for e in dataset.episodes})
+            raise ValueError(f"{data_root} split {split!r}: no episode in languages {', '.join(languages)}; "
+                             f"languages found: {', '.join(found)}")
     if limit:
         episodes = episodes[:limit]
     mine = shard_episodes(episodes, rank, world_size)
@@ -332,7 +349,8 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
         from dataclasses import replace
 
         settings = replace(settings, max_steps=default_max_steps(data_root, split))
-    identity = evaluation_identity(data_root, split, spec, settings, settings.success_distance or threshold)
+    identity = evaluation_identity(data_root, split, spec, settings, settings.success_distance or threshold, {
+        "env": dict(env_kwargs or {}).get("name", "miniworld"), "languages": sorted(languages or ())})
     check_resume_settings(out, rank, identity)
     if spec.kind == "checkpoint":
         # once, here, before any worker starts: weights that do not fit their config are one
@@ -421,6 +439,7 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
         success_distance=settings.success_distance or threshold,
         max_steps=settings.max_steps,
         dtw="exact" if settings.exact_dtw else "fastdtw",
+        env=dict(env_kwargs or {}).get("name", "miniworld"),
         episodes_expected=len(selected),
         episodes_failed=sum(len(_read_failed(out / f"failed.rank{r}.jsonl")) for r in range(world_size)) if rank == 0 else len(failures),
     )
