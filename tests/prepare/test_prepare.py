@@ -56,6 +56,10 @@ def test_manifest_counts_and_skips(full):
     assert all(sum(d.values()) == c["steps"] for d in c["targets"]["per_slot"])
     assert c["frames"] == sum(e["num_frames"] for e in m["episodes"]) == c["steps"]
     assert c["counterfactual"]["negatives"] > 0
+    sims = c["negative_similarity"]  # how hard the negatives are, for the user
+    assert sims["counterfactual"]["n"] == c["counterfactual"]["negatives"] and sims["cross_episode"]["n"] > 0
+    for s in sims.values():
+        assert -1.0 <= s["p10"] <= s["p50"] <= s["p90"] <= 1.0
     assert set(m["identities"]) >= {"parser", "detector", "semantic_teacher", "geometry_teacher", "world_model"}
     # f_enc ran once per demonstration frame, plus once per kept counterfactual frame.
     assert teacher.frames == c["frames"] + c["counterfactual"]["negatives"]

@@ -135,6 +135,11 @@ def run(args: argparse.Namespace) -> int:
         state = "complete, manifest written" if report.manifest else "this shard done; other episodes pending"
         print(f"{split}: {report.prepared} prepared, {report.done_before} already done, "
               f"{sum(report.skipped.values())} skipped -> {report.split_dir} ({state})", file=sys.stderr)
+        if report.manifest:
+            sims = report.manifest["counts"]["negative_similarity"]
+            print(f"{split}: cosine of the positive to its negatives (standardised f_enc, p10 / p50 / p90): "
+                  + "; ".join(f"{k} " + (f"{s['p10']:.2f} / {s['p50']:.2f} / {s['p90']:.2f} (n {s['n']})" if s["n"] else "none")
+                              for k, s in sims.items()), file=sys.stderr)
         if report.skipped_episodes:
             names = report.skipped_episodes
             print(f"{split}: skipped {', '.join(names[:20])}" + (f" and {len(names) - 20} more" if len(names) > 20 else "")

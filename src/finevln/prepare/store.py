@@ -227,6 +227,7 @@ class SplitStore:
                 "store_bytes": sum(e["bytes"] for e in listed),
                 "targets": stats.to_dict(),
                 "counterfactual": cf,
+                "negative_similarity": negative_similarity([self.dir / e["chunk"] for e in listed]),
             },
             "episodes": listed,
             "skipped_episodes": skipped,
@@ -244,6 +245,43 @@ class SplitStore:
         if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
             raise StoreError(f"{self.manifest_path}: not a {FORMAT} v{FORMAT_VERSION} manifest")
         return manifest
+
+
+def _cosine_summary(values: list[np.ndarray]) -> dict[str, float | int]:
+    v = np.concatenate(values) if values else np.zeros(0)
+    if not len(v):
+        return {"n": 0}
+    q = np.quantile(v, [0.1, 0.5, 0.9])
+    return {"n": int(len(v)), "mean": round(float(v.mean()), 4), "p10": round(float(q[0]), 4),
+            "p50": round(float(q[1]), 4), "p90": round(float(q[2]), 4)}
+
+
+def negative_similarity(chunks: list[Path]) -> dict[str, dict[str, float | int]]:
+    """How hard L_imp's negatives are: the cosine of each anchor's positive y to its
+    counterfactual negatives (same scene, post-divergence) and to the positives of another
+    episode (the next one in the split, a cross-episode negative), in f_enc space standardised
+    per channel over the split's positives (as FINE standardises targets). Near 1 = hard."""
+    from safetensors import safe_open
+
+    positives, cfs = [], []
+    for path in chunks:
+        with safe_open(str(path), framework="np") as f:
+            ok = f.get_tensor("positive_frame") >= 0
+            cf_ok = f.get_tensor("counterfactual_valid") & ok[:, None]
+            positives.append(f.get_tensor("positive").astype(np.float64)[ok])
+            cfs.append((f.get_tensor("positive").astype(np.float64), f.get_tensor("counterfactual").astype(np.float64), cf_ok))
+    every = np.concatenate(positives) if positives else np.zeros((0, 1))
+    if len(every) < 2:
+        return {"counterfactual": {"n": 0}, "cross_episode": {"n": 0}}
+    mean, std = every.mean(0), every.std(0) + 1e-6
+    unit = lambda x: ((x - mean) / std) / np.maximum(np.linalg.norm((x - mean) / std, axis=-1, keepdims=True), 1e-12)  # noqa: E731
+    cf_cos = [np.einsum("td,tkd->tk", unit(pos), unit(cf))[ok] for pos, cf, ok in cfs]
+    cross = []
+    for i, pos in enumerate(positives):
+        other = positives[(i + 1) % len(positives)]
+        if len(pos) and len(other) and len(positives) > 1:
+            cross.append((unit(pos) @ unit(other).T).ravel())
+    return {"counterfactual": _cosine_summary(cf_cos), "cross_episode": _cosine_summary(cross)}
 
 
 def read_chunk_meta(path: Path) -> tuple[list[str], dict[str, Any]]:
