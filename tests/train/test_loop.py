@@ -148,3 +148,30 @@ def test_capacity_matched_control_attaches_tokens_without_aux_losses(tmp_path):
     assert {k for k in keys_c if k.startswith("fine.core.")} == {k for k in keys_f if k.startswith("fine.core.")}
     assert any(k.startswith("backbone.fine_readout.") for k in keys_c)
     assert any(k.startswith("fine.sgad.") for k in keys_f) and not any(k.startswith("fine.sgad.") for k in keys_c)
+
+
+def test_gradient_balance_measures_scales_and_clips_per_group(tmp_path):
+    """gn_* are the weighted terms' gradient norms into the backbone; the aux gradient scale
+    keeps L_exp + L_imp's share at most fine.aux_grad_ratio x the action's; per-group clipping
+    reports the training-only heads' norm separately."""
+    import torch
+
+    from finevln.fine.module import scale_gradient
+
+    x = torch.ones(3, requires_grad=True)
+    (scale_gradient(x, 0.25) * torch.tensor([1.0, 2.0, 3.0])).sum().backward()
+    assert x.grad.tolist() == [0.25, 0.5, 0.75]
+
+    train(tiny(tmp_path / "b", "fine.enabled=true", "train.grad_norm_every=1", "fine.aux_grad_ratio=0.5"), resume=False)
+    log = rows(tmp_path / "b" / "metrics.csv")
+    measured = [r for r in log if r.get("gn_action")]
+    assert len(measured) == len(log) == 12  # measured (and logged) every step
+    for r in measured:
+        a, e, i, s = (float(r[k]) for k in ("gn_action", "gn_exp", "gn_imp", "aux_grad_scale"))
+        assert a > 0 and e > 0 and i > 0 and 0 < s <= 1.0
+        assert s == pytest.approx(min(1.0, 0.5 * a / (e + i)), rel=1e-5)
+        assert float(r["grad_norm_heads"]) > 0
+    # off: no scaling, one global clip, no extra columns
+    train(tiny(tmp_path / "o", "fine.enabled=true", "train.grad_norm_every=0", "train.grad_clip_mode=global"),
+          resume=False)
+    assert not any(k.startswith("gn_") or k == "grad_norm_heads" for k in rows(tmp_path / "o" / "metrics.csv")[0])

@@ -11,6 +11,7 @@ from typing import Any, Sequence
 import numpy as np
 
 LOSS_TERMS = ("L_action", "L_exp", "L_imp", "loss")
+GRADIENT_TERMS = ("gn_action", "gn_exp", "gn_imp")
 WEIGHT_TERMS = ("w_a", "w_e", "w_i")
 
 
@@ -37,6 +38,8 @@ def training_curves(runs: dict[str, str | Path], path: str | Path) -> Path:
     data = {name: read_csv(Path(d) / "metrics.csv") for name, d in runs.items() if (Path(d) / "metrics.csv").is_file()}
     terms = [t for t in (*LOSS_TERMS, "lr_lm") if any(t in r for rows in data.values() for r in rows)]
     panels = terms + ["weights"]
+    if any("gn_action" in r for rows in data.values() for r in rows):
+        panels.append("gradients")
     fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2), squeeze=False)
     for ax, term in zip(axes[0], panels):
         for name, rows in data.items():
@@ -45,6 +48,12 @@ def training_curves(runs: dict[str, str | Path], path: str | Path) -> Path:
                     pts = [(r["step"], r[w]) for r in rows if w in r]
                     if pts:
                         ax.plot(*zip(*pts), style, label=f"{name} {w}")
+                continue
+            if term == "gradients":  # per-term gradient norms into the shared backbone (gradient balance)
+                for g, style in zip(GRADIENT_TERMS, ("-", "--", ":")):
+                    pts = [(r["step"], r[g]) for r in rows if g in r]
+                    if pts:
+                        ax.plot(*zip(*pts), style, marker=".", label=f"{name} {g}")
                 continue
             pts = [(r["step"], r[term]) for r in rows if term in r and not math.isnan(r[term])]
             if pts:
@@ -56,11 +65,12 @@ def training_curves(runs: dict[str, str | Path], path: str | Path) -> Path:
                     ax.plot(steps[k - 1:], smooth, color=line.get_color(), label=f"{name} (mean of {k} logs)")
                 else:
                     ax.plot(steps, values, label=name)
-        ax.set_title(term if term != "weights" else "loss weights (w_a, w_e, w_i)")
+        titles = {"weights": "loss weights (w_a, w_e, w_i)", "gradients": "grad norm into the backbone (weighted terms)"}
+        ax.set_title(titles.get(term, term))
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-        if term in LOSS_TERMS and term != "L_imp":
+        if (term in LOSS_TERMS and term != "L_imp") or term == "gradients":
             ax.set_yscale("log")
     fig.tight_layout()
     return _save(fig, path)
