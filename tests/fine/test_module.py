@@ -176,7 +176,7 @@ def test_location_token_train_vs_inference():
         exported.make_tokens(x["landmark_text"], x["landmark_valid"], x["visual_tokens"], x["frozen_features"])
     # the no-detector variant: trained with the no-box token, tested with it (train = test)
     with pytest.raises(ConfigError, match="box_dropout=1.0"):
-        FineConfig(**{**SMALL, "location_token_at_inference": False})
+        FineConfig(**{**SMALL, "location_token_at_inference": False}).check_train_equals_test()
     none = make(location_token_at_inference=False, box_dropout=1.0)
     with torch.no_grad():
         torch.testing.assert_close(none.make_tokens(**x), none.make_tokens(**no_boxes))  # training: no box

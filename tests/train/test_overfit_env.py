@@ -42,7 +42,7 @@ def world(tmp_path_factory):
     return root, tower, [data.demonstration(e.episode_id) for e in data.episodes]
 
 
-def overfit(world, tmp_path, name, steps, fine=False, episodes=None, batch_size=32):
+def overfit(world, tmp_path, name, steps, fine=False, episodes=None, batch_size=32, extra=()):
     from finevln.train.config import load_experiment
     from finevln.train.datasets.demos import DemonstrationDataset
     from finevln.train.loop import train
@@ -58,7 +58,7 @@ def overfit(world, tmp_path, name, steps, fine=False, episodes=None, batch_size=
         "backbone.continuous.cond_dim=64", f"backbone.continuous.chunk={chunk}", f"fine.enabled={fine}",
         "fine.num_slots=3", "fine.sgad_width=32", "fine.sgad_depth=1", "fine.contrastive_dim=16",
         f"train.steps={steps}", f"train.batch_size={min(batch_size, len(data))}", "train.lr_lm=2e-3",
-        "train.lr_fine=2e-3", "train.warmup_steps=10", "train.min_lr_ratio=0.5", "train.log_every=25", "train.progress=false", f"train.ckpt_every={steps}"],
+        "train.lr_fine=2e-3", "train.warmup_steps=10", "train.min_lr_ratio=0.5", "train.log_every=25", "train.progress=false", f"train.ckpt_every={steps}", *extra],
         data={"name": f"overfit-{name}"})
     return train(cfg, resume=False, datasets=(data, None)), data
 
@@ -214,19 +214,22 @@ def test_online_targets_equal_the_cached_ones_and_train(world, tmp_path):
     assert result.steps == 2 and result.last["L_exp"] > 0
 
 
-def test_detector_at_inference_feeds_the_location_token(world, tmp_path):
-    """``detector_at_inference``: l_t gets the simulator detector's boxes of the parsed phrases at
-    test time, the same boxes prepare gives training (here: the demonstration's visible boxes);
-    by default (the paper) the agent feeds no boxes."""
+def test_the_agent_feeds_the_detectors_location_cue_at_every_observation(world, tmp_path):
+    """The compiled paper (the default): l_t gets the detector's boxes of the parsed phrases at
+    every observation at test time, the same boxes prepare gives training (here: the
+    demonstration's visible boxes). The no-detector variant (trained with the no-box token)
+    feeds no boxes."""
     from finevln.envs import make_env
     from finevln.eval.agent import PolicyAgent
 
     root, _tower, demos = world
     result, _ = overfit(world, tmp_path, "discrete", steps=2, fine=True)
-    plain = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=root / "vision_tower")
-    agent = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=root / "vision_tower", detector_at_inference=True)
-    assert not plain.detect_boxes and agent.detect_boxes and agent.policy.fine.cfg.location_token_at_inference
-    assert not plain.policy.fine.cfg.location_token_at_inference
+    blind_run, _ = overfit(world, tmp_path / "blind", "discrete", steps=2, fine=True,
+                           extra=["fine.location_token_at_inference=false", "fine.box_dropout=1.0"])
+    agent = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=root / "vision_tower")
+    plain = PolicyAgent.from_checkpoint(blind_run.run_dir, tower_dir=root / "vision_tower")
+    assert agent.detect_boxes and agent.policy.fine.cfg.location_token_at_inference
+    assert not plain.detect_boxes and not plain.policy.fine.cfg.location_token_at_inference
     demo = demos[0]
     cols = [list(demo.entity_ids).index(i) for i in demo.episode.landmark_ids]
     env = make_env(root)
@@ -247,8 +250,10 @@ def test_detector_at_inference_feeds_the_location_token(world, tmp_path):
                         import torch
 
                         with torch.no_grad():
-                            with_boxes = agent.policy.encode(agent.observe_batch(obs))[1]
-                            without = plain.policy.encode(plain.observe_batch(obs))[1]
+                            batch = agent.observe_batch(obs)
+                            with_boxes = agent.policy.encode(batch)[1]
+                            batch.current_boxes_valid = torch.zeros_like(batch.current_boxes_valid)
+                            without = agent.policy.encode(batch)[1]
                         assert not torch.allclose(with_boxes, without)
                     h, w = obs.rgb.shape[:2]
                     want = np.asarray(demo.boxes[t, c], np.float32) / np.array([w, h, w, h], np.float32)

@@ -70,8 +70,9 @@ class PolicyAgent:
         self.text_encoder = text_encoder
         self.landmark_parser = landmark_parser
         self._parser = None
-        # l_t at test time: the learned no-box token (the paper), unless the run was trained
-        # with fine.location_token_at_inference or detector_at_inference asks for detections
+        # l_t at test time: the detector's boxes at every observation (the compiled paper,
+        # fine.location_token_at_inference, the default), or the learned no-box token for the
+        # no-detector variant; detector_at_inference forces detections for an older run
         has_slots = self.fine is not None and bool(self.fine.num_explicit)
         if detector_at_inference and not has_slots:
             raise ValueError("detector_at_inference: this checkpoint has no FINE landmark slots (a baseline or an "
@@ -160,9 +161,10 @@ class PolicyAgent:
         self.entity_names = dict(names_by_id)
 
     def _current_boxes(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
-        """l_t's boxes: only with ``detect_boxes`` (the paper drops the detector at test time);
-        then the simulator's boxes of the ground-truth landmarks (gt parser), or the simulator
-        detector's boxes of the parsed phrases, as ``finevln prepare`` made them for training."""
+        """l_t's boxes at every observation (``detect_boxes``; none for the no-detector variant):
+        the simulator's boxes of the ground-truth landmarks (gt parser), or the store's detector's
+        boxes of the parsed phrases, as ``finevln prepare`` made them for training. A landmark the
+        detector does not find gets the no-box token."""
         s = self.dims.num_slots
         boxes = torch.zeros(1, s, 4, device=self.device)
         valid = torch.zeros(1, s, dtype=torch.bool, device=self.device)
@@ -175,8 +177,11 @@ class PolicyAgent:
             from finevln.prepare.detection import DetectionFrame, SimulatorDetector
 
             if not self.entity_names:
-                raise RuntimeError("detecting landmarks at test time needs the scene's entity names "
-                                   "(set_scene_entities; the evaluator passes them for the embedded env)")
+                raise RuntimeError("this FINE policy reads the detector's location cue l_t at every observation "
+                                   "(fine.location_token_at_inference=true) and the simulator detector needs the "
+                                   "scene's entity names (set_scene_entities; the evaluator passes them for the "
+                                   "embedded env); give it a detector, or evaluate the no-detector variant "
+                                   "(trained with fine.location_token_at_inference=false fine.box_dropout=1.0)")
             self._detector = self._detector or self._store_detector() or SimulatorDetector()
             found = self._detector.detect(DetectionFrame.from_observation(obs, self.entity_names), self.phrases)
             for j, box in enumerate(found):

@@ -121,14 +121,21 @@ class FineConfig:
             bad("mlp_ratio", f"must be > 0, got {self.mlp_ratio}")
         if not 0.0 <= self.box_dropout <= 1.0:
             bad("box_dropout", f"is a probability in [0, 1], got {self.box_dropout}")
-        if self.enabled and self.explicit and not self.location_token_at_inference and self.box_dropout < 1.0:
-            bad("box_dropout", f"location_token_at_inference=false (the no-detector variant) tests with the "
-                f"no-box token, so train with it too: set fine.box_dropout=1.0 (got {self.box_dropout}), or keep "
-                "the detector at test time (fine.location_token_at_inference=true, the paper)")
         if self.aux_grad_ratio < 0:
             bad("aux_grad_ratio", f"must be >= 0 (0 = off), got {self.aux_grad_ratio}")
         if not 0.0 <= self.phase_split <= 1.0:
             bad("phase_split", f"is a fraction of training in [0, 1], got {self.phase_split}")
+
+    def check_train_equals_test(self) -> None:
+        """Refuse to train a location cue that testing will not give: the no-detector variant
+        (``location_token_at_inference=false``) tests with the no-box token, so it must train
+        with it (``box_dropout=1.0``). Checked when training starts, so that checkpoints of
+        older runs still load for evaluation."""
+        if self.enabled and self.explicit and not self.location_token_at_inference and self.box_dropout < 1.0:
+            raise ConfigError(
+                f"fine.box_dropout: location_token_at_inference=false (the no-detector variant) tests with the "
+                f"no-box token, so train with it too: set fine.box_dropout=1.0 (got {self.box_dropout}), or keep "
+                "the detector at test time (fine.location_token_at_inference=true, the paper)")
 
     @property
     def num_explicit(self) -> int:

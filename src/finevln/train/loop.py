@@ -280,6 +280,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         train_set, val_set = datasets
         dims = train_set.dims
         check_dims(cfg, dims)
+        cfg.fine.check_train_equals_test()
 
         seed_everything(cfg.train.seed)  # identical initial weights on every rank
         policy = make_policy(cfg, dims)
