@@ -58,6 +58,9 @@ def setup(policy: str, method: str, args: argparse.Namespace):
                         has_fine_targets=True)
         ready = [random_nav_batch(dims, args.batch_size, instruction_tokens=32, vocab=30522,
                                   with_fine=method == "fine", seed=k) for k in range(4)]
+        for b in ready:  # the embedded default's instructions name 1-2 landmarks: slots 0-1 of S = 10
+            b.landmark_valid[:] = False
+            b.landmark_valid[:, :2] = True
 
         def batch_at(k: int):
             return ready[k % len(ready)]

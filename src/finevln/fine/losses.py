@@ -47,13 +47,39 @@ def explicit_loss(
     ``reduction="mean"`` divides each squared norm by its width (||.||^2 / D, per-channel MSE),
     ``"sum"`` keeps the literal ||.||^2.
     """
+    patch_mask = patch_mask.bool()
+    valid = slot_valid.bool() & patch_mask.any(dim=-1)  # V_t, (B, S)
+    b_idx, j_idx = valid.nonzero(as_tuple=True)
+    if b_idx.numel() == 0:  # nothing to supervise: 0 with a graph through the predictions
+        return sum((x.sum() * 0.0 for x in (s_hat, g_hat) if x is not None), patch_mask.new_zeros((), dtype=torch.float32))
+    pick = lambda x: None if x is None else x[b_idx, j_idx]  # noqa: E731
+    return explicit_loss_valid_slots(pick(s_hat), pick(g_hat), pick(s), pick(g), patch_mask[b_idx, j_idx], b_idx,
+                                     patch_mask.shape[0], beta=beta, use_semantic=use_semantic,
+                                     use_geometric=use_geometric, reduction=reduction)
+
+
+def explicit_loss_valid_slots(
+    s_hat: torch.Tensor | None,  # (N, Np, Ds) SGAD semantic predictions of the N valid slots
+    g_hat: torch.Tensor | None,  # (N, Np, Dg)
+    s: torch.Tensor | None,  # (N, Np, Ds) their targets
+    g: torch.Tensor | None,  # (N, Np, Dg)
+    patch_mask: torch.Tensor,  # (N, Np) bool, B_{t+, j}, non-empty for every row
+    sample_index: torch.Tensor,  # (N,) int64, the batch sample each slot belongs to
+    batch_size: int,
+    beta: float = 1.0,
+    use_semantic: bool = True,
+    use_geometric: bool = True,
+    reduction: str = "sum",
+) -> torch.Tensor:
+    """Eq. (lexp) computed on the slots in V_t only (what training runs: with 1-2 landmarks per
+    instruction most of the S slots are empty, and neither SGAD nor the loss needs to touch
+    them). The same value as ``explicit_loss`` on the dense (B, S, ...) layout: per-slot mean
+    over its patches, per-sample mean over its valid slots, mean over samples with a slot."""
     if reduction not in ("sum", "mean"):
         raise ValueError(f"reduction={reduction!r}: known are 'sum' and 'mean'")
     if not (use_semantic or use_geometric):
         raise ValueError("explicit_loss needs use_semantic or use_geometric")
-    patch_mask = patch_mask.bool()
-    valid = slot_valid.bool() & patch_mask.any(dim=-1)  # V_t, (B, S)
-    mask = patch_mask & valid.unsqueeze(-1)
+    mask = patch_mask.bool()
     err = None
     if use_semantic:
         if s_hat is None or s is None:
@@ -69,12 +95,11 @@ def explicit_loss(
             geo = geo / g.shape[-1]
         err = geo if err is None else err + geo
     assert err is not None
-    patches = mask.sum(dim=-1).clamp(min=1).to(err.dtype)  # |B_{t+, j}|
-    per_slot = err.sum(dim=-1) / patches  # (B, S), 0 outside V_t
-    slots = valid.sum(dim=-1)  # |V_t|
-    per_sample = per_slot.sum(dim=-1) / slots.clamp(min=1).to(err.dtype)  # (B,)
-    has_slots = (slots > 0).to(err.dtype)
-    return (per_sample * has_slots).sum() / has_slots.sum().clamp(min=1)
+    per_slot = err.sum(dim=-1) / mask.sum(dim=-1).clamp(min=1).to(err.dtype)  # (N,)
+    totals = per_slot.new_zeros(batch_size).index_add(0, sample_index, per_slot)
+    counts = per_slot.new_zeros(batch_size).index_add(0, sample_index, torch.ones_like(per_slot))
+    has_slots = (counts > 0).to(err.dtype)
+    return (totals / counts.clamp(min=1) * has_slots).sum() / has_slots.sum().clamp(min=1)
 
 
 def infonce_negative_mask(episode_index: torch.Tensor, positive_valid: torch.Tensor) -> torch.Tensor:

@@ -35,7 +35,7 @@ from torch import nn
 from finevln.core.batch import FineTargets
 from finevln.fine.config import FineConfig
 from finevln.fine.implicit import ImplicitProjector, QueryPool, TargetProjector
-from finevln.fine.losses import explicit_loss, implicit_infonce
+from finevln.fine.losses import explicit_loss_valid_slots, implicit_infonce
 from finevln.fine.mask import isolation_mask
 from finevln.fine.schedule import uses_counterfactuals
 from finevln.fine.sgad import SGAD
@@ -324,21 +324,15 @@ class FineModule(nn.Module):
         b_idx, j_idx = slot_valid.nonzero(as_tuple=True)
         if b_idx.numel() == 0:
             return self._zero(tokens)
-        # SGAD runs only on the slots in V_t (the others would be masked out anyway); the
-        # predictions are scattered back so Eq. (lexp) normalises per sample and per slot.
-        s_pred, g_pred = self.sgad(tokens[b_idx, j_idx].float(), targets.future_box[b_idx, j_idx].float(),
-                                   targets.future_patch_mask[b_idx, j_idx])
-
-        def full(pred: torch.Tensor | None, width: int) -> torch.Tensor | None:
-            if pred is None:
-                return None
-            return pred.new_zeros(batch, s, np_, width).index_put((b_idx, j_idx), pred)
-
-        return explicit_loss(
-            full(s_pred, self.semantic_dim), full(g_pred, self.geometric_dim),
-            self._standardize(targets.future_semantic, "semantic") if use_sem else None,
-            self._standardize(targets.future_geometric, "geometric") if use_geo else None,
-            targets.future_patch_mask, slot_valid, beta=self.cfg.beta,
+        # SGAD and Eq. (lexp) run only on the slots in V_t (with 1-2 landmarks per instruction
+        # most of the S slots are empty): the targets of those slots alone are standardised.
+        patches = targets.future_patch_mask[b_idx, j_idx]  # (N, Np)
+        s_pred, g_pred = self.sgad(tokens[b_idx, j_idx].float(), targets.future_box[b_idx, j_idx].float(), patches)
+        return explicit_loss_valid_slots(
+            s_pred, g_pred,
+            self._standardize(targets.future_semantic[b_idx, j_idx], "semantic") if use_sem else None,
+            self._standardize(targets.future_geometric[b_idx, j_idx], "geometric") if use_geo else None,
+            patches, b_idx, batch, beta=self.cfg.beta,
             use_semantic=use_sem, use_geometric=use_geo, reduction=self.cfg.explicit_reduction,
         )
 
