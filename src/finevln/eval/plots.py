@@ -65,7 +65,7 @@ def training_curves(runs: dict[str, str | Path], path: str | Path) -> Path:
                     ax.plot(steps[k - 1:], smooth, color=line.get_color(), label=f"{name} (mean of {k} logs)")
                 else:
                     ax.plot(steps, values, label=name)
-        titles = {"weights": "loss weights (w_a, w_e, w_i)", "gradients": "grad norm into the backbone (weighted terms)"}
+        titles = {"weights": "loss weights (w_a, w_e, w_i)", "gradients": "backbone grad norms"}
         ax.set_title(titles.get(term, term))
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
