@@ -175,3 +175,14 @@ def test_gradient_balance_measures_scales_and_clips_per_group(tmp_path):
     train(tiny(tmp_path / "o", "fine.enabled=true", "train.grad_norm_every=0", "train.grad_clip_mode=global"),
           resume=False)
     assert not any(k.startswith("gn_") or k == "grad_norm_heads" for k in rows(tmp_path / "o" / "metrics.csv")[0])
+
+
+def test_the_runs_env_section_is_evals_default(tmp_path):
+    from finevln.cli.eval import run_env
+    from finevln.core.config import ConfigError
+
+    result = train(tiny(tmp_path / "h", "env.name=habitat"), resume=False)
+    assert run_env(str(result.run_dir)) == "habitat"
+    assert run_env(str(tmp_path / "missing")) == "miniworld" and run_env(None) == "miniworld"
+    with pytest.raises(ConfigError, match="known environments: habitat, miniworld"):
+        tiny(tmp_path / "x", "env.name=gibson")

@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "results go to RUN/eval_<split>_detector by default")
     parser.add_argument("--wait", action="store_true",
                         help="if another process is evaluating into the same output directory, wait for it (default: refuse)")
-    parser.add_argument("--env", default="miniworld", help="environment of the ENVS table (default miniworld; habitat)")
+    parser.add_argument("--env", default=None,
+                        help="environment of the ENVS table (miniworld, habitat); default: the run's env.name")
     parser.add_argument("--scenes", help="habitat: scene directory (habitat's data/scene_datasets, with mp3d/<scan>/)")
     parser.add_argument("--episodes", help="habitat: VLN-CE episode directory (e.g. R2R_VLNCE_v1-3_preprocessed)")
     parser.add_argument("--task", choices=["r2r", "rxr"], default="r2r", help="habitat: R2R-CE or RxR-CE settings")
@@ -97,11 +98,29 @@ def habitat_setup(args: argparse.Namespace, command: str) -> tuple[Path, dict[st
     return episodes_dir, {"name": "habitat", "scenes_dir": str(args.scenes), "task": args.task, **options}
 
 
+def run_env(checkpoint: str | None) -> str:
+    """The ``env.name`` of the run's resolved config (``miniworld`` for an older run, for the
+    expert, or when the run cannot be read here: the evaluator names that problem itself)."""
+    import json
+
+    from finevln.train.checkpoint import resolve_checkpoint
+
+    if not checkpoint:
+        return "miniworld"
+    try:
+        saved = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
+    except (OSError, ValueError):
+        return "miniworld"
+    return str(saved.get("env", {}).get("name", "miniworld"))
+
+
 def run(args: argparse.Namespace) -> int:
     from finevln.core.config import ConfigError
     from finevln.envs import ENVS
     from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate
 
+    if args.env is None:
+        args.env = run_env(args.checkpoint)
     if args.env not in ENVS:
         print(f"finevln eval: unknown environment {args.env!r}; known environments: {', '.join(sorted(ENVS))}",
               file=sys.stderr)

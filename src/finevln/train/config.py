@@ -10,6 +10,7 @@ from typing import Any
 from finevln.backbones import BACKBONES
 from finevln.backbones.config import BackboneConfig
 from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
+from finevln.envs import EnvSection
 from finevln.fine.config import FineConfig
 from finevln.train.datasets import DATA_SOURCES
 
@@ -159,6 +160,7 @@ class ExperimentConfig:
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     fine: FineConfig = field(default_factory=FineConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    env: EnvSection = field(default_factory=EnvSection)  # where the run is evaluated (finevln eval's default --env)
 
     def __post_init__(self) -> None:
         if not self.name or "/" in self.name:

@@ -39,3 +39,5 @@ train:
   grad_clip: 1.0
   log_every: 10
   ckpt_every: 200
+env:
+  name: habitat            # finevln eval evaluates it in Habitat by default
