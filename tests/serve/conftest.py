@@ -7,14 +7,27 @@ import torch
 
 @pytest.fixture(scope="session")
 def tiny_export(tmp_path_factory):
-    """(data root, run dir, export dir) of a tiny trained FINE discrete run."""
+    """(data root, run dir, export dir) of a tiny trained FINE discrete run, the no-detector
+    variant (l_t is the no-box token, so a step needs only the image)."""
     from finevln.serve.export import export_policy
     from serve_helpers import make_tiny_run
 
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("serve")
-    root, run = make_tiny_run(tmp)
+    root, run = make_tiny_run(tmp, extra=("fine.location_token_at_inference=false", "fine.box_dropout=1.0"))
     return root, run, export_policy(run, tmp / "export")
+
+
+@pytest.fixture(scope="session")
+def detector_export(tiny_export, tmp_path_factory):
+    """The export of a tiny FINE run with the paper's default: l_t from a detector at every
+    observation (its data root is tiny_export's)."""
+    from finevln.serve.export import export_policy
+    from serve_helpers import make_tiny_run
+
+    tmp = tmp_path_factory.mktemp("serve_detector")
+    _root, run = make_tiny_run(tmp)
+    return export_policy(run, tmp / "export")
 
 
 class RunningServer:

@@ -14,7 +14,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def make_tiny_run(tmp: Path, *, fine: bool = True, steps: int = 4) -> tuple[Path, Path]:
+def make_tiny_run(tmp: Path, *, fine: bool = True, steps: int = 4, extra: tuple[str, ...] = ()) -> tuple[Path, Path]:
     """(data root, run directory)."""
     import torch
 
@@ -43,6 +43,6 @@ def make_tiny_run(tmp: Path, *, fine: bool = True, steps: int = 4) -> tuple[Path
         "backbone.fine_readout_heads=4", f"fine.enabled={fine}", "fine.num_slots=2", "fine.oae_heads=4",
         "fine.qpool_heads=4", "fine.sgad_width=16", "fine.sgad_depth=1", "fine.contrastive_dim=8",
         f"train.steps={steps}", "train.batch_size=8", "train.warmup_steps=1", "train.log_every=100",
-        "train.progress=false", f"train.ckpt_every={steps}"], data={"name": "serve-tiny"})
+        "train.progress=false", f"train.ckpt_every={steps}", *extra], data={"name": "serve-tiny"})
     train(cfg, resume=False, datasets=(ds, None))
     return root, tmp / "run"

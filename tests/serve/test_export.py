@@ -23,7 +23,8 @@ def test_export_holds_inference_weights_manifest_and_card(tiny_export):
     assert set(manifest["files"]) == names - {"manifest.json"}
     for rel, rec in manifest["files"].items():
         assert rec["sha256"] == sha256_file(out / rel) and rec["bytes"] == (out / rel).stat().st_size
-    assert manifest["dropped_training_only"] == ["fine.p_imp", "fine.sgad", "fine.target_proj"]
+    # the identity InfoNCE target (the default) has no weights to drop
+    assert manifest["dropped_training_only"] == ["fine.aux_grad_scale", "fine.p_imp", "fine.sgad"]
     served = json.loads((out / "policy.json").read_text())
     assert served["image_size"] == {"width": 64, "height": 64} and served["parser"]["name"] == "gt"
     assert served["detector"]["name"] == "simulator" and served["action_space"]["kind"] == "discrete"

@@ -168,3 +168,28 @@ def test_bad_input_is_a_4xx_json_error_and_the_server_carries_on(start_server):
     # the good session is unaffected: its step counter continues, the server is healthy
     assert c.step(good, frames(0, 1)[0])["step"] == 2
     assert c.health()["status"] == "ok" and srv.thread.is_alive()
+
+
+def test_a_detector_policy_needs_boxes_and_takes_the_robots(detector_export):
+    """The compiled paper's l_t comes from a detector at every observation: a policy trained so
+    refuses a bare image when the server has no image detector (the embedded simulator's
+    boxes are ground truth), names the fix, and acts on the robot's own boxes."""
+    from finevln.serve.service import PolicyService
+
+    from conftest import RunningServer
+
+    srv = RunningServer(PolicyService(detector_export), token=None)
+    try:
+        c = PolicyClient(srv.url)
+        assert c.info()["boxes_used"]
+        sid = c.create_session("Walk to the red chair and stop.", landmarks=["red chair"])["session_id"]
+        rgb = frames(0, 1)[0]
+        with pytest.raises(ServerError) as e:
+            c.step(sid, rgb)
+        assert e.value.status == 422 and e.value.code == "boxes_required" and "boxes" in e.value.message
+        reply = c.step(sid, rgb, boxes=[{"slot": 0, "box": [10, 12, 30, 40]}])
+        assert reply["step"] == 1 and reply["action"]["name"]
+        assert c.health()["status"] == "ok"
+    finally:
+        srv.stop()
+

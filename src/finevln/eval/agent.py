@@ -49,8 +49,14 @@ def load_checkpoint_policy(path: str | Path) -> tuple[Path, Any, dict, DataDims,
 def check_checkpoint(path: str | Path) -> None:
     """Build the policy of a checkpoint once and load its weights: what eval (in the parent,
     before any worker starts), serve and export call so an incompatible checkpoint is one
-    clear error instead of every worker crashing."""
-    load_checkpoint_policy(path)
+    clear error instead of every worker crashing. An exported folder is checked against its
+    manifest and its inference-only model."""
+    from finevln.eval.exported import is_export, load_export_policy
+
+    if is_export(path):
+        load_export_policy(path)
+    else:
+        load_checkpoint_policy(path)
 
 
 class PolicyAgent:

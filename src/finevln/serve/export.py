@@ -30,7 +30,9 @@ from typing import Any
 from finevln.core.io import atomic_write_json, atomic_write_text, file_manifest
 from finevln.eval import exported as fmt
 
-TRAINING_ONLY_PREFIXES = ("fine.sgad.", "fine.p_imp.", "fine.target_proj.")
+# FINE's training-only parts: the heads (the identity target projection has no weights) and the
+# gradient-balance scale
+TRAINING_ONLY_PREFIXES = ("fine.sgad.", "fine.p_imp.", "fine.target_proj.", "fine.aux_grad_scale")
 
 
 def inference_state(policy: Any) -> dict[str, Any]:
