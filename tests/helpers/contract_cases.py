@@ -4,14 +4,18 @@ contract tests fail for an entry that has none (so adding an entry adds its test
 
 from __future__ import annotations
 
+import atexit
+import functools
 import importlib.util
 import os
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
 import torch
 
-from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig, TrajectoryHeadConfig, VLMConfig
+from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig, QwenVLConfig, TrajectoryHeadConfig, VLMConfig
 from finevln.core.batch import DataDims
 from finevln.core.episodes import Episode
 
@@ -24,12 +28,31 @@ def _tiny_vlm() -> VLMConfig:
                      text_embedding="learned", vocab_size=30522, max_instruction_tokens=32)
 
 
+@functools.lru_cache(maxsize=1)
+def tiny_qwen_dir() -> str:
+    """A tiny random Qwen2.5-VL model directory (Hugging Face layout), written once per process;
+    its vision width is DIMS.feature_dim so it reads the contract's f_enc features."""
+    from finevln.backbones.qwen2_5_vl.tiny import write_tiny_model
+
+    path = tempfile.mkdtemp(prefix="finevln_tiny_qwen_")
+    atexit.register(shutil.rmtree, path, True)
+    return str(write_tiny_model(path, vision_width=DIMS.feature_dim))
+
+
+def tiny_qwen(name: str, **qwen) -> BackboneConfig:
+    return BackboneConfig(name=name, vlm=VLMConfig(history_frames=DIMS.history_frames, max_instruction_tokens=32),
+                          qwen=QwenVLConfig(model_dir=tiny_qwen_dir(), **qwen),
+                          continuous=TrajectoryHeadConfig(chunk=4, width=32, cond_dim=32, layers=1))
+
+
 # backbone name -> a tiny BackboneConfig
 BACKBONE_CASES = {
     "discrete": lambda: BackboneConfig(name="discrete", vlm=_tiny_vlm(),
                                        discrete=DiscreteHeadConfig(chunk_size=1, rebalance="none")),
     "continuous": lambda: BackboneConfig(name="continuous", vlm=_tiny_vlm(),
                                          continuous=TrajectoryHeadConfig(chunk=4, width=32, cond_dim=32, layers=1)),
+    "qwen2_5_vl_dualvln": lambda: tiny_qwen("qwen2_5_vl_dualvln"),
+    "qwen2_5_vl_text": lambda: tiny_qwen("qwen2_5_vl_text"),
 }
 
 

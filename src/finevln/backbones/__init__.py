@@ -13,6 +13,7 @@ from finevln.backbones.embedded.processor import EmbeddedProcessor
 from finevln.backbones.continuous.modeling import ContinuousPolicy
 from finevln.backbones.discrete.modeling import DiscretePolicy
 from finevln.backbones.policy import FinePolicy, PolicyOutput
+from finevln.backbones.qwen2_5_vl.modeling import QwenDualVLNPolicy, QwenTextActionPolicy
 
 if TYPE_CHECKING:
     from finevln.backbones.config import BackboneConfig
@@ -26,6 +27,9 @@ PROCESSORS: dict[str, type] = {
 BACKBONES: dict[str, type] = {
     "discrete": DiscretePolicy,  # NaVILA class: STOP / FORWARD / LEFT / RIGHT
     "continuous": ContinuousPolicy,  # InternVLA-N1 DualVLN class: flow-matching waypoints
+    # Qwen2.5-VL through transformers (weights from backbone.qwen.model_dir; docs/qwen2_5_vl.md)
+    "qwen2_5_vl_dualvln": QwenDualVLNPolicy,  # InternVLA-N1: latent queries -> flow-matching System 1
+    "qwen2_5_vl_text": QwenTextActionPolicy,  # NaVILA: "The next action is move forward 75 cm"
 }
 
 
@@ -50,4 +54,4 @@ def build_policy(cfg: "BackboneConfig", fine_cfg, *, feature_dim: int, grid_hw: 
 
 
 __all__ = ["BACKBONES", "PROCESSORS", "Backbone", "Context", "EmbeddedProcessor", "Processor", "ContinuousPolicy", "DiscretePolicy", "FinePolicy",
-           "PolicyOutput", "build_backbone", "build_policy"]
+           "PolicyOutput", "QwenDualVLNPolicy", "QwenTextActionPolicy", "build_backbone", "build_policy"]

@@ -49,6 +49,10 @@ class Context:
     visual_tokens: torch.Tensor  # (B, Nv, H) V_t, projected current-frame tokens (for the OAE)
     patch_features: torch.Tensor  # (B, Np, Df) X_t = f_enc(o_t), frozen (for QPool)
     query_index: torch.Tensor  # (Q,) int64 positions of the head's query tokens in the context
+    # (B, Lc) bool or None: context columns FINE's tokens must not read, and whose positions they do
+    # not continue after: teacher-forced targets in the context (a text-action head's answer tokens),
+    # which FINE never sees at inference. None = FINE's tokens read the whole context.
+    fine_blind: torch.Tensor | None = None
 
     @property
     def length(self) -> int:

@@ -53,7 +53,15 @@ class FinePolicy(nn.Module):
         n = tokens.shape[1]
         inputs = torch.cat([ctx.inputs_embeds, tokens.to(ctx.inputs_embeds.dtype)], dim=1)
         mask = self.fine.extend_attention_mask(ctx.mask4d)  # token isolation, (B, 1, Lc+n, Lc+n)
-        hidden = self.backbone.run_lm(inputs, mask, self.backbone.extend_positions(ctx.position_ids, n))
+        positions = self.backbone.extend_positions(ctx.position_ids, n)
+        if ctx.fine_blind is not None:  # teacher-forced targets: FINE's rows neither read them nor count them
+            mask = mask.clone()
+            blind = ctx.fine_blind[:, None, None, :]
+            mask[:, :, ctx.length:, : ctx.length] = mask[:, :, ctx.length:, : ctx.length].masked_fill(
+                blind, torch.finfo(mask.dtype).min)
+            seen = ctx.position_ids.masked_fill(ctx.fine_blind.expand_as(ctx.position_ids), 0)
+            positions = torch.cat([ctx.position_ids, self.backbone.extend_positions(seen, n)[..., ctx.length:]], dim=-1)
+        hidden = self.backbone.run_lm(inputs, mask, positions)
         context_hidden, fine_hidden = hidden[:, : ctx.length], hidden[:, ctx.length :]
         return self.backbone.query_states(context_hidden, ctx), fine_hidden
 

@@ -73,9 +73,13 @@ class ContinuousPolicy(SmallVLMBackbone):
     def __init__(self, cfg: BackboneConfig, feature_dim: int, grid_hw: tuple[int, int]) -> None:
         super().__init__()
         self.cfg = cfg
-        self.head_cfg = cfg.continuous
-        h = cfg.vlm.hidden_size
         self.vlm = SmallVLM(cfg.vlm, feature_dim, grid_hw, num_queries=cfg.continuous.num_queries)
+        self.build_system1(cfg, cfg.vlm.hidden_size)
+
+    def build_system1(self, cfg: BackboneConfig, h: int) -> None:
+        """System 1 over latent hidden states of width ``h``: the latent MLP, the flow head and the
+        waypoint statistics (shared with the Qwen2.5-VL DualVLN backbone)."""
+        self.head_cfg = cfg.continuous
         # The InternVLA-N1 MLP from latent hidden states to System 1's conditioning (3584 -> 768 there).
         self.latent_mlp = nn.Sequential(nn.LayerNorm(h), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.continuous.cond_dim))
         self.head = FlowTrajectoryHead(cfg.continuous)

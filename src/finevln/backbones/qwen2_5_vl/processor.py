@@ -1,0 +1,161 @@
+"""The Qwen2.5-VL processor: episode + observation -> the backbone's inputs.
+
+- instruction: the model directory's own tokenizer (no special tokens; the chat prompt around it
+  is built by the backbone from ``prompt_segments``), truncated to ``max_instruction_tokens``;
+- frames: f_enc = the model's own frozen vision encoder (patch embedding + vision blocks, no
+  merger), run once per frame like the embedded tower: a raw frame is resized to
+  ``image_size`` rounded to a multiple of 28 (384 -> 392 px, a 28 x 28 patch grid, 784 patches of
+  width 1280 for the 7B model), normalised and patched by transformers' Qwen2-VL image
+  processor, and encoded; the output is laid out row-major on the patch grid (the grid FINE's
+  boxes map onto). The backbone applies the (trainable) merger to these features, so V_t =
+  merger(f_enc(o_t)) are exactly the model's visual tokens after the merger.
+
+With ``tower=`` (an embedded ``VisionTower``) the processor reads that tower's features instead,
+which is how the embedded benchmark's prepared stores (computed once with the embedded f_enc) feed
+a Qwen2.5-VL language model; the tower's width and grid must then match the model's vision
+width and a grid divisible by the merge size (checked by the backbone).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+MERGE_FACTOR = 28  # patch 14 x spatial merge 2
+
+# The chat prompts (docs/qwen2_5_vl.md). {frames} = the history frames' image blocks.
+PROMPTS = {
+    # NaVILA's question (7 history frames + current there; backbone.vlm.history_frames here)
+    "navila": (
+        "Imagine you are a robot programmed for navigation tasks. You have been given a video of historical "
+        "observations ",
+        ", and current observation ",
+        ". Your assigned task is: \"",
+        "\" Analyze this series of images to decide your next action, which could be turning left or right by a "
+        "specific degree, moving forward a certain distance, or stop if the task is completed.",
+    ),
+    # InternVLA-N1 System 2's shape: history, current frame, instruction, then the latent queries
+    "internvla": (
+        "You are an autonomous navigation assistant. These are your historical observations: ",
+        ". This is your current observation: ",
+        ". Your task is to: ",
+        ". Decide where to go next.",
+    ),
+}
+SYSTEM = "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\n"
+ASSISTANT = "<|im_end|>\n<|im_start|>assistant\n"
+
+
+def resized_side(image_size: int) -> int:
+    return max(MERGE_FACTOR, int(round(image_size / MERGE_FACTOR)) * MERGE_FACTOR)
+
+
+def check_image_size(image_size: int, max_pixels: int) -> int:
+    side = resized_side(image_size)
+    if side * side > max_pixels:
+        raise ValueError(f"backbone.qwen.image_size={image_size} resizes frames to {side}x{side} = {side * side} "
+                         f"pixels, more than the processor's limit backbone.qwen.max_pixels={max_pixels}")
+    return side
+
+
+def file_identity(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+class QwenVLProcessor:
+    """Satisfies ``finevln.backbones.base.Processor``."""
+
+    name = "qwen2_5_vl"
+
+    def __init__(self, model_dir: str | Path, max_instruction_tokens: int = 128, *, prompt: str = "navila",
+                 image_size: int = 384, max_pixels: int = 313600, tokenizer: Any = None, tower: Any = None) -> None:
+        from finevln.backbones.qwen2_5_vl.modeling import check_model_dir
+
+        self.model_dir = check_model_dir(model_dir)
+        self.max_instruction_tokens = int(max_instruction_tokens)
+        self.prompt = prompt
+        self.side = check_image_size(image_size, max_pixels)
+        self.max_pixels = int(max_pixels)
+        if tokenizer is None:
+            from transformers import AutoTokenizer
+
+            tokenizer = AutoTokenizer.from_pretrained(str(self.model_dir), local_files_only=True)
+        self.tokenizer = tokenizer
+        self.tokenizer_identity = f"qwen2_5_vl-tokenizer@{file_identity(self.model_dir / 'tokenizer.json')}"
+        self.tower = tower
+        self._vision: Any = None
+
+    def text_ids(self, text: str) -> list[int]:
+        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+    def instruction_ids(self, instruction: str) -> list[int]:
+        return list(self.tokenizer(instruction, add_special_tokens=False, truncation=True,
+                                   max_length=self.max_instruction_tokens)["input_ids"])
+
+    def prompt_segments(self) -> dict[str, list[int]]:
+        """Token ids of the fixed text around the frames and instruction."""
+        intro, before_current, before_task, after_task = PROMPTS[self.prompt]
+        return {"intro": self.text_ids(SYSTEM + intro), "before_current": self.text_ids(before_current),
+                "before_task": self.text_ids(before_task), "after_task": self.text_ids(after_task + ASSISTANT)}
+
+    # --- frames ---------------------------------------------------------------------------------
+    def _vision_encoder(self):
+        if self._vision is None:
+            from finevln.backbones.qwen2_5_vl.modeling import load_vision_encoder
+
+            self._vision = load_vision_encoder(self.model_dir)
+        return self._vision
+
+    def pixel_patches(self, rgb: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, H, W, 3) uint8 -> (pixel_values (N * Np, 1176), image_grid_thw (N, 3)) at ``side`` px."""
+        from PIL import Image
+        from transformers import Qwen2VLImageProcessorPil
+
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"frames must be (N, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        images = [Image.fromarray(f).resize((self.side, self.side), Image.BICUBIC) for f in rgb]
+        proc = Qwen2VLImageProcessorPil(min_pixels=MERGE_FACTOR ** 2, max_pixels=self.max_pixels)
+        out = proc(images=images, do_resize=False, return_tensors="pt")
+        return out["pixel_values"], out["image_grid_thw"]
+
+    @torch.no_grad()
+    def frame_features(self, rgb: np.ndarray) -> torch.Tensor:
+        """(N, H, W, 3) uint8 frames -> (N, Np, Df) f_enc patch features, row-major on the patch grid."""
+        if self.tower is not None:
+            return self.tower.encode(np.asarray(rgb))
+        vision = self._vision_encoder()
+        pixels, grid = self.pixel_patches(rgb)
+        return vision_patch_features(vision, pixels, grid)
+
+    @property
+    def semantic_encoder(self) -> Any:
+        return self.tower if self.tower is not None else self._vision_encoder()
+
+
+@torch.no_grad()
+def vision_patch_features(vision: Any, pixels: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Qwen2.5-VL's vision blocks' output (before the merger) for N images of one size, reordered
+    from the tower's window order to row-major (N, gh * gw, D)."""
+    from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import get_vision_window_index
+
+    cfg = vision.config
+    m = cfg.spatial_merge_size
+    device = next(vision.parameters()).device
+    out = vision(pixels.to(device, next(vision.parameters()).dtype), grid_thw=grid.to(device))
+    hidden = out.last_hidden_state  # (N * Np, D) in window order, in units of m*m merge groups
+    window_index, _ = get_vision_window_index(grid, m, cfg.window_size, cfg.patch_size)
+    groups = hidden.view(-1, m * m, hidden.shape[-1])[torch.argsort(window_index.to(device))]
+    n = grid.shape[0]
+    gh, gw = int(grid[0, 1]), int(grid[0, 2])
+    # merge-group order (gh/m, gw/m, m, m) -> row-major (gh, gw)
+    x = groups.view(n, gh // m, gw // m, m, m, -1).permute(0, 1, 3, 2, 4, 5).reshape(n, gh * gw, -1)
+    return x.float()
