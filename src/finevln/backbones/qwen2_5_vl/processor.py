@@ -77,7 +77,7 @@ class QwenVLProcessor:
 
     def __init__(self, model_dir: str | Path, max_instruction_tokens: int = 128, *, prompt: str = "navila",
                  image_size: int = 384, max_pixels: int = 313600, tokenizer: Any = None, tower: Any = None) -> None:
-        from finevln.backbones.qwen2_5_vl.modeling import check_model_dir
+        from finevln.backbones.qwen2_5_vl.loading import check_model_dir
 
         self.model_dir = check_model_dir(model_dir)
         self.max_instruction_tokens = int(max_instruction_tokens)
@@ -109,7 +109,7 @@ class QwenVLProcessor:
     # --- frames ---------------------------------------------------------------------------------
     def _vision_encoder(self):
         if self._vision is None:
-            from finevln.backbones.qwen2_5_vl.modeling import load_vision_encoder
+            from finevln.backbones.qwen2_5_vl.loading import load_vision_encoder
 
             self._vision = load_vision_encoder(self.model_dir)
         return self._vision

@@ -1,0 +1,92 @@
+"""Loading a local Qwen2.5-VL directory (Hugging Face layout) and checking it: files, model type,
+transformers' module layout, attention implementation. Nothing is downloaded."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import torch
+from torch import nn
+
+SUPPORTED_LAYOUT = "model.visual + model.language_model + lm_head (transformers >= 4.52; tested with 5.27.1)"
+WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")
+
+
+def check_model_dir(model_dir: str | Path) -> Path:
+    """The directory must exist and hold config.json, the weights and tokenizer.json; names the
+    first missing file."""
+    if not model_dir:
+        raise ValueError("backbone.qwen.model_dir is empty: set it to a local Qwen2.5-VL directory "
+                         "(Hugging Face layout; nothing is downloaded)")
+    path = Path(model_dir)
+    if not path.is_dir():
+        raise FileNotFoundError(f"backbone.qwen.model_dir={str(path)!r} is not a directory")
+    for name in ("config.json", "tokenizer.json"):
+        if not (path / name).is_file():
+            raise FileNotFoundError(f"{path}: missing {name} (expected a Qwen2.5-VL model directory in the "
+                                    "Hugging Face layout)")
+    if not any((path / n).is_file() for n in WEIGHT_FILES):
+        raise FileNotFoundError(f"{path}: missing model.safetensors (or model.safetensors.index.json and its shards)")
+    raw = json.loads((path / "config.json").read_text())
+    if raw.get("model_type") != "qwen2_5_vl":
+        raise ValueError(f"{path}/config.json: model_type={raw.get('model_type')!r}, expected 'qwen2_5_vl'")
+    return path
+
+
+def check_layout(model: nn.Module) -> None:
+    inner = getattr(model, "model", None)
+    if not (hasattr(inner, "visual") and hasattr(inner, "language_model") and hasattr(model, "lm_head")):
+        import transformers
+
+        raise RuntimeError(f"transformers {transformers.__version__}: Qwen2_5_VLForConditionalGeneration does not "
+                           f"have the module layout {SUPPORTED_LAYOUT}; install transformers >= 4.52")
+
+
+def check_attention(impl: str, custom_mask: bool) -> None:
+    if impl.startswith("flash") and custom_mask:
+        raise ValueError(f"backbone.qwen.attn_implementation={impl!r} ignores custom attention masks, but FINE's "
+                         "token-isolation mask (and padded history frames) need one: use sdpa or eager")
+
+
+def load_model(model_dir: str | Path, attn_implementation: str = "sdpa", dtype: str = "float32") -> nn.Module:
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
+    path = check_model_dir(model_dir)
+    if attn_implementation.startswith("flash") and importlib.util.find_spec("flash_attn") is None:
+        raise ImportError("backbone.qwen.attn_implementation=flash_attention_2 needs the flash-attn package")
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        str(path), local_files_only=True, dtype=getattr(torch, dtype), attn_implementation=attn_implementation)
+    check_layout(model)
+    return model
+
+
+def load_vision_encoder(model_dir: str | Path) -> nn.Module:
+    """The frozen vision encoder f_enc (patch embedding + blocks; its merger belongs to the
+    backbone), read from the model directory's weights only (no language model)."""
+    from safetensors import safe_open
+    from transformers import Qwen2_5_VLConfig
+    from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import Qwen2_5_VisionTransformerPretrainedModel
+
+    path = check_model_dir(model_dir)
+    cfg = Qwen2_5_VLConfig.from_pretrained(str(path), local_files_only=True)
+    vision = Qwen2_5_VisionTransformerPretrainedModel._from_config(cfg.vision_config)
+    if (path / "model.safetensors").is_file():
+        files = [path / "model.safetensors"]
+    else:
+        index = json.loads((path / "model.safetensors.index.json").read_text())["weight_map"]
+        files = sorted({path / f for k, f in index.items() if "visual." in k})
+    state = {}
+    for f in files:
+        with safe_open(str(f), framework="pt") as sf:
+            for k in sf.keys():
+                for prefix in ("model.visual.", "visual."):  # >= 4.52 names, then the 4.51 names
+                    if k.startswith(prefix):
+                        state[k[len(prefix):]] = sf.get_tensor(k)
+    missing, _ = vision.load_state_dict(state, strict=False)
+    if missing:
+        raise RuntimeError(f"{path}: the vision encoder's weights are missing {missing[:3]}")
+    return vision.float().eval().requires_grad_(False)
+
+
