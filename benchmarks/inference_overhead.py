@@ -226,6 +226,38 @@ def qwen_latency(reps, warmup, context_len, text_cfg=QWEN_TEXT, device="cuda", d
     return time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype)
 
 
+# InternNav's context: 8 history + 1 current frame at 384 px (-> 392 px, 28 x 28 patches, 196 merged
+# tokens + vision start/end = 198 tokens per frame) + ~110 prompt / instruction tokens + 4 latent queries.
+QWEN_CONTEXT = 9 * 198 + 110 + 4
+
+
+@torch.no_grad()
+def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, layers: int = 28) -> dict:
+    """ONE Qwen2.5-VL-7B decoder layer (hidden 3584, 28 heads, 4 KV heads, MLP 18944; random
+    float32 weights, CPU) over the context with and without FINE's S + 1 tokens, plus FINE's token
+    initialisers (make_tokens + mask) at H = 3584 with V_t = 196 merged tokens and f_enc = the
+    28 x 28 grid of 1280-wide vision features. The 28-layer estimate:
+    ratio = (L * t_layer(Lc + S + 1) + t_tokens) / (L * t_layer(Lc))."""
+    import transformers
+
+    torch.manual_seed(0)
+    cfg = transformers.Qwen2Config(**{**QWEN_TEXT, "num_hidden_layers": 1, "vocab_size": 16},
+                                   attn_implementation="sdpa")
+    lm = transformers.Qwen2Model(cfg).eval()
+    h, grid, fdim = QWEN_TEXT["hidden_size"], (28, 28), QWEN_VISION["hidden_size"]
+    fine, module = fine_inference(h, h, fdim, grid, 28, "cpu", torch.float32)
+    inputs = fine_inputs(module.cfg, 1, 196, grid, h, fdim, h, "cpu", torch.float32)
+    t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", torch.float32)
+    layer_plain = t["base_ms"]
+    layer_fine = t["fine_ms"] - t["make_tokens_ms"]  # the layer over Lc + n tokens
+    est = (layers * layer_fine + t["make_tokens_ms"]) / (layers * layer_plain)
+    return {"context_tokens": context_len, "fine_tokens": t["fine_tokens"], "layers": layers, "reps": reps,
+            "layer_ms": layer_plain, "layer_with_fine_ms": layer_fine, "make_tokens_ms": t["make_tokens_ms"],
+            "latency_ratio": est,
+            "formula": "(L * t_layer(Lc + S + 1) + t_make_tokens) / (L * t_layer(Lc)), L = 28",
+            "fine_inference_params": module.count_parameters()["inference_total"]}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=100)
@@ -235,6 +267,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--qwen-latency", action="store_true")
     ap.add_argument("--qwen-context", type=int, default=1024)
+    ap.add_argument("--layer-reps", type=int, default=3, help="reps of the 7B-width single-layer timing (CPU)")
+    ap.add_argument("--layer-context", type=int, default=QWEN_CONTEXT, help="context tokens of that layer timing")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     dtype = torch.float32
@@ -251,6 +285,7 @@ def main(argv=None) -> int:
              "share": small_counts["inference_total"] / count(lm), "device": args.device, "threads": args.threads}
     real = [embedded_policy_overhead(max(10, args.reps // 4), args.warmup, name) for name in ("discrete", "continuous")]
     big = qwen_sized_counts([4.0, 2.0, 1.0])
+    layer = qwen_layer_scaled(args.layer_reps, min(args.warmup, 1), args.layer_context)
     if args.qwen_latency:
         big["latency"] = qwen_latency(args.reps, args.warmup, args.qwen_context)
 
@@ -282,6 +317,11 @@ def main(argv=None) -> int:
         q = big["latency"]
         print(f"| (b) 7B-sized LM forward, {q['context_tokens']} tokens, bf16: no FINE / FINE | "
               f"{q['base_ms']:.2f} / {q['fine_ms']:.2f} ms (x{q['ratio']:.3f}) | 90.72 / 95.72 ms |")
+    print(f"| (c) one Qwen2.5-VL-7B decoder layer on CPU, {layer['context_tokens']} context tokens: plain / "
+          f"+ {layer['fine_tokens']} FINE tokens / make_tokens | {layer['layer_ms']:.0f} / {layer['layer_with_fine_ms']:.0f} / "
+          f"{layer['make_tokens_ms']:.1f} ms | - |")
+    print(f"| (c) 28-layer estimate {layer['formula']} | x{layer['latency_ratio']:.4f} | "
+          f"x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
     print("\n| H = 3584, mlp_ratio | slots + OAE | QPool | inference total | share | SGAD | P_imp + target proj |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for row in big["rows"]:
@@ -292,7 +332,7 @@ def main(argv=None) -> int:
           f"({big['vision_params'] / 1e6:.0f}M in the vision tower). Latency (a) is measured on "
           f"{args.device} with {args.threads} thread(s), batch 1, median of {args.reps} interleaved runs.\n")
     print(json.dumps({"benchmark": "inference_overhead", "embedded": small, "embedded_policies": real, "qwen2_5_vl_7b_sized": big,
-                      "paper": PAPER}))
+                      "qwen2_5_vl_7b_layer_scaled": layer, "paper": PAPER}))
     return 0
 
 

@@ -16,10 +16,14 @@ def test_benchmark_smoke(capsys):
     spec = importlib.util.spec_from_file_location("inference_overhead", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert module.main(["--reps", "2", "--warmup", "0", "--context", "16"]) == 0
+    assert module.main(["--reps", "2", "--warmup", "0", "--context", "16", "--layer-reps", "1",
+                        "--layer-context", "32"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0].startswith("## FINE inference overhead")
     result = json.loads(lines[-1])
     assert result["embedded"]["fine_tokens"] == 11
     assert result["embedded"]["fine_inference_total"] < result["embedded"]["fine_training_total"]
     assert 8.0e9 < result["qwen2_5_vl_7b_sized"]["vlm_params"] < 8.6e9  # Qwen2.5-VL-7B is 8.29B
+    layer = result["qwen2_5_vl_7b_layer_scaled"]
+    assert layer["context_tokens"] == 32 and layer["fine_tokens"] == 11 and layer["latency_ratio"] > 0
+    assert "share" in result["qwen2_5_vl_7b_sized"]["rows"][0]

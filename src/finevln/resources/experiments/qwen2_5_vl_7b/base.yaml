@@ -1,0 +1,57 @@
+# Qwen2.5-VL-7B-Instruct as the backbone (docs/qwen2_5_vl.md). For a GPU cluster, not run on this
+# project's machines (no GPU, no weights here). Hyper-parameters: the paper's compiled regime
+# (LM lr 2e-4, vision 5e-6, two epochs, phase 1 = first half, bf16, 8 GPUs) and InternNav's
+# (num_history 8, 384 px -> 392 px = a 28 x 28 patch grid = 196 merged tokens per frame,
+# max_pixels 313600). Context: 8 history + 1 current frame = 9 x 198 = 1782 visual tokens plus
+# ~110 prompt/instruction tokens and the head's tail (~1.9k tokens), then FINE's S + 1 = 11.
+#
+#   torchrun --nproc_per_node 8 -m finevln train experiments/qwen2_5_vl_7b/dualvln_fine.yaml \
+#       backbone.qwen.model_dir=/models/Qwen2.5-VL-7B-Instruct data.root=/data/r2r/interndata
+name: qwen2_5_vl_7b_base
+data:
+  source: store
+  root: data/r2r/interndata
+  split: train
+  val_split: val_seen
+  budget: D100
+backbone:
+  name: qwen2_5_vl_dualvln
+  vlm:
+    history_frames: 8       # InternNav num_history
+    max_instruction_tokens: 128
+  qwen:
+    model_dir: ""           # set on the command line: a local Qwen2.5-VL-7B-Instruct directory
+    expect_hidden_size: 3584
+    attn_implementation: sdpa   # FINE's 4-D mask; flash_attention_2 is refused with FINE
+    dtype: bfloat16
+    gradient_checkpointing: true
+    image_size: 384
+    max_pixels: 313600
+  continuous:               # InternVLA-N1 System 1: 4 latent queries, 3584 -> 768 projector, 32 waypoints
+    num_queries: 4
+    chunk: 32
+    cond_dim: 768
+    width: 384
+    layers: 4
+    heads: 8
+    flow_steps: 10
+  fine_readout_heads: 28
+fine:
+  enabled: true
+  num_slots: 10
+  sgad_width: 256
+  sgad_depth: 2
+# Full fine-tuning of 7B needs sharding (FSDP, train.strategy=fsdp: not built yet, issue 17 item 5);
+# with the DDP trainer as it is, train LoRA adapters: backbone.qwen.lora_rank=64 (pip install peft).
+train:
+  epochs: 2
+  batch_size: 64            # global; 8 per GPU on 8 GPUs
+  lr_lm: 2.0e-4
+  lr_vision: 5.0e-6         # the merger (the vision blocks are the frozen f_enc)
+  lr_fine: 2.0e-4
+  warmup_steps: 200
+  precision: bf16
+  device: cuda
+  grad_clip: 1.0
+  log_every: 10
+  ckpt_every: 1000
