@@ -14,12 +14,17 @@ from finevln.train.datasets.base import random_nav_batch
 from backbone_helpers import tiny_backbone, tiny_fine
 
 
+# the embedded policies (the small VLM); the Qwen2.5-VL entries have their own tests
+# (tests/backbones/test_qwen2_5_vl.py) and every entry runs the contract (tests/contracts)
+EMBEDDED = sorted(n for n in BACKBONES if not n.startswith("qwen2_5_vl"))
+
+
 def policy_for(cfg, dims, fine_cfg=None):
     return build_policy(cfg, fine_cfg, feature_dim=dims.feature_dim, grid_hw=dims.grid_hw, text_dim=dims.text_dim,
                         semantic_dim=dims.semantic_dim, geometric_dim=dims.geometric_dim)
 
 
-@pytest.mark.parametrize("name", sorted(BACKBONES))
+@pytest.mark.parametrize("name", EMBEDDED)
 @pytest.mark.parametrize("lm", ["llama", "qwen2"])
 def test_backbones_satisfy_protocol_and_train(name, lm, dims):
     torch.manual_seed(0)
@@ -51,7 +56,7 @@ def test_context_mask_blocks_padding_and_is_causal():
     assert real_positions(valid).tolist() == [[0, 0, 1, 2], [0, 1, 2, 3]]
 
 
-@pytest.mark.parametrize("name", sorted(BACKBONES))
+@pytest.mark.parametrize("name", EMBEDDED)
 def test_padded_history_frames_do_not_change_h_t(name, dims):
     torch.manual_seed(0)
     backbone = build_backbone(tiny_backbone(name), dims.feature_dim, dims.grid_hw).eval()
@@ -69,7 +74,7 @@ def test_padded_history_frames_do_not_change_h_t(name, dims):
     assert not torch.allclose(before[0], h_t(batch)[0], atol=1e-4)
 
 
-@pytest.mark.parametrize("name", sorted(BACKBONES))
+@pytest.mark.parametrize("name", EMBEDDED)
 def test_fine_attaches_without_changing_the_head_or_the_context(name, dims):
     cfg = tiny_backbone(name)
     torch.manual_seed(0)
