@@ -86,3 +86,43 @@ ENV_CASES = {
 
 def has_module(name: str) -> bool:
     return importlib.util.find_spec(name) is not None
+
+
+def learned_world_model_case(env, episode, tmp_path) -> dict:
+    """A learned world model quickly fitted (40 Adam steps of a narrow network) to 40 frames of
+    random actions in the case's own env, saved and loaded through its safetensors checkpoint:
+    ``build_world_model("learned", env, **options)`` options."""
+    from finevln.core.actions import NUM_ACTIONS
+    from finevln.worldmodels.learned.checkpoint import action_space, save_model
+    from finevln.worldmodels.learned.model import NextFrameNet, WorldModelNetConfig
+    from finevln.worldmodels.learned.train import Clips, make_batch, unrolled_loss, windows
+
+    rng = np.random.default_rng(0)
+    frames, actions = [env.reset(episode).rgb.copy()], []
+    for _ in range(40):
+        a = int(rng.choice([1, 1, 2, 3]))
+        actions.append(a)
+        frames.append(env.step(a).rgb.copy())
+    actions.append(0)
+    rgb = np.stack(frames)
+    clips = Clips(rgb, np.asarray(actions, np.int64), np.zeros(len(rgb), np.int64), np.zeros(1, np.int64), ["c0"])
+    torch.manual_seed(0)
+    net = NextFrameNet(WorldModelNetConfig(image_hw=tuple(rgb.shape[1:3]), channels=(8, 16, 16, 16), action_dim=8))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    rows = windows(clips, 2)
+    for step in range(40):
+        batch = make_batch(clips, rng.choice(rows, 8), net.cfg.context, 2, NUM_ACTIONS)
+        loss = unrolled_loss(net, *batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = tmp_path / "world_model"
+    save_model(out, net, {"budget": "contract", "split": "train", "action_space": action_space()})
+    return {"checkpoint": str(out)}
+
+
+# world model name -> build options for build_world_model(name, env, **options): (env, episode, tmp_path) -> dict
+WORLD_MODEL_CASES = {
+    "simulator": lambda env, episode, tmp_path: {},
+    "learned": learned_world_model_case,
+}

@@ -121,7 +121,7 @@ def test_config_and_table_errors():
     from finevln.prepare.pipeline import PrepareConfig
 
     assert PrepareConfig(world_model="none").world_model == "none"  # no world model: cross-episode negatives only
-    with pytest.raises(ConfigError, match="known: simulator, none"):
+    with pytest.raises(ConfigError, match="known: learned, simulator, none"):
         PrepareConfig(world_model="nanowm")
     with pytest.raises(TypeError, match="NavEnv with reset"):
         SimulatorWorldModel(object())

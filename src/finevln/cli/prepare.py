@@ -33,7 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector-model", help="local Grounding DINO folder")
     parser.add_argument("--geometry", help="geometry teacher: depth | vggt (default depth)")
     parser.add_argument("--vggt-checkpoint", help="local VGGT checkpoint for --geometry vggt")
-    parser.add_argument("--world-model", help="counterfactual world model: simulator | none (default simulator)")
+    parser.add_argument("--world-model", help="counterfactual world model: simulator | learned | none (default simulator)")
+    parser.add_argument("--world-model-path", help="folder of a learned world model (finevln train-world-model --out), "
+                                                   "for --world-model learned")
     parser.add_argument("--vision-tower", help="pretrained vision tower folder (default DATA/vision_tower)")
     parser.add_argument("--max-slots", type=positive_int, help="slots stored per step, >= 1 (default 18)")
     parser.add_argument("--shard", help="i/N: prepare the i-th of N blocks of episodes")
@@ -68,6 +70,7 @@ def build_config(args: argparse.Namespace):
         "parser.name": args.parser, "parser.url": args.llm_url, "parser.model": args.llm_model,
         "detector.name": args.detector, "detector.model_path": args.detector_model, "geometry.name": args.geometry,
         "geometry.checkpoint": args.vggt_checkpoint, "world_model": args.world_model,
+        "world_model_path": args.world_model_path,
         "vision_tower": args.vision_tower, "targets.max_slots": args.max_slots,
     }
     overrides = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]

@@ -10,7 +10,9 @@ them are flipped. As the paper has it, t_div = t + H - k + 1 (t + n - f + 1 here
 frames ``t~ > max(t, t_div)`` are kept (``finevln.core.regions.post_divergence_frames``, the
 one rule): frame t+10 at H = 10, k = 2, so ``K = 1``. (An earlier version also kept t+9, the
 first frame produced by a flipped action; its landmark features were near-duplicates of the
-positive, cosine 0.88-0.92 in standardised f_enc space.) A kept frame that
+positive, cosine 0.88-0.92 in standardised f_enc space.) A rollout whose frames are not
+finite (``NonFiniteRollout`` from a diverged learned model) is skipped and counted
+(``non_finite_rollout``); nothing of it is written. A kept frame that
 is bit-identical to the demonstrated frame of the same index (a flipped action that changed
 nothing, e.g. a blocked move) is dropped as a near-duplicate and counted.
 
@@ -37,7 +39,7 @@ from finevln.core.config import ConfigError
 from finevln.core.regions import post_divergence_frames
 from finevln.core.episodes import Episode
 from finevln.core.actions import Action
-from finevln.worldmodels.base import Rollout, RolloutContext, WorldModel
+from finevln.worldmodels.base import NonFiniteRollout, Rollout, RolloutContext, WorldModel
 
 CF_REASONS = (
     "rollouts",
@@ -46,6 +48,7 @@ CF_REASONS = (
     "no_future_actions",
     "identical_to_demonstration",
     "not_detected",
+    "non_finite_rollout",
 )
 
 
@@ -165,7 +168,15 @@ def episode_counterfactual_frames(
             past_actions=np.asarray(demo_actions[:t], np.int64),
             context_frames=demo_rgb[max(0, t - context_len + 1) : t + 1] if demo_rgb is not None else None,
         )
-        roll = world_model.rollout(context, actions, keep_from)
+        try:
+            roll = world_model.rollout(context, actions, keep_from)
+        except NonFiniteRollout:  # a learned model that diverged: skipped and counted, never written
+            counts["non_finite_rollout"] += 1
+            continue
+        rgb = np.asarray(roll.rgb)
+        if rgb.dtype != np.uint8 and not np.isfinite(rgb).all():
+            counts["non_finite_rollout"] += 1
+            continue
         counts["rollouts"] += 1
         boxes, visible = redetect(roll, phrases[j], entity_ids[j])
         patch = patches_of(np.asarray(boxes))  # (n, Np)

@@ -356,6 +356,108 @@ class GroundingDinoDetector:
         return results
 
 
+# ---------------------------------------------------------------------------------------
+# The frozen vision tower's per-patch semantic classes (generated frames, embedded benchmark)
+
+
+def category_of_phrase(phrase: str, class_names: Sequence[str]) -> int | None:
+    """The semantic class a landmark phrase names, by head noun against each category's
+    display name ("the red box" -> box, "office chair" -> office_chair); None if none does."""
+    from finevln.datasets.scenes import CATEGORIES
+
+    head = head_noun(phrase)
+    for k, name in enumerate(class_names):
+        display = CATEGORIES.get(name, {}).get("name", name.replace("_", " ")).replace("{color}", "").strip()
+        if head and head == head_noun(display):
+            return k
+    return None
+
+
+class TowerSemanticDetector:
+    """Boxes from the frozen vision tower's per-patch semantic classes, which it was
+    pretrained to predict (``finevln.encoders.vision.pretrain``): the landmark's box is the
+    pixel extent of the largest 4-connected group of patches whose most likely class is the
+    phrase's category, at least ``min_patches`` of them. For frames without simulator state,
+    a learned world model's rollouts on the embedded benchmark. Colour and other modifiers
+    are not told apart (a red box and a blue box are both "box"); Grounding DINO does that
+    on real data."""
+
+    name = "tower_semantic"
+
+    def __init__(self, tower, class_names: Sequence[str], min_patches: int = 1, min_prob: float = 0.0) -> None:
+        if len(class_names) != int(tower.semantic_head.out_features):
+            raise ValueError(f"the vision tower predicts {tower.semantic_head.out_features} classes, "
+                             f"{len(class_names)} class names given")
+        self.tower, self.class_names = tower, tuple(class_names)
+        self.min_patches, self.min_prob = int(min_patches), float(min_prob)
+
+    @property
+    def identity(self) -> str:
+        return f"tower-semantic-v1@{getattr(self.tower, 'identity', '?')}-min{self.min_patches}-p{self.min_prob:g}"
+
+    def patch_classes(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(class (N, g, g) int, probability (N, g, g)) of uint8 frames (N, H, W, 3)."""
+        import torch
+
+        with torch.no_grad():
+            feats = self.tower.encode(rgb)
+            logits, _ = self.tower.heads(feats.to(next(self.tower.parameters()).device))
+            prob, cls = logits.float().softmax(-1).max(-1)
+        g = self.tower.grid_hw
+        return cls.cpu().numpy().reshape(-1, *g), prob.cpu().numpy().reshape(-1, *g)
+
+    def detect(self, frame: DetectionFrame, phrases: Sequence[str]) -> list[Box | None]:
+        return self.detect_batch([frame], phrases)[0]
+
+    def detect_batch(self, frames: Sequence[DetectionFrame], phrases: Sequence[str]) -> list[list[Box | None]]:
+        if not frames:
+            return []
+        for f in frames:
+            if f.rgb is None or np.asarray(f.rgb).ndim != 3 or np.asarray(f.rgb).shape[-1] != 3:
+                raise ValueError(f"{f.source}: the tower-semantic detector needs an (H, W, 3) uint8 RGB image")
+        rgb = np.stack([np.asarray(f.rgb, np.uint8) for f in frames])
+        classes, probs = self.patch_classes(rgb)
+        h, w = rgb.shape[1:3]
+        gh, gw = classes.shape[1:]
+        wanted = [category_of_phrase(p, self.class_names) for p in phrases]
+        out = []
+        for cls, prob in zip(classes, probs):
+            row: list[Box | None] = []
+            for k in wanted:
+                hit = (cls == k) & (prob >= self.min_prob) if k is not None else np.zeros_like(cls, bool)
+                comp = _largest_component(hit)
+                if comp is None or len(comp) < self.min_patches:
+                    row.append(None)
+                    continue
+                ys, xs = comp[:, 0], comp[:, 1]
+                row.append(Box(xs.min() * w / gw, ys.min() * h / gh, (xs.max() + 1) * w / gw, (ys.max() + 1) * h / gh,
+                               score=float(prob[ys, xs].mean()), sources=(int(k),)))
+            out.append(row)
+        return out
+
+
+def _largest_component(mask: np.ndarray) -> np.ndarray | None:
+    """Cells (n, 2) of the largest 4-connected True region of a small grid; None if empty."""
+    seen = np.zeros_like(mask, bool)
+    best = None
+    for y0, x0 in zip(*np.nonzero(mask)):
+        if seen[y0, x0]:
+            continue
+        stack, cells = [(y0, x0)], []
+        seen[y0, x0] = True
+        while stack:
+            y, x = stack.pop()
+            cells.append((y, x))
+            for dy, dx in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                ny, nx = y + dy, x + dx
+                if 0 <= ny < mask.shape[0] and 0 <= nx < mask.shape[1] and mask[ny, nx] and not seen[ny, nx]:
+                    seen[ny, nx] = True
+                    stack.append((ny, nx))
+        if best is None or len(cells) > len(best):
+            best = cells
+    return None if best is None else np.asarray(best)
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     name: str = "simulator"

@@ -26,7 +26,7 @@ import numpy as np
 from finevln.backbones import PROCESSORS
 from finevln.core.config import ConfigError, config_hash, to_dict
 from finevln.prepare.counterfactuals import CounterfactualConfig, Redetector, episode_counterfactual_frames
-from finevln.worldmodels import WORLD_MODELS, WorldModel, build_world_model
+from finevln.worldmodels import WORLD_MODELS, SimulatorWorldModel, WorldModel, build_world_model
 from finevln.prepare.detection import DetectorConfig
 from finevln.core.episodes import Demonstration, Episode
 from finevln.prepare.geometry import GeometryTeacherConfig
@@ -44,6 +44,12 @@ class PrepareConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)  # simulator | grounding_dino
     geometry: GeometryTeacherConfig = field(default_factory=GeometryTeacherConfig)  # depth | vggt
     world_model: str = "simulator"  # a key of finevln.worldmodels.WORLD_MODELS, or "none"
+    # world_model=learned: the folder `finevln train-world-model` wrote (trained on the budget it serves)
+    world_model_path: str | None = None
+    # the detector run on rollout frames: "auto" = the episode's detector when the world model gives
+    # instance boxes (the simulator) or the detector reads RGB (grounding_dino), else the vision
+    # tower's per-patch semantic classes ("tower_semantic"); "same" = always the episode's detector
+    rollout_detector: str = "auto"
     vision_tower: str | None = None  # f_enc: pretrained tower folder; None: <data>/vision_tower
     max_instruction_tokens: int = 128
     teacher_batch_size: int = 64
@@ -57,6 +63,13 @@ class PrepareConfig:
         if self.world_model != "none" and self.world_model not in WORLD_MODELS:
             raise ConfigError(f"prepare.world_model={self.world_model!r} is unknown; known: "
                               f"{', '.join(sorted(WORLD_MODELS))}, none")
+        if self.rollout_detector not in ("auto", "same", "tower_semantic"):
+            raise ConfigError(f"prepare.rollout_detector={self.rollout_detector!r} is unknown; known: auto, same, "
+                              "tower_semantic")
+        if self.world_model == "learned" and not self.world_model_path:
+            raise ConfigError("prepare.world_model=learned needs prepare.world_model_path (--world-model-path): the "
+                              "folder `finevln train-world-model --data DATA --budget D70 --out DIR` wrote, trained "
+                              "on the budget the store serves")
         if self.max_instruction_tokens < 2:
             raise ConfigError(f"prepare.max_instruction_tokens must be >= 2, got {self.max_instruction_tokens}")
         if self.teacher_batch_size < 1:
@@ -83,6 +96,7 @@ class Components:
     text_encoder: Any  # finevln.encoders.text.TextEncoder (c_j)
     processor: Any  # the backbone's processor (finevln.backbones.base.Processor): instruction ids
     world_model: WorldModel | None = None
+    rollout_detector: Any = None  # the detector on rollout frames; None = ``detector``
     identities: dict[str, str] = field(default_factory=dict)
     recoverable: tuple[type[BaseException], ...] = (ValueError, OSError, KeyError, IndexError)
 
@@ -138,14 +152,50 @@ def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any =
 
         return make_env(data_root, width=hw[1], height=hw[0])
 
-    world_model = build_world_model(config.world_model, env, env_factory=make) if config.world_model != "none" else None
+    options = {"checkpoint": config.world_model_path} if config.world_model == "learned" else {}
+    world_model = (build_world_model(config.world_model, env, env_factory=make, **options)
+                   if config.world_model != "none" else None)
+    if world_model is not None and hasattr(world_model, "image_hw"):  # a learned model: refuse another resolution
+        check_world_model_resolution(world_model, data_root)
+    detector = build_detector(config.detector)
+    rollout_detector = pick_rollout_detector(config, detector, world_model, tower)
     processor = PROCESSORS[config.processor](config.max_instruction_tokens, tower=tower)
+    identities = {"parser": f"{parser.name}@{parser.version}", "tokenizer": processor.tokenizer_identity}
+    if rollout_detector is not None:
+        identities["rollout_detector"] = rollout_detector.identity
     return Components(
-        parse=parse_with(parser), detector=build_detector(config.detector), semantic=semantic,
+        parse=parse_with(parser), detector=detector, semantic=semantic,
         geometry=build_geometry_teacher(config.geometry), text_encoder=_minilm(),
-        processor=processor, world_model=world_model,
-        identities={"parser": f"{parser.name}@{parser.version}", "tokenizer": processor.tokenizer_identity},
+        processor=processor, world_model=world_model, rollout_detector=rollout_detector, identities=identities,
     )
+
+
+def check_world_model_resolution(world_model: Any, data_root: str | Path) -> None:
+    """A learned world model trained for another resolution than the data's is refused
+    (naming the fields) before any episode is prepared."""
+    import json
+
+    from finevln.worldmodels.learned.checkpoint import check_compatible
+
+    info = Path(data_root) / "dataset.json"
+    res = json.loads(info.read_text()).get("resolution") if info.is_file() else None
+    if res:  # [width, height]
+        check_compatible(dict(world_model.meta, image_hw=list(world_model.image_hw)), (int(res[1]), int(res[0])),
+                         getattr(world_model, "source", "world model"))
+
+
+def pick_rollout_detector(config: PrepareConfig, detector: Any, world_model: Any, tower: Any) -> Any:
+    """The detector of the landmark on rollout frames (``prepare.rollout_detector``); None = the
+    episode's own detector."""
+    from finevln.envs.miniworld.views import SEMANTIC_CLASSES
+    from finevln.prepare.detection import TowerSemanticDetector
+
+    if world_model is None or config.rollout_detector == "same":
+        return None
+    boxes = isinstance(world_model, SimulatorWorldModel)
+    if config.rollout_detector == "auto" and (boxes or getattr(detector, "name", "") != "simulator"):
+        return None
+    return TowerSemanticDetector(tower, SEMANTIC_CLASSES)
 
 
 @dataclass
@@ -285,7 +335,7 @@ def prepare_episode(demo: Demonstration, comps: Components, config: PrepareConfi
     if comps.world_model is not None and phrases:
         ecf = episode_counterfactual_frames(
             demo.actions, rgb, episode, tg.implicit_slot, tg.positive_frame, phrases, entity_ids,
-            comps.world_model, detector_redetect(comps.detector, demo),
+            comps.world_model, detector_redetect(comps.rollout_detector or comps.detector, demo),
             lambda b: box_patches(b, image_hw, tc.grid_hw, tc.min_patch_coverage), config.counterfactual)
         pooled = pool_patches(encode_frames(comps.semantic, ecf.frames, config.teacher_batch_size), ecf.patch_mask)
         ok = ecf.slot_index >= 0
@@ -316,8 +366,10 @@ def prepare_episode(demo: Demonstration, comps: Components, config: PrepareConfi
 
 
 # Settings that change how the work is done but not its result: left out of the config hash,
-# so that resuming with another batch size, device, timeout or cache path is allowed.
-OPERATIONAL = {"teacher_batch_size": None, "parser": ("cache", "timeout_s", "retries", "backoff_s", "api_key_env",
+# so that resuming with another batch size, device, timeout or cache path is allowed. (The
+# world model's folder and the rollout detector choice are represented by their identities,
+# which are hashed: the weights' SHA-256 and the detector used on rollout frames.)
+OPERATIONAL = {"teacher_batch_size": None, "world_model_path": None, "rollout_detector": None, "parser": ("cache", "timeout_s", "retries", "backoff_s", "api_key_env",
                "on_failure"), "detector": ("device", "batch_size"), "geometry": ("device", "batch_size")}
 
 

@@ -39,6 +39,11 @@ class Rollout:
     entity_ids: np.ndarray | None = None  # (E,)
 
 
+class NonFiniteRollout(ValueError):
+    """A rollout whose generated frames are not finite (a learned model that diverged): the
+    anchor is skipped and counted (``non_finite_rollout``), and nothing of it is written."""
+
+
 @runtime_checkable
 class WorldModel(Protocol):
     """An action-conditioned rollout model: the simulator, or a learned video model."""
