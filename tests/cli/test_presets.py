@@ -35,7 +35,7 @@ def test_each_readme_preset_parses(command):
     assert args.preset in PRESETS
 
 
-@pytest.mark.parametrize("name", ["generate", "demo", "reproduce"])
+@pytest.mark.parametrize("name", ["generate", "demo", "reproduce", "train-world-model"])
 def test_every_command_offers_the_one_table(name):
     parser = command_parser(name)
     action = next(a for a in parser._actions if "--preset" in a.option_strings)

@@ -17,13 +17,14 @@ HELP = __doc__
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from finevln.worldmodels.learned.train import PRESETS
+    from finevln.envs.miniworld.generate import DEFAULT_PRESET, PRESETS
 
     parser.add_argument("--data", required=True, help="data directory written by finevln generate (its train split)")
     parser.add_argument("--budget", default="D100", help="demonstration budget it serves: D30 | D70 | D100 (default D100)")
     parser.add_argument("--out", help="output folder (default DATA/world_model_<BUDGET>)")
-    parser.add_argument("--preset", choices=list(PRESETS), default="embedded",
-                        help="starting values (embedded: the default network; tiny: a seconds-long smoke run)")
+    parser.add_argument("--preset", choices=list(PRESETS), default=DEFAULT_PRESET,
+                        help="the data preset it is for (finevln generate --preset): embedded and one_room the "
+                             "default network; tiny a narrow one-epoch smoke run")
     parser.add_argument("--epochs", type=positive_int, help=">= 1 (default 4)")
     parser.add_argument("--batch-size", type=positive_int, help=">= 1 (default 16)")
     parser.add_argument("--lr", type=positive_float, help="> 0 (default 2e-3)")
@@ -39,7 +40,7 @@ def build_config(args: argparse.Namespace):
     from finevln.core.config import apply_overrides, from_dict
     from finevln.worldmodels.learned.train import PRESETS, WorldModelTrainConfig, data_image_hw
 
-    data = json.loads(json.dumps(PRESETS[args.preset]))
+    data = json.loads(json.dumps(PRESETS.get(args.preset, {})))
     hw = data_image_hw(args.data)
     if hw is not None:
         data.setdefault("net", {})["image_hw"] = list(hw)

@@ -385,8 +385,8 @@ class TowerSemanticDetector:
     name = "tower_semantic"
 
     def __init__(self, tower, class_names: Sequence[str], min_patches: int = 1, min_prob: float = 0.0) -> None:
-        if len(class_names) != int(tower.semantic_head.out_features):
-            raise ValueError(f"the vision tower predicts {tower.semantic_head.out_features} classes, "
+        if len(class_names) > int(tower.semantic_head.out_features):
+            raise ValueError(f"the vision tower predicts {tower.semantic_head.out_features} classes, fewer than the "
                              f"{len(class_names)} class names given")
         self.tower, self.class_names = tower, tuple(class_names)
         self.min_patches, self.min_prob = int(min_patches), float(min_prob)

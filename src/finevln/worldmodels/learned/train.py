@@ -259,7 +259,7 @@ def data_image_hw(data_root: str | Path) -> tuple[int, int] | None:
     return (int(res[1]), int(res[0])) if res else None
 
 
-# Starting values per data preset (the names of ``finevln generate --preset``): the default
+# Starting values per data preset (names of ``finevln generate --preset``; others: the defaults): the default
 # network for the embedded benchmark; a narrow one-epoch run for the seconds-long tiny data.
 PRESETS: dict[str, dict[str, Any]] = {
     "embedded": {},
