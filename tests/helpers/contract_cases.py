@@ -107,7 +107,7 @@ def learned_world_model_case(env, episode, tmp_path) -> dict:
     rgb = np.stack(frames)
     clips = Clips(rgb, np.asarray(actions, np.int64), np.zeros(len(rgb), np.int64), np.zeros(1, np.int64), ["c0"])
     torch.manual_seed(0)
-    net = NextFrameNet(WorldModelNetConfig(image_hw=tuple(rgb.shape[1:3]), channels=(8, 16, 16, 16), action_dim=8))
+    net = NextFrameNet(WorldModelNetConfig(image_hw=tuple(rgb.shape[1:3]), channels=(8, 16, 16), action_dim=8))
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     rows = windows(clips, 2)
     for step in range(40):

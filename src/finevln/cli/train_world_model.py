@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=positive_int, help=">= 1 (default 4)")
     parser.add_argument("--batch-size", type=positive_int, help=">= 1 (default 16)")
     parser.add_argument("--lr", type=positive_float, help="> 0 (default 2e-3)")
-    parser.add_argument("--unroll", type=positive_int, help="steps the loss unrolls on its own predictions (default 3)")
+    parser.add_argument("--unroll", type=positive_int, help="steps the loss unrolls on its own predictions (default 2)")
+    parser.add_argument("--samples-per-epoch", type=count, help="windows drawn per epoch (0 = all, the default)")
     parser.add_argument("--max-episodes", type=count, help="train on the first N episodes of the budget (0 = all)")
     parser.add_argument("--seed", type=count, help=">= 0")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -45,7 +46,7 @@ def build_config(args: argparse.Namespace):
     if hw is not None:
         data.setdefault("net", {})["image_hw"] = list(hw)
     flags = {"budget": args.budget, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
-             "unroll": args.unroll, "max_episodes": args.max_episodes, "seed": args.seed}
+             "unroll": args.unroll, "samples_per_epoch": args.samples_per_epoch, "max_episodes": args.max_episodes, "seed": args.seed}
     data = apply_overrides(data, [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None] + list(args.set))
     return from_dict(WorldModelTrainConfig, data, "world_model")
 

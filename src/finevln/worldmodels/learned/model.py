@@ -6,7 +6,7 @@ gives the H-step counterfactual rollouts of FINE.
 
 Architecture (small enough to train on 2 CPU cores in minutes):
 
-* The context frames are downsampled by ``work_scale`` (96 -> 48 at the default) and run
+* The context frames are downsampled by ``work_scale`` (96 -> 24 at the default) and run
   through a U-Net (stride-2 conv encoder, conv decoder with skips) whose every level is
   FiLM-conditioned on a learned embedding of the action (and of the previous action, which
   disambiguates the short history).
@@ -34,8 +34,8 @@ class WorldModelNetConfig:
     image_hw: tuple[int, int] = (96, 96)  # the policy's frames (the embedded default)
     num_actions: int = 4  # VLN-CE discrete: STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
     context: int = 2  # frames of history, o_{t-c+1} .. o_t
-    work_scale: int = 2  # the U-Net runs at image_hw / work_scale
-    channels: tuple[int, ...] = (24, 48, 64, 96)  # per U-Net level (level 0 at the working resolution)
+    work_scale: int = 4  # the U-Net runs at image_hw / work_scale (24 x 24 for 96 x 96 frames)
+    channels: tuple[int, ...] = (24, 48, 64)  # per U-Net level (level 0 at the working resolution)
     action_dim: int = 32
     max_flow: float = 0.5  # flow bound, a fraction of the image side (tanh)
 
@@ -49,6 +49,10 @@ class WorldModelNetConfig:
                               f"2^(levels - 1) = {div}")
 
 
+def _groups(c: int) -> int:
+    return next(g for g in (8, 4, 2, 1) if c % g == 0)
+
+
 class FiLMBlock(nn.Module):
     """conv -> GroupNorm -> FiLM(action) -> GELU, twice."""
 
@@ -56,7 +60,7 @@ class FiLMBlock(nn.Module):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, cout, 3, stride=stride, padding=1)
         self.conv2 = nn.Conv2d(cout, cout, 3, padding=1)
-        self.norm1, self.norm2 = nn.GroupNorm(min(8, cout), cout), nn.GroupNorm(min(8, cout), cout)
+        self.norm1, self.norm2 = nn.GroupNorm(_groups(cout), cout), nn.GroupNorm(_groups(cout), cout)
         self.film = nn.Linear(cond, 4 * cout)
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)

@@ -43,7 +43,9 @@ class WorldModelTrainConfig:
     batch_size: int = 16
     lr: float = 2e-3
     weight_decay: float = 0.0
-    unroll: int = 3  # steps the loss unrolls on the model's own predictions
+    unroll: int = 2  # steps the loss unrolls on the model's own predictions
+    # windows drawn (seeded, without replacement) per epoch; 0 = every window of the budget
+    samples_per_epoch: int = 0
     seed: int = 0
     save_every: int = 100  # optimizer steps between resumable checkpoints
     max_episodes: int = 0  # 0 = every episode of the budget (a smaller number: quick runs)
@@ -53,8 +55,8 @@ class WorldModelTrainConfig:
         for name in ("epochs", "batch_size", "unroll", "save_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"world_model.{name} must be >= 1, got {getattr(self, name)}")
-        if self.lr <= 0 or self.max_episodes < 0:
-            raise ConfigError("world_model.lr must be > 0 and world_model.max_episodes >= 0")
+        if self.lr <= 0 or self.max_episodes < 0 or self.samples_per_epoch < 0:
+            raise ConfigError("world_model.lr must be > 0, max_episodes and samples_per_epoch >= 0")
 
 
 @dataclass
@@ -186,7 +188,8 @@ def train_world_model(data_root: str | Path, out: str | Path, cfg: WorldModelTra
     net = NextFrameNet(cfg.net)
     params = list(net.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    per_epoch = -(-len(rows) // cfg.batch_size)
+    epoch_size = min(len(rows), cfg.samples_per_epoch) if cfg.samples_per_epoch else len(rows)
+    per_epoch = -(-epoch_size // cfg.batch_size)
     total = per_epoch * cfg.epochs
     step, history, epoch_seconds = 0, [], []
     state_json = out / STATE_META
@@ -204,7 +207,7 @@ def train_world_model(data_root: str | Path, out: str | Path, cfg: WorldModelTra
     base_meta = {"budget": cfg.budget, "split": "train", "episodes": len(episodes),
                  "episode_hash": config_hash(sorted(episodes)), "data_root": str(Path(data_root).resolve()),
                  "train": to_dict(cfg), "run_hash": run_hash, "action_space": action_space(),
-                 "windows": int(len(rows))}
+                 "windows": int(len(rows)), "samples_per_epoch": int(epoch_size)}
 
     def save(finished: bool) -> dict[str, Any]:
         meta = save_model(out, net, dict(base_meta, steps=step, finished=finished, history=history,
@@ -219,7 +222,7 @@ def train_world_model(data_root: str | Path, out: str | Path, cfg: WorldModelTra
     net.train()
     while step < total:
         epoch, batch_i = divmod(step, per_epoch)
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(rows)
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(rows)[:epoch_size]
         t0, losses = time.perf_counter(), []
         for b in range(batch_i, per_epoch):
             sel = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
@@ -265,5 +268,5 @@ PRESETS: dict[str, dict[str, Any]] = {
     "embedded": {},
     "one_room": {},
     "tiny": {"epochs": 1, "batch_size": 8, "unroll": 2, "save_every": 20,
-             "net": {"channels": [8, 16, 16, 24], "action_dim": 16}},
+             "net": {"channels": [8, 16, 16], "action_dim": 16}},
 }
