@@ -139,7 +139,7 @@ def main() -> None:
             fc["learned"].append(feature_cosine(tower, gen, truth))
             fc["copy"].append(feature_cosine(tower, copy, truth))
             if len(shown) < 4 and t == args.stride * 2 and ei % 3 == 0:
-                shown.append((f"{ep.episode_id}\nt={t}", np.concatenate([rgb[t][None], truth]),
+                shown.append((f"{ep.episode_id.split('-')[-1]}, t={t}", np.concatenate([rgb[t][None], truth]),
                                np.concatenate([rgb[t][None], gen])))
     env.close()
     per_step = {k: np.stack(v).mean(0) for k, v in ps.items()}
