@@ -60,8 +60,8 @@ def start_server(tiny_export):
 
     started = []
 
-    def start(token=None, max_body_bytes=None, **service_kwargs):
-        service = PolicyService(tiny_export[2], **service_kwargs)
+    def start(token=None, max_body_bytes=None, export=None, **service_kwargs):
+        service = PolicyService(export or tiny_export[2], **service_kwargs)
         kw = {"token": token}
         if max_body_bytes:
             kw["max_body_bytes"] = max_body_bytes
