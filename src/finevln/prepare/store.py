@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from finevln.core.io import atomic_write_bytes, atomic_write_json, read_json
+from finevln.core.io import atomic_write_bytes, atomic_write_json, read_json, sha256_file
 
 FORMAT = "finevln-prepared-store"
 FORMAT_VERSION = 1
@@ -84,14 +84,6 @@ def chunk_stem(episode_id: str) -> str:
     if safe != str(episode_id) or not safe or safe.startswith("."):
         safe = f"{safe.lstrip('.')}-{hashlib.sha1(str(episode_id).encode()).hexdigest()[:10]}"
     return safe
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def encode_chunk(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> bytes:

@@ -9,13 +9,13 @@ model's ``identity`` in the prepared store's manifest)."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from finevln.core.io import sha256_file
 from finevln.core.actions import FORWARD_STEP_M, NUM_ACTIONS, TURN_STEP_DEG, Action
 from finevln.core.config import from_dict, to_dict
 from finevln.worldmodels.learned.model import NextFrameNet, WorldModelNetConfig
@@ -29,14 +29,6 @@ def action_space() -> dict[str, Any]:
     """The discrete action set the demonstrations use (VLN-CE's)."""
     return {"num_actions": NUM_ACTIONS, "names": [a.name for a in Action], "forward_step_m": FORWARD_STEP_M,
             "turn_step_deg": TURN_STEP_DEG}
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def check_compatible(meta: dict[str, Any], image_hw: tuple[int, int] | None, source: str,

@@ -28,8 +28,7 @@ import torch
 from torch.nn import functional as F
 
 from finevln.core.config import ConfigError, config_hash, to_dict
-from finevln.worldmodels.learned.checkpoint import (META, action_space, frames_to_tensor, read_meta, save_model,
-                                                   sha256_file)
+from finevln.worldmodels.learned.checkpoint import META, action_space, frames_to_tensor, read_meta, save_model
 from finevln.worldmodels.learned.model import NextFrameNet, WorldModelNetConfig
 
 STATE_WEIGHTS = "train_state.safetensors"
