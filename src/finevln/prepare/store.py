@@ -260,8 +260,9 @@ def negative_similarity(chunks: list[Path]) -> dict[str, dict[str, float | int]]
         with safe_open(str(path), framework="np") as f:
             ok = f.get_tensor("positive_frame") >= 0
             cf_ok = f.get_tensor("counterfactual_valid") & ok[:, None]
-            positives.append(f.get_tensor("positive").astype(np.float64)[ok])
-            cfs.append((f.get_tensor("positive").astype(np.float64), f.get_tensor("counterfactual").astype(np.float64), cf_ok))
+            positive = f.get_tensor("positive").astype(np.float64)  # read once, used for both kinds
+            positives.append(positive[ok])
+            cfs.append((positive, f.get_tensor("counterfactual").astype(np.float64), cf_ok))
     every = np.concatenate(positives) if positives else np.zeros((0, 1))
     if len(every) < 2:
         return {"counterfactual": {"n": 0}, "cross_episode": {"n": 0}}
