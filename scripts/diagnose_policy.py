@@ -18,6 +18,9 @@ Prints Markdown, then one JSON line:
    instruction with its landmark parse, the current view, or the frame history): accuracy, the
    expert action's NLL, and the share of frames whose greedy action does not change. A policy
    whose actions survive a swapped instruction does not read it.
+6. with ``--probe``: a linear probe of grounding on the policy's head-query state (the
+   grounding questions of ``finevln.grounding``; fitted on training-house questions, scored on
+   val_unseen-house views), per question type next to the majority answer.
 """
 
 from __future__ import annotations
@@ -116,6 +119,8 @@ def main() -> int:
     ap.add_argument("run", help="run directory (discrete policy) or checkpoint directory")
     ap.add_argument("--samples", type=int, default=1500, help="frames per split for the confusion matrix")
     ap.add_argument("--eval-dir", help="closed-loop results (default: RUN/eval_val_unseen)")
+    ap.add_argument("--floor-split", default="val_unseen", help="split of the closed-loop results (for the stop-at-start NE)")
+    ap.add_argument("--probe", action="store_true", help="also fit the linear grounding probe on the query state")
     args = ap.parse_args()
 
     import torch
@@ -171,7 +176,7 @@ def main() -> int:
     eval_dir = Path(args.eval_dir) if args.eval_dir else Path(args.run) / "eval_val_unseen"
     rows = load_results(eval_dir) if eval_dir.is_dir() else []
     if rows:
-        floor = stop_at_start_ne(Path(cfg.data.root), "val_unseen")
+        floor = stop_at_start_ne(Path(cfg.data.root), args.floor_split)
         ne = sum(r["NE"] for r in rows) / len(rows)
         ne0 = sum(floor[r["episode_id"]] for r in rows if r["episode_id"] in floor) / len(rows)
         stopped = sum(bool(r["called_stop"]) for r in rows)
@@ -182,6 +187,23 @@ def main() -> int:
               f"OS {100 * sum(r['OS'] for r in rows) / len(rows):.1f}\n")
         out["closed_loop"] = {"episodes": len(rows), "called_stop": stopped, "NE": ne, "NE_stop_at_start": ne0,
                               "steps": steps}
+    if args.probe:
+        from finevln.grounding.config import GroundingConfig
+        from finevln.grounding.pretrain import HELD_OUT_SPLIT, _tower, ensure_bank
+        from finevln.grounding.probe import linear_probe
+
+        g = cfg.grounding if cfg.grounding.used else GroundingConfig()
+        tower, tower_hash = _tower(cfg.data.tower_dir())
+        root, tokens = Path(cfg.data.root), cfg.backbone.vlm.max_instruction_tokens
+        banks = [ensure_bank(root, s, g, tower, tower_hash, tokens, progress=False, log=lambda m: None)
+                 for s in ("train", HELD_OUT_SPLIT)]
+        probe = linear_probe(policy.backbone.vlm, *banks, cfg.backbone.vlm.history_frames)
+        print("## linear grounding probe on the head-query state\n")
+        print("| question | probe accuracy (held-out houses) | majority |\n|---|---|---|")
+        for q, v in probe.items():
+            print(f"| {q} | {v['probe_accuracy']:.3f} | {v['majority']:.3f} |")
+        print()
+        out["grounding_probe"] = probe
     print(json.dumps(out))
     return 0
 

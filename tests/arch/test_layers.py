@@ -4,8 +4,8 @@ has no cycle. A new upward import or cycle fails CI with the offending lines nam
 
 Layers, bottom first (a package may import its own layer and those below it):
 
-    core < fine < datasets < envs < worldmodels < encoders < backbones < prepare < train < eval
-         < serve < pipeline, cli
+    core < fine < datasets < envs < worldmodels < encoders < backbones < grounding < prepare < train
+         < eval < serve < pipeline, cli
 
 ``fine`` imports only torch and ``core``. ``backbones`` sits below ``prepare`` because
 preparation calls the backbone's processor (tokenizer, frame encoding).
@@ -22,7 +22,7 @@ import pytest
 import finevln
 
 PACKAGE = Path(finevln.__file__).parent
-LAYERS = ["core", "fine", "datasets", "envs", "worldmodels", "encoders", "backbones", "prepare", "train", "eval",
+LAYERS = ["core", "fine", "datasets", "envs", "worldmodels", "encoders", "backbones", "grounding", "prepare", "train", "eval",
           "serve", "pipeline", "cli"]
 TOP = {"__init__", "__main__", "pipeline", "cli"}  # may import anything
 RANK = {name: i for i, name in enumerate(LAYERS)}

@@ -17,12 +17,8 @@ pytestmark = pytest.mark.sim
 
 
 @pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    from finevln.pipeline import ensure_pipeline
-
-    root = tmp_path_factory.mktemp("demo") / "data"
-    ensure_pipeline(root, workers=2, preset="tiny", log=lambda m: None)  # 2 prepare shards side by side
-    return root
+def tiny_data(tiny_pipeline):
+    return tiny_pipeline
 
 
 def _args(tmp_path, data, **kw):

@@ -90,6 +90,12 @@ def run(args: argparse.Namespace) -> int:
         run_dir = out / "runs" / f"{name}-{config_hash(to_dict(cfg))[:8]}"
         configs[name] = replace(cfg, output_dir=str(run_dir))
         runs[name] = run_dir
+    if any(c.grounding.pretrain for c in configs.values()):
+        from finevln.grounding.pretrain import ensure_pretrained_for
+
+        say("4/6 the backbone's grounding pretraining (training houses only; cached, the same for both methods)")
+        for path in ensure_pretrained_for(list(configs.values()), log=say, threads=max(1, args.workers)):
+            say(f"    pretrained VLM in {path}")
     say(f"4/6 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}"
         + (" side by side" if args.workers >= 2 else ""))
     for name, last in _train_all(configs, parallel=args.workers >= 2).items():

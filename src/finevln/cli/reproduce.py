@@ -76,6 +76,9 @@ def run(args: argparse.Namespace) -> int:
         experiments_root=args.experiments,
     )
     try:
+        from finevln.eval.reproduce import ensure_pretraining
+
+        ensure_pretraining(args.experiment, **kwargs, threads=args.jobs)  # once, before the jobs start
         if args.jobs > 1:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor

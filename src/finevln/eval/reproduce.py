@@ -114,6 +114,20 @@ def add_summary_row(summary_path: Path, entry: dict[str, Any]) -> list[dict[str,
     return summary
 
 
+def ensure_pretraining(name: str, *, overrides: list[str] | None = None, seeds: list[int] | None = None,
+                       rows: list[str] | None = None, runs_dir: str | Path = "runs/reproduce",
+                       experiments_root: str | Path | None = None, threads: int = 1,
+                       log: Callable[[str], None] = print, **_: Any) -> list[Path]:
+    """The grounding-pretrained VLMs the experiment's rows start from, built once each before
+    any training job starts (they depend on no seed, budget or method)."""
+    from finevln.grounding.pretrain import ensure_pretrained_for
+
+    spec = load_spec(name, experiments_root)
+    configs = [load_row(p, overrides or [], int((seeds or spec.seeds)[0]), Path(runs_dir))[1]
+               for p in spec.rows if rows is None or p.stem in rows]
+    return ensure_pretrained_for(configs, log=log, threads=threads)
+
+
 def run_experiment(
     name: str,
     *,

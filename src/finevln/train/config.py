@@ -12,6 +12,7 @@ from finevln.backbones.config import BackboneConfig
 from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
 from finevln.envs import EnvSection
 from finevln.fine.config import FineConfig
+from finevln.grounding.config import GroundingConfig
 from finevln.train.datasets import DATA_SOURCES
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -28,6 +29,9 @@ class TrainConfig:
     # read f_enc features computed once per frame and have no such group (paper: 5e-6 for Qwen2.5-VL)
     lr_vision: float = 0.0
     lr_fine: float = 5e-4  # FINE's modules and the head's FINE readout
+    # the backbone's "head" group where it has one (the embedded policies' action head, new at
+    # fine-tuning while the VLM may come pretrained); 0 = lr_lm
+    lr_head: float = 0.0
     warmup_steps: int = 50  # linear warm-up, then cosine decay to min_lr_ratio * peak
     min_lr_ratio: float = 0.1
     weight_decay: float = 0.01
@@ -63,6 +67,8 @@ class TrainConfig:
         for name in ("lr_lm", "lr_fine"):
             if not getattr(self, name) > 0:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
+        if self.lr_head < 0:
+            bad("lr_head", f"must be >= 0 (0 = lr_lm), got {self.lr_head}")
         if self.lr_vision < 0:
             bad("lr_vision", f"must be >= 0 (0 = the vision encoder stays frozen), got {self.lr_vision}")
         if self.warmup_steps < 0:
@@ -161,6 +167,8 @@ class ExperimentConfig:
     fine: FineConfig = field(default_factory=FineConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     env: EnvSection = field(default_factory=EnvSection)  # where the run is evaluated (finevln eval's default --env)
+    # the embedded backbones' grounding pretraining and co-training (finevln.grounding): no demonstrations
+    grounding: GroundingConfig = field(default_factory=GroundingConfig)
 
     def __post_init__(self) -> None:
         if not self.name or "/" in self.name:
@@ -168,6 +176,13 @@ class ExperimentConfig:
         if self.backbone.name not in BACKBONES:
             raise ConfigError(f"backbone.name={self.backbone.name!r} is unknown; known backbones: "
                               f"{', '.join(sorted(BACKBONES))}")
+        if self.grounding.used:
+            from finevln.grounding.pretrain import check_backbone
+
+            check_backbone(self.backbone)
+            if self.data.source == "synthetic":
+                raise ConfigError("grounding.pretrain / grounding.cotrain_weight ask questions about the benchmark's "
+                                  "houses; data.source=synthetic has none (set data.source=store or demonstrations)")
 
     def run_dir(self) -> Path:
         return Path(self.output_dir) if self.output_dir else Path("runs") / self.name
@@ -190,7 +205,7 @@ def load_experiment(path: str | Path | None = None, overrides: list[str] | None 
 
 # Fields that may differ between a checkpoint's config and the resuming run: they change
 # logging, not the optimisation trajectory.
-RESUME_MAY_DIFFER = ("train.log_every", "train.ckpt_every", "train.eval_every", "train.eval_batches",
+RESUME_MAY_DIFFER = ("grounding.ckpt_every", "train.log_every", "train.ckpt_every", "train.eval_every", "train.eval_batches",
                      "train.keep_checkpoints", "train.progress", "output_dir")
 
 

@@ -98,7 +98,7 @@ def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.dev
     """AdamW with separate learning rates for the language model and for FINE; weight decay on
     matrices only (biases, norms and single vectors are not decayed)."""
     t = cfg.train
-    rates = {"lm": t.lr_lm, "vision": t.lr_vision, "fine": t.lr_fine}
+    rates = {"lm": t.lr_lm, "head": t.lr_head or t.lr_lm, "vision": t.lr_vision, "fine": t.lr_fine}
     named = policy.parameter_groups()
     if t.lr_vision > 0 and not named.get("vision"):
         raise ConfigError(f"train.lr_vision={t.lr_vision}: the {cfg.backbone.name} backbone has no trainable vision "
@@ -147,10 +147,16 @@ def make_policy(cfg: ExperimentConfig, dims: DataDims) -> FinePolicy:
 
 def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.Optimizer,
                scheduler: torch.optim.lr_scheduler.LRScheduler, weights: LossWeights, step: int,
-               cfg: ExperimentConfig, info: DistInfo, autocast: Any) -> dict[str, float]:
+               cfg: ExperimentConfig, info: DistInfo, autocast: Any, cotrain: "CoTraining | None" = None) -> dict[str, float]:
     model.train()
     with autocast:
         out = model(batch, phase=weights.phase)
+    qa_metrics: dict[str, float] = {}
+    l_qa = None
+    if cotrain is not None:  # grounding questions of the training houses (not demonstrations)
+        with autocast:
+            l_qa, qa_acc = cotrain.loss(model.module if hasattr(model, "module") else model, step, info)
+        qa_metrics = {"L_qa": float(l_qa.detach()), "qa_acc": float(qa_acc)}
     terms = {"action": out.action_loss, "exp": out.aux["exp"], "imp": out.aux["imp"]}
     bad = [name for name, v in terms.items() if not torch.isfinite(v.detach()).all()]
     if any_rank(bool(bad), info):
@@ -160,6 +166,8 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
     weighted = {"action": weights.w_a * out.action_loss, "exp": weights.w_e * out.aux["exp"],
                 "imp": weights.w_i * out.aux["imp"]}
     loss = weighted["action"] + weighted["exp"] + weighted["imp"]
+    if l_qa is not None:
+        loss = loss + cotrain.weight * l_qa
     policy = model.module if hasattr(model, "module") else model
     balance: dict[str, float] = {}
     every = cfg.train.grad_norm_every
@@ -167,6 +175,8 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
         balance = balance_aux_gradient(policy, weighted, cfg.fine.aux_grad_ratio, info)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    if cotrain is not None:
+        cotrain.sync_head_gradients(info)
     limit = cfg.train.grad_clip if cfg.train.grad_clip > 0 else float("inf")
     heads = {id(p) for p in training_only_parameters(policy.fine)} if policy.fine is not None else set()
     params = [p for g in optimizer.param_groups for p in g["params"]]
@@ -184,7 +194,7 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
     scheduler.step()
     metrics = {"loss": float(loss.detach()), "L_action": float(out.action_loss.detach()), "L_exp": float(out.aux["exp"].detach()),
                "L_imp": float(out.aux["imp"].detach()), "w_a": weights.w_a, "w_e": weights.w_e, "w_i": weights.w_i,
-               "phase": weights.phase, "grad_norm": float(grad_norm), **lrs, **balance}
+               "phase": weights.phase, "grad_norm": float(grad_norm), **lrs, **balance, **qa_metrics}
     metrics.update({k: float(v) for k, v in out.parts.items()})
     return metrics
 
@@ -245,6 +255,66 @@ def evaluate(policy: FinePolicy, dataset: NavDataset, cfg: ExperimentConfig, dev
     return {k: v / max(1, n_batches) for k, v in sums.items()}
 
 
+class CoTraining:
+    """The grounding questions as a co-training loss during navigation (``grounding.cotrain_weight``):
+    each step, ``cotrain_batch`` questions of the training houses' bank, drawn as a pure function
+    of (seed, step, rank) so a resumed run draws the same ones, answered by a training-only
+    answer head over the head-query states. Identical for baseline and FINE; no demonstrations."""
+
+    def __init__(self, bank: Any, head: torch.nn.Module, cfg: ExperimentConfig, device: torch.device) -> None:
+        self.bank, self.head, self.device = bank, head.to(device), device
+        self.weight = cfg.grounding.cotrain_weight
+        self.batch_size = cfg.grounding.cotrain_batch
+        self.history = cfg.backbone.vlm.history_frames
+        self.seed = cfg.train.seed
+
+    def loss(self, policy: FinePolicy, step: int, info: DistInfo) -> tuple[torch.Tensor, torch.Tensor]:
+        from finevln.grounding.model import qa_loss
+
+        gen = torch.Generator().manual_seed((self.seed * 1_000_003 + step) * 64 + info.rank)
+        idx = torch.randint(len(self.bank), (self.batch_size,), generator=gen)
+        return qa_loss(policy.backbone.vlm, self.head, self.bank.batch(idx, self.history, self.device))
+
+    def sync_head_gradients(self, info: DistInfo) -> None:
+        """The head is outside DDP: average its gradients over ranks by hand."""
+        if not info.enabled:
+            return
+        import torch.distributed as dist
+
+        for p in self.head.parameters():
+            if p.grad is not None:
+                dist.all_reduce(p.grad)
+                p.grad /= info.world_size
+
+
+def setup_grounding(policy: FinePolicy, cfg: ExperimentConfig, info: DistInfo,
+                    log: Any = print) -> tuple["CoTraining | None", dict[str, Any]]:
+    """Start the backbone's VLM from the grounding-pretrained checkpoint (``grounding.pretrain``;
+    built and cached on first use) and set up co-training (``grounding.cotrain_weight``)."""
+    g = cfg.grounding
+    if not g.used:
+        return None, {}
+    from finevln.grounding.model import AnswerHead
+    from finevln.grounding.pretrain import _tower, ensure_bank, ensure_pretrained_vlm, identity, load_answer_head, load_pretrained
+
+    tower, tower_hash = _tower(cfg.data.tower_dir())
+    vlm = policy.backbone.vlm
+    info_out: dict[str, Any] = {}
+    path = None
+    if g.pretrain:
+        path = Path(g.checkpoint) if g.checkpoint else ensure_pretrained_vlm(
+            cfg.data.root, cfg.data.tower_dir(), cfg.backbone, g, log=log, progress=cfg.train.progress and info.is_main)
+        meta = load_pretrained(vlm, path, identity(cfg.backbone, vlm, tower_hash))
+        info_out = {"pretrained_vlm": str(path), "held_out_accuracy": meta.get("held_out_accuracy", {})}
+    if g.cotrain_weight <= 0:
+        return None, info_out
+    bank = ensure_bank(Path(cfg.data.root), "train", g, tower, tower_hash, cfg.backbone.vlm.max_instruction_tokens,
+                       log=log, progress=cfg.train.progress and info.is_main)
+    head = load_answer_head(path, vlm.hidden_size) if path is not None else AnswerHead(vlm.hidden_size)
+    info_out["cotrain_questions"] = len(bank)
+    return CoTraining(bank, head, cfg, next(vlm.parameters()).device), info_out
+
+
 @dataclass
 class TrainResult:
     run_dir: Path
@@ -285,8 +355,17 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         seed_everything(cfg.train.seed)  # identical initial weights on every rank
         policy = make_policy(cfg, dims)
         policy.backbone.fit_to_data(train_set)  # class weights / waypoint statistics (buffers)
+        cotrain, grounding_info = setup_grounding(policy, cfg, info)  # before .to(): loads CPU weights
         policy.to(device)
         optimizer = build_optimizer(policy, cfg, device)
+        if cotrain is not None:
+            cotrain.head.to(device)
+            cotrain.device = device
+            head_params = [p for p in cotrain.head.parameters()]
+            optimizer.add_param_group({"name": "qa", "params": [p for p in head_params if p.ndim >= 2],
+                                       "lr": cfg.train.lr_lm, "weight_decay": cfg.train.weight_decay})
+            optimizer.add_param_group({"name": "qa_no_decay", "params": [p for p in head_params if p.ndim < 2],
+                                       "lr": cfg.train.lr_lm, "weight_decay": 0.0})
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed)
         total_steps = total_steps_for(cfg, stream.batches_per_epoch)
         scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -303,6 +382,8 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
                                   "Differences: " + "; ".join(diffs[:10]) + ". Use another output_dir or --no-resume.")
             load_model_weights(policy, ckpt)
             state = load_rank_state(ckpt, info.rank)
+            if cotrain is not None:
+                cotrain.head.load_state_dict(state["qa_head"])
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             set_rng_state(state["rng"])
@@ -314,7 +395,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
             atomic_write_json(run_dir / "run.json", {
                 "config": to_dict(cfg), "dims": to_dict(dims), "world_size": info.world_size,
                 "total_steps": total_steps, "batches_per_epoch": stream.batches_per_epoch,
-                "train_samples": len(train_set), "resumed_from": start_step})
+                "train_samples": len(train_set), "resumed_from": start_step, "grounding": grounding_info})
         if policy.fine is not None and start_step < total_steps:
             policy.fine.fit_to_data(train_set)  # teacher statistics of Eq. (lexp) targets (buffers; not saved)
             policy.fine.to(device)
@@ -332,6 +413,8 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         def checkpoint(step: int) -> Path:
             rank_state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                           "rng": rng_state(), "step": step}
+            if cotrain is not None:
+                rank_state["qa_head"] = cotrain.head.state_dict()
             return save_checkpoint(run_dir, step, policy, cfg, rank_state=rank_state, rank=info.rank,
                                    world_size=info.world_size, meta=meta, keep=cfg.train.keep_checkpoints,
                                    barrier=lambda: barrier(info))
@@ -346,7 +429,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         for step in range(start_step, total_steps):
             batch = next(batches).to(device)
             weights = loss_weights(step, total_steps, cfg.fine)
-            metrics = train_step(model, batch, optimizer, scheduler, weights, step, cfg, info, autocast)
+            metrics = train_step(model, batch, optimizer, scheduler, weights, step, cfg, info, autocast, cotrain)
             window_samples += cfg.train.batch_size
             bar.update(1)
             measured = "gn_action" in metrics  # gradient-norm steps are always logged

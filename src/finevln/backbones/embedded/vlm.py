@@ -293,9 +293,14 @@ class SmallVLMBackbone(nn.Module):
         return extend_positions(position_ids, extra)  # 1-D rotary positions (Llama / Qwen2)
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
-        """One group: the frozen vision tower is not part of the policy (its features are
-        precomputed once per frame), so there is no "vision" group."""
-        return {"lm": [p for p in self.parameters() if p.requires_grad]}
+        """"lm": the small VLM (the part grounding pretraining trains: text projection, frame
+        projector, type embeddings, head queries, language model); "head": the action head and
+        everything else the backbone owns (new at fine-tuning; ``train.lr_head``, 0 = lr_lm).
+        The frozen vision tower is not part of the policy (its features are precomputed once
+        per frame), so there is no "vision" group."""
+        vlm = {id(p) for p in self.vlm.parameters()}
+        return {"lm": [p for p in self.vlm.parameters() if p.requires_grad],
+                "head": [p for p in self.parameters() if p.requires_grad and id(p) not in vlm]}
 
     def attach_fine(self, num_tokens: int) -> None:
         if num_tokens > 0 and self.fine_readout is None:

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Issue 15's recipe search: the plain baseline (fine.enabled=false) on the DEFAULT houses,
+# seed 0, evaluated on val_seen ONLY (no val_unseen number is made here), with the
+# instruction-swap reliance and the linear grounding probe of scripts/diagnose_policy.py for
+# every run. Resumable: rerun to continue (finished trainings and evaluations are reused).
+#   bash results/recipe_search/run.sh            # all stages
+#   STAGE=pretrain bash results/recipe_search/run.sh
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+export OMP_NUM_THREADS=1
+DATA=${DATA:-data/embedded}
+OUT=${OUT:-runs/recipe_search}
+CFG=experiments/base_discrete.yaml
+PRE="grounding.pretrain=true"
+CO="grounding.cotrain_weight=0.5 grounding.cotrain_batch=32"
+mkdir -p $OUT
+run() {  # name, overrides...
+  local name=$1; shift
+  if [ ! -f $OUT/${name}_eval_val_seen/metrics.json ]; then
+    .venv/bin/finevln train $CFG data.root=$DATA fine.enabled=false train.seed=0 train.progress=false \
+        output_dir=$OUT/$name "$@" > $OUT/$name.log 2>&1
+    .venv/bin/finevln eval $OUT/$name --data $DATA --split val_seen --workers 1 --no-progress \
+        --out $OUT/${name}_eval_val_seen >> $OUT/$name.log 2>&1
+  fi
+  if [ ! -f $OUT/${name}_diagnose.md ]; then
+    .venv/bin/python scripts/diagnose_policy.py $OUT/$name --samples 1000 --eval-dir $OUT/${name}_eval_val_seen \
+        --floor-split val_seen --probe > $OUT/${name}_diagnose.md.tmp && mv $OUT/${name}_diagnose.md.tmp $OUT/${name}_diagnose.md
+  fi
+}
+stage=${STAGE:-all}
+if [ $stage = all ] || [ $stage = pretrain ]; then
+  .venv/bin/finevln pretrain-vlm $CFG data.root=$DATA $PRE --no-progress > $OUT/pretrain.log 2>&1 &
+  run floor_D100 data.budget=D100 &
+  wait
+fi
+if [ $stage = all ] || [ $stage = one_epoch ]; then
+  run pre_D100 data.budget=D100 $PRE &
+  run pre_co_D100 data.budget=D100 $PRE $CO &
+  wait
+fi
+if [ $stage = all ] || [ $stage = longer ]; then
+  run pre_co_e3_D100 data.budget=D100 $PRE $CO train.epochs=3 &
+  run pre_co_D30 data.budget=D30 $PRE $CO &
+  wait
+fi
