@@ -28,6 +28,9 @@ TINY_OVERRIDES = (
     "backbone.vlm.history_frames=2", "backbone.vlm.history_tokens=1", "fine.num_slots=3", "fine.sgad_width=16",
     "fine.contrastive_dim=8", "fine.oae_heads=2", "fine.qpool_heads=2", "fine.sgad_heads=2", "train.steps=6",
     "train.batch_size=8", "train.log_every=2", "train.ckpt_every=6", "train.eval_batches=1",
+    # the grounding pretraining at smoke size (used when the experiment config turns it on)
+    "grounding.train_pairs=40", "grounding.val_pairs=16", "grounding.steps=8", "grounding.batch_size=16",
+    "grounding.warmup_steps=2", "grounding.cotrain_batch=8",
 )
 
 

@@ -30,8 +30,8 @@ class GroundingConfig:
     val_pairs: int = 600  # held-out pairs in the val_unseen houses (accuracy only; never trained on)
     history_prob: float = 0.5  # share of single-view questions whose context also holds A (turn: always)
     min_pixels: int = 20  # pixels of an entity in B for it to count as "in view"
-    steps: int = 3000
-    batch_size: int = 64
+    steps: int = 2500
+    batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 100
     weight_decay: float = 0.01
