@@ -16,6 +16,7 @@ from finevln.train.datasets import DATA_SOURCES
 
 PRECISIONS = ("auto", "fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
+STRATEGIES = ("ddp", "fsdp")
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,12 @@ class TrainConfig:
     seed: int = 0
     precision: str = "auto"  # auto = bf16 autocast on a GPU that supports it, else fp32
     device: str = "auto"
+    # how torchrun ranks share the model: "ddp" = every rank holds the whole model and optimizer,
+    # gradients are all-reduced; "fsdp" = torch FSDP2 (fully_shard): parameters, gradients and
+    # optimizer state are sharded over the ranks (each decoder layer of the language model is one
+    # unit, then the rest), with sharded checkpoints (torch.distributed.checkpoint) and the full
+    # weights written at the end. For models that do not fit one device (full 7B fine-tuning).
+    strategy: str = "ddp"
     log_every: int = 10
     ckpt_every: int = 200
     eval_every: int = 0  # 0 = only at the end (when a validation split is configured)
@@ -83,6 +90,8 @@ class TrainConfig:
             bad("precision", f"{self.precision!r} is not one of {list(PRECISIONS)}")
         if self.device not in DEVICES:
             bad("device", f"{self.device!r} is not one of {list(DEVICES)}")
+        if self.strategy not in STRATEGIES:
+            bad("strategy", f"{self.strategy!r} is not one of {list(STRATEGIES)}")
         for name in ("log_every", "ckpt_every", "eval_batches", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")

@@ -33,17 +33,22 @@ def pick_device(preference: str, local_rank: int = 0) -> torch.device:
     return torch.device("cpu")
 
 
-def setup_distributed(device_preference: str = "auto") -> DistInfo:
-    """Read torchrun's RANK / WORLD_SIZE / LOCAL_RANK; start the process group when N > 1."""
+def setup_distributed(device_preference: str = "auto", group_for_one: bool = False) -> DistInfo:
+    """Read torchrun's RANK / WORLD_SIZE / LOCAL_RANK; start the process group when N > 1, or
+    with ``group_for_one`` (FSDP shards over a device mesh, which needs a group even for one
+    process) a one-rank group on an in-memory store, so no torchrun variables are needed."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = pick_device(device_preference, local_rank)
-    if world > 1 and not dist.is_initialized():
+    if (world > 1 or group_for_one) and not dist.is_initialized():
         backend = "nccl" if device.type == "cuda" else "gloo"
         if device.type == "cuda":
             torch.cuda.set_device(device)
-        dist.init_process_group(backend=backend)
+        if world > 1:
+            dist.init_process_group(backend=backend)
+        else:
+            dist.init_process_group(backend=backend, store=dist.HashStore(), rank=0, world_size=1)
     return DistInfo(rank=rank, world_size=world, local_rank=local_rank, device=device)
 
 

@@ -3,6 +3,8 @@
 ``train(cfg)`` runs in one process or under ``torchrun --nproc_per_node N``; each rank takes
 ``batch_size / N`` samples of every global batch (a ``DistributedSampler`` over one seeded
 permutation per epoch), DDP averages the gradients, so N ranks follow the one-process run.
+``train.strategy=fsdp`` shards parameters, gradients and optimizer state instead (``fsdp.py``);
+the step is the same.
 Resume is exact: model, optimizer, schedule, every RNG, and the data position (the sampler is
 a pure function of seed, epoch and step) come back from the latest checkpoint.
 """
@@ -26,11 +28,13 @@ from finevln.core.config import ConfigError, to_dict
 from finevln.core.batch import NavBatch
 from finevln.fine.module import training_only_parameters
 from finevln.fine.schedule import LossWeights, loss_weights
-from finevln.train.checkpoint import latest_checkpoint, load_model_weights, load_rank_state, rng_state, save_checkpoint, set_rng_state
+from finevln.train.checkpoint import (latest_checkpoint, load_model_weights, load_rank_state, load_sharded_state, rng_state,
+                                     save_checkpoint, set_rng_state)
 from finevln.train.config import ExperimentConfig, config_differences
 from finevln.core.batch import DataDims
 from finevln.train.datasets.base import NavDataset, collate_samples
 from finevln.train.distributed import DistInfo, any_rank, barrier, cleanup_distributed, mean_across_ranks, setup_distributed
+from finevln.train.fsdp import plain, rng_snapshot, shard_policy, term_gradient_norms_by_forward
 from finevln.train.logger import RunLogger
 from finevln.core.io import atomic_write_json, read_json
 from finevln.core.errors import FinevlnError
@@ -94,23 +98,34 @@ def lr_factor(step: int, total: int, warmup: int, min_ratio: float) -> float:
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.device) -> torch.optim.Optimizer:
-    """AdamW with separate learning rates for the language model and for FINE; weight decay on
-    matrices only (biases, norms and single vectors are not decayed)."""
+def group_rates(policy: FinePolicy, cfg: ExperimentConfig) -> dict[str, float]:
+    """The learning rate of each parameter group; freezes the groups at rate 0 (lr_vision = 0:
+    no optimiser state, no gradients). Called before FSDP shards the policy, so the sharded
+    parameters are born frozen."""
     t = cfg.train
     rates = {"lm": t.lr_lm, "vision": t.lr_vision, "fine": t.lr_fine}
     named = policy.parameter_groups()
     if t.lr_vision > 0 and not named.get("vision"):
         raise ConfigError(f"train.lr_vision={t.lr_vision}: the {cfg.backbone.name} backbone has no trainable vision "
                           "encoder (the embedded policies read f_enc features computed once per frame); set it to 0")
-    groups = []
     for name, params in named.items():
         if name not in rates:
             raise ConfigError(f"the backbone reports a parameter group {name!r}; known groups: {', '.join(rates)}")
-        lr = rates[name]
-        if lr == 0:  # a frozen group (lr_vision = 0): no optimiser state, no gradients
+        if rates[name] == 0:
             for p in params:
                 p.requires_grad_(False)
+    return rates
+
+
+def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.device) -> torch.optim.Optimizer:
+    """AdamW with separate learning rates for the language model and for FINE; weight decay on
+    matrices only (biases, norms and single vectors are not decayed)."""
+    t = cfg.train
+    rates = group_rates(policy, cfg)
+    groups = []
+    for name, params in policy.parameter_groups().items():
+        lr = rates[name]
+        if lr == 0:  # frozen by group_rates
             continue
         decay = [p for p in params if p.ndim >= 2]
         no_decay = [p for p in params if p.ndim < 2]
@@ -120,10 +135,13 @@ def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.dev
     return torch.optim.AdamW(groups, betas=tuple(t.betas), fused=device.type == "cuda")
 
 
-def autocast_for(cfg: ExperimentConfig, device: torch.device) -> contextlib.AbstractContextManager:
-    use_bf16 = cfg.train.precision == "bf16" or (
+def uses_bf16(cfg: ExperimentConfig, device: torch.device) -> bool:
+    return cfg.train.precision == "bf16" or (
         cfg.train.precision == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported())
-    if not use_bf16:
+
+
+def autocast_for(cfg: ExperimentConfig, device: torch.device) -> contextlib.AbstractContextManager:
+    if not uses_bf16(cfg, device):
         return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
@@ -149,6 +167,11 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
                scheduler: torch.optim.lr_scheduler.LRScheduler, weights: LossWeights, step: int,
                cfg: ExperimentConfig, info: DistInfo, autocast: Any) -> dict[str, float]:
     model.train()
+    policy = model.module if hasattr(model, "module") else model
+    sharded = cfg.train.strategy == "fsdp"
+    every = cfg.train.grad_norm_every
+    measure = bool(every and policy.fine is not None and (step % every == 0) and (weights.w_e or weights.w_i))
+    rng = rng_snapshot(info.device) if measure and sharded else None
     with autocast:
         out = model(batch, phase=weights.phase)
     terms = {"action": out.action_loss, "exp": out.aux["exp"], "imp": out.aux["imp"]}
@@ -157,25 +180,32 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
         what = ", ".join(f"L_{n} = {float(terms[n].detach())}" for n in bad) or "a loss term on another rank"
         raise NonFiniteLossError(f"step {step + 1}: non-finite loss ({what}); stopped, the last good checkpoint is kept")
     # Eq. (total): L_total = w_a L_action + w_e L_exp + w_i L_imp
-    weighted = {"action": weights.w_a * out.action_loss, "exp": weights.w_e * out.aux["exp"],
-                "imp": weights.w_i * out.aux["imp"]}
+    weighted = weighted_terms(out, weights)
     loss = weighted["action"] + weighted["exp"] + weighted["imp"]
-    policy = model.module if hasattr(model, "module") else model
-    balance: dict[str, float] = {}
-    every = cfg.train.grad_norm_every
-    if every and policy.fine is not None and (step % every == 0) and (weights.w_e or weights.w_i):
-        balance = balance_aux_gradient(policy, weighted, cfg.fine.aux_grad_ratio, info)
     optimizer.zero_grad(set_to_none=True)
+    balance: dict[str, float] = {}
+    if measure and not sharded:
+        balance = balance_aux_gradient(policy, weighted, cfg.fine.aux_grad_ratio, info)
     loss.backward()
+    if measure and sharded:  # one more forward and backward per term (fsdp.term_gradient_norms_by_forward)
+        def forward_terms() -> dict[str, torch.Tensor]:
+            with autocast:
+                return weighted_terms(model(batch, phase=weights.phase), weights)
+
+        trainable = [p for g in optimizer.param_groups for p in g["params"]]
+        balance = balance_aux_gradient(policy, weighted, cfg.fine.aux_grad_ratio, info, measure=lambda shared: (
+            term_gradient_norms_by_forward(forward_terms, list(weighted), shared, trainable, rng, info.device)))
+    # with FSDP the gradients are DTensor shards: clip_grad_norm_ reduces over them (the global
+    # norm) and returns a replicated DTensor, made a plain tensor here
     limit = cfg.train.grad_clip if cfg.train.grad_clip > 0 else float("inf")
     heads = {id(p) for p in training_only_parameters(policy.fine)} if policy.fine is not None else set()
     params = [p for g in optimizer.param_groups for p in g["params"]]
     if cfg.train.grad_clip_mode == "per_group" and heads:
-        head_norm = torch.nn.utils.clip_grad_norm_([p for p in params if id(p) in heads], limit)
-        grad_norm = torch.nn.utils.clip_grad_norm_([p for p in params if id(p) not in heads], limit)
+        head_norm = plain(torch.nn.utils.clip_grad_norm_([p for p in params if id(p) in heads], limit))
+        grad_norm = plain(torch.nn.utils.clip_grad_norm_([p for p in params if id(p) not in heads], limit))
         balance["grad_norm_heads"] = float(head_norm)
     else:
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, limit)
+        grad_norm = plain(torch.nn.utils.clip_grad_norm_(params, limit))
     if any_rank(not bool(torch.isfinite(grad_norm)), info):
         raise NonFiniteLossError(f"step {step + 1}: non-finite gradient norm ({float(grad_norm)}); stopped, the last "
                                  "good checkpoint is kept")
@@ -187,6 +217,11 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
                "phase": weights.phase, "grad_norm": float(grad_norm), **lrs, **balance}
     metrics.update({k: float(v) for k, v in out.parts.items()})
     return metrics
+
+
+def weighted_terms(out: Any, weights: LossWeights) -> dict[str, torch.Tensor]:
+    return {"action": weights.w_a * out.action_loss, "exp": weights.w_e * out.aux["exp"],
+            "imp": weights.w_i * out.aux["imp"]}
 
 
 def term_gradient_norms(terms: dict[str, torch.Tensor], params: list[torch.nn.Parameter]) -> dict[str, float]:
@@ -203,15 +238,16 @@ def term_gradient_norms(terms: dict[str, torch.Tensor], params: list[torch.nn.Pa
 
 
 def balance_aux_gradient(policy: FinePolicy, weighted: dict[str, torch.Tensor], ratio: float,
-                         info: DistInfo) -> dict[str, float]:
+                         info: DistInfo, measure: Any = None) -> dict[str, float]:
     """Measure each weighted term's gradient norm into the shared backbone (gn_action, gn_exp,
     gn_imp, before any scaling) and, with ``ratio`` > 0, set FINE's aux gradient scale so that
     the auxiliary gradient into the backbone is at most ``ratio`` x the action's:
     s = min(1, ratio * gn_action / (gn_exp + gn_imp)). Averaged over ranks, so every rank
-    scales alike; it holds until the next measurement."""
+    scales alike; it holds until the next measurement. ``measure(shared)`` replaces the
+    measurement (FSDP: ``fsdp.term_gradient_norms_by_forward``)."""
     shared = [p for p in policy.backbone.parameters() if p.requires_grad]
     scale = float(policy.fine.aux_grad_scale)
-    norms = term_gradient_norms(weighted, shared)
+    norms = term_gradient_norms(weighted, shared) if measure is None else measure(shared)
     raw = {"gn_action": norms["action"], "gn_exp": norms["exp"] / max(scale, 1e-12),
            "gn_imp": norms["imp"] / max(scale, 1e-12)}
     raw = mean_across_ranks(raw, info)
@@ -266,7 +302,8 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
 
     from finevln.core.locks import output_lock, rank_lock_name
 
-    info = setup_distributed(cfg.train.device)
+    sharded = cfg.train.strategy == "fsdp"
+    info = setup_distributed(cfg.train.device, group_for_one=sharded)
     device = info.device
     run_dir = cfg.run_dir()
     locks = contextlib.ExitStack()
@@ -286,6 +323,9 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         policy = make_policy(cfg, dims)
         policy.backbone.fit_to_data(train_set)  # class weights / waypoint statistics (buffers)
         policy.to(device)
+        if sharded:  # before the optimizer: sharding replaces the parameters by their shards
+            group_rates(policy, cfg)
+            shard_policy(policy, device, info.world_size, bf16=uses_bf16(cfg, device))
         optimizer = build_optimizer(policy, cfg, device)
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed)
         total_steps = total_steps_for(cfg, stream.batches_per_epoch)
@@ -301,9 +341,12 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
             if diffs:
                 raise ConfigError(f"{ckpt}: checkpoint was trained with another config; refusing to resume. "
                                   "Differences: " + "; ".join(diffs[:10]) + ". Use another output_dir or --no-resume.")
-            load_model_weights(policy, ckpt)
             state = load_rank_state(ckpt, info.rank)
-            optimizer.load_state_dict(state["optimizer"])
+            if sharded:
+                load_sharded_state(ckpt, policy, optimizer)
+            else:
+                load_model_weights(policy, ckpt)
+                optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             set_rng_state(state["rng"])
             start_step = int(state["step"])
@@ -319,22 +362,26 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
             policy.fine.fit_to_data(train_set)  # teacher statistics of Eq. (lexp) targets (buffers; not saved)
             policy.fine.to(device)
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed, start_step)
-        model: torch.nn.Module = policy
-        if info.enabled:
+        model: torch.nn.Module = policy  # under FSDP the policy itself is the sharded module
+        if info.enabled and not sharded:
             model = torch.nn.parallel.DistributedDataParallel(
                 policy, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False)
         autocast = autocast_for(cfg, device)
         meta = {"dims": to_dict(dims), "total_steps": total_steps, "backbone": cfg.backbone.name,
-                "fine_enabled": cfg.fine.enabled, "train_samples": len(train_set),
+                "fine_enabled": cfg.fine.enabled, "train_samples": len(train_set), "strategy": cfg.train.strategy,
                 # the landmark parse the agent must repeat at inference (FINE keeps the parse)
                 "landmark_parser": getattr(train_set, "landmark_parser", "gt")}
 
         def checkpoint(step: int) -> Path:
-            rank_state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                          "rng": rng_state(), "step": step}
+            # FSDP: the optimizer goes into the sharded checkpoint with the model; the full
+            # weights (what eval and export read) are gathered at the last step only
+            rank_state = {"scheduler": scheduler.state_dict(), "rng": rng_state(), "step": step}
+            if not sharded:
+                rank_state["optimizer"] = optimizer.state_dict()
             return save_checkpoint(run_dir, step, policy, cfg, rank_state=rank_state, rank=info.rank,
                                    world_size=info.world_size, meta=meta, keep=cfg.train.keep_checkpoints,
-                                   barrier=lambda: barrier(info))
+                                   barrier=lambda: barrier(info), sharded_optimizer=optimizer if sharded else None,
+                                   full_weights=not sharded or step == total_steps)
 
         last: dict[str, float] = {}
         eval_metrics: dict[str, float] = {}
@@ -359,7 +406,8 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
                 bar.set_postfix(loss=f"{metrics['loss']:.4f}", act=f"{metrics['L_action']:.4f}")
             last = metrics
             done = step + 1 == total_steps
-            if val_set is not None and info.is_main and (done or (cfg.train.eval_every and (step + 1) % cfg.train.eval_every == 0)):
+            # a sharded policy runs forward on every rank together (each gathers the layers)
+            if val_set is not None and (info.is_main or sharded) and (done or (cfg.train.eval_every and (step + 1) % cfg.train.eval_every == 0)):
                 eval_metrics = evaluate(policy, val_set, cfg, device, autocast, weights.phase)
                 logger.log(step + 1, eval_metrics, prefix="eval")
             barrier(info)
