@@ -7,6 +7,12 @@
 #
 #   torchrun --nproc_per_node 8 -m finevln train experiments/qwen2_5_vl_7b/dualvln_fine.yaml \
 #       backbone.qwen.model_dir=/models/Qwen2.5-VL-7B-Instruct data.root=/data/r2r/interndata
+#
+# Full fine-tuning, sharded with FSDP2 (train.strategy: fsdp below): fp32 master weights, bf16
+# compute; parameters, gradients and AdamW state (16 bytes per trainable parameter, ~7.1-7.6B)
+# split over the 8 ranks: ~15 GB each, plus activations and one gathered layer. Only tested on CPU with 2 gloo ranks and tiny
+# models; not run on GPUs. LoRA on DDP instead: train.strategy=ddp backbone.qwen.dtype=bfloat16
+# backbone.qwen.lora_rank=64 (pip install peft).
 name: qwen2_5_vl_7b_base
 data:
   source: store
@@ -23,7 +29,7 @@ backbone:
     model_dir: ""           # set on the command line: a local Qwen2.5-VL-7B-Instruct directory
     expect_hidden_size: 3584
     attn_implementation: sdpa   # FINE's 4-D mask; flash_attention_2 is refused with FINE
-    dtype: bfloat16
+    dtype: float32          # FSDP's fp32 master weights (bf16 compute via train.precision); bfloat16 with DDP + LoRA
     gradient_checkpointing: true
     image_size: 384
     max_pixels: 313600
@@ -41,9 +47,8 @@ fine:
   num_slots: 10
   sgad_width: 256
   sgad_depth: 2
-# Full fine-tuning of 7B needs sharding (FSDP, train.strategy=fsdp: not built yet, issue 17 item 5);
-# with the DDP trainer as it is, train LoRA adapters: backbone.qwen.lora_rank=64 (pip install peft).
 train:
+  strategy: fsdp            # shard over the ranks (each decoder layer one unit); sharded checkpoints
   epochs: 2
   batch_size: 64            # global; 8 per GPU on 8 GPUs
   lr_lm: 2.0e-4
