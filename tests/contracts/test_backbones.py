@@ -17,6 +17,8 @@ from contract_cases import BACKBONE_CASES, DIMS, ENV_CASES
 
 NAMES = sorted(BACKBONES)
 FINE = FineConfig(num_slots=3, sgad_width=32, sgad_depth=1, contrastive_dim=16)
+# OAE and QPool in bottleneck widths below every case's hidden size (32)
+FINE_NARROW = FineConfig(num_slots=3, sgad_width=32, sgad_depth=1, contrastive_dim=16, oae_width=16, qpool_width=8)
 
 
 def policy_for(cfg, fine_cfg=None):
@@ -82,11 +84,12 @@ def test_fine_off_gives_the_plain_backbone_losses_bit_for_bit(name):
             opt.step()
 
 
+@pytest.mark.parametrize("fine", [FINE, FINE_NARROW], ids=["full_width", "bottleneck"])
 @pytest.mark.parametrize("name", NAMES)
-def test_h_t_is_unchanged_with_fine_attached(name):
+def test_h_t_is_unchanged_with_fine_attached(name, fine):
     cfg = BACKBONE_CASES[name]()
     torch.manual_seed(0)
-    policy = policy_for(cfg, FINE).eval()
+    policy = policy_for(cfg, fine).eval()
     torch.manual_seed(0)
     plain = build_backbone(cfg, DIMS.feature_dim, DIMS.grid_hw).eval()
     missing, unexpected = plain.load_state_dict(policy.backbone.state_dict(), strict=False)
@@ -95,7 +98,7 @@ def test_h_t_is_unchanged_with_fine_attached(name):
     h_fine, tokens = policy.encode(batch)
     ctx = plain.encode_context(batch)
     h_plain = plain.query_states(plain.run_lm(ctx.inputs_embeds, ctx.mask4d, ctx.position_ids), ctx)
-    assert tokens.shape[1] == FINE.num_tokens
+    assert tokens.shape[1] == fine.num_tokens
     assert torch.allclose(h_fine, h_plain, atol=1e-5)  # the context never attends to FINE's tokens
     out = policy(batch, phase=1)
     assert torch.isfinite(out.action_loss) and torch.isfinite(out.aux["exp"]) and torch.isfinite(out.aux["imp"])

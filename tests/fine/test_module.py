@@ -275,3 +275,72 @@ def test_teacher_statistics_come_from_valid_future_patches_only():
     assert torch.allclose(stats["semantic_std"], allsem.std(0, unbiased=False), atol=1e-4)
     assert stats["geometric_mean"].abs().max() < 5  # the -1e6 fill outside the mask is ignored
     assert teacher_statistics([{"action": torch.tensor(1)}]) is None
+
+
+def _block_by_hand(block, queries, keys):
+    """The full-width block of Eq. (explicit_init) / (implicit_init), written out."""
+    kv = block.kv_norm(keys)
+    g = queries + block.attn(queries, kv, kv, need_weights=False)[0]
+    return g + block.ffn.fc2(block.ffn.act(block.ffn.fc1(block.ffn_norm(g))))
+
+
+def test_width_zero_is_the_full_width_block_unchanged():
+    """fine.oae_width = fine.qpool_width = 0 (the default) builds exactly the blocks of before the
+    option existed: no projections, the same parameter count, the paper's formula bit for bit;
+    a width equal to H is the same module."""
+    m = make()
+    assert not any(".down." in k or ".up." in k for k in m.state_dict())
+    block = m.core.oae.block
+    per_block = lambda kv: (2 * kv + 2 * H * H + 2 * H * kv + 4 * H  # kv_norm, attention (q, out; k, v)
+                            + 2 * H + 4 * H * H + 4 * H + 4 * H * H + H)  # ffn_norm, fc1, fc2 (mlp_ratio 4)
+    assert sum(p.numel() for p in block.parameters()) == per_block(H)
+    assert sum(p.numel() for p in m.core.qpool.block.parameters()) == per_block(DF)
+    q, k = torch.randn(B, S, H), torch.randn(B, 7, H)
+    assert torch.equal(block(q, k), _block_by_hand(block, q, k))
+    same = make(oae_width=H, qpool_width=H)
+    assert same.state_dict().keys() == m.state_dict().keys()
+    assert all(torch.equal(a, b) for a, b in zip(m.state_dict().values(), same.state_dict().values()))
+    x = inputs()
+    torch.manual_seed(4)
+    a = m.make_tokens(**x)
+    torch.manual_seed(4)
+    assert torch.equal(a, same.make_tokens(**x))
+
+
+def test_bottleneck_width_has_fewer_parameters_and_trains():
+    full, narrow = make(), make(oae_width=8, qpool_width=8)
+    c_full, c_narrow = full.count_parameters(), narrow.count_parameters()
+    assert c_narrow["slots_oae"] < c_full["slots_oae"] and c_narrow["qpool"] < c_full["qpool"]
+    assert c_narrow["inference_total"] < c_full["inference_total"] and c_narrow["sgad"] == c_full["sgad"]
+    assert narrow.core.oae.block.attn.embed_dim == 8 and narrow.core.qpool.block.ffn.fc1.out_features == 32
+    x = inputs()
+    tokens = narrow.make_tokens(**x)
+    assert tokens.shape == (B, S + 1, H)
+    before = {n: p.detach().clone() for n, p in narrow.named_parameters()}
+    opt = torch.optim.AdamW(narrow.parameters(), lr=1e-2)
+    aux = narrow.aux_losses(tokens, targets(), 2, x["landmark_valid"])
+    (aux["exp"] + aux["imp"] + tokens.pow(2).mean()).backward()
+    block_params = [n for n, _ in narrow.named_parameters() if ".block." in n]
+    assert any(".down." in n for n in block_params) and any(".up." in n for n in block_params)
+    for n, p in narrow.named_parameters():
+        if ".block." in n:
+            assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, n
+    opt.step()
+    assert all(not torch.equal(before[n], p) for n, p in narrow.named_parameters() if ".block." in n)
+    # the export carries the projections
+    fresh = FineInference(narrow.cfg, H, DT, DF).eval()
+    fresh.load_state_dict(narrow.inference_state_dict())
+    narrow.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(fresh.make_tokens(**x), narrow.make_tokens(**x), rtol=0, atol=0)
+
+
+def test_bottleneck_width_is_validated():
+    with pytest.raises(ConfigError, match="fine.oae_width: must be >= 0"):
+        FineConfig(oae_width=-1)
+    with pytest.raises(ConfigError, match="fine.qpool_width: 6 is not divisible by qpool_heads=4"):
+        FineConfig(qpool_width=6)
+    with pytest.raises(ValueError, match="fine.oae_width=64 is wider than the backbone hidden size 32"):
+        make(oae_width=64)
+    # with a bottleneck, the heads must divide the width, not H
+    assert make(oae_heads=3, oae_width=6, qpool_heads=3, qpool_width=6).core.oae.block.attn.num_heads == 3

@@ -6,6 +6,17 @@ key/value tokens, then a feed-forward block, both residual and pre-norm on the k
 
 (Eq. (explicit_init) for the OAE with K = [V_t; l_t], Eq. (implicit_init) for QPool with
 K = X_t = f_enc(o_t).)
+
+With a bottleneck ``width`` w < H (``fine.oae_width`` / ``fine.qpool_width``; the paper gives
+no width for either module) the attention and the feed-forward block run at w, and the residual
+stream stays at H:
+
+    q = W_down Q                          # H -> w
+    G = q + MHA_w(q, LN(K), LN(K))        # keys projected from their own width into w
+    E = Q + W_up (G + MLP_w(LN(G)))       # w -> H
+
+so the cost of a block falls from ~(4 + 2 mlp_ratio) H^2 to ~4 H w + (2 + 2 mlp_ratio) w^2 at
+H = 3584. ``width`` 0 (or H) is the block above, unchanged.
 """
 
 from __future__ import annotations
@@ -26,17 +37,24 @@ class FeedForward(nn.Module):
 
 
 class CrossAttentionBlock(nn.Module):
-    """Queries (B, Q, H) attend over keys (B, N, Dk); returns (B, Q, H)."""
+    """Queries (B, Q, H) attend over keys (B, N, Dk); returns (B, Q, H). ``width`` (0 = H): the
+    bottleneck width the attention and feed-forward block run at (module docstring)."""
 
-    def __init__(self, dim: int, kv_dim: int, heads: int, mlp_ratio: float):
+    def __init__(self, dim: int, kv_dim: int, heads: int, mlp_ratio: float, width: int = 0):
         super().__init__()
-        if dim % heads:
-            raise ValueError(f"width {dim} is not divisible by {heads} heads; "
-                             "pick fine.oae_heads / fine.qpool_heads dividing the hidden size")
+        if width < 0 or width > dim:
+            raise ValueError(f"bottleneck width {width} must be in [0, {dim}] (0 = the full width {dim})")
+        inner = width or dim
+        if inner % heads:
+            raise ValueError(f"width {inner} is not divisible by {heads} heads; pick fine.oae_heads / "
+                             "fine.qpool_heads dividing the hidden size (or fine.oae_width / fine.qpool_width)")
+        # the full-width block keeps exactly its parameters (and old checkpoints' names)
+        self.down = nn.Linear(dim, inner) if inner != dim else None
+        self.up = nn.Linear(inner, dim) if inner != dim else None
         self.kv_norm = nn.LayerNorm(kv_dim)
-        self.attn = nn.MultiheadAttention(dim, heads, kdim=kv_dim, vdim=kv_dim, batch_first=True)
-        self.ffn_norm = nn.LayerNorm(dim)
-        self.ffn = FeedForward(dim, max(1, int(round(dim * mlp_ratio))))
+        self.attn = nn.MultiheadAttention(inner, heads, kdim=kv_dim, vdim=kv_dim, batch_first=True)
+        self.ffn_norm = nn.LayerNorm(inner)
+        self.ffn = FeedForward(inner, max(1, int(round(inner * mlp_ratio))))
 
     def forward(
         self, queries: torch.Tensor, keys: torch.Tensor, key_padding: torch.Tensor | None = None
@@ -44,6 +62,8 @@ class CrossAttentionBlock(nn.Module):
         kv = self.kv_norm(keys)
         # key_padding: (B, N) bool, True = a real token (inverted for torch's convention).
         pad = None if key_padding is None else ~key_padding
-        attended, _ = self.attn(queries, kv, kv, key_padding_mask=pad, need_weights=False)
-        g = queries + attended
-        return g + self.ffn(self.ffn_norm(g))
+        q = queries if self.down is None else self.down(queries)
+        attended, _ = self.attn(q, kv, kv, key_padding_mask=pad, need_weights=False)
+        g = q + attended
+        e = g + self.ffn(self.ffn_norm(g))
+        return e if self.up is None else queries + self.up(e)

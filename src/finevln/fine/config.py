@@ -66,7 +66,14 @@ class FineConfig:
     aux_weights_zero: bool = False  # capacity-matched control: tokens attached, w_e = w_i = 0
     oae_heads: int = 4  # heads of the OAE cross-attention (must divide H)
     qpool_heads: int = 4  # heads of the QPool cross-attention (must divide H)
-    mlp_ratio: float = 4.0  # hidden width / H of the OAE and QPool feed-forward blocks
+    mlp_ratio: float = 4.0  # hidden width / H (or / the bottleneck width) of the OAE and QPool feed-forward blocks
+    # Bottleneck widths of the OAE and QPool attention + feed-forward blocks (0 = H, as above):
+    # the block runs at this width between an input projection from H and an output projection
+    # back to H, the residual stream staying at H (fine/blocks.py). The paper gives neither
+    # module's width; at H = 3584 a width of 512 cuts FINE's inference parameters from 4.0% to
+    # well under 1% of the 8.29B model (benchmarks/inference_overhead.py).
+    oae_width: int = 0
+    qpool_width: int = 0
     sgad_depth: int = 2  # SGAD pre-norm decoder layers
     sgad_width: int = 128  # SGAD model width
     sgad_heads: int = 4  # SGAD attention heads (must divide sgad_width)
@@ -114,6 +121,12 @@ class FineConfig:
                      "box_encoding_freqs"):
             if getattr(self, name) < 1:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
+        for name, heads in (("oae_width", "oae_heads"), ("qpool_width", "qpool_heads")):
+            width = getattr(self, name)
+            if width < 0:
+                bad(name, f"must be >= 0 (0 = the backbone hidden size H), got {width}")
+            if width and width % getattr(self, heads):
+                bad(name, f"{width} is not divisible by {heads}={getattr(self, heads)}")
         if self.sgad_width % self.sgad_heads:
             bad("sgad_heads", f"sgad_width={self.sgad_width} is not divisible by "
                 f"sgad_heads={self.sgad_heads}")

@@ -13,13 +13,14 @@ from finevln.fine.blocks import CrossAttentionBlock
 class QueryPool(nn.Module):
     """u_t = q + MHA(q, LN(X_t), LN(X_t)); e^imp_t = u_t + MLP(LN(u_t)). (B, Np, Df) -> (B, 1, H).
 
-    A learned query instead of mean pooling, so spatial disparity in X_t survives.
+    A learned query instead of mean pooling, so spatial disparity in X_t survives. ``width``
+    (0 = H): the bottleneck width of the attention and feed-forward block (``blocks``).
     """
 
-    def __init__(self, feature_dim: int, hidden: int, heads: int, mlp_ratio: float):
+    def __init__(self, feature_dim: int, hidden: int, heads: int, mlp_ratio: float, width: int = 0):
         super().__init__()
         self.query = nn.Parameter(torch.randn(1, 1, hidden) * 0.02)  # q^imp
-        self.block = CrossAttentionBlock(hidden, feature_dim, heads, mlp_ratio)
+        self.block = CrossAttentionBlock(hidden, feature_dim, heads, mlp_ratio, width)
 
     def forward(self, frozen_features: torch.Tensor) -> torch.Tensor:
         q = self.query.to(frozen_features.dtype).expand(frozen_features.shape[0], -1, -1)

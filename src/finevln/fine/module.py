@@ -90,15 +90,18 @@ class FineInference(nn.Module):
         self.feature_dim = feature_dim
         self.oae = None
         self.qpool = None
-        for name, heads in (("oae_heads", cfg.oae_heads), ("qpool_heads", cfg.qpool_heads)):
-            if hidden_size % heads:
-                raise ValueError(f"fine.{name}={heads} does not divide the backbone hidden size "
-                                 f"{hidden_size}; pick a divisor")
+        for name, heads, width in (("oae", cfg.oae_heads, cfg.oae_width), ("qpool", cfg.qpool_heads, cfg.qpool_width)):
+            if width > hidden_size:
+                raise ValueError(f"fine.{name}_width={width} is wider than the backbone hidden size {hidden_size}; "
+                                 f"it is a bottleneck: 0 (= {hidden_size}) or less")
+            if not width and hidden_size % heads:
+                raise ValueError(f"fine.{name}_heads={heads} does not divide the backbone hidden size "
+                                 f"{hidden_size}; pick a divisor (or a bottleneck fine.{name}_width it divides)")
         if cfg.num_explicit:
             self.oae = ObjectAwareEncoder(cfg.num_slots, text_dim, hidden_size, cfg.oae_heads,
-                                          cfg.mlp_ratio, cfg.box_encoding_freqs, cfg.slot_init)
+                                          cfg.mlp_ratio, cfg.box_encoding_freqs, cfg.slot_init, cfg.oae_width)
         if cfg.num_implicit:
-            self.qpool = QueryPool(feature_dim, hidden_size, cfg.qpool_heads, cfg.mlp_ratio)
+            self.qpool = QueryPool(feature_dim, hidden_size, cfg.qpool_heads, cfg.mlp_ratio, cfg.qpool_width)
 
     @property
     def num_tokens(self) -> int:

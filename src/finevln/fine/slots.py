@@ -112,14 +112,15 @@ class LocationToken(nn.Module):
 
 class ObjectAwareEncoder(nn.Module):
     """OAE, Eq. (explicit_init): the slot queries Q cross-attend over [V_t; l_t], then a
-    feed-forward block; returns E^exp_t (B, S, H)."""
+    feed-forward block; returns E^exp_t (B, S, H). ``width`` (0 = H): the bottleneck width of
+    the attention and feed-forward block (``blocks``); Q, l_t and E stay at H."""
 
     def __init__(self, num_slots: int, text_dim: int, hidden: int, heads: int,
-                 mlp_ratio: float, num_freqs: int, slot_init: str = "text_rank"):
+                 mlp_ratio: float, num_freqs: int, slot_init: str = "text_rank", width: int = 0):
         super().__init__()
         self.slots = LandmarkSlots(num_slots, text_dim, hidden, slot_init)
         self.location = LocationToken(hidden, num_freqs)
-        self.block = CrossAttentionBlock(hidden, hidden, heads, mlp_ratio)
+        self.block = CrossAttentionBlock(hidden, hidden, heads, mlp_ratio, width)
 
     def forward(
         self,
