@@ -360,7 +360,8 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
                 "train_samples": len(train_set), "resumed_from": start_step})
         if policy.fine is not None and start_step < total_steps:
             policy.fine.fit_to_data(train_set)  # teacher statistics of Eq. (lexp) targets (buffers; not saved)
-            policy.fine.to(device)
+            if not sharded:  # FSDP placed every buffer on the device already
+                policy.fine.to(device)
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed, start_step)
         model: torch.nn.Module = policy  # under FSDP the policy itself is the sharded module
         if info.enabled and not sharded:
