@@ -12,7 +12,9 @@ over a 95.72 ms end-to-end step on an RTX 5090, about 143M parameters, about 1.7
 
 Prints a Markdown table, then one JSON line. ``--qwen-latency`` also times the 7B-sized
 language model with random bf16 weights (needs a CUDA GPU with ~32 GB free: the
-weights are built in float32 on the GPU, then cast).
+weights are built in float32 on the GPU, then cast). ``--only sized`` runs (b)'s parameter
+counts alone (seconds, no timing): FINE at H = 3584 for each mlp_ratio and bottleneck width
+(``fine.oae_width`` / ``fine.qpool_width``) of ``SIZED``.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ EMBEDDED = dict(hidden=256, layers=4, heads=4, ffn=704, vocab=30522, text_dim=38
 QWEN_TEXT = dict(hidden_size=3584, num_hidden_layers=28, intermediate_size=18944, num_attention_heads=28,
                  num_key_value_heads=4, vocab_size=152064, tie_word_embeddings=False)
 QWEN_VISION = dict(depth=32, hidden_size=1280, intermediate_size=3420, out_hidden_size=3584, num_heads=16)
+# (mlp_ratio, OAE / QPool bottleneck width; 0 = H) of the 7B-sized rows; the first is the default
+SIZED = [(4.0, 0), (2.0, 0), (1.0, 0), (4.0, 512), (4.0, 256), (1.0, 512), (1.0, 256)]
 
 
 def fine_inference(hidden: int, text_dim: int, feature_dim: int, grid, heads: int, device, dtype, **cfg_kw):
@@ -186,9 +190,11 @@ def count(module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def qwen_sized_counts(mlp_ratios) -> dict:
+def qwen_sized_counts(variants=SIZED) -> dict:
     """Parameter counts on the meta device: the Qwen2.5-VL-7B-sized model and FINE at H = 3584
-    (text width = the VLM's own input embeddings, f_enc = the merged vision features)."""
+    (text width = the VLM's own input embeddings, f_enc = the merged vision features), one row
+    per (mlp_ratio, bottleneck width) of ``variants``. 28 heads at full width; 8 at a bottleneck
+    width (28 does not divide 512; the head count does not change the parameter count)."""
     import transformers
 
     cfg = transformers.Qwen2_5_VLConfig(text_config=QWEN_TEXT, vision_config=QWEN_VISION,
@@ -198,14 +204,15 @@ def qwen_sized_counts(mlp_ratios) -> dict:
     total, vision = count(vlm), count(vlm.model.visual)
     h = QWEN_TEXT["hidden_size"]
     rows = []
-    for ratio in mlp_ratios:
+    for ratio, width in variants:
+        heads = 8 if width else 28
         with torch.device("meta"):
-            fine = FineModule(FineConfig(oae_heads=28, qpool_heads=28, mlp_ratio=ratio, sgad_width=1024,
-                                         sgad_depth=2, sgad_heads=16),
+            fine = FineModule(FineConfig(oae_heads=heads, qpool_heads=heads, mlp_ratio=ratio, oae_width=width,
+                                         qpool_width=width, sgad_width=1024, sgad_depth=2, sgad_heads=16),
                               h, h, QWEN_VISION["out_hidden_size"], QWEN_VISION["out_hidden_size"], 2048,
                               grid_hw=(28, 37))  # a 518 x 392 frame at patch 14 (VGGT's grid)
         c = fine.count_parameters()
-        rows.append({"mlp_ratio": ratio, **c, "share": c["inference_total"] / total})
+        rows.append({"mlp_ratio": ratio, "width": width or h, **c, "share": c["inference_total"] / total})
     return {"vlm_params": total, "vision_params": vision, "rows": rows}
 
 
@@ -258,6 +265,19 @@ def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, l
             "fine_inference_params": module.count_parameters()["inference_total"]}
 
 
+def print_sized(big: dict) -> None:
+    print("| H = 3584, mlp_ratio | OAE / QPool width | slots + OAE | QPool | inference total | share | SGAD | "
+          "P_imp + target proj |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for row in big["rows"]:
+        print(f"| {row['mlp_ratio']:g} | {row['width']} | {row['slots_oae'] / 1e6:.1f}M | {row['qpool'] / 1e6:.1f}M | "
+              f"{row['inference_total'] / 1e6:.1f}M | {100 * row['share']:.2f}% | {row['sgad'] / 1e6:.1f}M | "
+              f"{row['p_imp'] / 1e6:.1f}M |")
+    print(f"\nThe Qwen2.5-VL-7B-sized model has {big['vlm_params'] / 1e9:.3f}B parameters "
+          f"({big['vision_params'] / 1e6:.0f}M in the vision tower); share = FINE's inference parameters / "
+          "that total. The paper gives no OAE / QPool width.\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=100)
@@ -269,9 +289,16 @@ def main(argv=None) -> int:
     ap.add_argument("--qwen-context", type=int, default=1024)
     ap.add_argument("--layer-reps", type=int, default=3, help="reps of the 7B-width single-layer timing (CPU)")
     ap.add_argument("--layer-context", type=int, default=QWEN_CONTEXT, help="context tokens of that layer timing")
+    ap.add_argument("--only", choices=["sized"], help="run one section alone: 'sized' = (b)'s parameter counts")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     dtype = torch.float32
+    if args.only == "sized":
+        big = qwen_sized_counts()
+        print("## FINE inference parameters at Qwen2.5-VL-7B size\n")
+        print_sized(big)
+        print(json.dumps({"benchmark": "inference_overhead", "only": "sized", "qwen2_5_vl_7b_sized": big, "paper": PAPER}))
+        return 0
 
     lm = small_llama(args.device, dtype)
     e = EMBEDDED
@@ -284,7 +311,7 @@ def main(argv=None) -> int:
     small = {**lat, "backbone_params": count(lm), **{f"fine_{k}": v for k, v in small_counts.items()},
              "share": small_counts["inference_total"] / count(lm), "device": args.device, "threads": args.threads}
     real = [embedded_policy_overhead(max(10, args.reps // 4), args.warmup, name) for name in ("discrete", "continuous")]
-    big = qwen_sized_counts([4.0, 2.0, 1.0])
+    big = qwen_sized_counts()
     layer = qwen_layer_scaled(args.layer_reps, min(args.warmup, 1), args.layer_context)
     if args.qwen_latency:
         big["latency"] = qwen_latency(args.reps, args.warmup, args.qwen_context)
@@ -322,15 +349,10 @@ def main(argv=None) -> int:
           f"{layer['make_tokens_ms']:.1f} ms | - |")
     print(f"| (c) 28-layer estimate {layer['formula']} | x{layer['latency_ratio']:.4f} | "
           f"x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
-    print("\n| H = 3584, mlp_ratio | slots + OAE | QPool | inference total | share | SGAD | P_imp + target proj |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for row in big["rows"]:
-        print(f"| {row['mlp_ratio']:g} | {row['slots_oae'] / 1e6:.1f}M | {row['qpool'] / 1e6:.1f}M | "
-              f"{row['inference_total'] / 1e6:.1f}M | {100 * row['share']:.2f}% | {row['sgad'] / 1e6:.1f}M | "
-              f"{row['p_imp'] / 1e6:.1f}M |")
-    print(f"\nThe Qwen2.5-VL-7B-sized model has {big['vlm_params'] / 1e9:.3f}B parameters "
-          f"({big['vision_params'] / 1e6:.0f}M in the vision tower). Latency (a) is measured on "
-          f"{args.device} with {args.threads} thread(s), batch 1, median of {args.reps} interleaved runs.\n")
+    print()
+    print_sized(big)
+    print(f"Latency (a) is measured on {args.device} with {args.threads} thread(s), batch 1, median of "
+          f"{args.reps} interleaved runs.\n")
     print(json.dumps({"benchmark": "inference_overhead", "embedded": small, "embedded_policies": real, "qwen2_5_vl_7b_sized": big,
                       "qwen2_5_vl_7b_layer_scaled": layer, "paper": PAPER}))
     return 0

@@ -27,3 +27,19 @@ def test_benchmark_smoke(capsys):
     layer = result["qwen2_5_vl_7b_layer_scaled"]
     assert layer["context_tokens"] == 32 and layer["fine_tokens"] == 11 and layer["latency_ratio"] > 0
     assert "share" in result["qwen2_5_vl_7b_sized"]["rows"][0]
+
+
+def test_only_sized_counts_fine_at_7b_width_with_bottlenecks(capsys):
+    """``--only sized``: the parameter counts at H = 3584 alone (meta device, no timing); the
+    OAE / QPool bottleneck widths bring FINE's inference share under 1% of the 8.29B model."""
+    pytest.importorskip("transformers")
+    spec = importlib.util.spec_from_file_location("inference_overhead", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--only", "sized"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = result["qwen2_5_vl_7b_sized"]["rows"]
+    assert (rows[0]["mlp_ratio"], rows[0]["width"]) == (4.0, 3584) and 0.03 < rows[0]["share"] < 0.05
+    narrow = [r for r in rows if r["width"] < 3584]
+    assert {r["width"] for r in narrow} == {512, 256}
+    assert all(r["share"] < 0.01 and r["sgad"] == rows[0]["sgad"] for r in narrow)
