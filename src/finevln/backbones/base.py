@@ -111,13 +111,25 @@ class Processor(Protocol):
     """Episode + observation -> a backbone's inputs. Preparation, the in-memory data source and
     the agent call it, so what training sees and what the agent feeds cannot drift apart."""
 
-    name: str
+    name: str  # a key of ``PROCESSORS``; the prepared store records it (prepare.processor)
     tokenizer_identity: str  # recorded in the prepared store; a store of another processor is refused
 
     def instruction_ids(self, instruction: str) -> list[int]: ...
 
     def frame_features(self, rgb: Any) -> torch.Tensor:
-        """(N, H, W, 3) uint8 -> (N, Np, Df) features the backbone reads (f_enc for the embedded ones)."""
+        """(N, H, W, 3) uint8 -> (N, Np, Df) f_enc patch features the backbone reads, row-major on
+        the patch grid FINE's boxes map onto."""
+
+    @property
+    def semantic_encoder(self) -> Any:
+        """f_enc as a frame encoder (``encode(rgb)``, ``grid_hw``, ``feature_dim``, ``identity``):
+        ``finevln prepare``'s semantic teacher; None when it is a tower the processor was not given."""
+
+    @classmethod
+    def from_prepare(cls, config: Any, *, load_tower: Any) -> "Processor":
+        """Built by ``finevln prepare`` from its ``PrepareConfig`` (``load_tower()``: the embedded
+        vision tower, loaded only if called); ``required_prepare_fields`` (dotted field -> hint)
+        names what must be set for it."""
 
 
 def causal_context_mask(valid: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:

@@ -22,6 +22,13 @@ class EmbeddedProcessor:
 
     name = "embedded"
     tokenizer_identity = "minilm-l6-v2-wordpiece"
+    required_prepare_fields: dict[str, str] = {}  # what ``finevln prepare`` needs set to build it
+
+    @classmethod
+    def from_prepare(cls, config: Any, *, load_tower: Any) -> "EmbeddedProcessor":
+        """The processor of an embedded store, from ``PrepareConfig``: f_enc is the pretrained
+        vision tower (``load_tower()``, ``prepare.vision_tower``)."""
+        return cls(config.max_instruction_tokens, tower=load_tower())
 
     def __init__(self, max_instruction_tokens: int = 128, *, tokenizer: Any = None, tower: Any = None) -> None:
         if max_instruction_tokens < 1:

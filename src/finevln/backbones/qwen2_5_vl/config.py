@@ -60,3 +60,20 @@ class QwenVLConfig:
         for name in ("image_size", "max_pixels", "max_answer_tokens"):
             if getattr(self, name) < 1:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class QwenPrepareConfig:
+    """``prepare.qwen``: the Qwen2.5-VL processor's settings when ``finevln prepare`` makes a store
+    for the Qwen2.5-VL backbones (``prepare.processor=qwen2_5_vl``); the same names and meaning as
+    in ``backbone.qwen``, whose values the training run must then repeat (the store records the
+    tokenizer's and the vision encoder's identities, resize included, and training checks them)."""
+
+    model_dir: str = ""  # the local Hugging Face directory whose tokenizer and frozen vision encoder make the store
+    image_size: int = 384  # frames resized to this, rounded to a multiple of 28 (384 -> 392 px: a 28 x 28 grid)
+    max_pixels: int = 313600  # refuse a resized frame larger than this
+
+    def __post_init__(self) -> None:
+        for name in ("image_size", "max_pixels"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"prepare.qwen.{name}: must be >= 1, got {getattr(self, name)}")

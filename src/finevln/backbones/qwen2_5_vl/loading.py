@@ -3,9 +3,11 @@ transformers' module layout, attention implementation. Nothing is downloaded."""
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -62,21 +64,31 @@ def load_model(model_dir: str | Path, attn_implementation: str = "sdpa", dtype: 
     return model
 
 
-def load_vision_encoder(model_dir: str | Path) -> nn.Module:
-    """The frozen vision encoder f_enc (patch embedding + blocks; its merger belongs to the
-    backbone), read from the model directory's weights only (no language model)."""
-    from safetensors import safe_open
+def vision_config(model_dir: str | Path) -> Any:
+    """The vision encoder's config (width ``hidden_size``, ``patch_size``, ``spatial_merge_size``)
+    from the directory's config.json, without reading any weights."""
     from transformers import Qwen2_5_VLConfig
-    from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import Qwen2_5_VisionTransformerPretrainedModel
 
     path = check_model_dir(model_dir)
-    cfg = Qwen2_5_VLConfig.from_pretrained(str(path), local_files_only=True)
-    vision = Qwen2_5_VisionTransformerPretrainedModel._from_config(cfg.vision_config)
+    return Qwen2_5_VLConfig.from_pretrained(str(path), local_files_only=True).vision_config
+
+
+def read_vision_state(model_dir: str | Path) -> tuple[dict[str, torch.Tensor], str]:
+    """The vision encoder's weights (names without the ``model.visual.`` / ``visual.`` prefix)
+    and their identity: the SHA-256 of f_enc's own tensors (name, dtype, shape, bytes; the
+    merger is left out, it belongs to the backbone and trains), so two directories with the
+    same frozen vision blocks give the same identity whatever their language model."""
+    from safetensors import safe_open
+
+    path = check_model_dir(model_dir)
     if (path / "model.safetensors").is_file():
         files = [path / "model.safetensors"]
     else:
         index = json.loads((path / "model.safetensors.index.json").read_text())["weight_map"]
         files = sorted({path / f for k, f in index.items() if "visual." in k})
+        missing = [f.name for f in files if not f.is_file()]
+        if missing:
+            raise FileNotFoundError(f"{path}: missing {missing[0]} (a weight shard named in model.safetensors.index.json)")
     state = {}
     for f in files:
         with safe_open(str(f), framework="pt") as sf:
@@ -84,9 +96,27 @@ def load_vision_encoder(model_dir: str | Path) -> nn.Module:
                 for prefix in ("model.visual.", "visual."):  # >= 4.52 names, then the 4.51 names
                     if k.startswith(prefix):
                         state[k[len(prefix):]] = sf.get_tensor(k)
+    h = hashlib.sha256()
+    for name in sorted(k for k in state if not k.startswith("merger.")):
+        t = state[name].contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()))
+    return state, h.hexdigest()[:16]
+
+
+def load_vision_encoder(model_dir: str | Path, *, with_identity: bool = False) -> Any:
+    """The frozen vision encoder f_enc (patch embedding + blocks; its merger belongs to the
+    backbone), read from the model directory's weights only (no language model). With
+    ``with_identity``: ``(encoder, identity)`` (``read_vision_state``)."""
+    from transformers import Qwen2_5_VLConfig
+    from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import Qwen2_5_VisionTransformerPretrainedModel
+
+    path = check_model_dir(model_dir)
+    cfg = Qwen2_5_VLConfig.from_pretrained(str(path), local_files_only=True)
+    vision = Qwen2_5_VisionTransformerPretrainedModel._from_config(cfg.vision_config)
+    state, identity = read_vision_state(path)
     missing, _ = vision.load_state_dict(state, strict=False)
     if missing:
         raise RuntimeError(f"{path}: the vision encoder's weights are missing {missing[:3]}")
-    return vision.float().eval().requires_grad_(False)
-
-
+    vision = vision.float().eval().requires_grad_(False)
+    return (vision, identity) if with_identity else vision

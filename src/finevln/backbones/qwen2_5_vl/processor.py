@@ -10,6 +10,11 @@
   boxes map onto). The backbone applies the (trainable) merger to these features, so V_t =
   merger(f_enc(o_t)) are exactly the model's visual tokens after the merger.
 
+``finevln prepare`` builds it from ``prepare.qwen`` (``from_prepare``; ``prepare.processor=qwen2_5_vl``)
+and stores these f_enc features, which are then both the policy's frame input and FINE's semantic
+targets (``semantic_encoder``: ``encode(rgb)``, ``grid_hw``, ``feature_dim`` and ``identity``, the
+vision weights' SHA-256 and the resize, recorded in the store and checked at train start).
+
 With ``tower=`` (an embedded ``VisionTower``) the processor reads that tower's features instead,
 which is how the embedded benchmark's prepared stores (computed once with the embedded f_enc) feed
 a Qwen2.5-VL language model; the tower's width and grid must then match the model's vision
@@ -18,6 +23,7 @@ width and a grid divisible by the merge size (checked by the backbone).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from pathlib import Path
 from typing import Any
@@ -74,6 +80,21 @@ class QwenVLProcessor:
     """Satisfies ``finevln.backbones.base.Processor``."""
 
     name = "qwen2_5_vl"
+    # what ``finevln prepare`` needs set to build it (``PrepareConfig`` checks it): dotted field -> hint
+    required_prepare_fields = {"qwen.model_dir": "a local Qwen2.5-VL directory in the Hugging Face layout whose "
+                                                 "tokenizer and frozen vision encoder make the store (--model-dir DIR; "
+                                                 "nothing is downloaded)"}
+
+    @classmethod
+    def from_prepare(cls, config: Any, *, load_tower: Any = None) -> "QwenVLProcessor":
+        """The processor of a store for the Qwen2.5-VL backbones, from ``PrepareConfig``
+        (``prepare.qwen`` and ``prepare.max_instruction_tokens``); f_enc is the model's own vision
+        encoder, so the embedded tower (``load_tower``) is not read."""
+        q = config.qwen
+        if not Path(q.model_dir).is_dir():
+            raise FileNotFoundError(f"prepare.qwen.model_dir={q.model_dir!r} is not a directory (a local Qwen2.5-VL "
+                                    "directory in the Hugging Face layout; nothing is downloaded)")
+        return cls(q.model_dir, config.max_instruction_tokens, image_size=q.image_size, max_pixels=q.max_pixels)
 
     def __init__(self, model_dir: str | Path, max_instruction_tokens: int = 128, *, prompt: str = "navila",
                  image_size: int = 384, max_pixels: int = 313600, tokenizer: Any = None, tower: Any = None) -> None:
@@ -92,6 +113,7 @@ class QwenVLProcessor:
         self.tokenizer_identity = f"qwen2_5_vl-tokenizer@{file_identity(self.model_dir / 'tokenizer.json')}"
         self.tower = tower
         self._vision: Any = None
+        self._vision_identity: str | None = None
 
     def text_ids(self, text: str) -> list[int]:
         return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
@@ -111,8 +133,31 @@ class QwenVLProcessor:
         if self._vision is None:
             from finevln.backbones.qwen2_5_vl.loading import load_vision_encoder
 
-            self._vision = load_vision_encoder(self.model_dir)
+            self._vision, self._vision_identity = load_vision_encoder(self.model_dir, with_identity=True)
         return self._vision
+
+    @functools.cached_property
+    def _vision_config(self) -> Any:
+        from finevln.backbones.qwen2_5_vl.loading import vision_config
+
+        return vision_config(self.model_dir)
+
+    @property
+    def grid_hw(self) -> tuple[int, int]:
+        """The patch grid of the model's own f_enc (``side / patch_size`` each way: 28 x 28 at 392 px)."""
+        n = self.side // int(self._vision_config.patch_size)
+        return (n, n)
+
+    @property
+    def feature_dim(self) -> int:
+        """The width of the model's own f_enc (the vision blocks' output, before the merger: 1280 for 7B)."""
+        return int(self._vision_config.hidden_size)
+
+    @property
+    def vision_identity(self) -> str:
+        """``qwen2_5_vl-vision@<SHA-256 of the vision blocks' weights>:<side>px`` (reads the weights once)."""
+        self._vision_encoder()
+        return f"qwen2_5_vl-vision@{self._vision_identity}:{self.side}px"
 
     def pixel_patches(self, rgb: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, H, W, 3) uint8 -> (pixel_values (N * Np, 1176), image_grid_thw (N, 3)) at ``side`` px."""
@@ -138,7 +183,32 @@ class QwenVLProcessor:
 
     @property
     def semantic_encoder(self) -> Any:
-        return self.tower if self.tower is not None else self._vision_encoder()
+        """f_enc as a frame encoder: the embedded tower given as ``tower=``, else the model's own
+        vision encoder (``QwenFrameEncoder``: ``encode(rgb)``, ``grid_hw``, ``feature_dim``, ``identity``)."""
+        return self.tower if self.tower is not None else QwenFrameEncoder(self)
+
+
+class QwenFrameEncoder:
+    """The model's own frozen vision encoder in the shape of an embedded ``VisionTower``, for
+    ``finevln prepare``'s semantic teacher: ``encode(rgb (N, H, W, 3) uint8) -> (N, Np, D)``."""
+
+    def __init__(self, processor: QwenVLProcessor) -> None:
+        self.processor = processor
+
+    @property
+    def grid_hw(self) -> tuple[int, int]:
+        return self.processor.grid_hw
+
+    @property
+    def feature_dim(self) -> int:
+        return self.processor.feature_dim
+
+    @property
+    def identity(self) -> str:
+        return self.processor.vision_identity
+
+    def encode(self, rgb: np.ndarray) -> torch.Tensor:
+        return self.processor.frame_features(rgb)
 
 
 @torch.no_grad()
