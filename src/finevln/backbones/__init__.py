@@ -14,14 +14,19 @@ from finevln.backbones.continuous.modeling import ContinuousPolicy
 from finevln.backbones.discrete.modeling import DiscretePolicy
 from finevln.backbones.policy import FinePolicy, PolicyOutput
 from finevln.backbones.qwen2_5_vl.modeling import QwenDualVLNPolicy, QwenTextActionPolicy
+from finevln.backbones.qwen2_5_vl.processor import QwenVLProcessor
 
 if TYPE_CHECKING:
     from finevln.backbones.config import BackboneConfig
 
 # Processors by name (episode + observation -> a backbone's inputs); a prepared store records
-# which one made its instruction ids (prepare.processor).
+# which one made its instruction ids and frame features (prepare.processor), and training refuses a
+# store of another processor than its backbone's. ``finevln prepare`` builds each through its
+# ``from_prepare(config, load_tower=...)``.
 PROCESSORS: dict[str, type] = {
     "embedded": EmbeddedProcessor,  # MiniLM WordPiece ids + f_enc features (both embedded policies)
+    # the model directory's tokenizer + its own frozen vision encoder's patch features (prepare.qwen)
+    "qwen2_5_vl": QwenVLProcessor,
 }
 
 BACKBONES: dict[str, type] = {
@@ -54,4 +59,4 @@ def build_policy(cfg: "BackboneConfig", fine_cfg, *, feature_dim: int, grid_hw: 
 
 
 __all__ = ["BACKBONES", "PROCESSORS", "Backbone", "Context", "EmbeddedProcessor", "Processor", "ContinuousPolicy", "DiscretePolicy", "FinePolicy",
-           "PolicyOutput", "QwenDualVLNPolicy", "QwenTextActionPolicy", "build_backbone", "build_policy"]
+           "PolicyOutput", "QwenDualVLNPolicy", "QwenTextActionPolicy", "QwenVLProcessor", "build_backbone", "build_policy"]

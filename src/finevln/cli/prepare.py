@@ -3,6 +3,8 @@ store of future supervision (landmark parse, detections, future frames, teacher 
 counterfactual negatives). Resumable: kill it and rerun the same command, it continues and
 the result is identical. ``--shard i/N`` (or RANK / WORLD_SIZE under torchrun) prepares one
 block of the episodes; the shard that finishes last writes the manifest.
+``--processor qwen2_5_vl --model-dir DIR`` makes a store for the Qwen2.5-VL backbones (the model's
+tokenizer and its own frozen vision encoder's f_enc; docs/qwen2_5_vl.md).
 ``finevln prepare --check STORE`` verifies a store (sizes, SHA-256, shapes, counts)."""
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world-model-path", help="folder of a learned world model (finevln train-world-model --out), "
                                                    "for --world-model learned")
     parser.add_argument("--vision-tower", help="pretrained vision tower folder (default DATA/vision_tower)")
+    parser.add_argument("--processor", help="the backbone processor whose instruction ids and f_enc features the store "
+                                            "holds: embedded | qwen2_5_vl (default embedded)")
+    parser.add_argument("--model-dir", help="local Qwen2.5-VL directory (Hugging Face layout) for --processor qwen2_5_vl "
+                                            "(prepare.qwen.model_dir)")
     parser.add_argument("--max-slots", type=positive_int, help="slots stored per step, >= 1 (default 18)")
     parser.add_argument("--shard", help="i/N: prepare the i-th of N blocks of episodes")
     parser.add_argument("--max-episodes", type=LIMIT, default=0, help="stop after N >= 0 episodes (rerun to continue; 0 = all, the default)")
@@ -72,6 +78,7 @@ def build_config(args: argparse.Namespace):
         "geometry.checkpoint": args.vggt_checkpoint, "world_model": args.world_model,
         "world_model_path": args.world_model_path,
         "vision_tower": args.vision_tower, "targets.max_slots": args.max_slots,
+        "processor": args.processor, "qwen.model_dir": args.model_dir,
     }
     overrides = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
     data = apply_overrides(data, overrides + list(args.set))

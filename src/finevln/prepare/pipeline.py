@@ -24,6 +24,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from finevln.backbones import PROCESSORS
+from finevln.backbones.qwen2_5_vl.config import QwenPrepareConfig
 from finevln.core.config import ConfigError, config_hash, to_dict
 from finevln.prepare.counterfactuals import CounterfactualConfig, Redetector, episode_counterfactual_frames
 from finevln.worldmodels import WORLD_MODELS, SimulatorWorldModel, WorldModel, build_world_model
@@ -50,16 +51,24 @@ class PrepareConfig:
     # instance boxes (the simulator) or the detector reads RGB (grounding_dino), else the vision
     # tower's per-patch semantic classes ("tower_semantic"); "same" = always the episode's detector
     rollout_detector: str = "auto"
-    vision_tower: str | None = None  # f_enc: pretrained tower folder; None: <data>/vision_tower
+    # f_enc of the embedded processor: pretrained tower folder; None: <data>/vision_tower (also read by
+    # the tower_semantic rollout detector)
+    vision_tower: str | None = None
     max_instruction_tokens: int = 128
     teacher_batch_size: int = 64
-    # the backbone processor whose instruction ids the store holds (finevln.backbones.PROCESSORS)
+    # the backbone processor whose instruction ids and frame features (f_enc: policy input and semantic
+    # targets) the store holds (finevln.backbones.PROCESSORS): "embedded" (MiniLM ids, the vision tower)
+    # or "qwen2_5_vl" (the model directory's tokenizer and its own frozen vision encoder, prepare.qwen)
     processor: str = "embedded"
+    qwen: QwenPrepareConfig = field(default_factory=QwenPrepareConfig)  # prepare.processor=qwen2_5_vl only
 
     def __post_init__(self) -> None:
         if self.processor not in PROCESSORS:
             raise ConfigError(f"prepare.processor={self.processor!r} is unknown; known processors: "
                               f"{', '.join(sorted(PROCESSORS))}")
+        for dotted, hint in PROCESSORS[self.processor].required_prepare_fields.items():
+            if not functools.reduce(getattr, dotted.split("."), self):
+                raise ConfigError(f"prepare.processor={self.processor} needs prepare.{dotted}: {hint}")
         if self.world_model != "none" and self.world_model not in WORLD_MODELS:
             raise ConfigError(f"prepare.world_model={self.world_model!r} is unknown; known: "
                               f"{', '.join(sorted(WORLD_MODELS))}, none")
@@ -127,25 +136,34 @@ def _minilm() -> Any:
 
 
 def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any = None) -> Components:
-    """Every plug-in by name from the config: parser, detector, f_enc (the pretrained vision
-    tower of ``finevln pretrain-vision``), f_geo, MiniLM text encoder and tokenizer, world model
-    (the simulator uses ``env``, else builds one for ``data_root`` on its first rollout, at the
-    demonstrations' resolution; one MiniWorld env per process)."""
+    """Every plug-in by name from the config: parser, detector, the processor (instruction ids)
+    and its f_enc (the embedded processor's: the pretrained vision tower of ``finevln
+    pretrain-vision``; the Qwen2.5-VL processor's: the model's own frozen vision encoder), f_geo,
+    MiniLM text encoder, world model (the simulator uses ``env``, else builds one for
+    ``data_root`` on its first rollout, at the demonstrations' resolution; one MiniWorld env per
+    process). The vision tower is loaded only when something reads it."""
     from finevln.prepare.detection import build_detector
     from finevln.prepare.geometry import build_geometry_teacher
     from finevln.prepare.parsing import build_parser
     from finevln.prepare.teachers import VisionTowerTeacher
-    from finevln.encoders.vision.tower import load_vision_tower, tower_identity
+    from finevln.encoders.vision.tower import load_vision_tower
 
     tower_dir = Path(config.vision_tower) if config.vision_tower else Path(data_root) / "vision_tower"
-    try:
-        tower = load_vision_tower(tower_dir)
-    except FileNotFoundError as e:
-        raise FileNotFoundError(f"{e} (f_enc for prepare: pass --vision-tower DIR or pretrain it first)") from None
-    semantic = VisionTowerTeacher(tower, identity=f"vision-tower@{tower_identity(tower_dir)}")
+
+    @functools.lru_cache(maxsize=1)
+    def load_tower() -> Any:
+        try:
+            return load_vision_tower(tower_dir)  # identity "vision-tower@<data hash>:<weights hash>"
+        except FileNotFoundError as e:
+            raise FileNotFoundError(f"{e} (f_enc for prepare: pass --vision-tower DIR or pretrain it first)") from None
+
+    processor = PROCESSORS[config.processor].from_prepare(config, load_tower=load_tower)
+    encoder = processor.semantic_encoder  # f_enc: the policy's frame input and the semantic targets
+    semantic = VisionTowerTeacher(encoder, identity=encoder.identity)
     if tuple(semantic.grid_hw) != tuple(config.targets.grid_hw):
-        raise ConfigError(f"the vision tower in {tower_dir} has a {semantic.grid_hw} patch grid but "
-                          f"targets.grid_hw is {config.targets.grid_hw}: set targets.grid_hw to match")
+        raise ConfigError(f"f_enc of the {config.processor} processor ({semantic.identity}) has a "
+                          f"{tuple(semantic.grid_hw)} patch grid but targets.grid_hw is {tuple(config.targets.grid_hw)}: "
+                          f"set targets.grid_hw={list(semantic.grid_hw)} to match")
     parser = build_parser(config.parser)
     def make(hw: tuple[int, int]) -> Any:
         from finevln.envs import make_env
@@ -158,8 +176,7 @@ def build_components(config: PrepareConfig, data_root: str | Path, *, env: Any =
     if world_model is not None and hasattr(world_model, "image_hw"):  # a learned model: refuse another resolution
         check_world_model_resolution(world_model, data_root)
     detector = build_detector(config.detector)
-    rollout_detector = pick_rollout_detector(config, detector, world_model, tower)
-    processor = PROCESSORS[config.processor](config.max_instruction_tokens, tower=tower)
+    rollout_detector = pick_rollout_detector(config, detector, world_model, load_tower)
     identities = {"parser": f"{parser.name}@{parser.version}", "tokenizer": processor.tokenizer_identity}
     if rollout_detector is not None:
         identities["rollout_detector"] = rollout_detector.identity
@@ -186,7 +203,7 @@ def check_world_model_resolution(world_model: Any, data_root: str | Path) -> Non
 
 def pick_rollout_detector(config: PrepareConfig, detector: Any, world_model: Any, tower: Any) -> Any:
     """The detector of the landmark on rollout frames (``prepare.rollout_detector``); None = the
-    episode's own detector."""
+    episode's own detector. ``tower``: the embedded vision tower, or a zero-argument loader of it."""
     from finevln.envs.miniworld.views import SEMANTIC_CLASSES
     from finevln.prepare.detection import TowerSemanticDetector
 
@@ -195,7 +212,7 @@ def pick_rollout_detector(config: PrepareConfig, detector: Any, world_model: Any
     boxes = isinstance(world_model, SimulatorWorldModel)
     if config.rollout_detector == "auto" and (boxes or getattr(detector, "name", "") != "simulator"):
         return None
-    return TowerSemanticDetector(tower, SEMANTIC_CLASSES)
+    return TowerSemanticDetector(tower() if callable(tower) else tower, SEMANTIC_CLASSES)
 
 
 @dataclass
@@ -369,7 +386,9 @@ def prepare_episode(demo: Demonstration, comps: Components, config: PrepareConfi
 # so that resuming with another batch size, device, timeout or cache path is allowed. (The
 # world model's folder and the rollout detector choice are represented by their identities,
 # which are hashed: the weights' SHA-256 and the detector used on rollout frames.)
-OPERATIONAL = {"teacher_batch_size": None, "world_model_path": None, "rollout_detector": None, "parser": ("cache", "timeout_s", "retries", "backoff_s", "api_key_env",
+# ``qwen`` too: its model directory is represented by the tokenizer's and vision encoder's identities
+# (hashed, the resize included) and max_pixels is only a limit; embedded stores hash as before.
+OPERATIONAL = {"teacher_batch_size": None, "world_model_path": None, "rollout_detector": None, "qwen": None, "parser": ("cache", "timeout_s", "retries", "backoff_s", "api_key_env",
                "on_failure"), "detector": ("device", "batch_size"), "geometry": ("device", "batch_size")}
 
 
