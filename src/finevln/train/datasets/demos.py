@@ -20,6 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from finevln.core.config import ConfigError
 from finevln.datasets.budgets import ensure_budgets, load_budget
 from finevln.core.episodes import Demonstration
 from finevln.core.actions import Action
@@ -103,16 +104,55 @@ def build_store_datasets(cfg: Any):
         ids = list(base)[: cfg.data.max_episodes]
     kw = dict(num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
               shuffled_future=cfg.fine.shuffled_future and with_fine, with_fine=with_fine, seed=cfg.train.seed)
+    from finevln.backbones import BACKBONES
+
+    processor = BACKBONES[cfg.backbone.name].processor(cfg.backbone)  # the backbone's own, without a tower
+    check_store_processor(SplitStore(store, cfg.data.split), cfg.backbone.name, processor)
     provider = None
     if with_fine and cfg.data.targets == "online":
+        if processor.semantic_encoder is not None:  # the processor brings its own f_enc (Qwen2.5-VL)
+            raise ConfigError(f"data.targets=online recomputes f_enc with the embedded vision tower, but the store "
+                              f"{store}'s f_enc is processor {processor.name!r}'s own vision encoder: use "
+                              "data.targets=cached (the store holds that f_enc for every frame)")
         kw["targets"] = "frames"
         provider = online_provider(cfg, store)
     train = StoreDataset(PreparedDataset(store, cfg.data.split, episode_ids=ids, **kw), provider)
     val = None
     if cfg.data.val_split and (store / cfg.data.val_split / "manifest.json").is_file():
+        check_store_processor(SplitStore(store, cfg.data.val_split), cfg.backbone.name, processor)
         kw["shuffled_future"] = False
         val = StoreDataset(PreparedDataset(store, cfg.data.val_split, **kw), provider)
     return train, val
+
+
+def check_store_processor(split: Any, backbone: str, processor: Any) -> None:
+    """A store is read only by a backbone of the processor that made it (``prepare.processor``;
+    stores from before that field are the embedded processor's): the same processor name, the same
+    tokenizer (instruction ids) and, for a processor with its own f_enc (Qwen2.5-VL: the vision
+    weights' hash and the resize), the same f_enc; anything else is refused here, at train start,
+    naming both sides. ``split``: a ``SplitStore``; ``processor``: the backbone's (no tower)."""
+    manifest = split.manifest()
+    where = split.manifest_path
+    made_by = str(manifest.get("config", {}).get("processor", "embedded"))
+    identities = manifest.get("identities", {})
+    if made_by != processor.name:
+        raise ConfigError(
+            f"{where}: the store was prepared with processor {made_by!r} (prepare.processor, tokenizer "
+            f"{identities.get('tokenizer', '?')}), but backbone.name={backbone} reads processor {processor.name!r} "
+            f"(tokenizer {processor.tokenizer_identity}): prepare a store for it with `finevln prepare --processor "
+            f"{processor.name} ...` (docs/qwen2_5_vl.md), or train a backbone of processor {made_by!r}")
+    stored = identities.get("tokenizer")
+    if stored is not None and stored != processor.tokenizer_identity:
+        raise ConfigError(
+            f"{where}: the store's instruction ids come from tokenizer {stored}, but backbone.name={backbone}'s "
+            f"processor {processor.name!r} uses {processor.tokenizer_identity} (another model directory?): prepare "
+            "the store with the model directory the backbone loads")
+    encoder = processor.semantic_encoder  # None for the embedded processor without its tower
+    if encoder is not None and identities.get("semantic_teacher") != encoder.identity:
+        raise ConfigError(
+            f"{where}: the store's f_enc is {identities.get('semantic_teacher')}, but backbone.name={backbone}'s "
+            f"processor {processor.name!r} gives {encoder.identity} (another vision encoder or image_size): prepare "
+            "the store with the backbone's model directory and image_size (prepare.qwen = backbone.qwen)")
 
 
 def online_provider(cfg: Any, store: Any) -> Any:
