@@ -211,3 +211,29 @@ def miniworld_house(root, hw: tuple[int, int] = (32, 32), seed: int = 3):
 
 
 MW_ROUTE = [L] * 8 + [F] * 3 + [R] * 3 + [F] * 3 + [L] * 6 + [S]
+
+
+def write_toy_interndata(root, split: str = "train", episodes: list[Episode] | None = None, scene: str = "toy"):
+    """Toy-env demonstrations (``record_demo``) on disk in the InternData-N1 / LeRobot v2.1 layout
+    that ``finevln.datasets.reader.open_dataset`` reads (``<root>/<split>/<scene>/``), with the
+    simulator's extras (positions, yaws, intrinsics, instance boxes, entity names in
+    meta/info.json), so ``finevln prepare`` runs on it with the rules parser and the simulator
+    detector, no renderer needed. Returns ``root``."""
+    from pathlib import Path
+
+    from finevln.datasets import lerobot as lr
+
+    root = Path(root)
+    scene_dir = root / split / scene
+    cam = lr.camera_key()
+    rows = []
+    for idx, episode in enumerate(episodes or toy_episodes(1)[:1]):
+        demo = record_demo(ToyEnv(), episode)
+        n = demo.num_frames
+        lr.write_frames(scene_dir, idx, list(demo.rgb), list(demo.depth), cam, rgb_format="png")
+        lr.write_parquet(scene_dir, idx, {"action": demo.actions, "pose": demo.poses, "position": demo.positions,
+                                          "yaw": demo.yaws, "intrinsics": np.broadcast_to(demo.intrinsics.reshape(9), (n, 9)),
+                                          "boxes": demo.boxes, "entity_ids": demo.entity_ids, "visible": demo.visible}, cam)
+        rows.append({"episode_index": idx, "length": n, "tasks": [episode.instruction]})
+    lr.write_scene_meta(scene_dir, rows, {}, cam, extra={"entities": {str(e[0]): e[1] for e in ENTITIES}})
+    return root
