@@ -138,3 +138,5 @@ def test_prepare_names_what_is_missing(qwen_store, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "has a (4, 4) patch grid" in err and "set targets.grid_hw=[4, 4]" in err
     assert not (out / "train").exists()  # refused before anything was written
+    with pytest.raises(ConfigError, match="prepare.qwen.device='gpu'"):
+        QwenPrepareConfig(device="gpu")

@@ -72,8 +72,11 @@ class QwenPrepareConfig:
     model_dir: str = ""  # the local Hugging Face directory whose tokenizer and frozen vision encoder make the store
     image_size: int = 384  # frames resized to this, rounded to a multiple of 28 (384 -> 392 px: a 28 x 28 grid)
     max_pixels: int = 313600  # refuse a resized frame larger than this
+    device: str = "cpu"  # where the vision encoder runs (float32): "cpu", "cuda" or "cuda:N"
 
     def __post_init__(self) -> None:
         for name in ("image_size", "max_pixels"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"prepare.qwen.{name}: must be >= 1, got {getattr(self, name)}")
+        if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):
+            raise ConfigError(f"prepare.qwen.device={self.device!r}: use cpu, cuda or cuda:N")

@@ -94,10 +94,12 @@ class QwenVLProcessor:
         if not Path(q.model_dir).is_dir():
             raise FileNotFoundError(f"prepare.qwen.model_dir={q.model_dir!r} is not a directory (a local Qwen2.5-VL "
                                     "directory in the Hugging Face layout; nothing is downloaded)")
-        return cls(q.model_dir, config.max_instruction_tokens, image_size=q.image_size, max_pixels=q.max_pixels)
+        return cls(q.model_dir, config.max_instruction_tokens, image_size=q.image_size, max_pixels=q.max_pixels,
+                   device=q.device)
 
     def __init__(self, model_dir: str | Path, max_instruction_tokens: int = 128, *, prompt: str = "navila",
-                 image_size: int = 384, max_pixels: int = 313600, tokenizer: Any = None, tower: Any = None) -> None:
+                 image_size: int = 384, max_pixels: int = 313600, tokenizer: Any = None, tower: Any = None,
+                 device: str = "cpu") -> None:
         from finevln.backbones.qwen2_5_vl.loading import check_model_dir
 
         self.model_dir = check_model_dir(model_dir)
@@ -112,6 +114,7 @@ class QwenVLProcessor:
         self.tokenizer = tokenizer
         self.tokenizer_identity = f"qwen2_5_vl-tokenizer@{file_identity(self.model_dir / 'tokenizer.json')}"
         self.tower = tower
+        self.device = device  # of the vision encoder (features come back on it)
         self._vision: Any = None
         self._vision_identity: str | None = None
 
@@ -133,7 +136,8 @@ class QwenVLProcessor:
         if self._vision is None:
             from finevln.backbones.qwen2_5_vl.loading import load_vision_encoder
 
-            self._vision, self._vision_identity = load_vision_encoder(self.model_dir, with_identity=True)
+            vision, self._vision_identity = load_vision_encoder(self.model_dir, with_identity=True)
+            self._vision = vision.to(self.device)
         return self._vision
 
     @functools.cached_property
