@@ -17,6 +17,11 @@ name: qwen2_5_vl_7b_base
 data:
   source: store
   root: data/r2r/interndata
+  # the store of the Qwen2.5-VL processor (its tokenizer's ids, its own f_enc at 28 x 28 x 1280):
+  #   finevln prepare --data data/r2r/interndata --out data/r2r/interndata/prepared_qwen2_5_vl_7b
+  #       --split train --split val_seen --processor qwen2_5_vl --model-dir /models/Qwen2.5-VL-7B-Instruct
+  #       --set targets.grid_hw=[28,28] --set qwen.device=cuda --world-model none (docs/qwen2_5_vl.md)
+  store: data/r2r/interndata/prepared_qwen2_5_vl_7b
   split: train
   val_split: val_seen
   budget: D100
