@@ -34,12 +34,12 @@ if [ $stage = all ] || [ $stage = pretrain ]; then
   wait
 fi
 if [ $stage = all ] || [ $stage = one_epoch ]; then
-  run pre_D100 data.budget=D100 $PRE &
   run pre_co_D100 data.budget=D100 $PRE $CO &
+  run ctx_D100 data.budget=D100 backbone.vlm.text_embedding=minilm_contextual &
   wait
 fi
 if [ $stage = all ] || [ $stage = longer ]; then
-  run pre_co_e3_D100 data.budget=D100 $PRE $CO train.epochs=3 &
-  run pre_co_D30 data.budget=D30 $PRE $CO &
+  run pre_co_e2_D100 data.budget=D100 $PRE $CO train.epochs=2 &
+  (run pre_co_e2_D30 data.budget=D30 $PRE $CO train.epochs=2; run floor_e2_D100 data.budget=D100 train.epochs=2) &
   wait
 fi
