@@ -113,6 +113,10 @@ class Processor(Protocol):
 
     name: str  # a key of ``PROCESSORS``; the prepared store records it (prepare.processor)
     tokenizer_identity: str  # recorded in the prepared store; a store of another processor is refused
+    # True: f_enc is the embedded vision tower, given as ``tower=`` (the embedded processor); False:
+    # the processor brings its own frozen f_enc (Qwen2.5-VL: the model directory's vision blocks), so
+    # whoever runs a policy (the agent, an export, the in-memory data source) loads no tower for it
+    needs_vision_tower: bool
 
     def instruction_ids(self, instruction: str) -> list[int]: ...
 
@@ -124,6 +128,10 @@ class Processor(Protocol):
     def semantic_encoder(self) -> Any:
         """f_enc as a frame encoder (``encode(rgb)``, ``grid_hw``, ``feature_dim``, ``identity``):
         ``finevln prepare``'s semantic teacher; None when it is a tower the processor was not given."""
+
+    @property
+    def frame_source(self) -> str:
+        """Where the frame features come from, in words (for messages naming both sides)."""
 
     @classmethod
     def from_prepare(cls, config: Any, *, load_tower: Any) -> "Processor":

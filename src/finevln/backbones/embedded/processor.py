@@ -22,6 +22,7 @@ class EmbeddedProcessor:
 
     name = "embedded"
     tokenizer_identity = "minilm-l6-v2-wordpiece"
+    needs_vision_tower = True  # f_enc is the embedded vision tower (tower=)
     required_prepare_fields: dict[str, str] = {}  # what ``finevln prepare`` needs set to build it
 
     @classmethod
@@ -60,3 +61,8 @@ class EmbeddedProcessor:
     def semantic_encoder(self) -> Any:
         """f_enc, the frozen encoder whose patch features are FINE's semantic targets."""
         return self.tower
+
+    @property
+    def frame_source(self) -> str:
+        """Where the frame features come from, for messages."""
+        return f"the vision tower {getattr(self.tower, 'identity', '')}".rstrip()

@@ -15,10 +15,11 @@ and stores these f_enc features, which are then both the policy's frame input an
 targets (``semantic_encoder``: ``encode(rgb)``, ``grid_hw``, ``feature_dim`` and ``identity``, the
 vision weights' SHA-256 and the resize, recorded in the store and checked at train start).
 
-With ``tower=`` (an embedded ``VisionTower``) the processor reads that tower's features instead,
-which is how the embedded benchmark's prepared stores (computed once with the embedded f_enc) feed
-a Qwen2.5-VL language model; the tower's width and grid must then match the model's vision
-width and a grid divisible by the merge size (checked by the backbone).
+The agent (``finevln eval``, ``finevln serve``, an export) and the in-memory demonstration source
+build this processor from ``backbone.qwen`` (``model_dir``, ``image_size``, ``max_pixels``) and no
+embedded vision tower (``needs_vision_tower = False``), so a Qwen2.5-VL policy is run on the frame
+features it was trained on. With ``tower=`` (an embedded ``VisionTower``, a programmatic option for
+tests) the processor reads that tower's features instead; no training data source does that.
 """
 
 from __future__ import annotations
@@ -80,6 +81,7 @@ class QwenVLProcessor:
     """Satisfies ``finevln.backbones.base.Processor``."""
 
     name = "qwen2_5_vl"
+    needs_vision_tower = False  # f_enc: the model directory's own frozen vision blocks
     # what ``finevln prepare`` needs set to build it (``PrepareConfig`` checks it): dotted field -> hint
     required_prepare_fields = {"qwen.model_dir": "a local Qwen2.5-VL directory in the Hugging Face layout whose "
                                                  "tokenizer and frozen vision encoder make the store (--model-dir DIR; "
@@ -184,6 +186,13 @@ class QwenVLProcessor:
         vision = self._vision_encoder()
         pixels, grid = self.pixel_patches(rgb)
         return vision_patch_features(vision, pixels, grid)
+
+    @property
+    def frame_source(self) -> str:
+        """Where the frame features come from, for messages."""
+        if self.tower is not None:
+            return f"the vision tower {getattr(self.tower, 'identity', '')}".rstrip()
+        return f"the vision encoder of {self.model_dir} (backbone.qwen.model_dir) at {self.side} px"
 
     @property
     def semantic_encoder(self) -> Any:
