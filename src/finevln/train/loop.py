@@ -453,6 +453,8 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
                 "fine_enabled": cfg.fine.enabled, "train_samples": len(train_set), "strategy": cfg.train.strategy,
                 # the landmark parse the agent must repeat at inference (FINE keeps the parse)
                 "landmark_parser": getattr(train_set, "landmark_parser", "gt")}
+        if getattr(train_set, "frame_encoder", None):  # what made the frame features (the agent checks it)
+            meta["frame_encoder"] = train_set.frame_encoder
 
         def checkpoint(step: int) -> Path:
             # FSDP: the optimizer goes into the sharded checkpoint with the model; the full

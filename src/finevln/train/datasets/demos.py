@@ -2,11 +2,13 @@
 
 - ``StoreDataset``: the prepared store (``finevln prepare``) through ``finevln.train.datasets.store``;
   the source of record for every reported run.
-- ``DemonstrationDataset``: built in memory from the demonstrations and the frozen vision tower,
-  with the same library functions the preparation uses (future-frame selection
-  ``episode_targets``, ``pool_patches``, the depth geometry teacher), ground-truth landmark
-  phrases and the simulator's boxes, and no counterfactual negatives. f_enc runs once per
-  frame. For quick runs and tests before a store exists.
+- ``DemonstrationDataset``: built in memory from the demonstrations and the backbone's own
+  processor's frozen f_enc (the embedded policies: the vision tower; Qwen2.5-VL: the model
+  directory's own vision encoder, ``backbone.qwen``, and no tower is loaded), with the same
+  library functions the preparation uses (future-frame selection ``episode_targets``,
+  ``pool_patches``, the depth geometry teacher), ground-truth landmark phrases and the
+  simulator's boxes, and no counterfactual negatives. f_enc runs once per frame. For quick runs
+  and tests before a store exists.
 
 Both restrict the training split to the configured budget (``budgets_<split>.json``, written
 next to the data on first use) so baseline and FINE read the identical subset.
@@ -45,6 +47,8 @@ class StoreDataset:
         from finevln.train.datasets.store import collate, collate_with_frames
 
         self.prepared = prepared
+        # what made the frame features (recorded in the checkpoint's meta; the agent checks it)
+        self.frame_encoder = frame_encoder_of_manifest(prepared.manifest)
         self.provider = provider  # an OnlineTargetProvider when the samples carry future frames
         self._collate_frames = collate_with_frames
         parser = prepared.manifest.get("config", {}).get("parser", "rules")  # a ParserConfig dict
@@ -125,6 +129,13 @@ def build_store_datasets(cfg: Any):
     return train, val
 
 
+def frame_encoder_of_manifest(manifest: dict) -> dict:
+    """{processor, tokenizer, f_enc}: the identities of a store's instruction ids and frame features."""
+    identities = manifest.get("identities", {})
+    return {"processor": str(manifest.get("config", {}).get("processor", "embedded")),
+            "tokenizer": identities.get("tokenizer"), "f_enc": identities.get("semantic_teacher")}
+
+
 def check_store_processor(split: Any, backbone: str, processor: Any) -> None:
     """A store is read only by a backbone of the processor that made it (``prepare.processor``;
     stores from before that field are the embedded processor's): the same processor name, the same
@@ -179,6 +190,8 @@ class DemonstrationDataset:
     def __init__(self, demos: Sequence[Demonstration], tower: Any, *, num_slots: int, history_frames: int,
                  chunk: int, future_offset: int = 10, max_instruction_tokens: int = 64, with_fine: bool = True,
                  processor: Any = None, text_encoder: Any = None, geometry: Any = None) -> None:
+        """``tower``: f_enc (``grid_hw``, ``feature_dim``): the embedded vision tower, or the
+        processor's own ``semantic_encoder`` (Qwen2.5-VL); ``processor`` computes the features."""
         from finevln.prepare.targets import TargetConfig, episode_targets, pool_patches
 
         if not demos:
@@ -197,6 +210,8 @@ class DemonstrationDataset:
             geometry = build_geometry_teacher()
         grid = tuple(tower.grid_hw)
         self.landmark_parser = "gt"  # ground-truth phrases, simulator boxes
+        self.frame_encoder = {"processor": processor.name, "tokenizer": processor.tokenizer_identity,
+                              "f_enc": getattr(tower, "identity", None)}
         self.num_slots, self.history_frames, self.chunk, self.with_fine = num_slots, history_frames, chunk, with_fine
         self.dims = DataDims(feature_dim=tower.feature_dim, grid_hw=grid, text_dim=int(text_encoder.dim),
                              semantic_dim=tower.feature_dim, geometric_dim=int(geometry.dim) if geometry else 1,
@@ -278,18 +293,28 @@ class DemonstrationDataset:
 
 
 def build_demonstration_datasets(cfg: Any):
+    """The backbone's own processor makes the frame features, as for a prepared store: the
+    embedded policies read the vision tower (``data.vision_tower``); a Qwen2.5-VL backbone reads
+    its model directory's own vision encoder (``backbone.qwen.model_dir``, ``image_size``; no
+    tower is loaded), the frame input the agent then feeds it at evaluation."""
     from finevln.datasets.reader import open_dataset
     from finevln.encoders.vision.tower import load_vision_tower
 
-    tower = load_vision_tower(cfg.data.tower_dir())
+    from finevln.backbones import BACKBONES
+    from finevln.encoders.text import MiniLMTextEncoder
+
+    backbone = BACKBONES[cfg.backbone.name]
+    processor = backbone.processor(cfg.backbone)  # without a tower
+    if processor.needs_vision_tower:
+        tower = load_vision_tower(cfg.data.tower_dir())
+        processor = backbone.processor(cfg.backbone, tower=tower)
+    else:  # its own f_enc (grid_hw and feature_dim from the model directory's config)
+        tower = processor.semantic_encoder
     with_fine = cfg.fine.enabled and cfg.fine.trains_aux
     kw = dict(num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
               future_offset=cfg.data.future_offset, max_instruction_tokens=cfg.backbone.vlm.max_instruction_tokens,
               with_fine=with_fine)
-    from finevln.backbones import BACKBONES
-    from finevln.encoders.text import MiniLMTextEncoder
-
-    kw.update(processor=BACKBONES[cfg.backbone.name].processor(cfg.backbone, tower=tower), text_encoder=MiniLMTextEncoder())
+    kw.update(processor=processor, text_encoder=MiniLMTextEncoder())
 
     def demos_of(split: str, ids: list[str] | None) -> list[Demonstration]:
         ds = open_dataset(cfg.data.root, split)
