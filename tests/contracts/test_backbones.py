@@ -143,7 +143,11 @@ class _Counts:
 @pytest.mark.sim
 @pytest.mark.parametrize("name", NAMES)
 def test_the_agent_acts_in_an_env(name, tmp_path):
-    """Through the evaluator's own rollout: the backbone's command reaches the env and moves it."""
+    """Through the evaluator's own rollout: the backbone's command reaches the env and moves it. The
+    frames go through the backbone's own processor: the embedded tower, or for Qwen2.5-VL the model's
+    own vision encoder (56 px: the contract's 4 x 4 grid of width 16), with no tower."""
+    from dataclasses import replace
+
     from finevln.encoders.vision.tower import VisionTower, VisionTowerConfig
     from finevln.eval.agent import PolicyAgent
     from finevln.eval.evaluator import rollout
@@ -153,6 +157,8 @@ def test_the_agent_acts_in_an_env(name, tmp_path):
     torch.manual_seed(0)
     tower = VisionTower(VisionTowerConfig(image_size=64, grid=4, width=16, depth=1, heads=2,
                                           stem_channels=(8, 8))).eval().requires_grad_(False)
+    if name.startswith("qwen2_5_vl"):
+        cfg, tower = replace(cfg, qwen=replace(cfg.qwen, image_size=56)), None
     policy = policy_for(cfg, FINE)
     policy.fine = policy.fine.export_for_inference()
     exp = ExperimentConfig(backbone=cfg, fine=FINE)

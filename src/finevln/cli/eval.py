@@ -46,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--languages", help="keep only these instruction languages, comma-separated (RxR-CE)")
     parser.add_argument("--habitat-option", action="append", default=[], metavar="KEY=VALUE",
                         help="habitat: override a HabitatTaskConfig field, e.g. gpu_device_id=1 (repeatable)")
+    parser.add_argument("--model-dir", help="Qwen2.5-VL policies: the model directory it was trained with, where it "
+                        "is on this machine (default: the one its config records; an export does not copy it)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -152,7 +154,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"finevln eval: {e}", file=sys.stderr)
             return 2
         data_root = Path(args.data or trained_root)
-        spec = AgentSpec("checkpoint", str(ckpt), args.device, detector_at_inference=args.detector_at_inference)
+        spec = AgentSpec("checkpoint", str(ckpt), args.device, detector_at_inference=args.detector_at_inference,
+                         model_dir=args.model_dir or "")
         suffix = "_detector" if args.detector_at_inference else ""
         from finevln.eval.exported import is_export
 

@@ -1,6 +1,8 @@
 """``PolicyAgent``: a trained checkpoint acting in a ``NavEnv`` (what the evaluator drives).
 
-It keeps its own frame history, runs the frozen vision tower on each new frame once, and uses
+It keeps its own frame history, runs the backbone's own processor's frozen f_enc on each new
+frame once (the embedded policies: the vision tower; Qwen2.5-VL: the model directory's own vision
+encoder, ``backbone.qwen``, with no embedded tower loaded), and uses
 only FINE's inference export (``export_for_inference()``: landmark slots, OAE, QPool and the
 S + 1 tokens; no SGAD, no P_imp, no teachers, no world model), never anything that depends on
 the future. ``act`` returns a discrete action id, or ``(forward_m, turn_rad, stop)`` for the
@@ -25,14 +27,18 @@ from finevln.train.config import ExperimentConfig
 from finevln.core.batch import DataDims
 
 
-def load_checkpoint_policy(path: str | Path) -> tuple[Path, Any, dict, DataDims, Any]:
+def load_checkpoint_policy(path: str | Path, model_dir: str | Path | None = None
+                           ) -> tuple[Path, Any, dict, DataDims, Any]:
     """(checkpoint dir, config, meta, dims, policy with the weights loaded). Raises a one-line
     ``ValueError`` naming the missing and unexpected keys when the weights do not fit the model
-    built from the checkpoint's config."""
+    built from the checkpoint's config. ``model_dir``: a Qwen2.5-VL run's model directory on this
+    machine (``finevln.eval.exported.with_model_dir``; default the one in its config)."""
+    from finevln.eval.exported import require_model_dir, with_model_dir
     from finevln.train.loop import make_policy
 
     ckpt = resolve_checkpoint(path)
-    cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
+    cfg = with_model_dir(from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text())), model_dir)
+    require_model_dir(cfg, ckpt)
     meta = json.loads((ckpt / META_FILE).read_text())
     d = dict(meta["dims"])
     d["grid_hw"] = tuple(d["grid_hw"])
@@ -46,28 +52,117 @@ def load_checkpoint_policy(path: str | Path) -> tuple[Path, Any, dict, DataDims,
     return ckpt, cfg, meta, dims, policy
 
 
-def check_checkpoint(path: str | Path) -> None:
+def check_checkpoint(path: str | Path, model_dir: str | Path | None = None) -> None:
     """Build the policy of a checkpoint once and load its weights: what eval (in the parent,
     before any worker starts), serve and export call so an incompatible checkpoint is one
     clear error instead of every worker crashing. An exported folder is checked against its
-    manifest and its inference-only model."""
+    manifest and its inference-only model. For a processor with its own f_enc (Qwen2.5-VL) the
+    processor is built too and checked against the run's dims and recorded identities."""
     from finevln.eval.exported import is_export, load_export_policy
 
     if is_export(path):
-        load_export_policy(path)
+        policy, cfg, dims, _meta, served = load_export_policy(path, model_dir=model_dir)
+        recorded = served.get("frame_encoder")
     else:
-        load_checkpoint_policy(path)
+        ckpt, cfg, meta, dims, policy = load_checkpoint_policy(path, model_dir)
+        recorded = recorded_frame_encoder(cfg, meta)
+    probe = policy.backbone.processor(cfg.backbone)
+    if not probe.needs_vision_tower:
+        check_frame_features(probe, dims, str(path))
+        check_frame_identity(probe, recorded, str(path))
+
+
+def backbone_processor(policy: Any, cfg: ExperimentConfig, *, tokenizer: Any = None, tower: Any = None,
+                       load_tower: Any = None, device: str | torch.device = "cpu") -> tuple[Any, Any]:
+    """(processor, tower or None): the backbone's own processor as training's data was made. One
+    that reads the embedded vision tower (``needs_vision_tower``) gets ``tower`` (else
+    ``load_tower()``), on ``device``; one with its own f_enc (Qwen2.5-VL: ``backbone.qwen``'s model
+    directory and resize) runs it on ``device``, and no tower is loaded or accepted for it."""
+    backbone = policy.backbone
+    processor = backbone.processor(cfg.backbone, tokenizer=tokenizer)  # without a tower (as train start builds it)
+    if processor.needs_vision_tower:
+        if tower is None:
+            if load_tower is None:
+                raise ValueError(f"backbone.name={cfg.backbone.name}: its processor {processor.name!r} reads the "
+                                 "embedded vision tower's features; pass the tower it was trained with")
+            tower = load_tower()
+        tower = tower.to(device).eval()
+        return backbone.processor(cfg.backbone, tokenizer=tokenizer, tower=tower), tower
+    if tower is not None:
+        raise ValueError(f"backbone.name={cfg.backbone.name}: its processor {processor.name!r} computes the frame "
+                         f"features with {processor.frame_source}, not with an embedded vision tower; give no tower")
+    return backbone.processor(cfg.backbone, tokenizer=processor.tokenizer, device=str(device)), None
+
+
+def check_frame_features(processor: Any, dims: DataDims, where: str) -> None:
+    """The processor's f_enc patch grid and width must be the ones the policy was trained on
+    (``dims``); a ``ValueError`` names both."""
+    encoder = processor.semantic_encoder
+    grid, width = tuple(encoder.grid_hw), int(encoder.feature_dim)
+    if width == dims.feature_dim and grid == tuple(dims.grid_hw):
+        return
+    if processor.needs_vision_tower:
+        raise ValueError(f"{where}: trained on {dims.grid_hw} patches of width {dims.feature_dim}, but the vision tower "
+                         f"gives {encoder.grid_hw} x {encoder.feature_dim}; pass the tower it was trained with")
+    raise ValueError(f"{where}: trained on frame features of {tuple(dims.grid_hw)} patches of width {dims.feature_dim}, "
+                     f"but processor {processor.name!r} gives {grid} patches of width {width} ({processor.frame_source}): "
+                     "use the model directory and backbone.qwen.image_size it was trained with")
+
+
+def recorded_frame_encoder(cfg: ExperimentConfig, meta: dict) -> dict | None:
+    """The frame features' identities a run was trained on: the checkpoint's ``meta.json``
+    (``frame_encoder``: processor, tokenizer, f_enc), else the run's prepared store's manifest
+    when it is still there, else None (nothing recorded to check)."""
+    if meta.get("frame_encoder"):
+        return dict(meta["frame_encoder"])
+    if cfg.data.source != "store":
+        return None
+    from finevln.core.io import read_json
+
+    try:
+        manifest = read_json(cfg.data.store_dir() / cfg.data.split / "manifest.json")
+    except (OSError, ValueError):
+        return None
+    from finevln.train.datasets.demos import frame_encoder_of_manifest
+
+    return frame_encoder_of_manifest(manifest)
+
+
+def check_frame_identity(processor: Any, recorded: dict | None, where: str) -> None:
+    """For a processor with its own f_enc: the same processor, tokenizer and f_enc (for Qwen2.5-VL
+    the vision weights' SHA-256 and the resize; reads the vision weights once) as the run was
+    trained on (``recorded``, None = nothing recorded); a ``ValueError`` names both sides."""
+    if not recorded or processor.needs_vision_tower:
+        return
+    made_by = recorded.get("processor")
+    if made_by and made_by != processor.name:
+        raise ValueError(f"{where}: trained on frame features of processor {made_by!r}, but its backbone's processor is "
+                         f"{processor.name!r}")
+    if recorded.get("tokenizer") and recorded["tokenizer"] != processor.tokenizer_identity:
+        raise ValueError(f"{where}: trained with tokenizer {recorded['tokenizer']}, but {processor.frame_source} comes "
+                         f"with {processor.tokenizer_identity}: use the model directory it was trained with (--model-dir)")
+    got = processor.semantic_encoder.identity
+    if recorded.get("f_enc") and recorded["f_enc"] != got:
+        raise ValueError(f"{where}: trained on frame features {recorded['f_enc']}, but {processor.frame_source} gives "
+                         f"{got}: use the model directory and backbone.qwen.image_size it was trained with (--model-dir)")
 
 
 class PolicyAgent:
-    def __init__(self, policy: Any, cfg: ExperimentConfig, dims: DataDims, tower: Any, *, tokenizer: Any = None,
-                 text_encoder: Any = None, landmark_parser: str = "gt", device: str | torch.device = "cpu",
-                 detector_at_inference: bool = False, detector_settings: dict | None = None) -> None:
+    def __init__(self, policy: Any, cfg: ExperimentConfig, dims: DataDims, tower: Any = None, *,
+                 processor: Any = None, tokenizer: Any = None, text_encoder: Any = None, landmark_parser: str = "gt",
+                 device: str | torch.device = "cpu", detector_at_inference: bool = False,
+                 detector_settings: dict | None = None, source: str = "this policy") -> None:
+        """``tower``: the embedded vision tower, for a backbone whose processor reads it (None for
+        Qwen2.5-VL, whose processor brings its own f_enc); ``processor``: an already built
+        ``backbone_processor`` (then ``tower`` is the one it reads, if any)."""
         self.device = torch.device(device)
         self.policy = policy.to(self.device).eval()
-        self.cfg, self.dims, self.tower = cfg, dims, tower.to(self.device).eval()
+        self.cfg, self.dims = cfg, dims
         # the backbone's own processor: the same instruction ids and frame features as in training
-        self.processor = policy.backbone.processor(cfg.backbone, tokenizer=tokenizer, tower=self.tower)
+        if processor is None:
+            processor, tower = backbone_processor(policy, cfg, tokenizer=tokenizer, tower=tower, device=self.device)
+        self.processor, self.tower = processor, tower
+        check_frame_features(processor, dims, source)
         self.fine = policy.fine
         if self.fine is not None and text_encoder is None and self.fine.num_explicit:
             from finevln.encoders.text import MiniLMTextEncoder
@@ -98,25 +193,35 @@ class PolicyAgent:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", tower_dir: str | Path | None = None,
-                        **kwargs: Any) -> "PolicyAgent":
-        """``kwargs`` go to the constructor (e.g. ``detector_at_inference=True``)."""
+                        model_dir: str | Path | None = None, **kwargs: Any) -> "PolicyAgent":
+        """``kwargs`` go to the constructor (e.g. ``detector_at_inference=True``). The frame features
+        come from the backbone's own processor (``backbone_processor``): the embedded vision tower
+        (``tower_dir``, default the run's or the export's copy) is loaded only for a backbone whose
+        processor reads it; a Qwen2.5-VL policy reads ``backbone.qwen.model_dir`` (``model_dir``
+        replaces it: where that directory lives on this machine), checked against the identities
+        the run recorded."""
         from finevln.encoders.vision.tower import load_vision_tower
         from finevln.eval.exported import TOWER_DIR, is_export, load_export_policy
 
         if is_export(path):  # an exported folder: verified against its manifest, its own tower
-            policy, cfg, dims, meta, served = load_export_policy(path)
-            tower = load_vision_tower(tower_dir or Path(path) / TOWER_DIR, device=device)
+            policy, cfg, dims, meta, served = load_export_policy(path, model_dir=model_dir)
             kwargs.setdefault("detector_settings", served.get("detector"))
-            return cls(policy, cfg, dims, tower, landmark_parser=meta.get("landmark_parser", "gt"), device=device,
-                       **kwargs)
-        ckpt, cfg, meta, dims, policy = load_checkpoint_policy(path)
-        if policy.fine is not None:
-            policy.fine = policy.fine.export_for_inference()  # training-only parts dropped
-        tower = load_vision_tower(tower_dir or cfg.data.tower_dir(), device=device)
-        if tower.feature_dim != dims.feature_dim or tuple(tower.grid_hw) != dims.grid_hw:
-            raise ValueError(f"{ckpt}: trained on {dims.grid_hw} patches of width {dims.feature_dim}, but the vision tower "
-                             f"gives {tower.grid_hw} x {tower.feature_dim}; pass the tower it was trained with")
-        return cls(policy, cfg, dims, tower, landmark_parser=meta.get("landmark_parser", "gt"), device=device, **kwargs)
+            default_tower, recorded, where = Path(path) / TOWER_DIR, served.get("frame_encoder"), str(path)
+        else:
+            ckpt, cfg, meta, dims, policy = load_checkpoint_policy(path, model_dir)
+            if policy.fine is not None:
+                policy.fine = policy.fine.export_for_inference()  # training-only parts dropped
+            default_tower, recorded, where = cfg.data.tower_dir(), recorded_frame_encoder(cfg, meta), str(ckpt)
+        processor, tower = backbone_processor(
+            policy, cfg, tokenizer=kwargs.pop("tokenizer", None), device=device,
+            load_tower=lambda: load_vision_tower(tower_dir or default_tower, device=device))
+        if tower is None and tower_dir:
+            raise ValueError(f"{where}: backbone.name={cfg.backbone.name} computes its frame features with "
+                             f"{processor.frame_source}; it reads no vision tower (tower_dir / --vision-tower)")
+        check_frame_features(processor, dims, where)
+        check_frame_identity(processor, recorded, where)
+        return cls(policy, cfg, dims, tower, processor=processor, landmark_parser=meta.get("landmark_parser", "gt"),
+                   device=device, source=where, **kwargs)
 
     # --- episode state --------------------------------------------------------------------
     def _parse(self, episode: Any) -> list[str]:

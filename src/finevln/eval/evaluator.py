@@ -54,12 +54,14 @@ class AgentSpec:
     # FINE's location token l_t fed with the simulator's detections of the parsed landmarks at
     # test time (the paper discards the detector; a diagnostic of the train/test gap of l_t).
     detector_at_inference: bool = False
+    # a Qwen2.5-VL policy's model directory on this machine ("" = the one its config records)
+    model_dir: str = ""
 
     def build(self, data_root: str, split: str) -> Agent:
         if self.kind == "checkpoint":
             from finevln.eval.agent import PolicyAgent
 
-            return PolicyAgent.from_checkpoint(self.path, device=self.device,
+            return PolicyAgent.from_checkpoint(self.path, device=self.device, model_dir=self.model_dir or None,
                                                detector_at_inference=self.detector_at_inference)
         if self.kind == "expert":
             return ExpertAgent(data_root, split)
@@ -357,7 +359,7 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
         # clear error (naming missing / unexpected keys), not every worker crashing in turn
         from finevln.eval.agent import check_checkpoint
 
-        check_checkpoint(spec.path)
+        check_checkpoint(spec.path, spec.model_dir or None)
     previous = read_jsonl(results_path)
     if results_path.exists():  # drop a torn last line so new records start on a fresh line
         from finevln.core.io import atomic_write_text

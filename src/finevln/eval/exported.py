@@ -7,6 +7,13 @@ intrinsics, parser identity, detector settings for l_t), the cached landmark par
 normalisation statistics, the frozen vision tower and a model card. ``manifest.json`` records
 the size and SHA-256 of every other file; loading refuses a folder that does not match it.
 The reader lives here, below ``serve``, because ``finevln eval`` loads exports too.
+
+A Qwen2.5-VL policy's frame features are its model directory's own frozen vision encoder, which
+is not copied (gigabytes, and the same for every run of that model): there is no
+``vision_tower/``, and ``policy.json``'s ``frame_encoder`` names the directory it was trained
+with and its identities (tokenizer; vision weights' SHA-256 and resize). Loading needs that
+directory on this machine (``model_dir=``, ``--model-dir``; default the recorded path), refuses
+clearly when it is missing and checks the identities (``finevln.eval.agent``).
 """
 
 from __future__ import annotations
@@ -56,8 +63,48 @@ def verify_export(path: str | Path) -> dict[str, Any]:
     return manifest
 
 
-def load_export_policy(path: str | Path) -> tuple[Any, Any, Any, dict[str, Any], dict[str, Any]]:
-    """(policy with FINE's inference part, config, dims, meta, policy.json) of a verified folder."""
+def with_model_dir(cfg: Any, model_dir: str | Path | None) -> Any:
+    """``cfg`` with ``backbone.qwen.model_dir`` replaced (``--model-dir``: where the Qwen2.5-VL
+    directory a run was trained with lives on this machine); ``None`` keeps the run's own."""
+    if not model_dir:
+        return cfg
+    from dataclasses import replace
+
+    if not uses_model_dir(cfg):
+        raise ValueError(f"--model-dir is for the Qwen2.5-VL backbones; backbone.name={cfg.backbone.name} reads no "
+                         "model directory")
+    qwen = replace(cfg.backbone.qwen, model_dir=str(model_dir))
+    return replace(cfg, backbone=replace(cfg.backbone, qwen=qwen))
+
+
+def uses_model_dir(cfg: Any) -> bool:
+    """Whether the run's backbone is built from a Qwen2.5-VL model directory (``backbone.qwen.model_dir``)."""
+    from finevln.backbones import BACKBONES
+    from finevln.backbones.qwen2_5_vl.modeling import QwenVLBackbone
+
+    return issubclass(BACKBONES[cfg.backbone.name], QwenVLBackbone)
+
+
+def require_model_dir(cfg: Any, where: str | Path, identity: str | None = None, *, exported: bool = False) -> None:
+    """A Qwen2.5-VL policy is built from its model directory (the language model's architecture, the
+    tokenizer, the frozen vision encoder of its frame features): refuse clearly when it is not here."""
+    if not uses_model_dir(cfg):
+        return
+    model_dir = cfg.backbone.qwen.model_dir
+    if model_dir and Path(model_dir).is_dir():
+        return
+    what = f" (vision encoder {identity})" if identity else ""
+    copied = ", which an export does not copy" if exported else ""
+    raise FileNotFoundError(
+        f"{where}: this {cfg.backbone.name} policy computes its frame features with the frozen vision encoder of the "
+        f"Qwen2.5-VL model directory it was trained with{what}{copied}; backbone.qwen.model_dir={model_dir!r} is not "
+        "a directory on this machine: pass --model-dir DIR (finevln eval / serve / export; model_dir= in Python)")
+
+
+def load_export_policy(path: str | Path, model_dir: str | Path | None = None
+                       ) -> tuple[Any, Any, Any, dict[str, Any], dict[str, Any]]:
+    """(policy with FINE's inference part, config, dims, meta, policy.json) of a verified folder.
+    ``model_dir``: a Qwen2.5-VL policy's model directory on this machine (default the recorded one)."""
     from safetensors.torch import load_file
 
     from finevln.core.batch import DataDims
@@ -67,7 +114,9 @@ def load_export_policy(path: str | Path) -> tuple[Any, Any, Any, dict[str, Any],
 
     path = Path(path)
     verify_export(path)
-    cfg = from_dict(ExperimentConfig, json.loads((path / CONFIG).read_text()))
+    served = json.loads((path / POLICY).read_text())
+    cfg = with_model_dir(from_dict(ExperimentConfig, json.loads((path / CONFIG).read_text())), model_dir)
+    require_model_dir(cfg, path, (served.get("frame_encoder") or {}).get("f_enc"), exported=True)
     meta = json.loads((path / META).read_text())
     d = dict(meta["dims"])
     d["grid_hw"] = tuple(d["grid_hw"])
@@ -79,4 +128,4 @@ def load_export_policy(path: str | Path) -> tuple[Any, Any, Any, dict[str, Any],
     if missing or unexpected:
         raise ValueError(f"{path / WEIGHTS}: does not fit the model built from {CONFIG} "
                          f"(missing {list(missing)[:8]}, unexpected {list(unexpected)[:8]})")
-    return policy, cfg, dims, meta, json.loads((path / POLICY).read_text())
+    return policy, cfg, dims, meta, served
