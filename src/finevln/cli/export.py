@@ -3,7 +3,9 @@ inference weights in safetensors (the backbone and FINE's ``export_for_inference
 SGAD, no P_imp), the resolved config, the parser identity and its cached parses, normalisation
 statistics, the detector settings for l_t, the frozen vision tower, a model card (README.md)
 and a manifest of every file's size and SHA-256. ``finevln eval DIR`` and ``finevln serve DIR``
-load it and refuse a folder that does not match its manifest."""
+load it and refuse a folder that does not match its manifest. A Qwen2.5-VL policy's frame
+features come from its model directory's own vision encoder, which is not copied: the folder
+records the directory and its identities, and eval / serve need it (``--model-dir``)."""
 
 from __future__ import annotations
 
@@ -17,7 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", help="run directory or checkpoint directory")
     parser.add_argument("--out", required=True, help="folder to write (must be empty or absent, unless --force)")
     parser.add_argument("--data", help="data directory whose instructions to cache parses of (default: the run's)")
-    parser.add_argument("--vision-tower", help="vision tower directory (default: the run's)")
+    parser.add_argument("--vision-tower", help="vision tower directory (default: the run's; embedded backbones)")
+    parser.add_argument("--model-dir", help="Qwen2.5-VL backbones: the model directory the run was trained with, "
+                        "where it is on this machine (default: the run's backbone.qwen.model_dir); not copied")
     parser.add_argument("--force", action="store_true", help="replace an existing --out folder")
 
 
@@ -27,7 +31,8 @@ def run(args: argparse.Namespace) -> int:
     from finevln.serve.export import export_policy
 
     try:
-        out = export_policy(args.run, args.out, data_root=args.data, tower_dir=args.vision_tower, force=args.force)
+        out = export_policy(args.run, args.out, data_root=args.data, tower_dir=args.vision_tower,
+                            model_dir=args.model_dir, force=args.force)
     except (FileNotFoundError, FileExistsError, ValueError) as e:
         print(f"finevln export: {e}", file=sys.stderr)
         return 2

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "default is the learned no-box token")
     parser.add_argument("--ssl-certfile", help="TLS certificate (PEM): serve HTTPS")
     parser.add_argument("--ssl-keyfile", help="TLS private key (PEM)")
+    parser.add_argument("--model-dir", help="Qwen2.5-VL policies: the model directory it was trained with, where it "
+                        "is on this machine (the export does not copy it; default: the path it records)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--log-level", default="info")
 
@@ -49,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         service = PolicyService(args.export, max_sessions=args.max_sessions, idle_timeout_s=args.idle_timeout,
-                                detector_at_inference=args.detector_at_inference, device=args.device)
+                                detector_at_inference=args.detector_at_inference, device=args.device,
+                                model_dir=args.model_dir)
     except (FileNotFoundError, ValueError) as e:
         print(f"finevln serve: {e}", file=sys.stderr)
         return 2

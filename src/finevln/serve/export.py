@@ -13,8 +13,17 @@ What goes in (``finevln.eval.exported`` reads it back and names the files):
   ``ParseCache`` format), so a served session with a known instruction gets the training parse;
 - ``statistics.json``: normalisation statistics (the tower's pixel mean/std, the backbone's
   fitted buffers such as class weights or waypoint scales);
-- ``vision_tower/``: the frozen tower the policy was trained on (weights + its metadata);
+- ``vision_tower/``: the frozen tower the policy was trained on (weights + its metadata), for a
+  backbone whose processor reads the embedded tower;
 - ``README.md``: the model card; ``manifest.json``: size and SHA-256 of every file above.
+
+A Qwen2.5-VL policy's f_enc is its model directory's own frozen vision encoder, which is not
+copied (the directory holds the base model's weights, gigabytes at 7B): ``policy.json``'s
+``frame_encoder`` (and ``manifest.json``'s ``requires``) name the directory it was trained with
+and its identities (tokenizer; the vision weights' SHA-256 and the resize), and the folder needs
+that directory on the robot side (``finevln serve DIR --model-dir MODEL``); loading refuses a
+missing directory or one of other identities. ``model.safetensors`` holds the policy's own
+weights as for every backbone (the language model, merger and heads; no vision blocks).
 
 Written into a temporary sibling folder, then renamed, so a crash never leaves a half export.
 """
@@ -105,9 +114,20 @@ def _evaluations(run_dir: Path | None) -> list[dict[str, Any]]:
     return rows
 
 
+def frame_encoder_record(processor: Any) -> dict[str, Any]:
+    """What an exported Qwen2.5-VL policy needs to compute its frame features: the model directory
+    it was trained with (a path on the exporting machine: a hint) and the identities loading checks."""
+    return {"processor": processor.name, "model_dir": str(processor.model_dir), "needs_model_dir": True,
+            "tokenizer": processor.tokenizer_identity, "f_enc": processor.semantic_encoder.identity,
+            "image_side_px": processor.side, "grid_hw": list(processor.grid_hw), "feature_dim": processor.feature_dim,
+            "note": "the model directory is not copied into this folder: give it with --model-dir on the robot side"}
+
+
 def export_policy(run: str | Path, out: str | Path, *, data_root: str | Path | None = None,
-                  tower_dir: str | Path | None = None, force: bool = False) -> Path:
-    """Write the deployable folder for ``run`` (a run or checkpoint directory) to ``out``."""
+                  tower_dir: str | Path | None = None, model_dir: str | Path | None = None,
+                  force: bool = False) -> Path:
+    """Write the deployable folder for ``run`` (a run or checkpoint directory) to ``out``.
+    ``model_dir``: a Qwen2.5-VL run's model directory on this machine (default the run's)."""
     import torch  # noqa: F401  (safetensors.torch)
     from safetensors.torch import save_file
 
@@ -122,15 +142,17 @@ def export_policy(run: str | Path, out: str | Path, *, data_root: str | Path | N
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not force:
         raise FileExistsError(f"{out}: exists and is not empty; pick another --out or pass --force")
-    agent = PolicyAgent.from_checkpoint(ckpt, tower_dir=tower_dir)  # also checks the tower fits
+    # also checks the frame features fit: the tower's, or the Qwen model directory's own f_enc
+    agent = PolicyAgent.from_checkpoint(ckpt, tower_dir=tower_dir, model_dir=model_dir)
     cfg, dims, policy = agent.cfg, agent.dims, agent.policy
     root = Path(data_root or cfg.data.root)
-    src_tower = Path(tower_dir or cfg.data.tower_dir())
+    src_tower = Path(tower_dir or cfg.data.tower_dir()) if agent.tower is not None else None
+    frame_encoder = frame_encoder_record(agent.processor) if agent.tower is None else None
     meta = json.loads((ckpt / "meta.json").read_text())
 
     tmp = out.parent / f".{out.name}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / fmt.TOWER_DIR).mkdir(parents=True)
+    tmp.mkdir(parents=True)
     # the full training module, to take its inference part and list what is dropped
     from finevln.train.loop import make_policy
     from finevln.train.checkpoint import load_model_weights
@@ -143,9 +165,11 @@ def export_policy(run: str | Path, out: str | Path, *, data_root: str | Path | N
     atomic_write_json(tmp / fmt.CONFIG, to_dict(cfg))
     atomic_write_json(tmp / fmt.META, {**meta, "source_checkpoint": str(ckpt.resolve()), "export_git_sha": git_sha(),
                                        "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
-    for name in (TOWER_WEIGHTS, TOWER_META):
-        shutil.copy2(src_tower / name, tmp / fmt.TOWER_DIR / name)
-    load_vision_tower(tmp / fmt.TOWER_DIR)  # the copy loads
+    if src_tower is not None:
+        (tmp / fmt.TOWER_DIR).mkdir()
+        for name in (TOWER_WEIGHTS, TOWER_META):
+            shutil.copy2(src_tower / name, tmp / fmt.TOWER_DIR / name)
+        load_vision_tower(tmp / fmt.TOWER_DIR)  # the copy loads
 
     parser_name = meta.get("landmark_parser", "gt")
     parses = _parses(root, parser_name, tmp / fmt.PARSES) if root.is_dir() else {
@@ -179,19 +203,27 @@ def export_policy(run: str | Path, out: str | Path, *, data_root: str | Path | N
         "tokenizer": getattr(agent.processor, "tokenizer_identity", None),
         "vision_tower": getattr(agent.tower, "identity", None),
     }
+    if frame_encoder is not None:
+        served["frame_encoder"] = frame_encoder
     atomic_write_json(tmp / fmt.POLICY, served)
     buffers = {name for name, _ in full.named_buffers()}
     fitted = {k: v.tolist() for k, v in state.items() if k in buffers and k.startswith("backbone.") and v.numel() <= 256}
+    pixels = ({"mean": _MEAN, "std": _STD, "note": "uint8 RGB / 255, then (x - mean) / std, resized to the tower's "
+               f"{agent.tower.cfg.image_size} px"} if agent.tower is not None else
+              {"note": f"resized to {agent.processor.side}x{agent.processor.side} px (backbone.qwen.image_size), then "
+               "normalised and patched by the model directory's Qwen2-VL image processor"})
     atomic_write_json(tmp / fmt.STATISTICS, {
-        "pixels": {"mean": _MEAN, "std": _STD, "note": "uint8 RGB / 255, then (x - mean) / std, resized to the tower's "
-                   f"{agent.tower.cfg.image_size} px"},
+        "pixels": pixels,
         "backbone_buffers": fitted,
         "fine_target_statistics": "training only (standardise the L_exp targets); not needed at inference"})
     evals = _evaluations(run_dir)
     atomic_write_text(tmp / fmt.CARD, model_card(served, cfg, meta, evals, dropped, out.name))
     files = file_manifest(tmp, exclude=(fmt.MANIFEST,))
-    atomic_write_json(tmp / fmt.MANIFEST, {"format": fmt.EXPORT_FORMAT, "files": files, "dropped_training_only": dropped,
-                                           "parses": parses, "evaluations": evals})
+    manifest = {"format": fmt.EXPORT_FORMAT, "files": files, "dropped_training_only": dropped, "parses": parses,
+                "evaluations": evals}
+    if frame_encoder is not None:  # what the folder needs besides its files
+        manifest["requires"] = {"model_dir": {k: frame_encoder[k] for k in ("model_dir", "tokenizer", "f_enc")}}
+    atomic_write_json(tmp / fmt.MANIFEST, manifest)
     if out.exists():
         shutil.rmtree(out)
     tmp.rename(out)
@@ -223,6 +255,14 @@ def model_card(served: dict[str, Any], cfg: Any, meta: dict[str, Any], evals: li
                          f"{pct['nDTW']} | {ne} |")
     else:
         lines.append("Not evaluated before export: run `finevln eval " + folder + " --data DATA --split val_unseen`.")
-    lines += ["", "## Serve", "", "```", f"finevln serve {folder} --host 127.0.0.1 --port 8000 [--token-file TOKEN]",
-              "```", "", "Loading refuses this folder if any file differs from `manifest.json` (size, SHA-256).", ""]
+    needs = served.get("frame_encoder")
+    model_dir = " --model-dir MODEL_DIR" if needs else ""
+    lines += ["", "## Serve", "", "```", f"finevln serve {folder}{model_dir} --host 127.0.0.1 --port 8000 "
+              "[--token-file TOKEN]", "```", "", "Loading refuses this folder if any file differs from `manifest.json` "
+              "(size, SHA-256).", ""]
+    if needs:
+        lines += [f"Frame features: the frozen vision encoder of the Qwen2.5-VL model directory it was trained with "
+                  f"(`{needs['model_dir']}` on the exporting machine; vision `{needs['f_enc']}`, tokenizer "
+                  f"`{needs['tokenizer']}`). That directory is not copied here: give it with `--model-dir` (eval, "
+                  "serve); loading refuses a missing directory or one of other identities.", ""]
     return "\n".join(lines)

@@ -3,7 +3,7 @@ the benchmark calls it in-process to measure the HTTP overhead).
 
 Requests and responses are plain JSON-able dicts; images arrive as base64 PNG or JPEG (never a
 pickle or any format that runs code). Every refusal is a ``ServeError`` naming what is wrong.
-Model compute (vision tower + policy) runs under one lock: torch uses its own threads inside
+Model compute (the processor's f_enc + policy) runs under one lock: torch uses its own threads inside
 one call, and sessions never share state because each has its own ``PolicyAgent.fork()``.
 """
 
@@ -88,8 +88,9 @@ def _intrinsics(value: Any) -> list[list[float]] | None:
 
 
 def check_size(rgb: np.ndarray, trained_hw: tuple[int, int] | None) -> None:
-    """The vision tower resizes every frame to its input size, so any size works whose aspect
-    ratio is the training frames' (a different one would stretch the view); tiny frames are refused."""
+    """The policy's processor (the vision tower; Qwen2.5-VL's own resize) resizes every frame to its
+    input size, so any size works whose aspect ratio is the training frames' (a different one would
+    stretch the view); tiny frames are refused."""
     h, w = rgb.shape[:2]
     if min(h, w) < 16:
         raise ServeError(422, "wrong_image_size", f"rgb is {w}x{h}; at least 16 px a side")
@@ -102,7 +103,10 @@ def check_size(rgb: np.ndarray, trained_hw: tuple[int, int] | None) -> None:
 
 class PolicyService:
     def __init__(self, export_dir: str | Path, *, max_sessions: int = 16, idle_timeout_s: float = 300.0,
-                 detector_at_inference: bool = False, device: str = "cpu", clock: Any = time.monotonic) -> None:
+                 detector_at_inference: bool = False, device: str = "cpu", clock: Any = time.monotonic,
+                 model_dir: str | Path | None = None) -> None:
+        """``model_dir``: a Qwen2.5-VL policy's model directory on this machine (the export records
+        the one it was trained with and does not copy it; loading refuses a missing one)."""
         from finevln.core.version import __version__ as version  # noqa: F401
         from finevln.eval.agent import PolicyAgent
         from finevln.eval.exported import PARSES, is_export, verify_export
@@ -113,7 +117,8 @@ class PolicyService:
                              "`finevln export RUN --out DIR`")
         self.manifest = verify_export(export_dir)
         self.dir = export_dir
-        self.agent = PolicyAgent.from_checkpoint(export_dir, device=device, detector_at_inference=detector_at_inference)
+        self.agent = PolicyAgent.from_checkpoint(export_dir, device=device, detector_at_inference=detector_at_inference,
+                                                 model_dir=model_dir)
         self.served = json.loads((export_dir / "policy.json").read_text())
         from finevln.prepare.parsing import ParseCache
 
@@ -137,7 +142,7 @@ class PolicyService:
 
         s = self.served
         return {"finevln_version": __version__, "model": s["model"], "action_space": s["action_space"],
-                "image_size": s.get("image_size"), "image_size_note": "the trained frame size; other sizes of the same aspect ratio are resized by the vision tower", "intrinsics": s.get("intrinsics"),
+                "image_size": s.get("image_size"), "image_size_note": "the trained frame size; other sizes of the same aspect ratio are resized by the policy's processor", "intrinsics": s.get("intrinsics"),
                 "history_frames": s.get("history_frames"), "num_slots": s.get("num_slots"),
                 "parser": s["parser"], "location_token": s.get("location_token"),
                 "boxes_used": bool(self.agent.detect_boxes), "detector": (s.get("detector") or {}).get("name"),
