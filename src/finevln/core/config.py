@@ -175,6 +175,22 @@ def _deep_merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def dict_differences(saved: Any, now: Any, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Dotted keys whose values differ between two nested dicts (a saved record and the current
+    one), as "key: checkpoint A, now B" lines; keys in ``ignore`` are skipped."""
+    out: list[str] = []
+
+    def walk(a: Any, b: Any, prefix: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b)):
+                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+        elif a != b and prefix not in ignore:
+            out.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
+
+    walk(saved, now, "")
+    return out
+
+
 def config_hash(cfg: Any) -> str:
     import hashlib
     import json

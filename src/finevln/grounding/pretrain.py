@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import torch
 
-from finevln.core.config import ConfigError, config_hash, to_dict
+from finevln.core.config import ConfigError, config_hash, dict_differences, to_dict
 from finevln.core.io import atomic_path, atomic_write_json, read_json
 from finevln.grounding.bank import GroundingBank, bank_key, build_bank, load_bank, split_scenes
 from finevln.grounding.config import PRETRAIN_FIELDS, GroundingConfig
@@ -68,20 +68,6 @@ def identity(backbone_cfg: "BackboneConfig", vlm: Any, tower_hash: str) -> dict[
     return {"backbone.vlm": to_dict(backbone_cfg.vlm), "num_queries": int(vlm.num_queries),
             "feature_dim": int(vlm.feature_dim), "grid_hw": list(vlm.grid_hw),
             "tokenizer": EmbeddedProcessor.tokenizer_identity, "vision_tower": tower_hash}
-
-
-def identity_differences(saved: dict[str, Any], expected: dict[str, Any]) -> list[str]:
-    out: list[str] = []
-
-    def walk(a: Any, b: Any, prefix: str) -> None:
-        if isinstance(a, dict) and isinstance(b, dict):
-            for k in sorted(set(a) | set(b)):
-                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
-        elif a != b:
-            out.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
-
-    walk(saved, expected, "")
-    return out
 
 
 def _pretrain_fields(g: GroundingConfig) -> dict[str, Any]:
@@ -244,7 +230,7 @@ def load_pretrained(vlm: Any, path: str | Path, expected: dict[str, Any]) -> dic
             raise FileNotFoundError(f"{path}: not a pretrained VLM checkpoint (missing {name}); build one with "
                                     "finevln pretrain-vlm")
     meta = read_json(path / META)
-    diffs = identity_differences(meta.get("identity", {}), expected)
+    diffs = dict_differences(meta.get("identity", {}), expected)
     if diffs:
         raise ConfigError(f"{path}: the pretrained VLM was built for another config or tokenizer; refusing to load it. "
                           "Differences: " + "; ".join(diffs[:10]))

@@ -9,7 +9,7 @@ from typing import Any
 
 from finevln.backbones import BACKBONES
 from finevln.backbones.config import BackboneConfig
-from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml, to_dict
+from finevln.core.config import ConfigError, apply_overrides, dict_differences, from_dict, load_yaml, to_dict
 from finevln.envs import EnvSection
 from finevln.fine.config import FineConfig
 from finevln.grounding.config import GroundingConfig
@@ -223,15 +223,4 @@ RESUME_MAY_DIFFER = ("grounding.ckpt_every", "train.log_every", "train.ckpt_ever
 
 def config_differences(saved: dict[str, Any], current: ExperimentConfig) -> list[str]:
     """Dotted fields whose values differ (ignoring ``RESUME_MAY_DIFFER``)."""
-    now = to_dict(current)
-    out: list[str] = []
-
-    def walk(a: Any, b: Any, prefix: str) -> None:
-        if isinstance(a, dict) and isinstance(b, dict):
-            for k in sorted(set(a) | set(b)):
-                walk(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
-        elif a != b and prefix not in RESUME_MAY_DIFFER:
-            out.append(f"{prefix}: checkpoint {a!r}, now {b!r}")
-
-    walk(saved, now, "")
-    return out
+    return dict_differences(saved, to_dict(current), RESUME_MAY_DIFFER)
