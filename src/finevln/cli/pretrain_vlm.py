@@ -40,9 +40,6 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_experiment(args.config, args.overrides)
-        from finevln.grounding.pretrain import check_backbone
-
-        check_backbone(cfg.backbone)
         out = ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
                                     log=lambda m: print(m, file=sys.stderr), progress=not args.no_progress,
                                     force=args.force)

@@ -85,18 +85,6 @@ class GroundingBank:
             current_features=current.to(device), batch_size=b,
             answers=self.answers[idx].to(device), qtypes=self.qtypes[idx].to(device))
 
-    def type_counts(self) -> dict[str, int]:
-        return {q: int((self.qtypes == i).sum()) for i, q in enumerate(QUESTION_TYPES) if (self.qtypes == i).any()}
-
-    def majority(self) -> dict[str, float]:
-        """Per type, the share of its most frequent answer (the accuracy of always guessing it)."""
-        out = {}
-        for i, q in enumerate(QUESTION_TYPES):
-            sel = self.answers[self.qtypes == i]
-            if len(sel):
-                out[q] = float(torch.bincount(sel, minlength=len(ANSWERS)).max()) / len(sel)
-        return out
-
 
 def _render_size(data_root: Path, default: int) -> tuple[int, int]:
     """The benchmark's frame size (``generate_config.json``), so bank views look like episodes'."""

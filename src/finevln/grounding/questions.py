@@ -30,6 +30,7 @@ Every answer is one class of ``ANSWERS``; a type's valid answers are ``TYPE_ANSW
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
@@ -165,7 +166,7 @@ def questions_for_pair(qtypes: tuple[str, ...], spec: Any, oracle: PathOracle, p
     visible = {n for n, eids in names.items() if sum(pixels.get(i, 0) for i in eids) >= min_pixels}
     unique = [e for e in ents if len(names[e.name]) == 1]  # geometry questions need one referent
     out: list[Question] = []
-    missing: dict[str, int] = {}
+    missing: Counter[str] = Counter()
 
     def ask(qtype: str, answer: str, **slots: str) -> None:
         template = TEMPLATES[qtype][int(rng.integers(len(TEMPLATES[qtype])))]
@@ -180,7 +181,7 @@ def questions_for_pair(qtypes: tuple[str, ...], spec: Any, oracle: PathOracle, p
             shown, hidden = sorted(visible), sorted(set(names) - visible)
             pool = shown if shown and (not hidden or rng.random() < 0.5) else hidden
             if not pool:
-                missing[qtype] = missing.get(qtype, 0) + 1
+                missing[qtype] += 1
                 continue
             name = pick(pool)
             if qtype == "exist":
@@ -193,17 +194,17 @@ def questions_for_pair(qtypes: tuple[str, ...], spec: Any, oracle: PathOracle, p
                     ask(qtype, "not_visible", a=name)
         elif qtype == "direction":
             if not unique:
-                missing[qtype] = missing.get(qtype, 0) + 1
+                missing[qtype] += 1
                 continue
             e = pick(unique)
             word = oracle.direction(e.entity_id, x, z, yaw)
             if word is None:
-                missing[qtype] = missing.get(qtype, 0) + 1
+                missing[qtype] += 1
                 continue
             ask(qtype, word, a=e.name)
         elif qtype == "near":
             if not unique:
-                missing[qtype] = missing.get(qtype, 0) + 1
+                missing[qtype] += 1
                 continue
             dists = [(math.hypot(e.position[0] - x, e.position[2] - z), e) for e in unique]
             near = [e for d, e in dists if d <= NEAR_M]
@@ -216,7 +217,7 @@ def questions_for_pair(qtypes: tuple[str, ...], spec: Any, oracle: PathOracle, p
             pairs = [(i, j) for i in range(len(cand)) for j in range(len(cand))
                      if i != j and abs(cand[i][0] - cand[j][0]) >= CLOSER_MARGIN_M]
             if not pairs:
-                missing[qtype] = missing.get(qtype, 0) + 1
+                missing[qtype] += 1
                 continue
             i, j = pick(pairs)
             ask(qtype, "first" if cand[i][0] < cand[j][0] else "second", a=cand[i][1].name, b=cand[j][1].name)
@@ -226,4 +227,4 @@ def questions_for_pair(qtypes: tuple[str, ...], spec: Any, oracle: PathOracle, p
             ask(qtype, "yes" if doorway_ahead(spec, x, z, yaw) else "no")
         else:
             raise ValueError(f"unknown question type {qtype!r}; known: {', '.join(QUESTION_TYPES)}")
-    return out, missing
+    return out, dict(missing)

@@ -117,14 +117,17 @@ def group_rates(policy: FinePolicy, cfg: ExperimentConfig) -> dict[str, float]:
     return rates
 
 
-def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.device) -> torch.optim.Optimizer:
+def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.device,
+                    extra: dict[str, tuple[float, list[torch.nn.Parameter]]] | None = None) -> torch.optim.Optimizer:
     """AdamW with separate learning rates for the language model and for FINE; weight decay on
-    matrices only (biases, norms and single vectors are not decayed)."""
+    matrices only (biases, norms and single vectors are not decayed). ``extra``: more groups,
+    name -> (lr, params), after the policy's (the grounding co-training's answer head)."""
     t = cfg.train
     rates = group_rates(policy, cfg)
+    named = [(name, rates[name], params) for name, params in policy.parameter_groups().items()]
+    named += [(name, lr, params) for name, (lr, params) in (extra or {}).items()]
     groups = []
-    for name, params in policy.parameter_groups().items():
-        lr = rates[name]
+    for name, lr, params in named:
         if lr == 0:  # frozen by group_rates
             continue
         decay = [p for p in params if p.ndim >= 2]
@@ -178,7 +181,7 @@ def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.O
     l_qa = None
     if cotrain is not None:  # grounding questions of the training houses (not demonstrations)
         with autocast:
-            l_qa, qa_acc = cotrain.loss(model.module if hasattr(model, "module") else model, step, info)
+            l_qa, qa_acc = cotrain.loss(policy, step, info)
         qa_metrics = {"L_qa": float(l_qa.detach()), "qa_acc": float(qa_acc)}
     terms = {"action": out.action_loss, "exp": out.aux["exp"], "imp": out.aux["imp"]}
     bad = [name for name, v in terms.items() if not torch.isfinite(v.detach()).all()]
@@ -323,7 +326,7 @@ class CoTraining:
                 p.grad /= info.world_size
 
 
-def setup_grounding(policy: FinePolicy, cfg: ExperimentConfig, info: DistInfo,
+def setup_grounding(policy: FinePolicy, cfg: ExperimentConfig, info: DistInfo, device: torch.device,
                     log: Any = print) -> tuple["CoTraining | None", dict[str, Any]]:
     """Start the backbone's VLM from the grounding-pretrained checkpoint (``grounding.pretrain``;
     built and cached on first use) and set up co-training (``grounding.cotrain_weight``)."""
@@ -348,7 +351,7 @@ def setup_grounding(policy: FinePolicy, cfg: ExperimentConfig, info: DistInfo,
                        log=log, progress=cfg.train.progress and info.is_main)
     head = load_answer_head(path, vlm.hidden_size) if path is not None else AnswerHead(vlm.hidden_size)
     info_out["cotrain_questions"] = len(bank)
-    return CoTraining(bank, head, cfg, next(vlm.parameters()).device), info_out
+    return CoTraining(bank, head, cfg, device), info_out
 
 
 @dataclass
@@ -392,20 +395,13 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
         seed_everything(cfg.train.seed)  # identical initial weights on every rank
         policy = make_policy(cfg, dims)
         policy.backbone.fit_to_data(train_set)  # class weights / waypoint statistics (buffers)
-        cotrain, grounding_info = setup_grounding(policy, cfg, info)  # before .to(): loads CPU weights
+        cotrain, grounding_info = setup_grounding(policy, cfg, info, device)  # before .to(): loads CPU weights
         policy.to(device)
         if sharded:  # before the optimizer: sharding replaces the parameters by their shards
             group_rates(policy, cfg)
             shard_policy(policy, device, info.world_size, bf16=uses_bf16(cfg, device))
-        optimizer = build_optimizer(policy, cfg, device)
-        if cotrain is not None:
-            cotrain.head.to(device)
-            cotrain.device = device
-            head_params = [p for p in cotrain.head.parameters()]
-            optimizer.add_param_group({"name": "qa", "params": [p for p in head_params if p.ndim >= 2],
-                                       "lr": cfg.train.lr_lm, "weight_decay": cfg.train.weight_decay})
-            optimizer.add_param_group({"name": "qa_no_decay", "params": [p for p in head_params if p.ndim < 2],
-                                       "lr": cfg.train.lr_lm, "weight_decay": 0.0})
+        extra = {"qa": (cfg.train.lr_lm, list(cotrain.head.parameters()))} if cotrain is not None else None
+        optimizer = build_optimizer(policy, cfg, device, extra)
         stream = BatchStream(train_set, cfg.train.batch_size, info, cfg.train.seed)
         total_steps = total_steps_for(cfg, stream.batches_per_epoch)
         scheduler = torch.optim.lr_scheduler.LambdaLR(
