@@ -151,6 +151,31 @@ def test_rerun_with_another_config_is_refused(tiny_root):
         generate_dataset(root, GenerateConfig.tiny(seed=5), progress=False)
 
 
+def test_the_unseen_split_grows_without_touching_existing_episodes(tmp_path):
+    small = GenerateConfig.tiny(train_houses=1, train_episodes_per_house=1, val_seen_episodes=0,
+                                val_unseen_houses=1, val_unseen_episodes_per_house=1)
+    generate_dataset(tmp_path, small, progress=False)
+    kept = {p: p.read_bytes() for p in (tmp_path / "_generate").rglob("*.json")}
+    frames = {p: p.stat().st_mtime_ns for p in (tmp_path / "trajectories").rglob("*.png")}
+    grown = GenerateConfig.tiny(train_houses=1, train_episodes_per_house=1, val_seen_episodes=0,
+                                val_unseen_houses=2, val_unseen_episodes_per_house=2)
+    summary = generate_dataset(tmp_path, grown, progress=False)
+    assert summary["splits"]["val_unseen"]["episodes"] + sum(summary["splits"]["val_unseen"]["failed"].values()) == 4
+    assert summary["splits"]["val_unseen"]["scenes"] >= 1 and summary["splits"]["train"]["episodes"] == 1
+    assert all(p.read_bytes() == b for p, b in kept.items())  # finished units are not redone
+    assert all(p.stat().st_mtime_ns == t for p, t in frames.items())
+    # the grown root equals one generated at that size from scratch (same unit seeds)
+    fresh = generate_dataset(tmp_path / "fresh", grown, progress=False)
+    assert fresh["splits"] == summary["splits"]
+    # shrinking, or growing with any other field changed, is still refused
+    with pytest.raises(ConfigError, match="different config"):
+        generate_dataset(tmp_path, small, progress=False)
+    with pytest.raises(ConfigError, match="different config"):
+        generate_dataset(tmp_path, GenerateConfig.tiny(train_houses=1, train_episodes_per_house=1, val_seen_episodes=0,
+                                                       val_unseen_houses=3, val_unseen_episodes_per_house=2, seed=9),
+                         progress=False)
+
+
 @pytest.mark.parametrize(
     "data, match",
     [

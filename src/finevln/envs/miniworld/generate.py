@@ -43,8 +43,10 @@ class GenerateConfig:
     train_houses: int = 60
     train_episodes_per_house: int = 12
     val_seen_episodes: int = 20  # spread over the train houses
-    val_unseen_houses: int = 5
-    val_unseen_episodes_per_house: int = 8
+    # 10 unseen houses x 10 = 100 val_unseen episodes (issue 16: a 95% interval of about +-8
+    # SR points on one run's mean SR near 20%, against +-12 with the earlier 5 x 8 = 40)
+    val_unseen_houses: int = 10
+    val_unseen_episodes_per_house: int = 10
     width: int = 96
     height: int = 96
     workers: int = 2  # worker processes; 0 runs in this process
@@ -91,7 +93,7 @@ class GenerateConfig:
 
     @classmethod
     def one_room(cls, **overrides: Any) -> "GenerateConfig":
-        """The easier variant (``--preset one_room``): the default's 60 + 5 houses and 720 / 20 / 40
+        """The easier variant (``--preset one_room``): the default's 60 + 10 houses and 720 / 20 / 100
         episodes, but each house is one 5.0-6.5 m room holding 3-5 named landmarks and no
         distractors, and each instruction names one landmark ("Find the yellow ball and stop
         there."), 2.5-8 m away. The policies of this CPU size learn to read these instructions
@@ -116,7 +118,7 @@ class GenerateConfig:
 # embedded benchmark of the README and of data/embedded.
 PRESETS = {"embedded": GenerateConfig, "tiny": GenerateConfig.tiny, "one_room": GenerateConfig.one_room}
 DEFAULT_PRESET = "embedded"
-PRESET_HELP = ("embedded: the default benchmark (60 + 5 houses of 2-3 rooms); tiny: a few 64x64 episodes, a "
+PRESET_HELP = ("embedded: the default benchmark (60 + 10 houses of 2-3 rooms); tiny: a few 64x64 episodes, a "
                "seconds-long smoke run whose numbers mean nothing; one_room: the easier single-room variant")
 
 
@@ -156,11 +158,33 @@ def plan_units(cfg: GenerateConfig) -> list[Unit]:
     return units
 
 
+# Fields a data root may grow in without regenerating anything: every episode is its own unit
+# seeded by (split, house, index) and every house by its index, so more unseen houses or more
+# episodes per unseen house add units and leave the existing ones (and train / val_seen, the
+# vision tower, the store and the pretrained VLM built from them) exactly as they were.
+GROWABLE = ("val_unseen_houses", "val_unseen_episodes_per_house")
+
+
+def _grows_only(old: dict[str, Any], new: dict[str, Any]) -> bool:
+    """True when ``new`` differs from ``old`` only by larger GROWABLE counts."""
+    rest_old = {k: v for k, v in old.items() if k not in GROWABLE}
+    rest_new = {k: v for k, v in new.items() if k not in GROWABLE}
+    return rest_old == rest_new and all(int(new[k]) >= int(old.get(k, 0)) for k in GROWABLE)
+
+
 def _check_config(root: Path, cfg: GenerateConfig) -> None:
     path = root / "generate_config.json"
     h = config_hash(cfg.identity())
     if path.exists():
         old = read_json(path)
+        if old.get("config_hash") != h and _grows_only(old.get("config", {}), cfg.identity()):
+            grown = {k: (old["config"].get(k), getattr(cfg, k)) for k in GROWABLE
+                     if old["config"].get(k) != getattr(cfg, k)}
+            print(f"{root}: growing the unseen split ({'; '.join(f'{k} {a} -> {b}' for k, (a, b) in grown.items())}); "
+                  "existing episodes are kept", flush=True)
+            atomic_write_json(path, {"config_hash": h, "config": cfg.identity(),
+                                     "grown_from": old.get("grown_from", []) + [old.get("config_hash")]})
+            return
         if old.get("config_hash") != h:
             from finevln.core.config import differing_fields
 
