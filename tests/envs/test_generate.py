@@ -252,7 +252,7 @@ def test_cli_config_layers(tmp_path):
 
 
 def test_one_room_preset_makes_single_room_one_landmark_episodes(tmp_path):
-    # the easier variant of results/budget_table_one_room, at a few episodes
+    # the easier variant of results/superseded/budget_table_one_room, at a few episodes
     cfg = GenerateConfig.one_room(train_houses=2, train_episodes_per_house=2, val_seen_episodes=1, val_unseen_houses=1,
                                   val_unseen_episodes_per_house=2, width=64, height=64, workers=0)
     summary = generate_dataset(tmp_path, cfg, progress=False)

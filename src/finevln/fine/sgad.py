@@ -6,8 +6,14 @@ width Dg) of that landmark's future region.
 Spatial conditioning: one query per patch position p of the f_enc grid, built from a
 sinusoidal encoding of the patch's own box and of the landmark's future box
 B_{t+, j} (``targets.future_box``) plus a learned inside/outside-the-box embedding; the
-queries self-attend and cross-attend over the memory [token; box]. SGAD predicts all Np
-positions; Eq. (lexp) then keeps only the patches of B_{t+, j}.
+queries self-attend and cross-attend over the memory [token; box].
+
+"Within the future landmark box, SGAD predicts s_hat_{j,p} and g_hat_{j,p}" (Fig. 1 of the
+paper): the queries are the patches p in B_{t+, j} only (packed, padded to the largest box of
+the call, padding masked out of the self-attention), which is also what Eq. (lexp) averages
+over. On the embedded default a future box covers 2.75 of the 64 patches on average (max 10),
+so decoding only those is several times cheaper than decoding the whole grid and masking the
+loss afterwards (what finevln did before 2026-12-16; benchmarks/train_throughput.py).
 """
 
 from __future__ import annotations
@@ -58,22 +64,31 @@ class SGAD(nn.Module):
 
     def forward(
         self, tokens: torch.Tensor, future_box: torch.Tensor, future_patches: torch.Tensor
-    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor, torch.Tensor]:
         """tokens (N, H) processed landmark tokens, future_box (N, 4) normalised xyxy, future_patches
         (N, Np) bool B_{t+, j} (the patch set of the targets, ``core.regions.box_patch_mask``)
-        -> s_hat (N, Np, Ds) or None, g_hat (N, Np, Dg) or None."""
+        -> (s_hat (N, K, Ds) or None, g_hat (N, K, Dg) or None, index (N, K) int64, valid (N, K) bool):
+        the predictions at the K = max_j |B_{t+, j}| patch positions ``index`` of each box, in
+        patch order, ``valid`` False on the padding of smaller boxes (a row with an empty box
+        keeps one query so that its attention stays finite; it is all invalid)."""
         dtype = tokens.dtype
+        inside = future_patches.bool()  # (N, Np): the same set the masked MSE averages over
+        k = max(1, int(inside.sum(-1).max())) if inside.numel() else 1
+        # the inside positions first, each row in patch order (a stable sort of "outside")
+        index = torch.sort((~inside).to(torch.int8), dim=1, stable=True).indices[:, :k]  # (N, K)
+        valid = torch.gather(inside, 1, index)  # (N, K)
+        attend = valid.clone()
+        attend[:, 0] = True  # never an all-masked row
         token = self.token_in(tokens)  # (N, w)
         box = self.box_embed(sinusoidal_box_encoding(future_box.to(dtype), self.num_freqs))  # (N, w)
-        inside = future_patches.bool()  # (N, Np): the same set the masked MSE averages over
         queries = (
-            self.pos_embed(self.patch_code.to(dtype)).unsqueeze(0)
+            self.pos_embed(self.patch_code.to(dtype)[index])
             + box.unsqueeze(1)
             + token.unsqueeze(1)
-            + self.inside_embed(inside.long())
-        )  # (N, Np, w)
+            + self.inside_embed(valid.long())
+        )  # (N, K, w)
         memory = torch.stack([token, box], dim=1)  # (N, 2, w)
-        out = self.decoder(queries, memory)
+        out = self.decoder(queries, memory, tgt_key_padding_mask=~attend)
         s_hat = self.semantic_head(out) if self.semantic_head is not None else None
         g_hat = self.geometric_head(out) if self.geometric_head is not None else None
-        return s_hat, g_hat
+        return s_hat, g_hat, index, valid

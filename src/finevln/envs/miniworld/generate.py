@@ -97,8 +97,8 @@ class GenerateConfig:
         episodes, but each house is one 5.0-6.5 m room holding 3-5 named landmarks and no
         distractors, and each instruction names one landmark ("Find the yellow ball and stop
         there."), 2.5-8 m away. The policies of this CPU size learn to read these instructions
-        from the full training set (results/budget_table_one_room); on the default houses they do
-        not (results/budget_table/diagnosis.md)."""
+        from the full training set (results/superseded/budget_table_one_room); on the default houses they do
+        not (results/superseded/budget_table/diagnosis.md)."""
         base = dict(house=HouseConfig(min_rooms=1, max_rooms=1, room_size_min=5.0, room_size_max=6.5,
                                       max_entities_per_room=5, min_landmarks=3, max_landmarks=5,
                                       min_distractors=0, max_distractors=0, extra_door_prob=0.0),

@@ -27,6 +27,15 @@ fine:
   num_slots: 10
   sgad_width: 64           # SGAD stays lightweight next to the backbone, as in the paper
   sgad_depth: 1
+grounding:
+  # The paper's regime (issue 15): the VLM is pretrained on grounding questions about views of the
+  # training houses (never on demonstrations; the same for every budget, method and seed;
+  # `finevln pretrain-vlm`, cached), and the questions stay as a co-training loss during navigation
+  # (the same for baseline and FINE). The best recipe of results/recipe_search/ on val_seen; it moves
+  # 6% of greedy actions under an instruction swap (1.6% without), short of issue 15's goal.
+  pretrain: true
+  cotrain_weight: 0.5
+  cotrain_batch: 32
 train:
   epochs: 1               # one pass over D100 = 720 episodes (~29.7k steps of demonstration)
   batch_size: 32

@@ -1,0 +1,7 @@
+# Budget table: discrete policy, 30% of the training demonstrations, capacity-matched control with l_t
+# (FINE's S + 1 tokens and the location cue attached, w_e = w_i = 0, same steps): tells a FINE gain
+# apart from the extra tokens and the detector box.
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 30, method: control}
+data: {budget: D30}
+fine: {enabled: true, aux_weights_zero: true}
