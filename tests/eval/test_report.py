@@ -81,3 +81,53 @@ def test_episode_level_paired_difference_and_its_cache(tmp_path):
     assert again == [d]
     text = write_report(rows, tmp_path / "report", "t").read_text()
     assert "bootstrap" in text and "37.5 [" in text
+
+
+def _runs_with_episodes(tmp_path, outcomes):
+    """rows + episode files: outcomes {(budget, method): [per-episode SR list] for every seed}."""
+    import json
+
+    rows = []
+    for (budget, method), sr in outcomes.items():
+        for seed in range(3):
+            run = tmp_path / f"{method}{budget}_{seed}"
+            (run / "eval_val_unseen").mkdir(parents=True)
+            (run / "eval_val_unseen" / "episodes.rank0.jsonl").write_text("".join(
+                json.dumps({"episode_id": f"e{i}", "SR": v, "SPL": v, "NE": 1.0, "OS": v, "nDTW": 0.5}) + "\n"
+                for i, v in enumerate(sr)))
+            rows.append({**_row("discrete", budget, method, seed, sum(sr) / len(sr)), "row": f"d{budget}_{method}",
+                         "run_dir": str(run)})
+    return rows
+
+
+def test_recovery_share_only_where_the_budget_loss_is_significant(tmp_path):
+    from finevln.eval.report import budget_loss_interval, collect_episodes
+
+    big = _runs_with_episodes(tmp_path / "a", {(100, "baseline"): [1] * 16 + [0] * 4, (70, "baseline"): [1] * 4 + [0] * 16,
+                                               (70, "fine"): [1] * 10 + [0] * 10, (70, "control"): [1] * 6 + [0] * 14})
+    mean, lo, hi, n = budget_loss_interval(big, collect_episodes(big), "discrete", resamples=2000)
+    assert (mean, n) == (pytest.approx(0.6), 20) and 0 < lo < mean < hi
+    text = write_report(big, tmp_path / "ra", "t").read_text()
+    assert "- discrete, fine: 50%" in text  # (0.5 - 0.2) / (0.8 - 0.2)
+    assert "fine − control" in text and "control − baseline" in text  # FINE against the capacity-matched control too
+    none = _runs_with_episodes(tmp_path / "b", {(100, "baseline"): [1, 0] * 10, (70, "baseline"): [0, 1] * 9 + [1, 1],
+                                                (70, "fine"): [1] * 20})
+    text = write_report(none, tmp_path / "rb", "t").read_text()
+    assert "- discrete, fine: not reported" in text and "is not significant" in text
+
+
+def test_claims_table_puts_this_benchmarks_sign_next_to_the_papers(tmp_path):
+    from finevln.eval.report import claims_table, collect_episodes
+
+    rows = _runs_with_episodes(tmp_path, {(70, "baseline"): [1] * 4 + [0] * 16, (70, "fine"): [1] * 14 + [0] * 6,
+                                          (70, "placebo"): [1] * 5 + [0] * 15})
+    claims = [{"better": "fine", "worse": "baseline", "paper": "FINE helps"},
+              {"better": "baseline", "worse": "placebo", "paper": "the placebo hurts"},
+              {"better": "fine", "worse": "explicit", "paper": "full beats explicit"}]
+    text = claims_table(rows, collect_episodes(rows), claims, resamples=2000)
+    lines = text.splitlines()
+    assert "agrees (significant)" in lines[2] and "+50.0" in lines[2]
+    assert "disagrees, not significant" in lines[3] and "-5.0" in lines[3]
+    assert "not run yet" in lines[4]
+    report = write_report(rows, tmp_path / "r", "t", claims=claims).read_text()
+    assert "## Against the paper" in report and "the placebo hurts" in report

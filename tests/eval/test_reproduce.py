@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, load_yaml
 from finevln.eval.reproduce import known_experiments, load_row, load_spec
 
 ROOT = Path(__file__).resolve().parents[2] / "experiments"
@@ -27,7 +27,7 @@ def test_every_committed_row_loads_with_its_method():
 def test_budget_table_rows():
     spec = load_spec("budget_table", ROOT)
     rows = {(r["policy"], r["budget"], r["method"]) for r in (load_row(p, [], 0, Path("r"))[0] for p in spec.rows)}
-    assert rows == {(p, b, m) for p in ("discrete", "continuous") for b in (100, 70, 30) for m in ("baseline", "fine")}
+    assert rows == {(p, b, m) for p in ("discrete", "continuous") for b in (100, 70, 30) for m in ("baseline", "fine", "control")}
 
 
 def test_identical_rows_share_a_run_and_seeds_do_not():
@@ -38,8 +38,24 @@ def test_identical_rows_share_a_run_and_seeds_do_not():
     assert a.output_dir == b.output_dir and len({b.output_dir, c.output_dir, d.output_dir}) == 3
     assert load_row(ROOT / "branch_ablation" / "b70_fine.yaml", ["train.epochs=2"], 0, Path("runs"))[1].output_dir != b.output_dir
     assert load_row(ROOT / "design_choices" / "full.yaml", [], 0, Path("runs"))[1].output_dir == a.output_dir
-    drop = load_row(ROOT / "design_choices" / "full_box_dropout.yaml", [], 0, Path("runs"))[1]
-    assert drop.fine.box_dropout == 0.5 and drop.output_dir != a.output_dir
+    drop = load_row(ROOT / "design_choices" / "full_no_detector.yaml", [], 0, Path("runs"))[1]
+    assert drop.fine.box_dropout == 1.0 and not drop.fine.location_token_at_inference
+    assert drop.output_dir != a.output_dir
+
+
+def test_claims_name_rows_of_their_experiment():
+    for name in ("branch_ablation", "design_choices"):
+        spec = load_spec(name, ROOT)
+        methods = {load_yaml(p)["row"]["method"] for p in spec.rows}
+        assert spec.claims and all({c["better"], c["worse"]} <= methods for c in spec.claims), name
+
+
+def test_a_malformed_claim_is_refused(tmp_path):
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "experiment.yaml").write_text("title: t\nseeds: [0]\nclaims:\n  - {better: fine}\n")
+    (tmp_path / "t" / "r.yaml").write_text("row: {policy: discrete, budget: 70, method: fine}\n")
+    with pytest.raises(ConfigError, match=r"claims\[0\] must be a mapping with better, worse, paper"):
+        load_spec("t", tmp_path)
 
 
 def test_unknown_experiment_lists_known_ones():

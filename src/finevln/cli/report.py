@@ -18,7 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from finevln.core.config import ConfigError
     from finevln.eval.report import write_report
+    from finevln.eval.reproduce import load_spec
     from finevln.core.io import read_json
 
     for d in args.results:
@@ -31,7 +33,14 @@ def run(args: argparse.Namespace) -> int:
         if not rows:
             print(f"finevln report: {path} has no rows yet", file=sys.stderr)
             return 2
-        report = write_report(rows, d, args.title or Path(d).name)
+        claims: tuple = ()
+        try:  # results/<experiment>: the experiment's claims against the paper, where it is known
+            spec = load_spec(Path(d).resolve().name)
+            claims = spec.claims
+            title = args.title or spec.title
+        except ConfigError:  # not an experiment's results folder
+            title = args.title or Path(d).name
+        report = write_report(rows, d, title, claims=claims)
         print(report.read_text())
         print(f"\nwritten: {report}")
     return 0

@@ -181,16 +181,45 @@ def episode_paired_differences(
             continue
         entry: dict[str, Any] = {"policy": policy, "budget": budget, "method": method, "baseline": baseline,
                                  "seeds": len(seeds), "episodes": len(ids)}
-        n_s, n_e = len(seeds), len(ids)
-        seed_draw = rng.integers(0, n_s, size=(resamples, n_s))
-        ep_draw = rng.integers(0, n_e, size=(resamples, n_s, n_e))
+        draws = _bootstrap_draws(rng, len(seeds), len(ids), resamples)
         for m in metrics:
             d = np.array([[meth[s][e][m] - base[s][e][m] for e in ids] for s in seeds])  # (seeds, episodes)
-            boot = d[seed_draw[..., None], ep_draw].mean(axis=(1, 2))
             entry[m] = float(d.mean())
-            entry[f"{m}_lo"], entry[f"{m}_hi"] = (float(v) for v in np.percentile(boot, [2.5, 97.5]))
+            entry[f"{m}_lo"], entry[f"{m}_hi"] = _two_stage_interval(d, draws)
         out.append(entry)
     return out
+
+
+def _bootstrap_draws(rng: np.random.Generator, n_seeds: int, n_episodes: int, resamples: int):
+    return rng.integers(0, n_seeds, size=(resamples, n_seeds)), rng.integers(0, n_episodes, size=(resamples, n_seeds, n_episodes))
+
+
+def _two_stage_interval(d: np.ndarray, draws) -> tuple[float, float]:
+    """95% percentile interval of the mean of ``d`` (seeds, episodes): seeds resampled, then
+    episodes within each drawn seed."""
+    seed_draw, ep_draw = draws
+    boot = d[seed_draw[..., None], ep_draw].mean(axis=(1, 2))
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def budget_loss_interval(rows: list[dict[str, Any]], episodes: dict[str, dict[str, dict[str, float]]], policy: str,
+                         high: int = 100, low: int = 70, method: str = "baseline", resamples: int = 10_000,
+                         seed: int = 0) -> tuple[float, float, float, int] | None:
+    """(mean, lo, hi, episodes) of ``method``'s SR at ``high`` minus at ``low`` budget, paired per
+    (seed, episode) (same seed, same val_unseen episode), with the two-stage bootstrap interval of
+    ``episode_paired_differences``; None without runs at both budgets."""
+    runs = {(int(r["budget"]), r["seed"]): episodes.get(run_key(r)) for r in rows
+            if r["policy"] == policy and r["method"] == method and int(r["budget"]) in (high, low)}
+    seeds = sorted({s for (_, s) in runs if runs.get((high, s)) and runs.get((low, s))})
+    if not seeds:
+        return None
+    ids = sorted(set.intersection(*[set(runs[(high, s)]) & set(runs[(low, s)]) for s in seeds]))
+    if not ids:
+        return None
+    d = np.array([[runs[(high, s)][e]["SR"] - runs[(low, s)][e]["SR"] for e in ids] for s in seeds])
+    lo, hi = _two_stage_interval(d, _bootstrap_draws(np.random.default_rng(seed), len(seeds), len(ids), resamples))
+    return float(d.mean()), lo, hi, len(ids)
 
 
 def episode_paired_table(diffs: list[dict[str, Any]], metrics: Sequence[str] = PAIRED_METRICS) -> str:
@@ -263,8 +292,38 @@ def budget_curve(rows: list[dict[str, Any]], path: str | Path, methods: Sequence
     return path
 
 
-def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) -> Path:
-    """``report.md`` (+ ``budget_curve.png`` when there are several budgets) in ``out_dir``."""
+def claims_table(rows: list[dict[str, Any]], episodes: dict[str, dict[str, dict[str, float]]],
+                 claims: Sequence[dict[str, Any]], resamples: int = 10_000) -> str:
+    """One line per claim of the paper (``better`` beats ``worse``): this benchmark's paired SR
+    difference better − worse per (seed, episode) with its two-stage bootstrap interval, and
+    whether it agrees with the paper's sign (significantly, i.e. the interval excludes 0, or not)."""
+    lines = ["| paper | comparison | budget | seeds | episodes | ΔSR here [95% CI] | sign here |", "|---|---|---|---|---|---|---|"]
+    for c in claims:
+        sel = [r for r in rows if ("budget" not in c or int(r["budget"]) == int(c["budget"]))
+               and ("policy" not in c or r["policy"] == c["policy"])]
+        diffs = episode_paired_differences(sel, episodes, method=c["better"], baseline=c["worse"], metrics=("SR",),
+                                           resamples=resamples)
+        where = f"{c['better']} − {c['worse']}"
+        if not diffs:
+            lines.append(f"| {c['paper']} | {where} | {c.get('budget', 'all')} | – | – | not run yet | – |")
+            continue
+        for d in diffs:
+            lo, hi = d["SR_lo"], d["SR_hi"]
+            if lo > 0:
+                verdict = "agrees (significant)"
+            elif hi < 0:
+                verdict = "**disagrees (significant)**"
+            else:
+                verdict = "agrees, not significant" if d["SR"] > 0 else "disagrees, not significant"
+            lines.append(f"| {c['paper']} | {where} | {d['budget']} | {d['seeds']} | {d['episodes']} | "
+                         f"{100 * d['SR']:+.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | {verdict} |")
+    return "\n".join(lines)
+
+
+def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str,
+                 claims: Sequence[dict[str, Any]] = ()) -> Path:
+    """``report.md`` (+ ``budget_curve.png`` when there are several budgets) in ``out_dir``;
+    ``claims`` (the experiment's, ``ExperimentSpec.claims``) adds the table against the paper."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     parts = [f"# {title}", "", "Mean ± 95% CI over seeds (Student t). SR, OS, SPL, nDTW in %; NE in metres.", ""]
@@ -273,12 +332,15 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) ->
     episodes = collect_episodes(rows, out / "episodes.jsonl")
     if episodes:
         write_episodes(episodes, out / "episodes.jsonl")
-    for method in [*methods, *(["control"] if any(r["method"] == "control" for r in rows) else [])]:
-        diffs = paired_differences(rows, method=method)
+    has_control = any(r["method"] == "control" for r in rows)
+    comparisons = [(m, "baseline") for m in [*methods, *(["control"] if has_control else [])]]
+    comparisons += [(m, "control") for m in methods if has_control]  # a FINE gain beyond the tokens and l_t
+    for method, against in comparisons:
+        diffs = paired_differences(rows, method=method, baseline=against)
         if diffs:
-            parts += [f"## Paired difference: {method} − baseline (same seed)", "",
+            parts += [f"## Paired difference: {method} − {against} (same seed)", "",
                       "Mean ± 95% t interval over the seeds' differences:", "", paired_table(diffs), ""]
-        ep = episode_paired_differences(rows, episodes, method=method)
+        ep = episode_paired_differences(rows, episodes, method=method, baseline=against)
         if ep:
             parts += ["Per (seed, episode) pair (same episodes and seed for both; 95% interval of a bootstrap over seeds, "
                       "then episodes):", "",
@@ -286,15 +348,29 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str) ->
     budgets = sorted({int(r["budget"]) for r in rows})
     if 100 in budgets and 70 in budgets:
         parts += ["## Share of the 100% → 70% SR loss recovered", ""]
+        parts += ["Reported only where the baseline's 100% → 70% SR loss is significant: its 95% interval (paired per "
+                  "seed and val_unseen episode, two-stage bootstrap) excludes 0.", ""]
         for policy in sorted({r["policy"] for r in rows}):
+            loss = budget_loss_interval(rows, episodes, policy) if episodes else None
+            significant = loss is not None and loss[1] > 0
             for method in methods:
                 share = recovery_share(rows, policy, method=method)
                 lost, gained = sr_loss_and_gain(rows, policy, method=method)
-                txt = "n/a (baseline lost no SR)" if math.isnan(share) else f"{100 * share:.0f}%"
-                parts.append(f"- {policy}, {method}: {txt} (the baseline lost {100 * lost:.1f} SR points from 100% to 70%; "
-                             f"{method} at 70% is {100 * gained:+.1f} points from the baseline; a share of a loss smaller "
-                             "than the seed-to-seed spread means little)")
+                if loss is None:
+                    txt = "n/a (no per-episode outcomes of the baseline at both budgets)"
+                elif not significant:
+                    txt = (f"not reported: the baseline's loss {100 * loss[0]:.1f} SR points [{100 * loss[1]:.1f}, "
+                           f"{100 * loss[2]:.1f}] is not significant")
+                else:
+                    txt = "n/a (baseline lost no SR)" if math.isnan(share) else f"{100 * share:.0f}%"
+                    txt += f" (the baseline lost {100 * loss[0]:.1f} SR points [{100 * loss[1]:.1f}, {100 * loss[2]:.1f}])"
+                parts.append(f"- {policy}, {method}: {txt}; {method} at 70% is {100 * gained:+.1f} points from the "
+                             f"baseline (mean SR over seeds; the baseline lost {100 * lost:.1f} from 100% to 70%)")
         parts.append("")
+    if claims:
+        parts += ["## Against the paper", "",
+                  "Each row: a comparison the paper reports a sign for, and this benchmark's paired SR difference.", "",
+                  claims_table(rows, episodes, claims), ""]
     if len(budgets) > 1:
         drawn = tuple(m for m in (*BASELINE_METHODS, *methods) if any(r["method"] == m for r in rows))
         budget_curve(rows, out / "budget_curve.png", methods=drawn)  # every method of the table

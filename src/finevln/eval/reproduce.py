@@ -28,6 +28,7 @@ from finevln.core.locks import flock as _flock
 # the repository's top-level ``experiments`` is a link to this folder.
 EXPERIMENTS_DIR = Path(__file__).resolve().parents[1] / "resources" / "experiments"
 ROW_FIELDS = ("policy", "budget", "method")
+CLAIM_FIELDS = {"better", "worse", "paper", "budget", "policy"}
 
 
 @dataclass(frozen=True)
@@ -40,10 +41,17 @@ class ExperimentSpec:
     eval_limit: int = 0  # 0 = every episode of the split
     max_steps: int = 0  # 0 = the evaluator's default for the data (150 embedded, 500 VLN-CE)
     rows: tuple[Path, ...] = field(default_factory=tuple)
+    # The paper's signs, checked in report.md ("Against the paper"): each {better: METHOD, worse:
+    # METHOD, paper: "what the paper reports"} with optional budget and policy.
+    claims: tuple[dict[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         if not self.seeds:
             raise ConfigError(f"experiment {self.name}: needs at least one seed")
+        for k, c in enumerate(self.claims):
+            if not isinstance(c, dict) or {"better", "worse", "paper"} - set(c) or set(c) - CLAIM_FIELDS:
+                raise ConfigError(f"experiment {self.name}: claims[{k}] must be a mapping with better, worse, paper "
+                                  f"(optional budget, policy), got {c!r}")
         if not self.rows:
             raise ConfigError(f"experiment {self.name}: no row files next to experiment.yaml")
 
@@ -72,6 +80,7 @@ def load_spec(name: str, root: str | Path | None = None) -> ExperimentSpec:
         raise ConfigError(f"{d / 'experiment.yaml'}: unknown field(s) {sorted(unknown)}; known: "
                           f"{sorted(ExperimentSpec.__dataclass_fields__)}")
     raw["seeds"] = tuple(int(s) for s in raw.get("seeds", ()))
+    raw["claims"] = tuple(raw.get("claims") or ())
     return ExperimentSpec(**raw)
 
 
@@ -197,8 +206,8 @@ def run_experiment(
                 summary = add_summary_row(summary_path, entry)  # inside the run lock: no second process re-enters
             log(f"    SR {100 * entry['SR']:.1f}  SPL {100 * entry['SPL']:.1f}  NE {entry['NE']:.2f}  "
                 f"({entry['episodes']} episodes, train {train_s:.0f}s)")
-            write_report(summary, results, spec.title)
+            write_report(summary, results, spec.title, claims=spec.claims)
     summary = _read_summary(summary_path)
     if summary:
-        write_report(summary, results, spec.title)
+        write_report(summary, results, spec.title, claims=spec.claims)
     return summary
