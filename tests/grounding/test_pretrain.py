@@ -37,8 +37,10 @@ def test_pretrain_caches_resumes_and_reports(tiny_pipeline, monkeypatch):
 
     cfg = _cfg(tiny_pipeline)
     logs = []
+    # force: built here, in this process (the demo test may have cached one for the same key with
+    # other thread counts), so the resumed run below has a same-process reference
     out = gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
-                                   log=logs.append, progress=False)
+                                   log=logs.append, progress=False, force=True)
     meta = json.loads((out / gp.META).read_text())
     assert set(meta["held_out_accuracy"]) == set(QUESTION_TYPES)  # one row per type, next to the majority
     for row in meta["held_out_accuracy"].values():
