@@ -31,10 +31,12 @@ class FineConfig:
     """FINE (Future-Informed Navigation Encoding) settings.
 
     Defaults follow the paper where it is exact (S = 10, beta = 1, the two-phase schedule
-    switching at half of training, counterfactual negatives in phase 2); the sizes of the small modules (heads, MLP ratio, SGAD depth/width) are chosen for the
-    embedded CPU backbone and are overridden for a VLM (the paper's SGAD is about 45.6M
-    parameters: sgad_width=1024, sgad_depth=2 gives 45.3M at H = 3584). The paper gives no
-    value for the InfoNCE temperature lambda: 0.07 is our choice (results/protocol_pilot/).
+    switching at half of training, counterfactual negatives in phase 2); the sizes of the
+    small modules (heads, MLP ratio, SGAD depth/width) are chosen for the embedded CPU
+    backbone and are overridden for a VLM (the paper's SGAD is about 45.6M parameters:
+    sgad_width=1024, sgad_depth=2 gives 45.3M at H = 3584). The paper gives no
+    value for the InfoNCE temperature lambda: 0.07 (the common value) here; the embedded
+    experiments use 0.2, chosen on val_seen (results/protocol_pilot/).
     """
 
     enabled: bool = True  # False = plain baseline: no tokens, no aux losses

@@ -27,6 +27,10 @@ fine:
   num_slots: 10
   sgad_width: 64           # SGAD stays lightweight next to the backbone, as in the paper
   sgad_depth: 1
+  # lambda of Eq. (infonce): the paper gives no value; 0.2 won over 0.07 on val_seen under the rule
+  # fixed in advance in results/protocol_pilot/ (val NLL 0.869 vs 0.862, a tie within 0.01, broken
+  # by val_seen SR 20.0 vs 15.0)
+  temperature: 0.2
 grounding:
   # The paper's regime (issue 15): the VLM is pretrained on grounding questions about views of the
   # training houses (never on demonstrations; the same for every budget, method and seed;
