@@ -131,3 +131,20 @@ def test_claims_table_puts_this_benchmarks_sign_next_to_the_papers(tmp_path):
     assert "not run yet" in lines[4]
     report = write_report(rows, tmp_path / "r", "t", claims=claims).read_text()
     assert "## Against the paper" in report and "the placebo hurts" in report
+
+
+def test_cli_report_uses_an_experiments_claims_only_for_results_of_that_name(tmp_path, capsys):
+    import argparse
+    import json
+
+    from finevln.cli import report as cli
+
+    rows = [_row("discrete", 70, m, s, 0.2) for m in ("baseline", "fine") for s in range(2)]
+    for folder in (tmp_path / "results" / "design_choices", tmp_path / "results" / "superseded" / "design_choices"):
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps(rows))
+        assert cli.run(argparse.Namespace(results=[str(folder)], title=None)) == 0
+    current = (tmp_path / "results" / "design_choices" / "report.md").read_text()
+    old = (tmp_path / "results" / "superseded" / "design_choices" / "report.md").read_text()
+    assert "## Against the paper" in current and "S = 10 beats S = 2" in current
+    assert "## Against the paper" not in old and old.startswith("# design_choices")

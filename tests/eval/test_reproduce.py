@@ -56,6 +56,10 @@ def test_a_malformed_claim_is_refused(tmp_path):
     (tmp_path / "t" / "r.yaml").write_text("row: {policy: discrete, budget: 70, method: fine}\n")
     with pytest.raises(ConfigError, match=r"claims\[0\] must be a mapping with better, worse, paper"):
         load_spec("t", tmp_path)
+    (tmp_path / "t" / "experiment.yaml").write_text(
+        "title: t\nseeds: [0]\nclaims:\n  - {better: fine, worse: placebo, paper: p}\n")
+    with pytest.raises(ConfigError, match=r"claims\[0\] names method\(s\) \['placebo'\] that no row has"):
+        load_spec("t", tmp_path)
 
 
 def test_unknown_experiment_lists_known_ones():

@@ -34,12 +34,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"finevln report: {path} has no rows yet", file=sys.stderr)
             return 2
         claims: tuple = ()
-        try:  # results/<experiment>: the experiment's claims against the paper, where it is known
-            spec = load_spec(Path(d).resolve().name)
-            claims = spec.claims
-            title = args.title or spec.title
-        except ConfigError:  # not an experiment's results folder
-            title = args.title or Path(d).name
+        title = args.title or Path(d).name
+        folder = Path(d).resolve()
+        if folder.parent.name == "results":  # results/<experiment> (not results/superseded/...): its claims
+            try:
+                spec = load_spec(folder.name)
+                claims, title = spec.claims, args.title or spec.title
+            except ConfigError:  # a results folder of no known experiment
+                pass
         report = write_report(rows, d, title, claims=claims)
         print(report.read_text())
         print(f"\nwritten: {report}")

@@ -356,11 +356,15 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str,
             for method in methods:
                 share = recovery_share(rows, policy, method=method)
                 lost, gained = sr_loss_and_gain(rows, policy, method=method)
+                if math.isnan(gained):
+                    parts.append(f"- {policy}, {method}: n/a (no {method} or baseline row at 70%)")
+                    continue
                 if loss is None:
                     txt = "n/a (no per-episode outcomes of the baseline at both budgets)"
                 elif not significant:
+                    what = "a significant gain" if loss[2] < 0 else "not significant"
                     txt = (f"not reported: the baseline's loss {100 * loss[0]:.1f} SR points [{100 * loss[1]:.1f}, "
-                           f"{100 * loss[2]:.1f}] is not significant")
+                           f"{100 * loss[2]:.1f}] is {what}")
                 else:
                     txt = "n/a (baseline lost no SR)" if math.isnan(share) else f"{100 * share:.0f}%"
                     txt += f" (the baseline lost {100 * loss[0]:.1f} SR points [{100 * loss[1]:.1f}, {100 * loss[2]:.1f}])"

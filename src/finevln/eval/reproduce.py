@@ -81,7 +81,16 @@ def load_spec(name: str, root: str | Path | None = None) -> ExperimentSpec:
                           f"{sorted(ExperimentSpec.__dataclass_fields__)}")
     raw["seeds"] = tuple(int(s) for s in raw.get("seeds", ()))
     raw["claims"] = tuple(raw.get("claims") or ())
-    return ExperimentSpec(**raw)
+    spec = ExperimentSpec(**raw)
+    methods = {(load_yaml(p).get("row") or {}).get("method") for p in rows}
+    for k, c in enumerate(spec.claims):  # checked now, not after the experiment has run
+        unknown = sorted({c["better"], c["worse"]} - methods)
+        if unknown:
+            raise ConfigError(f"{d / 'experiment.yaml'}: claims[{k}] names method(s) {unknown} that no row has; "
+                              f"rows have {sorted(m for m in methods if m)}")
+        if "budget" in c and not isinstance(c["budget"], int):
+            raise ConfigError(f"{d / 'experiment.yaml'}: claims[{k}].budget must be an integer, got {c['budget']!r}")
+    return spec
 
 
 def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
