@@ -300,3 +300,23 @@ def test_rerun_removes_temporary_files_of_a_dead_writer(tmp_path):
     live.write_bytes(b"")
     generate_dataset(tmp_path, cfg, progress=False)
     assert not stale.exists() and live.exists()
+
+
+def test_shared_start_groups_share_the_pose_and_split_the_goals(tmp_path):
+    cfg = GenerateConfig.tiny(train_houses=1, train_episodes_per_house=4, val_seen_episodes=0, val_unseen_houses=0,
+                              shared_start=2)
+    assert "shared_start" in cfg.identity() and "shared_start" not in GenerateConfig.tiny().identity()
+    summary = generate_dataset(tmp_path, cfg, progress=False)
+    eps = {e.episode_id: e for e in open_dataset(tmp_path, "train").episodes}
+    assert summary["splits"]["train"]["episodes"] == len(eps) >= 2
+    groups: dict[int, list] = {}
+    for e in eps.values():
+        groups.setdefault(int(e.episode_id.rsplit("-", 1)[1]) // 2, []).append(e)
+    pairs = [g for g in groups.values() if len(g) == 2]
+    assert pairs, f"no complete pair generated: {summary['splits']['train']}"
+    for a, b in pairs:
+        assert np.allclose(a.start_position, b.start_position) and a.start_yaw == pytest.approx(b.start_yaw)
+        assert a.landmark_ids[-1] != b.landmark_ids[-1]  # different goals from the same first view
+        assert a.instruction != b.instruction
+    with pytest.raises(ConfigError, match="shared_start"):
+        GenerateConfig.tiny(shared_start=0)

@@ -57,6 +57,11 @@ class GenerateConfig:
     rgb_format: str = "png"
     jpeg_quality: int = 95
     max_route_tries: int = 40  # route draws per episode before it is given up (and counted)
+    # Counterfactual instructions (issue 15's lever): n > 1 = the training episodes of a house come
+    # in groups of n (0..n-1, n..2n-1, ...) that share their start position and heading and go to
+    # n different goal landmarks, so from a group's first view only the instruction tells where
+    # to go. 1 = every episode draws its own start (the default; val splits are never grouped).
+    shared_start: int = 1
     house: HouseConfig = field(default_factory=lambda: HouseConfig(max_rooms=3))
     route: RouteConfig = field(default_factory=lambda: RouteConfig(max_landmarks=2, max_length=14.0))
     instructions: InstructionConfig = field(default_factory=InstructionConfig)
@@ -80,6 +85,8 @@ class GenerateConfig:
             raise ConfigError(f"generate.jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
         if self.max_route_tries < 1:
             raise ConfigError(f"generate.max_route_tries must be >= 1, got {self.max_route_tries}")
+        if self.shared_start < 1:
+            raise ConfigError(f"generate.shared_start must be >= 1 (episodes per start pose), got {self.shared_start}")
 
     @classmethod
     def tiny(cls, **overrides: Any) -> "GenerateConfig":
@@ -110,6 +117,8 @@ class GenerateConfig:
         """What determines the data (``workers`` does not)."""
         d = to_dict(self)
         d.pop("workers")
+        if d["shared_start"] == 1:  # the default leaves the identity (and every existing root's hash) as before
+            d.pop("shared_start")
         return d
 
 
@@ -128,6 +137,11 @@ class Unit:
     scene_id: str
     index: int  # episode index in the scene's trajectory folder for this split
     seed: int
+    # a shared-start group (GenerateConfig.shared_start): the seed of its start pose (0 = none),
+    # the group's size and this episode's place in it
+    start_seed: int = 0
+    group_size: int = 1
+    member: int = 0
 
     @property
     def episode_id(self) -> str:
@@ -149,7 +163,10 @@ def plan_units(cfg: GenerateConfig) -> list[Unit]:
     units = []
     for h in range(cfg.train_houses):
         sid = f"house_t{h:03d}"
-        units += [Unit("train", sid, k, _seed(cfg.seed, 10, h, k)) for k in range(cfg.train_episodes_per_house)]
+        n = cfg.shared_start
+        units += [Unit("train", sid, k, _seed(cfg.seed, 10, h, k)) if n == 1 else
+                  Unit("train", sid, k, _seed(cfg.seed, 10, h, k), _seed(cfg.seed, 13, h, k // n), n, k % n)
+                  for k in range(cfg.train_episodes_per_house)]
         n_seen = cfg.val_seen_episodes // cfg.train_houses + (1 if h < cfg.val_seen_episodes % cfg.train_houses else 0)
         units += [Unit("val_seen", sid, k, _seed(cfg.seed, 11, h, k)) for k in range(n_seen)]
     for h in range(cfg.val_unseen_houses):

@@ -72,10 +72,20 @@ def _run(unit: Any) -> dict[str, Any]:
     # by easy ones; after every quarter of the tries without success it drops by one
     k = int(rng.integers(cfg.route.min_landmarks, cfg.route.max_landmarks + 1))
     step_down = max(1, cfg.max_route_tries // 4)
+    start_pose, goal_ids = None, None
+    if unit.start_seed:  # a shared-start group: the same pose for every member, disjoint goals
+        shared = planner.shared_start(np.random.default_rng(unit.start_seed), unit.group_size)
+        if shared is None:
+            rec = {"failed": True, "reason": f"no start pose with {unit.group_size} goals in range",
+                   "rejections": {"route_no_shared_start": 1}}
+            atomic_write_json(record_path(root, unit), rec)
+            return {"episode_id": unit.episode_id, "failed": True}
+        start_pose, goals = (shared[0], shared[1]), shared[2]
+        goal_ids = goals[unit.member::unit.group_size]
     for attempt in range(cfg.max_route_tries):
         if attempt and attempt % step_down == 0:
             k = max(cfg.route.min_landmarks, k - 1)
-        route, why = planner.sample_with_reason(rng, k)
+        route, why = planner.sample_with_reason(rng, k, start_pose=start_pose, goal_ids=goal_ids)
         if route is None:
             rejections["route_" + why] += 1
             continue
@@ -132,6 +142,8 @@ def _run(unit: Any) -> dict[str, Any]:
         "camera": lr.camera_key(),
         "rgb_format": cfg.rgb_format,
     }
+    if unit.start_seed:
+        extras["start_group"] = unit.index // unit.group_size  # the episodes of a house sharing this start pose
     record = {
         "episode": episode_record(episode, {}, extras),
         "gt": {"locations": [[round(float(v), 6) for v in p] for p in moved], "actions": [int(a) for a in trace.actions],

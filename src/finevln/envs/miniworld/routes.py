@@ -124,28 +124,62 @@ class RoutePlanner:
         """One random route, or None when this draw does not satisfy the constraints."""
         return self.sample_with_reason(rng, num_landmarks)[0]
 
-    def sample_with_reason(self, rng: np.random.Generator, num_landmarks: int | None = None) -> tuple[Route | None, str]:
-        """(route, "") or (None, why this draw was rejected)."""
+    def usable_landmarks(self) -> list[EntitySpec]:
+        return [e for e in self.landmarks if len(self.approach[e.entity_id])]
+
+    def shared_start(self, rng: np.random.Generator, n_goals: int) -> tuple[tuple[float, float], float, list[int]] | None:
+        """A start pose for ``n_goals`` episodes with different goals (``GenerateConfig.shared_start``):
+        a free cell from which at least ``n_goals`` landmarks lie within [min_length, max_length]
+        (geodesic), a heading, and those landmarks' ids in a random order (episode m of the group
+        takes its goal from ids m, m + n, ... so no two members share a goal); None if no cell fits."""
+        cfg = self.cfg
+        usable = self.usable_landmarks()
+        if len(usable) < n_goals:
+            return None
+        dists = np.stack([self._distance_to(e.entity_id) for e in usable])  # (L, cells)
+        in_range = (dists >= cfg.min_length) & (dists <= cfg.max_length)
+        ok = in_range.sum(0) >= n_goals
+        if not ok.any():
+            return None
+        cell = int(rng.choice(np.flatnonzero(ok)))
+        goals = [usable[i].entity_id for i in np.flatnonzero(in_range[:, cell])]
+        goals = [goals[int(i)] for i in rng.permutation(len(goals))]
+        return tuple(map(float, self.cells[cell])), float(rng.uniform(-math.pi, math.pi)), goals
+
+    def sample_with_reason(self, rng: np.random.Generator, num_landmarks: int | None = None,
+                           start_pose: tuple[tuple[float, float], float] | None = None,
+                           goal_ids: list[int] | None = None) -> tuple[Route | None, str]:
+        """(route, "") or (None, why this draw was rejected). ``start_pose`` ((x, z), yaw) fixes the
+        start and ``goal_ids`` the candidate goal landmarks (a shared-start group, ``shared_start``)."""
         spec, grid, cfg = self.spec, self.grid, self.cfg
-        usable = [e for e in self.landmarks if len(self.approach[e.entity_id])]
+        usable = self.usable_landmarks()
+        if goal_ids is not None:
+            usable_goals = [e for e in usable if e.entity_id in set(goal_ids)]
+            if not usable_goals:
+                return None, "no_approachable_landmark"
+        else:
+            usable_goals = usable
         if not usable:
             return None, "no_approachable_landmark"
         k = int(num_landmarks if num_landmarks is not None else rng.integers(cfg.min_landmarks, cfg.max_landmarks + 1))
         k = min(k, len(usable))
-        goal_lm = usable[int(rng.integers(len(usable)))]
+        goal_lm = usable_goals[int(rng.integers(len(usable_goals)))]
         goal_room = spec.room_at(goal_lm.position[0], goal_lm.position[2])
-        # starts far enough for k landmarks (about 2 m a landmark), preferably in another room
-        dist = self._distance_to(goal_lm.entity_id)
-        ok = (dist >= max(cfg.min_length, 2.0 * k)) & (dist <= cfg.max_length)
-        if not ok.any():
-            ok = (dist >= cfg.min_length) & (dist <= cfg.max_length)
-        if rng.random() < cfg.other_room_prob and len(spec.rooms) > 1 and (ok & (self.cell_rooms != goal_room)).any():
-            ok &= self.cell_rooms != goal_room
-        pool = self.cells[ok]
-        if len(pool) == 0:
-            return None, "no_start_cell"
-        start = tuple(map(float, pool[int(rng.integers(len(pool)))]))
-        start_yaw = float(rng.uniform(-math.pi, math.pi))
+        if start_pose is not None:
+            start, start_yaw = (float(start_pose[0][0]), float(start_pose[0][1])), float(start_pose[1])
+        else:
+            # starts far enough for k landmarks (about 2 m a landmark), preferably in another room
+            dist = self._distance_to(goal_lm.entity_id)
+            ok = (dist >= max(cfg.min_length, 2.0 * k)) & (dist <= cfg.max_length)
+            if not ok.any():
+                ok = (dist >= cfg.min_length) & (dist <= cfg.max_length)
+            if rng.random() < cfg.other_room_prob and len(spec.rooms) > 1 and (ok & (self.cell_rooms != goal_room)).any():
+                ok &= self.cell_rooms != goal_room
+            pool = self.cells[ok]
+            if len(pool) == 0:
+                return None, "no_start_cell"
+            start = tuple(map(float, pool[int(rng.integers(len(pool)))]))
+            start_yaw = float(rng.uniform(-math.pi, math.pi))
         found = best_approach(grid.distance_field(*start), self.approach[goal_lm.entity_id])
         if found is None:
             return None, "goal_unreachable"
