@@ -328,16 +328,14 @@ class FineModule(nn.Module):
         if b_idx.numel() == 0:
             return self._zero(tokens)
         # SGAD and Eq. (lexp) run only on the slots in V_t (with 1-2 landmarks per instruction
-        # most of the S slots are empty): the targets of those slots alone are standardised.
-        # SGAD decodes only the patches of B_{t+, j} (K = the largest box here): the targets at
-        # those patch positions alone are gathered and standardised.
+        # most of the S slots are empty) and, within a slot, on the patches of B_{t+, j} (K = the
+        # largest box here): the targets at those positions alone are gathered and standardised.
         patches = targets.future_patch_mask[b_idx, j_idx]  # (N, Np)
         s_pred, g_pred, index, inside = self.sgad(tokens[b_idx, j_idx].float(),
                                                   targets.future_box[b_idx, j_idx].float(), patches)
 
         def at_box(t: torch.Tensor) -> torch.Tensor:  # (B, S, Np, D) -> (N, K, D)
-            rows = t[b_idx, j_idx]
-            return torch.gather(rows, 1, index.unsqueeze(-1).expand(-1, -1, rows.shape[-1]))
+            return t[b_idx[:, None], j_idx[:, None], index]
         return explicit_loss_valid_slots(
             s_pred, g_pred,
             self._standardize(at_box(targets.future_semantic), "semantic") if use_sem else None,

@@ -82,7 +82,7 @@ class SGAD(nn.Module):
         token = self.token_in(tokens)  # (N, w)
         box = self.box_embed(sinusoidal_box_encoding(future_box.to(dtype), self.num_freqs))  # (N, w)
         queries = (
-            self.pos_embed(self.patch_code.to(dtype)[index])
+            self.pos_embed(self.patch_code.to(dtype))[index]  # each patch position embedded once
             + box.unsqueeze(1)
             + token.unsqueeze(1)
             + self.inside_embed(valid.long())

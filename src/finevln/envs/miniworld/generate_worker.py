@@ -59,6 +59,12 @@ def run_unit(unit: Any) -> dict[str, Any]:
         return {"episode_id": unit.episode_id, "error": f"{unit.episode_id}: {type(e).__name__}: {e}\n{traceback.format_exc(limit=4)}"}
 
 
+def _give_up(root: Path, unit: Any, reason: str, rejections: dict[str, int]) -> dict[str, Any]:
+    """Record a unit as failed (counted by the merge, never retried)."""
+    atomic_write_json(record_path(root, unit), {"failed": True, "reason": reason, "rejections": rejections})
+    return {"episode_id": unit.episode_id, "failed": True}
+
+
 def _run(unit: Any) -> dict[str, Any]:
     from finevln.envs.miniworld.expert import Expert
     from finevln.envs.miniworld.instructions import make_instruction
@@ -76,10 +82,8 @@ def _run(unit: Any) -> dict[str, Any]:
     if unit.start_seed:  # a shared-start group: the same pose for every member, disjoint goals
         shared = planner.shared_start(np.random.default_rng(unit.start_seed), unit.group_size)
         if shared is None:
-            rec = {"failed": True, "reason": f"no start pose with {unit.group_size} goals in range",
-                   "rejections": {"route_no_shared_start": 1}}
-            atomic_write_json(record_path(root, unit), rec)
-            return {"episode_id": unit.episode_id, "failed": True}
+            return _give_up(root, unit, f"no start pose with {unit.group_size} goals in range",
+                            {"route_no_shared_start": 1})
         start_pose, goals = (shared[0], shared[1]), shared[2]
         goal_ids = goals[unit.member::unit.group_size]
     for attempt in range(cfg.max_route_tries):
@@ -107,9 +111,7 @@ def _run(unit: Any) -> dict[str, Any]:
             continue
         break
     else:
-        rec = {"failed": True, "reason": f"no valid route in {cfg.max_route_tries} draws", "rejections": dict(rejections)}
-        atomic_write_json(record_path(root, unit), rec)
-        return {"episode_id": unit.episode_id, "failed": True}
+        return _give_up(root, unit, f"no valid route in {cfg.max_route_tries} draws", dict(rejections))
 
     instruction = make_instruction(spec, route, rng, cfg.instructions)
     episode = dataclasses.replace(episode, instruction=instruction.text)

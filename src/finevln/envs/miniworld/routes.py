@@ -153,13 +153,8 @@ class RoutePlanner:
         start and ``goal_ids`` the candidate goal landmarks (a shared-start group, ``shared_start``)."""
         spec, grid, cfg = self.spec, self.grid, self.cfg
         usable = self.usable_landmarks()
-        if goal_ids is not None:
-            usable_goals = [e for e in usable if e.entity_id in set(goal_ids)]
-            if not usable_goals:
-                return None, "no_approachable_landmark"
-        else:
-            usable_goals = usable
-        if not usable:
+        usable_goals = usable if goal_ids is None else [e for e in usable if e.entity_id in set(goal_ids)]
+        if not usable_goals:
             return None, "no_approachable_landmark"
         k = int(num_landmarks if num_landmarks is not None else rng.integers(cfg.min_landmarks, cfg.max_landmarks + 1))
         k = min(k, len(usable))
