@@ -3,7 +3,9 @@ size (experiments/base_discrete.yaml, base_continuous.yaml), measured side by si
 
 For each policy one worker process builds baseline and FINE and times ``--steps`` full
 training steps of each (loader, forward, Eq. (total), backward, clip, AdamW), interleaved so
-that load changes on a shared machine hit both alike (median step time). Peak memory comes
+that load changes on a shared machine hit both alike (median step time). On a CPU the clock is
+the process's CPU time (``--clock auto``; ``wall`` overrides), so other jobs that deschedule this
+one inflate neither method's steps; on a GPU it is wall time. Peak memory comes
 from a fresh process per method (CPU: peak RSS; GPU: ``torch.cuda.max_memory_allocated``). Batches come from a prepared store (``--store DIR``:
 real targets, the loader's collate included) or, without one, are random batches with the
 store's shapes (labelled so in the output). The FINE / baseline ratio is per policy.
@@ -26,6 +28,15 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIGS = {"discrete": REPO / "experiments" / "base_discrete.yaml",
            "continuous": REPO / "experiments" / "base_continuous.yaml"}
 METHODS = {"baseline": ["fine.enabled=false"], "fine": ["fine.enabled=true"]}
+
+
+def clock_name(args: argparse.Namespace, device) -> str:
+    """``wall`` on a GPU (its kernels run outside the process's CPU time); on a CPU, ``cpu`` =
+    the process's CPU time, which a shared machine's other jobs do not inflate by descheduling
+    this one (they still share caches and memory bandwidth), unless ``--clock wall``."""
+    if args.clock != "auto":
+        return args.clock
+    return "wall" if device.type == "cuda" else "cpu"
 
 
 def setup(policy: str, method: str, args: argparse.Namespace):
@@ -73,15 +84,17 @@ def setup(policy: str, method: str, args: argparse.Namespace):
     autocast = autocast_for(cfg, device)
     total = args.warmup + args.steps
 
+    clock = time.perf_counter if clock_name(args, device) == "wall" else time.process_time
+
     def step(k: int) -> tuple[float, float]:
-        """(loader seconds, compute seconds) of one training step."""
-        start = time.perf_counter()
+        """(loader seconds, compute seconds) of one training step, on the benchmark's clock."""
+        start = clock()
         batch = batch_at(k).to(device)
-        loaded = time.perf_counter()
+        loaded = clock()
         train_step(model, batch, optimizer, scheduler, loss_weights(k, total, cfg.fine), k, cfg, info, autocast)
         if device.type == "cuda":
             torch.cuda.synchronize()
-        return loaded - start, time.perf_counter() - loaded
+        return loaded - start, clock() - loaded
 
     params = sum(p.numel() for p in model.parameters() if p.requires_grad)
     return step, params, device, source, model.num_fine_tokens
@@ -108,7 +121,8 @@ def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
         out.append({"policy": policy, "method": m, "samples_per_s": args.batch_size / med, "step_ms": 1000 * med,
                     "loader_ms": 1000 * statistics.median(a for a, _ in times[m]),
                     "compute_ms": 1000 * statistics.median(b for _, b in times[m]),
-                    "trainable_params": params, "device": str(device), "source": source, "fine_tokens": tokens})
+                    "trainable_params": params, "device": str(device), "source": source, "fine_tokens": tokens,
+                    "clock": clock_name(args, device)})
     return out
 
 
@@ -138,6 +152,9 @@ def main() -> int:
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     parser.add_argument("--store", default=None, help="prepared store directory (default: random batches)")
     parser.add_argument("--policies", default="discrete,continuous")
+    parser.add_argument("--clock", default="auto", choices=["auto", "cpu", "wall"],
+                        help="step timer: auto = CPU time of the process on a CPU (robust to other jobs on a shared "
+                             "machine; use one thread), wall time on a GPU")
     parser.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -146,7 +163,7 @@ def main() -> int:
         return 0
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     common = ["--steps", str(args.steps), "--warmup", str(args.warmup), "--batch-size", str(args.batch_size),
-              "--threads", str(args.threads), "--device", args.device] + (["--store", args.store] if args.store else [])
+              "--threads", str(args.threads), "--device", args.device, "--clock", args.clock] + (["--store", args.store] if args.store else [])
 
     def run(*worker: str):
         out = subprocess.run([sys.executable, __file__, "--worker", *worker, *common], env=env, capture_output=True,
@@ -163,7 +180,7 @@ def main() -> int:
         rows += speed
     by = {(r["policy"], r["method"]): r for r in rows}
     print(f"Training throughput, batch {args.batch_size}, {rows[0]['device']}, {args.threads} threads, median of "
-          f"{args.steps} interleaved steps per method; data: {rows[0]['source']}\n")
+          f"{args.steps} interleaved steps per method, {rows[0]['clock']} clock; data: {rows[0]['source']}\n")
     print("| policy | method | FINE tokens | trainable params | samples/s | step (ms) | loader (ms) | compute (ms) | peak memory (MB) | FINE / baseline |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     ratios = {}

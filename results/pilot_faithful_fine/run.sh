@@ -17,12 +17,16 @@ run() {  # name, budget, overrides...
       --out $OUT/${name}_eval_val_seen >> $OUT/$name.log 2>&1
 }
 mkdir -p $OUT
-run baseline_D100 D100 fine.enabled=false &
-run fine_D100 D100 fine.enabled=true &
-wait
-run baseline_D70 D70 fine.enabled=false &
-run fine_D70 D70 fine.enabled=true &
-wait
-for r in baseline_D100 fine_D100 baseline_D70 fine_D70; do
-  echo "$r $(cat $OUT/${r}_eval_val_seen/metrics.json)"
+# BUDGETS="D70" runs one pair only (the D100 pair and the D70 pair were run in different sessions,
+# at different commits: README.md says which).
+BUDGETS=${BUDGETS:-"D100 D70"}
+for b in $BUDGETS; do
+  run baseline_$b $b fine.enabled=false &
+  run fine_$b $b fine.enabled=true &
+  wait
+done
+for b in $BUDGETS; do
+  for r in baseline_$b fine_$b; do
+    echo "$r $(cat $OUT/${r}_eval_val_seen/metrics.json)"
+  done
 done

@@ -344,3 +344,45 @@ def test_bottleneck_width_is_validated():
         make(oae_width=64)
     # with a bottleneck, the heads must divide the width, not H
     assert make(oae_heads=3, oae_width=6, qpool_heads=3, qpool_width=6).core.oae.block.attn.num_heads == 3
+
+
+def test_a_frame_pool_gives_the_dense_targets_loss_and_gradients():
+    """The store's loader hands L_exp a pool of the batch's distinct future frames and a slot ->
+    frame index (FineTargets.future_frame) instead of dense (B, S, Np, D) targets: the loss and
+    every gradient are those of the dense targets it stands for."""
+    from dataclasses import replace
+
+    dense = targets(seed=3)
+    # Slots 0 and 1 of sample 0 see the same future frame; sample 1's empty slots have none.
+    dense.future_semantic[0, 1] = dense.future_semantic[0, 0]
+    dense.future_geometric[0, 1] = dense.future_geometric[0, 0]
+    frame = torch.full((B, S), -1, dtype=torch.long)
+    sem, geo = [], []
+    for b in range(B):
+        for j in range(S):
+            if not dense.future_patch_mask[b, j].any():
+                continue
+            if b == 0 and j == 1:
+                frame[b, j] = frame[0, 0]
+                continue
+            frame[b, j] = len(sem)
+            sem.append(dense.future_semantic[b, j])
+            geo.append(dense.future_geometric[b, j])
+    pooled = replace(dense, future_semantic=torch.stack(sem), future_geometric=torch.stack(geo), future_frame=frame)
+    assert pooled.future_semantic.shape[0] < B * S
+    has = dense.future_patch_mask.any(-1)
+    assert torch.equal(pooled.slot_targets("semantic")[has], dense.future_semantic[has])
+    assert not pooled.slot_targets("geometric")[~has].any()
+    grads = []
+    for t in (dense, pooled):
+        m = make(seed=1)
+        tok = m.make_tokens(**inputs())
+        loss = m.aux_losses(tok, t, phase=1, landmark_valid=inputs()["landmark_valid"])["exp"]
+        loss.backward()
+        grads.append((loss.detach(), [p.grad.clone() for p in m.parameters() if p.grad is not None]))
+    assert grads[0][0] > 0 and torch.allclose(grads[0][0], grads[1][0], atol=1e-6)
+    assert len(grads[0][1]) == len(grads[1][1])
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(grads[0][1], grads[1][1]))
+    bad = replace(pooled, future_frame=torch.full((B, S), -1, dtype=torch.long))
+    with pytest.raises(ValueError, match="future_frame"):
+        m.aux_losses(m.make_tokens(**inputs()), bad, phase=1)

@@ -186,3 +186,31 @@ def test_the_runs_env_section_is_evals_default(tmp_path):
     assert run_env(str(tmp_path / "missing")) == "miniworld" and run_env(None) == "miniworld"
     with pytest.raises(ConfigError, match="known environments: habitat, miniworld"):
         tiny(tmp_path / "x", "env.name=gibson")
+
+
+def test_cpu_optimizer_is_the_multi_tensor_adamw_with_the_per_tensor_arithmetic(tmp_path):
+    """On CPU build_optimizer uses AdamW's foreach update (less Python overhead per parameter);
+    five steps of it leave every parameter bit-identical to the per-tensor loop."""
+    import copy
+
+    from finevln.train.loop import build_optimizer, make_policy
+
+    cfg = tiny(tmp_path)
+    ds = SyntheticDataset(cfg.data.synthetic, num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames,
+                          chunk=cfg.chunk)
+    torch.manual_seed(0)
+    model = make_policy(cfg, ds.dims)
+    twin = copy.deepcopy(model)
+    opt = build_optimizer(model, cfg, torch.device("cpu"))
+    assert opt.defaults["foreach"] is True and not opt.defaults["fused"]
+    loop = torch.optim.AdamW([{**g, "params": [dict(twin.named_parameters())[n] for n, p in model.named_parameters()
+                                               if any(p is q for q in g["params"])]} for g in opt.param_groups],
+                             foreach=False)
+    batch = collate_samples([ds[i] for i in range(4)])
+    for _ in range(5):
+        for m, o in ((model, opt), (twin, loop)):
+            o.zero_grad()
+            out = m(batch, phase=1)
+            (out.action_loss + out.aux["exp"] + out.aux["imp"]).backward()
+            o.step()
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), twin.parameters()))

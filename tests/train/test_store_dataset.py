@@ -39,8 +39,15 @@ def test_shapes_and_values(store):
     assert batch.landmark_text.shape == (B, 2, 384) and batch.current_boxes.shape == (B, 2, 4)
     assert batch.action_chunk.shape == (B, 5) and batch.trajectory.shape == (B, 5, 3)
     f = batch.fine
-    assert f.future_patch_mask.shape == (B, 2, Np) and f.future_semantic.shape == (B, 2, Np, Df)
-    assert f.future_geometric.shape == (B, 2, Np, 16) and f.counterfactual.shape == (B, 1, Df)  # K = 1 (k = 2)
+    assert f.future_patch_mask.shape == (B, 2, Np) and f.slot_targets("semantic").shape == (B, 2, Np, Df)
+    assert f.slot_targets("geometric").shape == (B, 2, Np, 16) and f.counterfactual.shape == (B, 1, Df)  # K = 1 (k = 2)
+    # The loader keeps a pool of the batch's distinct future frames, not dense per-slot targets.
+    assert f.future_frame.shape == (B, 2) and f.future_semantic.shape[1:] == (Np, Df)
+    distinct = sum(len({int(u) for u in arrays_u if u >= 0}) for arrays_u in
+                   (read_chunk(SplitStore(out, "train").chunk_path(ds.entries[int(ds._ep[i])]["episode_id"]))[0]
+                    ["future_frame"][int(ds._t[i]), :2] for i in (0, 3, 17, 20, len(ds) - 1)))
+    assert f.future_semantic.shape[0] == f.future_geometric.shape[0] == distinct
+    assert int(f.future_frame.max()) < distinct and bool(((f.future_frame >= 0) == f.future_patch_mask.any(-1)).all())
     assert f.positive.shape == (B, Df) and f.positive_valid.dtype == torch.bool
     # Left-padded history: step 0 has none, step 3 has 3 real frames at the end.
     assert not batch.history_mask[0].any() and batch.history_mask[1].tolist() == [False, True, True, True]
@@ -51,9 +58,9 @@ def test_shapes_and_values(store):
     for s in range(2):
         u = arrays["future_frame"][3, s]
         if u >= 0:
-            assert torch.equal(f.future_semantic[1, s], torch.from_numpy(arrays["semantic"][u].astype(np.float32)))
+            assert torch.equal(f.slot_targets("semantic")[1, s], torch.from_numpy(arrays["semantic"][u].astype(np.float32)))
         else:
-            assert not f.future_patch_mask[1, s].any() and not f.future_semantic[1, s].any()
+            assert not f.future_patch_mask[1, s].any() and not f.slot_targets("semantic")[1, s].any()
     # The last step of an episode: STOP, the chunk is -100 after it, no waypoints.
     last = ds[len(ds) - 1]
     assert last["stop"] == 1.0 and last["action_chunk"].tolist() == [0, -100, -100, -100, -100]
@@ -138,8 +145,9 @@ def test_online_targets_equal_cached_targets(store):
     assert torch.equal(got.future_patch_mask, want.future_patch_mask)
     assert torch.equal(got.positive_valid, want.positive_valid) and torch.equal(got.future_box, want.future_box)
     # Cached targets are float16 on disk: equal up to that rounding.
-    for name in ("future_semantic", "future_geometric", "positive"):
-        g, w = getattr(got, name), getattr(want, name)
+    for name in ("semantic", "geometric", "positive"):  # the cached loader's frame pool, read per slot
+        g = got.positive if name == "positive" else got.slot_targets(name)
+        w = want.positive if name == "positive" else want.slot_targets(name)
         assert torch.allclose(g, w, rtol=2e-3, atol=2e-3), name
     assert got.future_semantic.requires_grad is False
     assert torch.equal(got.counterfactual, want.counterfactual)

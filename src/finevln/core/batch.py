@@ -19,17 +19,34 @@ class FineTargets:
     """Future supervision for FINE, assembled by the loader from the prepared store."""
 
     future_patch_mask: torch.Tensor  # (B, S, Np) bool   B_{t+, j}; all False = no supervision
-    future_semantic: torch.Tensor  # (B, S, Np, Ds) s_{j,p} = f_enc(o_{t+_j})_p
-    future_geometric: torch.Tensor  # (B, S, Np, Dg) g_{j,p} = f_geo(o_{t+_j})_p
+    future_semantic: torch.Tensor  # (B, S, Np, Ds) s_{j,p} = f_enc(o_{t+_j})_p, or a frame pool (below)
+    future_geometric: torch.Tensor  # (B, S, Np, Dg) g_{j,p} = f_geo(o_{t+_j})_p, or a frame pool
     future_box: torch.Tensor  # (B, S, 4) normalised xyxy of landmark j's box in o_{t+_j}
     positive: torch.Tensor  # (B, Ds) y_{t+} = Pool(f_enc(o_{t+}) | B_{t+, j(i)})
     positive_valid: torch.Tensor  # (B,) bool, the anchor has a positive (j(i) visible later)
     episode_index: torch.Tensor  # (B,) int64, m(i): negatives never come from the same episode
     counterfactual: torch.Tensor  # (B, K, Ds) pooled f_enc over re-detected boxes after divergence
     counterfactual_valid: torch.Tensor  # (B, K) bool, a variable number per anchor (maybe none)
+    # Frame pool (the store's loader): future_semantic / future_geometric are (U, Np, D), the
+    # batch's U distinct future frames, and future_frame (B, S) int64 names slot j's frame
+    # o_{t+_j} in the pool (-1 = none). With 1-2 landmarks per instruction most of the S slots
+    # are empty, so the loader never builds the dense (B, S, Np, D) targets. None = dense.
+    future_frame: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> "FineTargets":
-        return FineTargets(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        return FineTargets(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
+                              for f in fields(self)})
+
+    def slot_targets(self, name: str) -> torch.Tensor:
+        """``future_semantic`` or ``future_geometric`` as dense (B, S, Np, D) (zeros where a slot
+        has no frame), whichever way the batch holds them; for tests and diagnostics."""
+        value = getattr(self, f"future_{name}")
+        if self.future_frame is None:
+            return value
+        frame = self.future_frame
+        dense = value.new_zeros((*frame.shape, *value.shape[1:]))
+        dense[frame >= 0] = value[frame[frame >= 0]]
+        return dense
 
 
 @dataclass

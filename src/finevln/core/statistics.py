@@ -57,7 +57,10 @@ def teacher_statistics(dataset: Any, max_samples: int = 2048, min_std: float = 1
             continue
         count += float(mask.sum())
         for key, name in (("fine.future_semantic", "semantic"), ("fine.future_geometric", "geometric")):
-            x = s[key][mask].double()  # (n_patches, D)
+            value = s[key]
+            if "fine.future_frame" in s:  # a frame pool (U, Np, D): slot j reads frame future_frame[j]
+                value = value[s["fine.future_frame"].clamp(min=0)]
+            x = value[mask].double()  # (n_patches, D)
             if name not in acc:
                 acc[name] = [torch.zeros(x.shape[1], dtype=torch.float64), torch.zeros(x.shape[1], dtype=torch.float64)]
             acc[name][0] += x.sum(0)

@@ -316,10 +316,15 @@ class FineModule(nn.Module):
         _check(targets.future_patch_mask, "targets.future_patch_mask", (batch, s, np_))
         _check(targets.future_box, "targets.future_box", (batch, s, 4))
         use_sem, use_geo = self.cfg.semantic_target, self.cfg.geometric_target
+        pooled = targets.future_frame is not None
+        if pooled:
+            _check(targets.future_frame, "targets.future_frame", (batch, s))
+        lead = (int(targets.future_semantic.shape[0]),) if pooled else (batch, s)
         if use_sem:
-            _check(targets.future_semantic, "targets.future_semantic", (batch, s, np_, self.semantic_dim))
+            _check(targets.future_semantic, "targets.future_semantic", (*lead, np_, self.semantic_dim))
         if use_geo:
-            _check(targets.future_geometric, "targets.future_geometric", (batch, s, np_, self.geometric_dim))
+            lead_g = (int(targets.future_geometric.shape[0]),) if pooled else (batch, s)
+            _check(targets.future_geometric, "targets.future_geometric", (*lead_g, np_, self.geometric_dim))
         slot_valid = targets.future_patch_mask.bool().any(-1)
         if landmark_valid is not None:
             _check(landmark_valid, "landmark_valid", (batch, s))
@@ -334,8 +339,16 @@ class FineModule(nn.Module):
         s_pred, g_pred, index, inside = self.sgad(tokens[b_idx, j_idx].float(),
                                                   targets.future_box[b_idx, j_idx].float(), patches)
 
-        def at_box(t: torch.Tensor) -> torch.Tensor:  # (B, S, Np, D) -> (N, K, D)
-            return t[b_idx[:, None], j_idx[:, None], index]
+        if pooled:
+            frame = targets.future_frame[b_idx, j_idx]  # (N,) slot j's future frame in the pool
+            if bool((frame < 0).any()):
+                raise ValueError("targets.future_frame: a slot with future patches has no frame (-1)")
+
+            def at_box(t: torch.Tensor) -> torch.Tensor:  # (U, Np, D) -> (N, K, D)
+                return t[frame[:, None], index]
+        else:
+            def at_box(t: torch.Tensor) -> torch.Tensor:  # (B, S, Np, D) -> (N, K, D)
+                return t[b_idx[:, None], j_idx[:, None], index]
         return explicit_loss_valid_slots(
             s_pred, g_pred,
             self._standardize(at_box(targets.future_semantic), "semantic") if use_sem else None,

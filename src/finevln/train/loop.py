@@ -135,7 +135,10 @@ def build_optimizer(policy: FinePolicy, cfg: ExperimentConfig, device: torch.dev
         groups += [{"name": f"{name}", "params": decay, "lr": lr, "weight_decay": t.weight_decay},
                    {"name": f"{name}_no_decay", "params": no_decay, "lr": lr, "weight_decay": 0.0}]
     groups = [g for g in groups if g["params"]]
-    return torch.optim.AdamW(groups, betas=tuple(t.betas), fused=device.type == "cuda")
+    # CUDA: the fused kernel. CPU: the multi-tensor (foreach) update, the same arithmetic as the
+    # per-tensor loop bit for bit (tested) at a fraction of its Python overhead.
+    kernel = {"fused": True} if device.type == "cuda" else {"foreach": True}
+    return torch.optim.AdamW(groups, betas=tuple(t.betas), **kernel)
 
 
 def uses_bf16(cfg: ExperimentConfig, device: torch.device) -> bool:

@@ -37,7 +37,7 @@ class NavDataset(Protocol):
         """(NUM_ACTIONS,) counts of a_t over all samples (for the STOP-imbalance remedy)."""
 
 
-FINE_FIELDS = tuple(f.name for f in fields(FineTargets))
+FINE_FIELDS = tuple(f.name for f in fields(FineTargets) if f.name != "future_frame")  # dense samples
 NAV_FIELDS = tuple(f.name for f in fields(NavBatch) if f.name != "fine")
 
 

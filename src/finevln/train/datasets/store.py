@@ -248,14 +248,14 @@ class PreparedDataset(Dataset):
             "counterfactual_valid": torch.from_numpy(a["counterfactual_valid"][t].copy()),
         }
         if self.targets == "cached":
+            # Each distinct future frame read once and kept once (a frame pool, FineTargets.future_frame):
+            # no dense (S, Np, D) targets for the empty slots.
             uniq, inv = np.unique(frame[ok], return_inverse=True)
-            d = self.dims
-            sem = np.zeros((S, d["num_patches"], d["semantic_dim"]), np.float32)
-            geo = np.zeros((S, d["num_patches"], d["geometric_dim"]), np.float32)
-            sem[ok] = self._rows(ep, "semantic", uniq)[inv]  # each distinct future frame read once
-            geo[ok] = self._rows(ep, "geometric", uniq)[inv]
-            out["future_semantic"] = torch.from_numpy(sem)
-            out["future_geometric"] = torch.from_numpy(geo)
+            slot_frame = np.full(S, -1, np.int64)
+            slot_frame[ok] = inv
+            out["future_semantic"] = torch.from_numpy(self._rows(ep, "semantic", uniq))
+            out["future_geometric"] = torch.from_numpy(self._rows(ep, "geometric", uniq))
+            out["future_frame"] = torch.from_numpy(slot_frame)
             out["positive"] = torch.from_numpy(a["positive"][t].astype(np.float32))
         else:
             demo = self._demos(self.entries[ep]["episode_id"])
@@ -303,7 +303,17 @@ def _collate(samples: list[dict[str, Any]], pad_id: int) -> NavBatch:
     fields = {k: torch.stack([s[k] for s in samples]) for k in NAV_KEYS}
     fine = None
     if "fine.future_semantic" in samples[0]:
-        fine = FineTargets(**{k: torch.stack([s[f"fine.{k}"] for s in samples]) for k in FINE_KEYS})
+        if "fine.future_frame" in samples[0]:  # frame pools: concatenated, slot indices offset
+            pooled = ("future_semantic", "future_geometric")
+            stacked = {k: torch.stack([s[f"fine.{k}"] for s in samples]) for k in FINE_KEYS if k not in pooled}
+            offsets = torch.tensor([0] + [len(s["fine.future_semantic"]) for s in samples[:-1]]).cumsum(0)
+            frames = torch.stack([s["fine.future_frame"] for s in samples])
+            stacked["future_frame"] = torch.where(frames >= 0, frames + offsets[:, None], -1)
+            for k in pooled:
+                stacked[k] = torch.cat([s[f"fine.{k}"] for s in samples])
+            fine = FineTargets(**stacked)
+        else:
+            fine = FineTargets(**{k: torch.stack([s[f"fine.{k}"] for s in samples]) for k in FINE_KEYS})
     return NavBatch(instruction_ids=ids, instruction_mask=mask, fine=fine, **fields)
 
 
