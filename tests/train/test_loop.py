@@ -214,3 +214,31 @@ def test_cpu_optimizer_is_the_multi_tensor_adamw_with_the_per_tensor_arithmetic(
             (out.action_loss + out.aux["exp"] + out.aux["imp"]).backward()
             o.step()
     assert all(torch.equal(a, b) for a, b in zip(model.parameters(), twin.parameters()))
+
+
+def test_a_resume_under_other_code_is_said_and_recorded(tmp_path, capsys):
+    """The run key has no code version: a half-trained run resumed at another commit goes on
+    (the fix may be the point of the resume) but says so on stderr and in run.json."""
+    cfg = tiny(tmp_path / "c")
+    train(cfg, resume=False)
+    import shutil
+
+    shutil.rmtree(latest_checkpoint(tmp_path / "c"))  # back to step 8, "written at another commit"
+    (tmp_path / "c" / "checkpoints" / "latest.json").write_text(json.dumps({"step": 8, "path": "step_00000008"}))
+    ckpt8 = tmp_path / "c" / "checkpoints" / "step_00000008"
+    meta8 = json.loads((ckpt8 / "meta.json").read_text())
+    (ckpt8 / "meta.json").write_text(json.dumps({**meta8, "git_sha": "0" * 40}))
+    capsys.readouterr()
+    assert train(cfg).steps == 12
+    err = capsys.readouterr().err
+    if meta8["git_sha"] == "unknown":  # no git here: nothing to compare
+        assert "other code" not in err
+        return
+    assert "under other code than its checkpoint's (checkpoint " + "0" * 40 in err
+    run = json.loads((tmp_path / "c" / "run.json").read_text())
+    assert run["resumed_from"] == 8 and run["resumed_under_other_code"]["checkpoint_git_sha"] == "0" * 40
+    # the same code: nothing said
+    train(tiny(tmp_path / "d"), resume=False)
+    capsys.readouterr()
+    train(tiny(tmp_path / "d"))
+    assert "other code" not in capsys.readouterr().err

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import math
 import random
+import sys
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -28,7 +29,7 @@ from finevln.core.config import ConfigError, to_dict
 from finevln.core.batch import NavBatch
 from finevln.fine.module import training_only_parameters
 from finevln.fine.schedule import LossWeights, loss_weights
-from finevln.train.checkpoint import (latest_checkpoint, load_model_weights, load_rank_state, load_sharded_state, rng_state,
+from finevln.train.checkpoint import (META_FILE, git_sha, latest_checkpoint, load_model_weights, load_rank_state, load_sharded_state, rng_state,
                                      save_checkpoint, set_rng_state)
 from finevln.train.config import ExperimentConfig, config_differences
 from finevln.core.batch import DataDims
@@ -366,6 +367,17 @@ class TrainResult:
     eval: dict[str, float]
 
 
+def code_change(ckpt: Path) -> dict[str, str] | None:
+    """``{checkpoint_git_sha, git_sha}`` when checkpoint ``ckpt`` was written at another commit
+    than the code now running (a ``-dirty`` suffix counts as different); None when they agree or
+    either is unknown. Resuming stays allowed (a fix may be exactly what the resume is for)."""
+    meta = read_json(ckpt / META_FILE) if (ckpt / META_FILE).is_file() else {}
+    then, now = str(meta.get("git_sha", "unknown")), git_sha()
+    if "unknown" in (then, now) or then == now:  # (the same sha, both dirty: cannot tell, not reported)
+        return None
+    return {"checkpoint_git_sha": then, "git_sha": now}
+
+
 def train(cfg: ExperimentConfig, *, resume: bool = True,
           datasets: tuple[NavDataset, NavDataset | None] | None = None, wait: bool = False) -> TrainResult:
     """Train ``cfg``; ``datasets`` overrides the configured data source (train, val).
@@ -431,13 +443,18 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
             set_rng_state(state["rng"])
             start_step = int(state["step"])
             logger.truncate(start_step)
+            code = code_change(ckpt)
+            if code and info.is_main:  # the run key has no code version: say so, and record it in run.json
+                print(f"train: resuming {run_dir} at step {start_step} under other code than its checkpoint's "
+                      f"(checkpoint {code['checkpoint_git_sha']}, now {code['git_sha']})", file=sys.stderr)
         else:
             seed_everything(cfg.train.seed + 1000 * info.rank)  # per-rank seeds for noise / dropout
         if info.is_main:
             atomic_write_json(run_dir / "run.json", {
                 "config": to_dict(cfg), "dims": to_dict(dims), "world_size": info.world_size,
                 "total_steps": total_steps, "batches_per_epoch": stream.batches_per_epoch,
-                "train_samples": len(train_set), "resumed_from": start_step, "grounding": grounding_info})
+                "train_samples": len(train_set), "resumed_from": start_step, "grounding": grounding_info,
+                **({"resumed_under_other_code": code} if start_step and code else {})})
         if policy.fine is not None and start_step < total_steps:
             policy.fine.fit_to_data(train_set)  # teacher statistics of Eq. (lexp) targets (buffers; not saved)
             if not sharded:  # FSDP placed every buffer on the device already
