@@ -380,9 +380,9 @@ def test_a_frame_pool_gives_the_dense_targets_loss_and_gradients():
         loss = m.aux_losses(tok, t, phase=1, landmark_valid=inputs()["landmark_valid"])["exp"]
         loss.backward()
         grads.append((loss.detach(), [p.grad.clone() for p in m.parameters() if p.grad is not None]))
-    assert grads[0][0] > 0 and torch.allclose(grads[0][0], grads[1][0], atol=1e-6)
+    assert grads[0][0] > 0 and torch.equal(grads[0][0], grads[1][0])  # bit for bit: the same gathered values
     assert len(grads[0][1]) == len(grads[1][1])
-    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(grads[0][1], grads[1][1]))
+    assert all(torch.equal(a, b) for a, b in zip(grads[0][1], grads[1][1]))
     bad = replace(pooled, future_frame=torch.full((B, S), -1, dtype=torch.long))
     with pytest.raises(ValueError, match="future_frame"):
         m.aux_losses(m.make_tokens(**inputs()), bad, phase=1)
