@@ -4,6 +4,8 @@ reports held-out accuracy per question type, refuses a checkpoint of another con
 
 import json
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -159,3 +161,29 @@ def test_no_valid_sample_is_reported(tiny_pipeline, monkeypatch):
     assert not (tiny_pipeline.parent / "nobank" / gb.BANK_FILE).exists()  # nothing half-written
     with pytest.raises(FileNotFoundError, match="val_seen_missing"):
         gb.split_scenes(tiny_pipeline, "val_seen_missing")
+
+
+def test_object_facing_views_show_named_entities_and_the_default_is_unchanged(tiny_pipeline):
+    """grounding.object_view_prob turns a share of the view pairs towards a named entity of the
+    room, so that exist / where questions are not mostly about objects out of view; 0 (the
+    default) draws exactly the pairs of before and leaves every bank and checkpoint key as it was."""
+    from finevln.grounding import bank as gb
+    from finevln.grounding import pretrain as gp
+
+    scenes = gb.split_scenes(tiny_pipeline, "train")
+    args = (tiny_pipeline, scenes, 24, 0, ("exist", "where"), 20)
+    rgb0, q0, _ = gb.render_pairs(*args)
+    rgb0b, q0b, _ = gb.render_pairs(*args, object_view_prob=0.0)
+    assert np.array_equal(rgb0, rgb0b) and q0 == q0b  # the default: the same draws
+    rgb1, q1, _ = gb.render_pairs(*args, object_view_prob=1.0)
+
+    def seen(questions):
+        return sum(q.answer != "not_visible" for q in questions if q.qtype == "where")
+
+    assert seen(q1) > seen(q0)  # (at most half: a where question is about an unseen entity half the time)
+    g0, g1 = GroundingConfig(), GroundingConfig(object_view_prob=0.5)
+    assert "object_view_prob" not in gp._bank_fields(g0, "train") and "object_view_prob" not in gp._pretrain_fields(g0)
+    assert gp._bank_fields(g1, "train")["object_view_prob"] == 0.5 and gp._pretrain_fields(g1)["object_view_prob"] == 0.5
+    assert gp._bank_fields(g1, "val_unseen") == gp._bank_fields(g0, "val_unseen")  # held-out views stay random
+    with pytest.raises(ConfigError, match="object_view_prob"):
+        GroundingConfig(object_view_prob=1.5)

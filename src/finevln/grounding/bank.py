@@ -2,7 +2,9 @@
 grounding questions about them (``finevln.grounding.questions``), cached on disk.
 
 A pair is (A, B): A at a random free pose (a quarter of them facing a doorway of the room,
-so doorway questions are not nearly always "no"), B after a turn of 15 or 30 degrees left or right,
+so doorway questions are not nearly always "no"; with ``grounding.object_view_prob`` > 0 that
+share of them with B facing a named entity of the room instead, so that exist / where questions are
+not mostly about objects out of view), B after a turn of 15 or 30 degrees left or right,
 or after a 0.25 m step forward ("none"), the two policy actions between consecutive frames.
 B is the current frame; A sits in the last history slot when a question uses history.
 
@@ -33,6 +35,7 @@ BANK_VERSION = 2
 BANK_FILE, BANK_META = "bank.safetensors", "meta.json"
 TURN_DEG = (15.0, 30.0)
 DOOR_FACING_PROB = 0.25  # share of pairs whose A faces one of its room's doorways
+OBJECT_JITTER_DEG = 20.0  # grounding.object_view_prob: B faces an entity to within this many degrees
 
 
 def type_answer_mask() -> torch.Tensor:
@@ -112,9 +115,15 @@ def bank_key(data_root: str | Path, split: str, fields: dict[str, Any], tower_ha
 
 
 def render_pairs(data_root: Path, scene_ids: list[str], n_pairs: int, seed: int, qtypes: tuple[str, ...],
-                 min_pixels: int, progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, list[Question], dict[str, int]]:
+                 min_pixels: int, progress: Callable[[int], None] | None = None,
+                 object_view_prob: float = 0.0) -> tuple[np.ndarray, list[Question], dict[str, int]]:
     """``n_pairs`` view pairs spread over ``scene_ids`` and one question per type about each:
-    (rgb (2P, H, W, 3) uint8, questions, per-type count of questions that could not be asked)."""
+    (rgb (2P, H, W, 3) uint8, questions, per-type count of questions that could not be asked).
+
+    ``object_view_prob``: the share of pairs whose B (the frame the questions are about) faces a
+    named entity of its room (+-20 deg; any entity of the house when the room has none; A is B
+    turned back by the pair's turn), so that ``exist`` / ``where`` are not mostly about objects
+    out of view. 0 draws exactly the pairs of before the option existed."""
     from finevln.datasets.scenes import load_scene
     from finevln.envs.miniworld.views import _env, semantic_from_ids
 
@@ -146,6 +155,14 @@ def render_pairs(data_root: Path, scene_ids: list[str], n_pairs: int, seed: int,
                 d = doors[int(rng.integers(len(doors)))]
                 yaw_a = math.atan2(-(d.center[1] - c[1]), d.center[0] - c[0]) + math.radians(rng.uniform(-25, 25))
             turn = ("left", "right", "none")[int(rng.integers(3))]
+            face = None  # B's heading when B faces a named entity (the questions are about B)
+            if object_view_prob > 0 and ents and rng.random() < object_view_prob:
+                mine = [e for e in ents if spec.room_at(float(e.position[0]), float(e.position[2])) == room]
+                e = (mine or ents)[int(rng.integers(len(mine or ents)))]
+                face = math.atan2(-(float(e.position[2]) - c[1]), float(e.position[0]) - c[0]) + math.radians(
+                    rng.uniform(-OBJECT_JITTER_DEG, OBJECT_JITTER_DEG))
+                if turn == "none":
+                    yaw_a = face
             pos_b, yaw_b = np.array([c[0], 0.0, c[1]]), yaw_a
             if turn == "none":
                 step = c + 0.25 * np.array([math.cos(yaw_a), -math.sin(yaw_a)])
@@ -153,6 +170,8 @@ def render_pairs(data_root: Path, scene_ids: list[str], n_pairs: int, seed: int,
                     pos_b = np.array([step[0], 0.0, step[1]])
             else:
                 delta = math.radians(TURN_DEG[int(rng.integers(len(TURN_DEG)))])
+                if face is not None:  # A is B turned back, so that B faces the entity
+                    yaw_a = face - (delta if turn == "left" else -delta)
                 yaw_b = yaw_a + (delta if turn == "left" else -delta)
             rgb[2 * p] = env.set_pose(np.array([c[0], 0.0, c[1]]), yaw_a).rgb
             rgb[2 * p + 1] = env.set_pose(pos_b, yaw_b).rgb
@@ -171,7 +190,8 @@ def render_pairs(data_root: Path, scene_ids: list[str], n_pairs: int, seed: int,
 
 def build_bank(data_root: str | Path, split: str, *, n_pairs: int, seed: int, qtypes: tuple[str, ...], min_pixels: int,
                history_prob: float, tower: Any, tokenize: Callable[[str], list[int]], out_dir: Path,
-               key_inputs: dict[str, Any], log: Callable[[str], None] = print, progress: bool = True) -> GroundingBank:
+               key_inputs: dict[str, Any], log: Callable[[str], None] = print, progress: bool = True,
+               object_view_prob: float = 0.0) -> GroundingBank:
     from safetensors.torch import save_file
     from tqdm.auto import tqdm
 
@@ -180,7 +200,8 @@ def build_bank(data_root: str | Path, split: str, *, n_pairs: int, seed: int, qt
     log(f"grounding bank: rendering {n_pairs} view pairs in {len(scenes)} {split} houses")
     bar = tqdm(total=n_pairs, desc=f"grounding views ({split})", dynamic_ncols=True, disable=not progress)
     try:
-        rgb, questions, missing = render_pairs(data_root, scenes, n_pairs, seed, qtypes, min_pixels, bar.update)
+        rgb, questions, missing = render_pairs(data_root, scenes, n_pairs, seed, qtypes, min_pixels, bar.update,
+                                               object_view_prob=object_view_prob)
     finally:
         bar.close()
     asked = {q: sum(1 for x in questions if x.qtype == q) for q in qtypes}

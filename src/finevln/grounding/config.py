@@ -30,6 +30,9 @@ class GroundingConfig:
     val_pairs: int = 600  # held-out pairs in the val_unseen houses (accuracy only; never trained on)
     history_prob: float = 0.5  # share of single-view questions whose context also holds A (turn: always)
     min_pixels: int = 20  # pixels of an entity in B for it to count as "in view"
+    # share of training view pairs whose current frame B faces a named entity of its room (0 = random headings, a quarter
+    # facing a doorway: then most exist / where questions are about objects out of view)
+    object_view_prob: float = 0.0
     steps: int = 2500
     batch_size: int = 32
     lr: float = 1e-3
@@ -54,6 +57,8 @@ class GroundingConfig:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
         if self.val_pairs < 0 or self.warmup_steps < 0:
             bad("val_pairs", "val_pairs and warmup_steps must be >= 0")
+        if not 0.0 <= self.object_view_prob <= 1.0:
+            bad("object_view_prob", f"must be in [0, 1], got {self.object_view_prob}")
         if not 0.0 <= self.history_prob <= 1.0:
             bad("history_prob", f"must be in [0, 1], got {self.history_prob}")
         if not self.lr > 0 or self.weight_decay < 0:

@@ -72,12 +72,18 @@ def identity(backbone_cfg: "BackboneConfig", vlm: Any, tower_hash: str) -> dict[
 
 def _pretrain_fields(g: GroundingConfig) -> dict[str, Any]:
     d = to_dict(g)
-    return {k: d[k] for k in PRETRAIN_FIELDS}
+    out = {k: d[k] for k in PRETRAIN_FIELDS}
+    if g.object_view_prob > 0:  # the default leaves every cached checkpoint's key as it was
+        out["object_view_prob"] = g.object_view_prob
+    return out
 
 
 def _bank_fields(g: GroundingConfig, split: str) -> dict[str, Any]:
-    return {"pairs": g.train_pairs if split == "train" else g.val_pairs, "seed": g.seed + (0 if split == "train" else 1),
-            "question_types": list(g.question_types), "min_pixels": g.min_pixels, "history_prob": g.history_prob}
+    out = {"pairs": g.train_pairs if split == "train" else g.val_pairs, "seed": g.seed + (0 if split == "train" else 1),
+           "question_types": list(g.question_types), "min_pixels": g.min_pixels, "history_prob": g.history_prob}
+    if g.object_view_prob > 0 and split == "train":  # the held-out bank keeps random views: comparable accuracies
+        out["object_view_prob"] = g.object_view_prob
+    return out
 
 
 def ensure_bank(data_root: Path, split: str, g: GroundingConfig, tower: Any, tower_hash: str, max_tokens: int,
@@ -100,7 +106,7 @@ def ensure_bank(data_root: Path, split: str, g: GroundingConfig, tower: Any, tow
         return build_bank(data_root, split, n_pairs=fields["pairs"], seed=fields["seed"],
                           qtypes=tuple(g.question_types), min_pixels=g.min_pixels, history_prob=g.history_prob,
                           tower=tower, tokenize=processor.instruction_ids, out_dir=out, key_inputs=fields, log=log,
-                          progress=progress)
+                          progress=progress, object_view_prob=fields.get("object_view_prob", 0.0))
 
 
 def pretrained_dir(data_root: Path, backbone_cfg: "BackboneConfig", g: GroundingConfig, ident: dict[str, Any]) -> Path:
