@@ -242,3 +242,18 @@ def test_a_resume_under_other_code_is_said_and_recorded(tmp_path, capsys):
     capsys.readouterr()
     train(tiny(tmp_path / "d"))
     assert "other code" not in capsys.readouterr().err
+
+
+def test_a_checkpoint_from_before_a_new_config_field_resumes(tmp_path):
+    """A field added to finevln after a checkpoint was written counts at its default when the
+    run resumes; a value it was trained with that changed is still refused."""
+    from finevln.train.config import config_differences
+
+    cfg = tiny(tmp_path / "n")
+    train(cfg, resume=False)
+    ckpt = latest_checkpoint(tmp_path / "n")
+    saved = json.loads((ckpt / "config.json").read_text())
+    del saved["grounding"]["object_view_prob"]  # as written before the field existed
+    assert config_differences(saved, cfg) == []
+    saved["fine"]["temperature"] = 0.5
+    assert any(d.startswith("fine.temperature") for d in config_differences(saved, cfg))

@@ -222,5 +222,11 @@ RESUME_MAY_DIFFER = ("grounding.ckpt_every", "train.log_every", "train.ckpt_ever
 
 
 def config_differences(saved: dict[str, Any], current: ExperimentConfig) -> list[str]:
-    """Dotted fields whose values differ (ignoring ``RESUME_MAY_DIFFER``)."""
+    """Dotted fields whose values differ (ignoring ``RESUME_MAY_DIFFER``). A field the saved
+    config lacks (added to finevln after the checkpoint) counts at its default: a checkpoint
+    of an older version resumes unless a value it was trained with changed."""
+    try:
+        saved = to_dict(from_dict(ExperimentConfig, saved))
+    except (ConfigError, TypeError, ValueError):  # a field it has is gone now: compare as saved
+        pass
     return dict_differences(saved, to_dict(current), RESUME_MAY_DIFFER)
