@@ -202,8 +202,9 @@ def test_online_targets_equal_the_cached_ones_and_train(world, tmp_path):
     b = online.collate([online[i] for i in idx]).fine
     for name in ("future_patch_mask", "future_box", "positive_valid", "episode_index"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
-    for name in ("future_semantic", "future_geometric", "positive"):
-        assert torch.allclose(getattr(a, name).float(), getattr(b, name).float(), atol=2e-3), name
+    for name in ("semantic", "geometric"):  # the cached loader's frame pool, read per slot
+        assert torch.allclose(a.slot_targets(name).float(), b.slot_targets(name).float(), atol=2e-3), name
+    assert torch.allclose(a.positive.float(), b.positive.float(), atol=2e-3)
     from finevln.core.statistics import teacher_statistics
 
     want, got = teacher_statistics(cached), teacher_statistics(online)  # standardisation sees the same targets
