@@ -186,3 +186,74 @@ def test_the_runs_env_section_is_evals_default(tmp_path):
     assert run_env(str(tmp_path / "missing")) == "miniworld" and run_env(None) == "miniworld"
     with pytest.raises(ConfigError, match="known environments: habitat, miniworld"):
         tiny(tmp_path / "x", "env.name=gibson")
+
+
+def test_cpu_optimizer_is_the_multi_tensor_adamw_with_the_per_tensor_arithmetic(tmp_path):
+    """On CPU build_optimizer uses AdamW's foreach update (less Python overhead per parameter);
+    five steps of it leave every parameter bit-identical to the per-tensor loop."""
+    import copy
+
+    from finevln.train.loop import build_optimizer, make_policy
+
+    cfg = tiny(tmp_path)
+    ds = SyntheticDataset(cfg.data.synthetic, num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames,
+                          chunk=cfg.chunk)
+    torch.manual_seed(0)
+    model = make_policy(cfg, ds.dims)
+    twin = copy.deepcopy(model)
+    opt = build_optimizer(model, cfg, torch.device("cpu"))
+    assert opt.defaults["foreach"] is True and not opt.defaults["fused"]
+    loop = torch.optim.AdamW([{**g, "params": [dict(twin.named_parameters())[n] for n, p in model.named_parameters()
+                                               if any(p is q for q in g["params"])]} for g in opt.param_groups],
+                             foreach=False)
+    batch = collate_samples([ds[i] for i in range(4)])
+    for _ in range(5):
+        for m, o in ((model, opt), (twin, loop)):
+            o.zero_grad()
+            out = m(batch, phase=1)
+            (out.action_loss + out.aux["exp"] + out.aux["imp"]).backward()
+            o.step()
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), twin.parameters()))
+
+
+def test_a_resume_under_other_code_is_said_and_recorded(tmp_path, capsys):
+    """The run key has no code version: a half-trained run resumed at another commit goes on
+    (the fix may be the point of the resume) but says so on stderr and in run.json."""
+    cfg = tiny(tmp_path / "c")
+    train(cfg, resume=False)
+    import shutil
+
+    shutil.rmtree(latest_checkpoint(tmp_path / "c"))  # back to step 8, "written at another commit"
+    (tmp_path / "c" / "checkpoints" / "latest.json").write_text(json.dumps({"step": 8, "path": "step_00000008"}))
+    ckpt8 = tmp_path / "c" / "checkpoints" / "step_00000008"
+    meta8 = json.loads((ckpt8 / "meta.json").read_text())
+    (ckpt8 / "meta.json").write_text(json.dumps({**meta8, "git_sha": "0" * 40}))
+    capsys.readouterr()
+    assert train(cfg).steps == 12
+    err = capsys.readouterr().err
+    if meta8["git_sha"] == "unknown":  # no git here: nothing to compare
+        assert "other code" not in err
+        return
+    assert "under other code than its checkpoint's (checkpoint " + "0" * 40 in err
+    run = json.loads((tmp_path / "c" / "run.json").read_text())
+    assert run["resumed_from"] == 8 and run["resumed_under_other_code"]["checkpoint_git_sha"] == "0" * 40
+    # the same code: nothing said
+    train(tiny(tmp_path / "d"), resume=False)
+    capsys.readouterr()
+    train(tiny(tmp_path / "d"))
+    assert "other code" not in capsys.readouterr().err
+
+
+def test_a_checkpoint_from_before_a_new_config_field_resumes(tmp_path):
+    """A field added to finevln after a checkpoint was written counts at its default when the
+    run resumes; a value it was trained with that changed is still refused."""
+    from finevln.train.config import config_differences
+
+    cfg = tiny(tmp_path / "n")
+    train(cfg, resume=False)
+    ckpt = latest_checkpoint(tmp_path / "n")
+    saved = json.loads((ckpt / "config.json").read_text())
+    del saved["grounding"]["object_view_prob"]  # as written before the field existed
+    assert config_differences(saved, cfg) == []
+    saved["fine"]["temperature"] = 0.5
+    assert any(d.startswith("fine.temperature") for d in config_differences(saved, cfg))
