@@ -237,6 +237,13 @@ def test_a_resume_under_other_code_is_said_and_recorded(tmp_path, capsys):
     assert "under other code than its checkpoint's (checkpoint " + "0" * 40 in err
     run = json.loads((tmp_path / "c" / "run.json").read_text())
     assert run["resumed_from"] == 8 and run["resumed_under_other_code"]["checkpoint_git_sha"] == "0" * 40
+    # a finished run trains no more: nothing to say, even if its last checkpoint is from other code
+    last = latest_checkpoint(tmp_path / "c")
+    meta12 = json.loads((last / "meta.json").read_text())
+    (last / "meta.json").write_text(json.dumps({**meta12, "git_sha": "0" * 40}))
+    capsys.readouterr()
+    assert train(cfg).steps == 12 and "other code" not in capsys.readouterr().err
+    assert json.loads((tmp_path / "c" / "run.json").read_text())["resumed_under_other_code"] == run["resumed_under_other_code"]
     # the same code: nothing said
     train(tiny(tmp_path / "d"), resume=False)
     capsys.readouterr()

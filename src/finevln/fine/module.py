@@ -319,12 +319,14 @@ class FineModule(nn.Module):
         pooled = targets.future_frame is not None
         if pooled:
             _check(targets.future_frame, "targets.future_frame", (batch, s))
-        lead = (int(targets.future_semantic.shape[0]),) if pooled else (batch, s)
+
+        def lead(t: torch.Tensor) -> tuple[int, ...]:  # (U,) of a frame pool, else (B, S)
+            return (int(t.shape[0]),) if pooled else (batch, s)
         if use_sem:
-            _check(targets.future_semantic, "targets.future_semantic", (*lead, np_, self.semantic_dim))
+            _check(targets.future_semantic, "targets.future_semantic", (*lead(targets.future_semantic), np_, self.semantic_dim))
         if use_geo:
-            lead_g = (int(targets.future_geometric.shape[0]),) if pooled else (batch, s)
-            _check(targets.future_geometric, "targets.future_geometric", (*lead_g, np_, self.geometric_dim))
+            _check(targets.future_geometric, "targets.future_geometric",
+                   (*lead(targets.future_geometric), np_, self.geometric_dim))
         slot_valid = targets.future_patch_mask.bool().any(-1)
         if landmark_valid is not None:
             _check(landmark_valid, "landmark_valid", (batch, s))

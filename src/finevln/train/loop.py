@@ -423,7 +423,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
             optimizer, lambda s: lr_factor(s, total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
         logger = RunLogger(run_dir, enabled=info.is_main)
 
-        start_step = 0
+        start_step, code = 0, None
         ckpt = latest_checkpoint(run_dir) if resume else None
         if ckpt is not None:
             saved = read_json(ckpt / "config.json")
@@ -443,10 +443,13 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
             set_rng_state(state["rng"])
             start_step = int(state["step"])
             logger.truncate(start_step)
-            code = code_change(ckpt)
-            if code and info.is_main:  # the run key has no code version: say so, and record it in run.json
-                print(f"train: resuming {run_dir} at step {start_step} under other code than its checkpoint's "
-                      f"(checkpoint {code['checkpoint_git_sha']}, now {code['git_sha']})", file=sys.stderr)
+            if start_step < total_steps:  # the run key has no code version: say so, and record it in run.json
+                code = code_change(ckpt)
+                if code and info.is_main:
+                    print(f"train: resuming {run_dir} at step {start_step} under other code than its checkpoint's "
+                          f"(checkpoint {code['checkpoint_git_sha']}, now {code['git_sha']})", file=sys.stderr)
+            elif (run_dir / "run.json").is_file():  # a finished run trains no more: keep what its resume said
+                code = read_json(run_dir / "run.json").get("resumed_under_other_code")
         else:
             seed_everything(cfg.train.seed + 1000 * info.rank)  # per-rank seeds for noise / dropout
         if info.is_main:
@@ -454,7 +457,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
                 "config": to_dict(cfg), "dims": to_dict(dims), "world_size": info.world_size,
                 "total_steps": total_steps, "batches_per_epoch": stream.batches_per_epoch,
                 "train_samples": len(train_set), "resumed_from": start_step, "grounding": grounding_info,
-                **({"resumed_under_other_code": code} if start_step and code else {})})
+                **({"resumed_under_other_code": code} if code else {})})
         if policy.fine is not None and start_step < total_steps:
             policy.fine.fit_to_data(train_set)  # teacher statistics of Eq. (lexp) targets (buffers; not saved)
             if not sharded:  # FSDP placed every buffer on the device already
