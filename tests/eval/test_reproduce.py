@@ -115,3 +115,86 @@ def test_a_run_locked_by_another_process_is_skipped(tmp_path):
             assert not second
     with _flock(tmp_path / "run" / "reproduce.lock", blocking=False) as again:
         assert again
+
+
+def test_run_key_leaves_out_neutral_defaults_and_keeps_committed_keys():
+    from dataclasses import replace
+
+    from finevln.core.config import KEY_NEUTRAL_DEFAULTS, config_hash, run_key, to_dict
+    from finevln.train.config import ExperimentConfig
+
+    cfg = ExperimentConfig()
+    data = to_dict(cfg)
+    for path in KEY_NEUTRAL_DEFAULTS:
+        node = data
+        for part in path[:-1]:
+            node = node[part]
+        del node[path[-1]]
+    assert run_key(cfg) == config_hash(data) != config_hash(cfg)  # the neutral value is left out ...
+    other = replace(cfg, grounding=replace(cfg.grounding, object_view_prob=0.5))
+    assert run_key(other) == config_hash(other) != run_key(cfg)  # ... any other value is part of the key
+    # The committed table 1 ran this row at seed 0 under this key (results/budget_table/summary.json).
+    # If this fails, a change gave every run a new key: either give the new field a neutral default in
+    # KEY_NEUTRAL_DEFAULTS, or, if runs really compute something else now, update this key and say so
+    # in results/PROTOCOL.md.
+    row = load_row(ROOT / "budget_table" / "discrete_100_baseline.yaml", ["train.progress=false"], 0, Path("runs"))[1]
+    assert Path(row.output_dir).name == "d226da1ff490437a"
+
+
+def _two_tables(tmp_path, eval_split="val_unseen"):
+    import json
+
+    from finevln.eval.reproduce import equivalent_keys
+
+    for name, split in (("first", "val_unseen"), ("second", eval_split)):
+        (tmp_path / "exp" / name).mkdir(parents=True)
+        (tmp_path / "exp" / name / "experiment.yaml").write_text(f"title: {name}\nseeds: [0]\neval_split: {split}\n")
+        (tmp_path / "exp" / name / f"{name}_row.yaml").write_text(
+            "row: {policy: discrete, budget: 70, method: baseline}\nfine: {enabled: false}\n")
+    _, cfg = load_row(tmp_path / "exp" / "second" / "second_row.yaml", [], 0, tmp_path / "runs")
+    key = sorted(equivalent_keys(cfg))[0]
+    (tmp_path / "results" / "first").mkdir(parents=True)
+    entry = {"policy": "discrete", "budget": 70, "method": "baseline", "row": "first_row", "seed": 0, "episodes": 2,
+             "NE": 4.0, "OS": 0.5, "SR": 0.5, "SPL": 0.4, "nDTW": 0.3, "sDTW": 0.2, "episodes_failed": 0,
+             "run_dir": str(tmp_path / "runs" / key), "eval_split": "val_unseen",
+             "eval_dir": str(tmp_path / "runs" / key / "eval_val_unseen")}
+    (tmp_path / "results" / "first" / "summary.json").write_text(json.dumps([entry]))
+    lines = [json.dumps({"run": "first_row@0", "episode_id": e, "NE": 4.0, "OS": 1.0 * k, "SR": 1.0 * k, "SPL": 0.8 * k,
+                         "nDTW": 0.3, "sDTW": 0.2 * k}) for k, e in enumerate(("ep1", "ep2"))]
+    (tmp_path / "results" / "first" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    return cfg
+
+
+def test_a_row_another_table_finished_is_reused_without_its_run_directory(tmp_path, monkeypatch):
+    import finevln.eval.evaluator as evaluator
+    import finevln.train.loop as loop
+    from finevln.core.io import read_json
+    from finevln.eval.report import collect_episodes
+    from finevln.eval.reproduce import equivalent_keys, find_shared, run_experiment
+
+    cfg = _two_tables(tmp_path)
+    spec = load_spec("second", tmp_path / "exp")
+    found = find_shared(tmp_path / "results" / "second", spec, 0, equivalent_keys(cfg), tmp_path / "exp")
+    assert found is not None and found[0] == "first" and set(found[2]) == {"ep1", "ep2"}
+    assert find_shared(tmp_path / "results" / "second", spec, 0, {"0" * 16}, tmp_path / "exp") is None
+
+    def refuse(*a, **k):
+        raise AssertionError("a shared row must not be trained or evaluated again")
+
+    monkeypatch.setattr(loop, "train", refuse)
+    monkeypatch.setattr(evaluator, "evaluate", refuse)
+    run_experiment("second", results_dir=tmp_path / "results" / "second", runs_dir=tmp_path / "runs",
+                   experiments_root=tmp_path / "exp", log=lambda m: None)
+    rows = read_json(tmp_path / "results" / "second" / "summary.json")
+    assert [(r["row"], r["seed"], r["SR"], r["shared_with"]) for r in rows] == [("second_row", 0, 0.5, "first/first_row")]
+    episodes = collect_episodes(rows, tmp_path / "results" / "second" / "episodes.jsonl")
+    assert episodes["second_row@0"]["ep2"]["SR"] == 1.0  # copied into this table's cache (no run directory here)
+    assert (tmp_path / "results" / "second" / "report.md").is_file()
+
+
+def test_a_row_evaluated_another_way_is_not_reused(tmp_path):
+    from finevln.eval.reproduce import equivalent_keys, find_shared
+
+    cfg = _two_tables(tmp_path, eval_split="val_seen")
+    spec = load_spec("second", tmp_path / "exp")
+    assert find_shared(tmp_path / "results" / "second", spec, 0, equivalent_keys(cfg), tmp_path / "exp") is None

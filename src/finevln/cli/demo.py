@@ -83,14 +83,14 @@ def run(args: argparse.Namespace) -> int:
     configs = {}
     from dataclasses import replace
 
-    from finevln.core.config import config_hash, to_dict
+    from finevln.core.config import run_key
 
     for name, extra in methods.items():
         cfg = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
                                      f"data.budget={args.budget}", f"train.seed={args.seed}", f"name=demo-{name}",
                                      *extra, *preset_overrides, *args.overrides])
         # keyed by the resolved config: a rerun with the same settings resumes, other settings train anew
-        run_dir = out / "runs" / f"{name}-{config_hash(to_dict(cfg))[:8]}"
+        run_dir = out / "runs" / f"{name}-{run_key(cfg)[:8]}"
         configs[name] = replace(cfg, output_dir=str(run_dir))
         runs[name] = run_dir
     if any(c.grounding.pretrain for c in configs.values()):

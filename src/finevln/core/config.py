@@ -196,3 +196,29 @@ def config_hash(cfg: Any) -> str:
     import json
 
     return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]
+
+
+# Experiment-config fields added after run keys were in use, each with the value that does what
+# the runs keyed before the field existed did. ``run_key`` leaves a field out while it holds that
+# value, so adding an option (off by default) does not give every finished run a new key and
+# orphan it (results/PROTOCOL.md, 2026-12-18 afternoon). Add a field here only with a default that
+# changes nothing a run computes.
+KEY_NEUTRAL_DEFAULTS: dict[tuple[str, ...], Any] = {
+    ("grounding", "object_view_prob"): 0.0,
+}
+
+
+def run_key(cfg: Any) -> str:
+    """The hash a run directory is named by: ``config_hash`` of the resolved config without the
+    ``KEY_NEUTRAL_DEFAULTS`` fields that hold their neutral value."""
+    import hashlib
+    import json
+
+    data = to_dict(cfg)
+    for path, neutral in KEY_NEUTRAL_DEFAULTS.items():
+        node = data
+        for part in path[:-1]:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict) and path[-1] in node and node[path[-1]] == neutral:
+            del node[path[-1]]
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]

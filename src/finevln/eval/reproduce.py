@@ -100,7 +100,7 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
     share (the 100% baseline of the budget table and of the branch ablation) trains once."""
     from dataclasses import replace
 
-    from finevln.core.config import config_hash
+    from finevln.core.config import run_key
     from finevln.train.config import ExperimentConfig
 
     raw = load_yaml(path)
@@ -113,9 +113,46 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
         cfg = from_dict(ExperimentConfig, raw)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from e
-    key = config_hash(replace(cfg, output_dir=""))
+    key = run_key(replace(cfg, output_dir=""))
     cfg = replace(cfg, name=f"run-{key}", output_dir=str(Path(runs_dir) / key))
     return {**row, "row": path.stem}, cfg
+
+
+def equivalent_keys(cfg: Any) -> set[str]:
+    """The keys a run of ``cfg`` (a ``load_row`` config) may be stored under: its run key and the
+    full-config hash that runs got while a ``KEY_NEUTRAL_DEFAULTS`` field was part of the key."""
+    from dataclasses import replace
+
+    from finevln.core.config import config_hash, run_key
+
+    bare = replace(cfg, name="run", output_dir="")
+    return {run_key(bare), config_hash(bare)}
+
+
+def find_shared(results: Path, spec: ExperimentSpec, limit: int, keys: set[str],
+                experiments_root: str | Path | None = None) -> tuple[str, dict[str, Any], dict[str, Any]] | None:
+    """A finished row of another table (``results/<other>/summary.json``) whose run has one of
+    ``keys`` and was evaluated the same way (split, step limit, episode limit): (table, its summary
+    entry, its episodes), so identical rows of two tables share one run even after the run
+    directory is gone (the episodes then come from that table's ``episodes.jsonl``)."""
+    from finevln.eval.report import collect_episodes
+    from finevln.eval.report import run_key as episodes_key
+
+    for other in sorted(results.parent.glob("*/summary.json")):
+        if other.parent.resolve() == results.resolve():
+            continue
+        try:
+            ospec = load_spec(other.parent.name, experiments_root)
+        except (ConfigError, FileNotFoundError, OSError):
+            continue  # results of something that is not an experiment of this checkout
+        if (ospec.eval_split, ospec.max_steps, ospec.eval_limit) != (spec.eval_split, spec.max_steps, limit):
+            continue
+        for r in _read_summary(other):
+            if Path(str(r.get("run_dir", ""))).name in keys and r.get("eval_split", spec.eval_split) == spec.eval_split:
+                episodes = collect_episodes([r], other.parent / "episodes.jsonl").get(episodes_key(r))
+                if episodes and len(episodes) == int(r["episodes"]):
+                    return other.parent.name, r, episodes
+    return None
 
 
 def _read_summary(summary_path: Path) -> list[dict[str, Any]]:
@@ -130,6 +167,22 @@ def add_summary_row(summary_path: Path, entry: dict[str, Any]) -> list[dict[str,
         summary = [r for r in _read_summary(summary_path) if (r["row"], int(r["seed"])) != key] + [entry]
         atomic_write_json(summary_path, summary)
     return summary
+
+
+def add_shared_row(summary_path: Path, entry: dict[str, Any], episodes: dict[str, dict[str, float]]) -> None:
+    """``add_summary_row`` for a row reused from another table, with its per-episode results
+    copied into this table's ``episodes.jsonl`` (the paired statistics need them when the run
+    directory is not on this machine)."""
+    from finevln.eval.report import collect_episodes, run_key, write_episodes
+
+    cache = summary_path.with_name("episodes.jsonl")
+    with _flock(summary_path.with_name(summary_path.name + ".lock")):
+        cached = collect_episodes([], cache)
+        cached[run_key(entry)] = episodes
+        write_episodes(cached, cache)
+        key = (entry["row"], int(entry["seed"]))
+        summary = [r for r in _read_summary(summary_path) if (r["row"], int(r["seed"])) != key] + [entry]
+        atomic_write_json(summary_path, summary)
 
 
 def ensure_pretraining(name: str, *, overrides: list[str] | None = None, seeds: list[int] | None = None,
@@ -191,6 +244,15 @@ def run_experiment(
                 return (row["row"], seed) in {(r["row"], int(r["seed"])) for r in _read_summary(summary_path)}
 
             if finished():
+                continue
+            shared = find_shared(results, spec, limit, equivalent_keys(cfg), experiments_root)
+            if shared is not None:
+                table, other, episodes = shared
+                entry = {**other, **row, "seed": seed, "shared_with": f"{table}/{other['row']}"}
+                add_shared_row(summary_path, entry, episodes)
+                log(f"[{k}/{total}] {name}: {row['row']} seed {seed}: the same run as {table}/{other['row']} "
+                    f"({other['run_dir']}); its result is reused")
+                write_report(_read_summary(summary_path), results, spec.title, claims=spec.claims)
                 continue
             with _flock(run_dir / "reproduce.lock", blocking=False) as mine:
                 if not mine:
