@@ -43,3 +43,9 @@ if [ $stage = all ] || [ $stage = longer ]; then
   (run pre_co_e2_D30 data.budget=D30 $PRE $CO train.epochs=2; run floor_e2_D100 data.budget=D100 train.epochs=2) &
   wait
 fi
+if [ $stage = all ] || [ $stage = init_std ]; then
+  # the language model initialised with std 0.1 instead of transformers' 0.02 (docs/grounding.md,
+  # "What held exist / where back"): its own pretraining (a new cache key), then the same
+  # one-epoch recipe as pre_co_D100
+  run pre_co_i10_D100 data.budget=D100 $PRE $CO backbone.vlm.init_std=0.1
+fi

@@ -5,7 +5,7 @@ import torch
 
 from finevln.backbones import BACKBONES, Backbone, FinePolicy, build_backbone, build_policy
 from finevln.backbones.base import causal_context_mask, real_positions
-from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig
+from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig, VLMConfig
 from finevln.core.motion import relative_waypoints, waypoint_to_motion
 from finevln.backbones.discrete.modeling import rebalance_weights
 from finevln.core.config import ConfigError, from_dict
@@ -272,3 +272,57 @@ def test_fit_to_data_sets_class_weights_and_waypoint_statistics(dims):
     disc.fit_to_data(data)
     counts = data.action_counts().float()
     assert torch.allclose(disc.class_weights * counts / counts.sum(), torch.full((4,), 0.25) * (counts > 0), atol=1e-5)
+
+
+@pytest.mark.parametrize("std", [0.02, 0.1])
+def test_init_std_sets_the_language_models_initial_weights(std, dims):
+    torch.manual_seed(0)
+    backbone = build_backbone(tiny_backbone("discrete", init_std=std), dims.feature_dim, dims.grid_hw)
+    w = torch.cat([m.weight.detach().flatten() for m in backbone.vlm.lm.modules() if isinstance(m, torch.nn.Linear)])
+    assert abs(float(w.std()) - std) < 0.15 * std
+    with pytest.raises(ConfigError, match="backbone.vlm.init_std"):
+        tiny_backbone("discrete", init_std=0.0)
+
+
+@pytest.mark.parametrize("name", EMBEDDED)
+def test_frames_first_puts_the_instruction_after_the_current_frame(name, dims):
+    torch.manual_seed(0)
+    backbone = build_backbone(tiny_backbone(name, context_order="frames_first"), dims.feature_dim, dims.grid_hw).eval()
+    batch = random_nav_batch(dims, 2, with_fine=False)
+    batch.instruction_mask[0, 5:] = False  # the first sample's instruction is shorter: padding before the queries
+    ctx = backbone.encode_context(batch)
+    types = backbone.vlm.type_embedding.weight
+    frames = dims.history_frames * 1 + 16  # history tokens, then the current frame's patches
+    li = batch.instruction_ids.shape[1]
+    text = backbone.vlm.embed_instruction(batch.instruction_ids, batch.instruction_mask) + types[0]
+    assert torch.allclose(ctx.inputs_embeds[:, frames:frames + li], text)
+    assert torch.equal(ctx.valid[:, frames:frames + li], batch.instruction_mask.bool())
+    assert ctx.query_index.tolist() == list(range(frames + li, frames + li + backbone.vlm.num_queries))
+
+    def h_t(b):
+        c = backbone.encode_context(b)
+        return backbone.query_states(backbone.run_lm(c.inputs_embeds, c.mask4d, c.position_ids), c)
+
+    before = h_t(batch)
+    batch.instruction_ids[0, 5:] = (batch.instruction_ids[0, 5:] + 1) % 2048  # padding ids only
+    assert torch.allclose(before, h_t(batch), atol=1e-5)
+    batch.instruction_ids[0, 2] = (batch.instruction_ids[0, 2] + 1) % 2048  # a real word
+    assert not torch.allclose(before[0], h_t(batch)[0], atol=1e-4)
+    # FINE attaches after the queries as in the default order, and trains
+    policy = policy_for(tiny_backbone(name, context_order="frames_first"), dims, tiny_fine())
+    out = policy(random_nav_batch(dims, 3), phase=1)
+    (out.action_loss + out.aux["exp"] + out.aux["imp"]).backward()
+    assert torch.isfinite(out.action_loss)
+
+
+def test_default_vlm_fields_leave_run_keys_and_pretrained_identity_as_they_were():
+    from finevln.core.config import run_key, to_dict, without_neutral_defaults
+    from finevln.train.config import ExperimentConfig
+
+    vlm = without_neutral_defaults(to_dict(VLMConfig()), ("backbone", "vlm"))
+    assert "init_std" not in vlm and "context_order" not in vlm
+    moved = without_neutral_defaults(to_dict(VLMConfig(context_order="frames_first", init_std=0.1)), ("backbone", "vlm"))
+    assert moved["context_order"] == "frames_first" and moved["init_std"] == 0.1
+    cfg = ExperimentConfig()
+    other = from_dict(ExperimentConfig, {"backbone": {"vlm": {"init_std": 0.1}}})
+    assert run_key(cfg) != run_key(other)

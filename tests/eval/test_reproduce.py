@@ -132,7 +132,7 @@ def test_run_key_leaves_out_neutral_defaults_and_keeps_committed_keys():
         del node[path[-1]]
     assert run_key(cfg) == config_hash(data) != config_hash(cfg)  # the neutral value is left out ...
     other = replace(cfg, grounding=replace(cfg.grounding, object_view_prob=0.5))
-    assert run_key(other) == config_hash(other) != run_key(cfg)  # ... any other value is part of the key
+    assert run_key(other) != run_key(cfg)  # ... any other value is part of the key
     # The committed table 1 ran this row at seed 0 under this key (results/budget_table/summary.json).
     # If this fails, a change gave every run a new key: either give the new field a neutral default in
     # KEY_NEUTRAL_DEFAULTS, or, if runs really compute something else now, update this key and say so

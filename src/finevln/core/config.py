@@ -199,26 +199,43 @@ def config_hash(cfg: Any) -> str:
 
 
 # Experiment-config fields added after run keys were in use, each with the value that does what
-# the runs keyed before the field existed did. ``run_key`` leaves a field out while it holds that
-# value, so adding an option (off by default) does not give every finished run a new key and
-# orphan it (results/PROTOCOL.md, 2026-12-18 afternoon). Add a field here only with a default that
-# changes nothing a run computes.
+# the runs keyed before the field existed did, in the order they were added. ``run_key`` leaves a
+# field out while it holds that value, so adding an option (off by default) does not give every
+# finished run a new key and orphan it (results/PROTOCOL.md, 2026-12-18 afternoon). Add a field
+# here, at the end, only with a default that changes nothing a run computes.
 KEY_NEUTRAL_DEFAULTS: dict[tuple[str, ...], Any] = {
     ("grounding", "object_view_prob"): 0.0,
+    ("backbone", "vlm", "init_std"): 0.02,
+    ("backbone", "vlm", "context_order"): "instruction_first",
 }
 
 
-def run_key(cfg: Any) -> str:
+def run_key(cfg: Any, keep: int = 0) -> str:
     """The hash a run directory is named by: ``config_hash`` of the resolved config without the
-    ``KEY_NEUTRAL_DEFAULTS`` fields that hold their neutral value."""
+    ``KEY_NEUTRAL_DEFAULTS`` fields that hold their neutral value. ``keep`` = k keeps the first k
+    of them in the hash: the key a run got while only those k existed and were part of every key,
+    which ``finevln reproduce`` also looks for."""
     import hashlib
     import json
 
-    data = to_dict(cfg)
-    for path, neutral in KEY_NEUTRAL_DEFAULTS.items():
-        node = data
-        for part in path[:-1]:
+    data = without_neutral_defaults(to_dict(cfg), keep=keep)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def without_neutral_defaults(data: dict[str, Any], prefix: tuple[str, ...] = (), keep: int = 0) -> dict[str, Any]:
+    """``data`` (a ``to_dict`` of the experiment config, or of its section at ``prefix``, e.g.
+    ``("backbone", "vlm")``) without the ``KEY_NEUTRAL_DEFAULTS`` fields after the first ``keep``
+    that hold their neutral value; a cache key or identity built from it stays what it was before
+    those fields existed."""
+    import copy
+
+    data = copy.deepcopy(data)
+    for path, neutral in list(KEY_NEUTRAL_DEFAULTS.items())[keep:]:
+        if path[:len(prefix)] != prefix or len(path) == len(prefix):
+            continue
+        node: Any = data
+        for part in path[len(prefix):-1]:
             node = node.get(part) if isinstance(node, dict) else None
         if isinstance(node, dict) and path[-1] in node and node[path[-1]] == neutral:
             del node[path[-1]]
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    return data

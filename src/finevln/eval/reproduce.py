@@ -120,13 +120,13 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
 
 def equivalent_keys(cfg: Any) -> set[str]:
     """The keys a run of ``cfg`` (a ``load_row`` config) may be stored under: its run key and the
-    full-config hash that runs got while a ``KEY_NEUTRAL_DEFAULTS`` field was part of the key."""
+    keys runs got while the first k ``KEY_NEUTRAL_DEFAULTS`` fields were part of every key."""
     from dataclasses import replace
 
-    from finevln.core.config import config_hash, run_key
+    from finevln.core.config import KEY_NEUTRAL_DEFAULTS, run_key
 
     bare = replace(cfg, name="run", output_dir="")
-    return {run_key(bare), config_hash(bare)}
+    return {run_key(bare, keep=k) for k in range(len(KEY_NEUTRAL_DEFAULTS) + 1)}
 
 
 def find_shared(results: Path, spec: ExperimentSpec, limit: int, keys: set[str],

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import torch
 
-from finevln.core.config import ConfigError, config_hash, dict_differences, to_dict
+from finevln.core.config import ConfigError, config_hash, dict_differences, to_dict, without_neutral_defaults
 from finevln.core.io import atomic_path, atomic_write_json, read_json
 from finevln.grounding.bank import GroundingBank, bank_key, build_bank, load_bank, split_scenes
 from finevln.grounding.config import PRETRAIN_FIELDS, GroundingConfig
@@ -65,7 +65,7 @@ def identity(backbone_cfg: "BackboneConfig", vlm: Any, tower_hash: str) -> dict[
     """What a pretrained checkpoint must match to be loaded into a policy."""
     from finevln.backbones.embedded.processor import EmbeddedProcessor
 
-    return {"backbone.vlm": to_dict(backbone_cfg.vlm), "num_queries": int(vlm.num_queries),
+    return {"backbone.vlm": without_neutral_defaults(to_dict(backbone_cfg.vlm), ("backbone", "vlm")), "num_queries": int(vlm.num_queries),
             "feature_dim": int(vlm.feature_dim), "grid_hw": list(vlm.grid_hw),
             "tokenizer": EmbeddedProcessor.tokenizer_identity, "vision_tower": tower_hash}
 

@@ -11,12 +11,18 @@ LANGUAGE_MODELS = ("llama", "qwen2")
 TEXT_EMBEDDINGS = ("minilm_frozen", "minilm_contextual", "learned")
 PROJECTORS = ("linear", "mlp2x")
 ATTN_IMPLEMENTATIONS = ("eager", "sdpa")
+# where the instruction sits in the context: before the frames (finevln's original layout) or
+# after them, as NaVILA's and LLaVA's prompts put the text after the images ("... <video> ...
+# Your assigned task is: '<instruction>'"), so that under the causal mask the words attend to the
+# frames directly
+CONTEXT_ORDERS = ("instruction_first", "frames_first")
 
 
 @dataclass(frozen=True)
 class VLMConfig:
     """The small causal VLM: vision tower features -> projector -> a transformers LM built from
-    a ``LlamaConfig`` or ``Qwen2Config`` (random init) over [instruction; history; current; queries]."""
+    a ``LlamaConfig`` or ``Qwen2Config`` (random init) over [instruction; history; current; queries]
+    (``context_order="frames_first"``: [history; current; instruction; queries])."""
 
     lm: str = "llama"
     hidden_size: int = 256
@@ -36,19 +42,28 @@ class VLMConfig:
     attn_implementation: str = "sdpa"
     max_positions: int = 1024
     rope_theta: float = 10000.0
+    # std of the language model's initial weights (transformers' ``initializer_range``; 0.02 is its
+    # default). A larger one makes the attention logits of the randomly initialised LM less flat at
+    # the start, which is what lets it learn to bind a word to an image region in a CPU budget
+    # (docs/grounding.md, "What held exist / where back")
+    init_std: float = 0.02
+    context_order: str = "instruction_first"
 
     def __post_init__(self) -> None:
         def bad(name: str, msg: str) -> None:
             raise ConfigError(f"backbone.vlm.{name}: {msg}")
 
         for name, allowed in (("lm", LANGUAGE_MODELS), ("text_embedding", TEXT_EMBEDDINGS),
-                              ("projector", PROJECTORS), ("attn_implementation", ATTN_IMPLEMENTATIONS)):
+                              ("projector", PROJECTORS), ("attn_implementation", ATTN_IMPLEMENTATIONS),
+                              ("context_order", CONTEXT_ORDERS)):
             if getattr(self, name) not in allowed:
                 bad(name, f"{getattr(self, name)!r} is not one of {list(allowed)}")
         for name in ("hidden_size", "num_layers", "num_heads", "vocab_size", "max_instruction_tokens",
                      "history_tokens", "max_positions"):
             if getattr(self, name) < 1:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
+        if not self.init_std > 0:
+            bad("init_std", f"must be > 0, got {self.init_std}")
         if self.history_frames < 0:
             bad("history_frames", f"must be >= 0, got {self.history_frames}")
         if self.hidden_size % self.num_heads:

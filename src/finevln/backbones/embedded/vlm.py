@@ -1,7 +1,8 @@
 """The small causal VLM shared by both embedded policies.
 
 Context layout (Lc tokens): [instruction tokens (Li); history frames (Th x P, each frame's
-patch grid average-pooled to P tokens); current frame patch tokens V_t (Np); head queries (Q)].
+patch grid average-pooled to P tokens); current frame patch tokens V_t (Np); head queries (Q)];
+with ``backbone.vlm.context_order=frames_first`` the instruction moves after the current frame.
 The head queries are learned tokens at the end of the context: one "action query" for the
 discrete policy, the latent query tokens of InternVLA-N1 for the continuous one. Their hidden
 states are h_t. FINE's tokens, when attached, are appended after the queries, so the
@@ -90,6 +91,7 @@ def build_language_model(cfg: VLMConfig) -> nn.Module:
         intermediate_size=cfg.ffn_size,
         max_position_embeddings=cfg.max_positions,
         rope_theta=cfg.rope_theta,
+        initializer_range=cfg.init_std,
         attention_dropout=0.0,
         bos_token_id=None,
         eos_token_id=None,
@@ -191,8 +193,12 @@ class SmallVLM(nn.Module):
         b = batch.batch_size
         device = self.queries.device
         types = self.type_embedding.weight
-        parts = [self.embed_instruction(batch.instruction_ids, batch.instruction_mask) + types[TOKEN_TYPES["instruction"]]]
-        valid = [batch.instruction_mask.bool()]
+        text = self.embed_instruction(batch.instruction_ids, batch.instruction_mask) + types[TOKEN_TYPES["instruction"]]
+        parts: list[torch.Tensor] = []
+        valid: list[torch.Tensor] = []
+        if self.cfg.context_order == "instruction_first":
+            parts.append(text)
+            valid.append(batch.instruction_mask.bool())
         if self.cfg.history_frames:
             th = self.cfg.history_frames
             gh, gw = self.grid_hw
@@ -204,6 +210,9 @@ class SmallVLM(nn.Module):
         visual_tokens = self.projector(batch.current_features)  # V_t (B, Np, H)
         parts.append(visual_tokens + types[TOKEN_TYPES["current"]])
         valid.append(torch.ones(b, self.num_patches, dtype=torch.bool, device=device))
+        if self.cfg.context_order == "frames_first":  # NaVILA's / LLaVA's order: the text after the images
+            parts.append(text)
+            valid.append(batch.instruction_mask.bool())
         parts.append((self.queries + types[TOKEN_TYPES["query"]]).unsqueeze(0).expand(b, -1, -1))
         valid.append(torch.ones(b, self.num_queries, dtype=torch.bool, device=device))
         inputs_embeds = torch.cat(parts, dim=1)
