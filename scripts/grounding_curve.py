@@ -1,0 +1,93 @@
+"""Held-out accuracy of the small VLM on a subset of grounding question types, every N steps.
+
+A diagnostic of the pretraining stage (docs/grounding.md, "What held exist / where back"): it
+trains the VLM of an experiment config and a fresh answer head on the chosen question types of
+a cached training-house bank, and prints the accuracy on the held-out (val_unseen-house) bank
+next to the majority answer. Nothing is written; one torch thread.
+
+    python scripts/grounding_curve.py --types exist --steps 1000 backbone.vlm.init_std=0.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+from pathlib import Path
+
+import torch
+
+from finevln.grounding.bank import GroundingBank, load_bank
+from finevln.grounding.model import AnswerHead, evaluate_qa, qa_loss
+from finevln.grounding.pretrain import _build_vlm, _tower
+from finevln.grounding.questions import QUESTION_TYPES
+from finevln.train.config import load_experiment
+
+
+def newest_bank(root: Path, split: str) -> Path:
+    banks = sorted(root.glob(f"{split}-*/bank.safetensors"), key=lambda p: p.stat().st_mtime)
+    if not banks:
+        raise SystemExit(f"{root}: no cached {split} grounding bank; build one with finevln pretrain-vlm")
+    return banks[0].parent  # the oldest: the bank of the default recipe
+
+
+def subset(bank: GroundingBank, types: list[int]) -> GroundingBank:
+    keep = torch.isin(bank.qtypes, torch.tensor(types)).nonzero().squeeze(1)
+    out = copy.copy(bank)
+    for f in ("question_ids", "question_mask", "answers", "qtypes", "pairs", "uses_history"):
+        setattr(out, f, getattr(bank, f)[keep])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("overrides", nargs="*", help="config overrides, e.g. backbone.vlm.init_std=0.1")
+    ap.add_argument("--config", default="experiments/base_discrete.yaml")
+    ap.add_argument("--types", default="exist,where", help=f"comma-separated, of {','.join(QUESTION_TYPES)}")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--every", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train-bank", help="a cached bank directory (default: the data root's first train bank)")
+    ap.add_argument("--held-out-bank", help="default: the data root's first val_unseen bank")
+    args = ap.parse_args()
+    unknown = sorted(set(args.types.split(",")) - set(QUESTION_TYPES))
+    if unknown:
+        raise SystemExit(f"--types: unknown question type(s) {unknown}; known: {', '.join(QUESTION_TYPES)}")
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    cfg = load_experiment(args.config, args.overrides)
+    tower, _ = _tower(cfg.data.tower_dir())
+    vlm = _build_vlm(cfg.backbone, tower)
+    root = Path(cfg.data.root) / "grounding_bank"
+    types = [QUESTION_TYPES.index(t) for t in args.types.split(",")]
+    train = subset(load_bank(args.train_bank or newest_bank(root, "train")), types)
+    held = subset(load_bank(args.held_out_bank or newest_bank(root, "val_unseen")), types)
+    head = AnswerHead(vlm.hidden_size)
+    params = [p for p in list(vlm.parameters()) + list(head.parameters()) if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.95), weight_decay=0.01)
+    history = cfg.backbone.vlm.history_frames
+    gen = torch.Generator().manual_seed(args.seed)
+    started, losses = time.time(), []
+    for step in range(1, args.steps + 1):
+        for g in opt.param_groups:
+            g["lr"] = args.lr * min(1.0, step / max(1, args.warmup))
+        batch = train.batch(torch.randint(len(train), (args.batch,), generator=gen), history)
+        loss, _ = qa_loss(vlm, head, batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        losses.append(float(loss.detach()))
+        if step % args.every == 0 or step == args.steps:
+            table = evaluate_qa(vlm, head, held, history, torch.device("cpu"))
+            cells = " ".join(f"{q} {r['accuracy']:.3f} (majority {r['majority']:.3f})" for q, r in table.items())
+            print(f"step {step}  train loss {sum(losses) / len(losses):.3f}  held-out {cells}  {time.time() - started:.0f}s",
+                  flush=True)
+            losses = []
+
+
+if __name__ == "__main__":
+    main()
