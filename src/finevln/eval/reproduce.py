@@ -159,30 +159,24 @@ def _read_summary(summary_path: Path) -> list[dict[str, Any]]:
     return read_json(summary_path) if summary_path.exists() else []
 
 
-def add_summary_row(summary_path: Path, entry: dict[str, Any]) -> list[dict[str, Any]]:
+def add_summary_row(summary_path: Path, entry: dict[str, Any],
+                    episodes: dict[str, dict[str, float]] | None = None) -> list[dict[str, Any]]:
     """Merge ``entry`` into ``summary_path`` (replacing the same row and seed) under a lock,
-    re-reading the file first so rows written by other processes are kept."""
+    re-reading the file first so rows written by other processes are kept. ``episodes`` (a row
+    reused from another table) are copied into this table's ``episodes.jsonl`` as well: the paired
+    statistics need them when the run directory is not on this machine."""
+    from finevln.eval.report import collect_episodes, run_key, write_episodes
+
     with _flock(summary_path.with_name(summary_path.name + ".lock")):
+        if episodes is not None:
+            cache = summary_path.with_name("episodes.jsonl")
+            cached = collect_episodes([], cache)
+            cached[run_key(entry)] = episodes
+            write_episodes(cached, cache)
         key = (entry["row"], int(entry["seed"]))
         summary = [r for r in _read_summary(summary_path) if (r["row"], int(r["seed"])) != key] + [entry]
         atomic_write_json(summary_path, summary)
     return summary
-
-
-def add_shared_row(summary_path: Path, entry: dict[str, Any], episodes: dict[str, dict[str, float]]) -> None:
-    """``add_summary_row`` for a row reused from another table, with its per-episode results
-    copied into this table's ``episodes.jsonl`` (the paired statistics need them when the run
-    directory is not on this machine)."""
-    from finevln.eval.report import collect_episodes, run_key, write_episodes
-
-    cache = summary_path.with_name("episodes.jsonl")
-    with _flock(summary_path.with_name(summary_path.name + ".lock")):
-        cached = collect_episodes([], cache)
-        cached[run_key(entry)] = episodes
-        write_episodes(cached, cache)
-        key = (entry["row"], int(entry["seed"]))
-        summary = [r for r in _read_summary(summary_path) if (r["row"], int(r["seed"])) != key] + [entry]
-        atomic_write_json(summary_path, summary)
 
 
 def ensure_pretraining(name: str, *, overrides: list[str] | None = None, seeds: list[int] | None = None,
@@ -249,7 +243,7 @@ def run_experiment(
             if shared is not None:
                 table, other, episodes = shared
                 entry = {**other, **row, "seed": seed, "shared_with": f"{table}/{other['row']}"}
-                add_shared_row(summary_path, entry, episodes)
+                add_summary_row(summary_path, entry, episodes)
                 log(f"[{k}/{total}] {name}: {row['row']} seed {seed}: the same run as {table}/{other['row']} "
                     f"({other['run_dir']}); its result is reused")
                 write_report(_read_summary(summary_path), results, spec.title, claims=spec.claims)
