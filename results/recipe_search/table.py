@@ -2,6 +2,8 @@
 reliance and the grounding probe of scripts/diagnose_policy.py, and each run's wall time.
 
     python results/recipe_search/table.py [RUNS_DIR]   # prints Markdown, writes summary.json
+
+A run that is no longer on this machine keeps its row from the committed summary.json.
 """
 
 import json
@@ -10,11 +12,12 @@ from pathlib import Path
 
 RUNS = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/recipe_search")
 HERE = Path(__file__).parent
-ORDER = ["floor_D100", "ctx_D100", "pre_co_D100", "floor_e2_D100", "pre_co_e2_D100", "pre_co_e2_D30"]
+ORDER = ["floor_D100", "ctx_D100", "pre_co_D100", "floor_e2_D100", "pre_co_e2_D100", "pre_co_e2_D30", "pre_co_i10_D100"]
 RECIPE = {
     "floor": "no pretraining (the previous default)",
     "ctx": "no pretraining, frozen MiniLM contextual instruction states",
     "pre_co": "grounding pretraining + co-training (0.5 x QA, 32 questions a step)",
+    "pre_co_i10": "as pre_co, the LM initialised with std 0.1 (pretraining and all)",
 }
 
 
@@ -39,7 +42,8 @@ def row(name: str) -> dict | None:
             "train_minutes": seconds / 60}
 
 
-rows = [r for r in (row(n) for n in ORDER) if r]
+committed = {r["run"]: r for r in json.loads((HERE / "summary.json").read_text())} if (HERE / "summary.json").is_file() else {}
+rows = [r for r in (row(n) or committed.get(n) for n in ORDER) if r]
 print("| run | recipe | budget | updates | SR | NE | OS | actions changed by an instruction swap | NLL rise | probe exist / direction | train min |")
 print("|---|---|---|---|---|---|---|---|---|---|---|")
 for r in rows:
