@@ -39,6 +39,20 @@ def subset(bank: GroundingBank, types: list[int]) -> GroundingBank:
     return out
 
 
+class PerTypeAnswerHead(AnswerHead):
+    """The answer head with a separate linear layer per question type (the same masked answers)."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__(hidden)
+        self.per_type = torch.nn.Parameter(torch.zeros(len(QUESTION_TYPES), *self.proj.weight.shape))
+        torch.nn.init.normal_(self.per_type, std=self.proj.weight.std().item())
+
+    def forward(self, pooled: torch.Tensor, qtypes: torch.Tensor) -> torch.Tensor:
+        x = self.norm(pooled)
+        logits = torch.einsum("bh,bah->ba", x, self.per_type[qtypes]) + self.proj.bias
+        return logits.masked_fill(~self.valid[qtypes], torch.finfo(logits.dtype).min)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("overrides", nargs="*", help="config overrides, e.g. backbone.vlm.init_std=0.1")
@@ -50,10 +64,14 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--every", type=int, default=250)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--first-types", default="", help="a curriculum: only these types for the first --first-steps steps")
+    ap.add_argument("--first-steps", type=int, default=0)
+    ap.add_argument("--per-type-answers", action="store_true",
+                    help="one answer layer per question type instead of one shared over the answer words")
     ap.add_argument("--train-bank", help="a cached bank directory (default: the data root's first train bank)")
     ap.add_argument("--held-out-bank", help="default: the data root's first val_unseen bank")
     args = ap.parse_args()
-    unknown = sorted(set(args.types.split(",")) - set(QUESTION_TYPES))
+    unknown = sorted((set(args.types.split(",")) | set(filter(None, args.first_types.split(",")))) - set(QUESTION_TYPES))
     if unknown:
         raise SystemExit(f"--types: unknown question type(s) {unknown}; known: {', '.join(QUESTION_TYPES)}")
     torch.set_num_threads(1)
@@ -65,7 +83,8 @@ def main() -> None:
     types = [QUESTION_TYPES.index(t) for t in args.types.split(",")]
     train = subset(load_bank(args.train_bank or newest_bank(root, "train")), types)
     held = subset(load_bank(args.held_out_bank or newest_bank(root, "val_unseen")), types)
-    head = AnswerHead(vlm.hidden_size)
+    first = subset(train, [QUESTION_TYPES.index(t) for t in args.first_types.split(",")]) if args.first_types else train
+    head = PerTypeAnswerHead(vlm.hidden_size) if args.per_type_answers else AnswerHead(vlm.hidden_size)
     params = [p for p in list(vlm.parameters()) + list(head.parameters()) if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.95), weight_decay=0.01)
     history = cfg.backbone.vlm.history_frames
@@ -74,7 +93,8 @@ def main() -> None:
     for step in range(1, args.steps + 1):
         for g in opt.param_groups:
             g["lr"] = args.lr * min(1.0, step / max(1, args.warmup))
-        batch = train.batch(torch.randint(len(train), (args.batch,), generator=gen), history)
+        bank = first if step <= args.first_steps else train
+        batch = bank.batch(torch.randint(len(bank), (args.batch,), generator=gen), history)
         loss, _ = qa_loss(vlm, head, batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
