@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from finevln.grounding.bank import GroundingBank, load_bank
-from finevln.grounding.model import AnswerHead, evaluate_qa, qa_loss
+from finevln.grounding.model import AnswerHead, evaluate_qa, qa_step
 from finevln.grounding.pretrain import _build_vlm, _tower
 from finevln.grounding.questions import QUESTION_TYPES
 from finevln.train.config import load_experiment
@@ -66,6 +66,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--first-types", default="", help="a curriculum: only these types for the first --first-steps steps")
     ap.add_argument("--first-steps", type=int, default=0)
+    ap.add_argument("--train-accuracy", action="store_true", help="also print the accuracy on 2000 training questions")
     ap.add_argument("--per-type-answers", action="store_true",
                     help="one answer layer per question type instead of one shared over the answer words")
     ap.add_argument("--train-bank", help="a cached bank directory (default: the data root's first train bank)")
@@ -95,15 +96,13 @@ def main() -> None:
             g["lr"] = args.lr * min(1.0, step / max(1, args.warmup))
         bank = first if step <= args.first_steps else train
         batch = bank.batch(torch.randint(len(bank), (args.batch,), generator=gen), history)
-        loss, _ = qa_loss(vlm, head, batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        losses.append(float(loss.detach()))
+        losses.append(qa_step(vlm, head, batch, opt, params)[0])
         if step % args.every == 0 or step == args.steps:
             table = evaluate_qa(vlm, head, held, history, torch.device("cpu"))
             cells = " ".join(f"{q} {r['accuracy']:.3f} (majority {r['majority']:.3f})" for q, r in table.items())
+            if args.train_accuracy:  # the same on the first 2000 training questions: fitting vs transferring
+                fit = evaluate_qa(vlm, head, train, history, torch.device("cpu"), limit=2000)
+                cells += "  train " + " ".join(f"{q} {r['accuracy']:.3f}" for q, r in fit.items())
             print(f"step {step}  train loss {sum(losses) / len(losses):.3f}  held-out {cells}  {time.time() - started:.0f}s",
                   flush=True)
             losses = []

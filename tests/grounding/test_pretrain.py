@@ -60,7 +60,7 @@ def test_pretrain_caches_resumes_and_reports(tiny_pipeline, monkeypatch):
     for f in out.iterdir():
         if f.name != ".lock" and f.is_file():
             f.unlink()
-    real, calls = gmodel.qa_loss, {"n": 0}
+    real, calls = gmodel.qa_step, {"n": 0}
 
     def dies_at_step_6(*a, **k):
         calls["n"] += 1
@@ -68,12 +68,12 @@ def test_pretrain_caches_resumes_and_reports(tiny_pipeline, monkeypatch):
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(gp, "qa_loss", dies_at_step_6)
+    monkeypatch.setattr(gp, "qa_step", dies_at_step_6)
     with pytest.raises(KeyboardInterrupt):
         gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding, progress=False,
                                  log=lambda m: None)
     assert (out / gp.PARTIAL).is_file() and not (out / gp.META).exists()
-    monkeypatch.setattr(gp, "qa_loss", real)
+    monkeypatch.setattr(gp, "qa_step", real)
     resumed = []
     gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding, progress=False,
                              log=resumed.append)

@@ -47,6 +47,17 @@ def qa_loss(vlm: Any, head: AnswerHead, batch: Any) -> tuple[torch.Tensor, torch
     return loss, acc
 
 
+def qa_step(vlm: Any, head: AnswerHead, batch: Any, opt: torch.optim.Optimizer, params: list[torch.Tensor],
+            clip: float = 1.0) -> tuple[float, float]:
+    """One optimiser step on a question batch (gradient clipped to ``clip``): (loss, accuracy)."""
+    loss, acc = qa_loss(vlm, head, batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, clip)
+    opt.step()
+    return float(loss.detach()), float(acc)
+
+
 @torch.no_grad()
 def evaluate_qa(vlm: Any, head: AnswerHead, bank: GroundingBank, history_frames: int, device: torch.device,
                 batch_size: int = 128, limit: int = 0) -> dict[str, dict[str, float]]:

@@ -29,7 +29,7 @@ from finevln.core.config import ConfigError, config_hash, dict_differences, to_d
 from finevln.core.io import atomic_path, atomic_write_json, read_json
 from finevln.grounding.bank import GroundingBank, bank_key, build_bank, load_bank, split_scenes
 from finevln.grounding.config import PRETRAIN_FIELDS, GroundingConfig
-from finevln.grounding.model import AnswerHead, evaluate_qa, qa_loss
+from finevln.grounding.model import AnswerHead, evaluate_qa, qa_step
 
 if TYPE_CHECKING:
     from finevln.backbones.config import BackboneConfig
@@ -187,13 +187,9 @@ def _pretrain(data_root: Path, out: Path, vlm: Any, tower: Any, tower_hash: str,
     for step in range(start, g.steps):
         gen = torch.Generator().manual_seed(g.seed * 1_000_003 + step)  # the batch is a function of the step
         batch = bank.batch(torch.randint(len(bank), (g.batch_size,), generator=gen), history)
-        loss, acc = qa_loss(vlm, head, batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
+        loss, acc = qa_step(vlm, head, batch, opt, params)
         sched.step()
-        loss_sum, acc_sum = loss_sum + float(loss.detach()), acc_sum + float(acc)
+        loss_sum, acc_sum = loss_sum + loss, acc_sum + acc
         bar.update(1)
         if (step + 1) % 50 == 0 or step + 1 == g.steps:
             k = 50 if (step + 1) % 50 == 0 else (step + 1) % 50
