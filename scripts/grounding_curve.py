@@ -19,16 +19,9 @@ import torch
 
 from finevln.grounding.bank import GroundingBank, load_bank
 from finevln.grounding.model import AnswerHead, evaluate_qa, qa_step
-from finevln.grounding.pretrain import _build_vlm, _tower
+from finevln.grounding.pretrain import _build_vlm, _tower, ensure_bank
 from finevln.grounding.questions import QUESTION_TYPES
 from finevln.train.config import load_experiment
-
-
-def newest_bank(root: Path, split: str) -> Path:
-    banks = sorted(root.glob(f"{split}-*/bank.safetensors"), key=lambda p: p.stat().st_mtime)
-    if not banks:
-        raise SystemExit(f"{root}: no cached {split} grounding bank; build one with finevln pretrain-vlm")
-    return banks[0].parent  # the oldest: the bank of the default recipe
 
 
 def subset(bank: GroundingBank, types: list[int]) -> GroundingBank:
@@ -69,8 +62,8 @@ def main() -> None:
     ap.add_argument("--train-accuracy", action="store_true", help="also print the accuracy on 2000 training questions")
     ap.add_argument("--per-type-answers", action="store_true",
                     help="one answer layer per question type instead of one shared over the answer words")
-    ap.add_argument("--train-bank", help="a cached bank directory (default: the data root's first train bank)")
-    ap.add_argument("--held-out-bank", help="default: the data root's first val_unseen bank")
+    ap.add_argument("--train-bank", help="a cached bank directory (default: the config's training-house bank)")
+    ap.add_argument("--held-out-bank", help="default: the config's val_unseen-house bank")
     args = ap.parse_args()
     unknown = sorted((set(args.types.split(",")) | set(filter(None, args.first_types.split(",")))) - set(QUESTION_TYPES))
     if unknown:
@@ -78,12 +71,16 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     cfg = load_experiment(args.config, args.overrides)
-    tower, _ = _tower(cfg.data.tower_dir())
+    tower, tower_hash = _tower(cfg.data.tower_dir())
     vlm = _build_vlm(cfg.backbone, tower)
-    root = Path(cfg.data.root) / "grounding_bank"
+
+    def bank(path: str | None, split: str) -> GroundingBank:  # the config's cached bank (built if missing)
+        return load_bank(path) if path else ensure_bank(Path(cfg.data.root), split, cfg.grounding, tower, tower_hash,
+                                                        cfg.backbone.vlm.max_instruction_tokens, log=lambda m: None)
+
     types = [QUESTION_TYPES.index(t) for t in args.types.split(",")]
-    train = subset(load_bank(args.train_bank or newest_bank(root, "train")), types)
-    held = subset(load_bank(args.held_out_bank or newest_bank(root, "val_unseen")), types)
+    train = subset(bank(args.train_bank, "train"), types)
+    held = subset(bank(args.held_out_bank, "val_unseen"), types)
     first = subset(train, [QUESTION_TYPES.index(t) for t in args.first_types.split(",")]) if args.first_types else train
     head = PerTypeAnswerHead(vlm.hidden_size) if args.per_type_answers else AnswerHead(vlm.hidden_size)
     params = [p for p in list(vlm.parameters()) + list(head.parameters()) if p.requires_grad]

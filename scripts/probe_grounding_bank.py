@@ -4,7 +4,7 @@ answer), trained on one type of a cached training-house bank and scored on the h
 (val_unseen-house) bank. If it beats the majority answer clearly where the small VLM does not,
 the labels and features are fine and the VLM is what fails to learn (docs/grounding.md).
 
-    python scripts/probe_grounding_bank.py data/embedded exist [--minilm]
+    python scripts/probe_grounding_bank.py exist [--minilm] [--config experiments/base_discrete.yaml]
 """
 
 from __future__ import annotations
@@ -16,15 +16,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from finevln.grounding.bank import GroundingBank, load_bank
+from finevln.grounding.bank import GroundingBank
+from finevln.grounding.pretrain import _tower, ensure_bank
 from finevln.grounding.questions import QUESTION_TYPES
-
-
-def first_bank(root: Path, split: str) -> Path:
-    banks = sorted(root.glob(f"grounding_bank/{split}-*/bank.safetensors"), key=lambda p: p.stat().st_mtime)
-    if not banks:
-        raise SystemExit(f"{root}: no cached {split} grounding bank; build one with finevln pretrain-vlm")
-    return banks[0].parent
+from finevln.train.config import load_experiment
 
 
 class Probe(nn.Module):
@@ -58,18 +53,25 @@ def select(bank: GroundingBank, t: int):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("data_root", type=Path)
     ap.add_argument("qtype", choices=QUESTION_TYPES)
+    ap.add_argument("--config", default="experiments/base_discrete.yaml", help="whose data root and bank to read")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--minilm", action="store_true", help="read the question through the frozen MiniLM word embeddings")
     ap.add_argument("--shuffle-labels", action="store_true", help="a control: training answers permuted")
     args = ap.parse_args()
-    torch.manual_seed(0)
     torch.set_num_threads(1)
     t = QUESTION_TYPES.index(args.qtype)
-    ftr, qtr, mtr, atr = select(load_bank(first_bank(args.data_root, "train")), t)
-    fva, qva, mva, ava = select(load_bank(first_bank(args.data_root, "val_unseen")), t)
+    cfg = load_experiment(args.config, [])
+    tower, tower_hash = _tower(cfg.data.tower_dir())
+
+    def bank(split: str) -> GroundingBank:  # the config's cached bank (built if missing)
+        return ensure_bank(Path(cfg.data.root), split, cfg.grounding, tower, tower_hash,
+                           cfg.backbone.vlm.max_instruction_tokens, log=lambda m: None)
+
+    ftr, qtr, mtr, atr = select(bank("train"), t)
+    fva, qva, mva, ava = select(bank("val_unseen"), t)
+    torch.manual_seed(0)  # after the tower is built, so the probe's initialisation depends on nothing else
     if args.shuffle_labels:
         atr = atr[torch.randperm(len(atr))]
     answers = sorted(set(atr.tolist()) | set(ava.tolist()))

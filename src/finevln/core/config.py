@@ -215,11 +215,7 @@ def run_key(cfg: Any, keep: int = 0) -> str:
     ``KEY_NEUTRAL_DEFAULTS`` fields that hold their neutral value. ``keep`` = k keeps the first k
     of them in the hash: the key a run got while only those k existed and were part of every key,
     which ``finevln reproduce`` also looks for."""
-    import hashlib
-    import json
-
-    data = without_neutral_defaults(to_dict(cfg), keep=keep)
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    return config_hash(without_neutral_defaults(to_dict(cfg), keep=keep))
 
 
 def without_neutral_defaults(data: dict[str, Any], prefix: tuple[str, ...] = (), keep: int = 0) -> dict[str, Any]:
