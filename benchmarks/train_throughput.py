@@ -10,6 +10,18 @@ from a fresh process per method (CPU: peak RSS; GPU: ``torch.cuda.max_memory_all
 real targets, the loader's collate included) or, without one, are random batches with the
 store's shapes (labelled so in the output). The FINE / baseline ratio is per policy.
 
+The step is the one ``finevln train`` runs for the config, so where the config co-trains the
+grounding questions (``grounding.cotrain_weight``, on in the embedded default) both methods
+also answer ``cotrain_batch`` questions of the training houses' bank each step (the bank is
+read from the store's data root, built there if missing; the question answering costs the same
+with or without the grounding-pretrained weights, so they are not loaded). ``--cotrain off``
+times FINE's overhead alone; every run prints both ratios (``throughput`` = the config's step,
+``throughput_without_cotrain``). Without ``--store`` there is no bank: co-training is off.
+FINE also measures its terms' gradient norms into the backbone every ``train.grad_norm_every``
+steps (an extra backward per term, the gradient balance); two such steps are timed after the
+others and their extra cost is spread over the period, so ``step_ms`` is the amortised step
+(``plain_step_ms`` the median of the ordinary ones).
+
 Prints a Markdown table, then one JSON line with the figures.
 """
 
@@ -39,8 +51,9 @@ def clock_name(args: argparse.Namespace, device) -> str:
     return "wall" if device.type == "cuda" else "cpu"
 
 
-def setup(policy: str, method: str, args: argparse.Namespace):
-    """(one training step as a closure, trainable params, device, data source) for a method."""
+def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
+    """(one training step as a closure, trainable params, device, data source) for a method;
+    ``cotrain_on``: with the config's grounding co-training (needs ``--store``)."""
     import torch
 
     from finevln.fine.schedule import loss_weights
@@ -51,6 +64,8 @@ def setup(policy: str, method: str, args: argparse.Namespace):
     from finevln.train.loop import autocast_for, build_optimizer, make_policy, train_step
 
     overrides = [*METHODS[method], f"train.batch_size={args.batch_size}", f"train.device={args.device}"]
+    if args.store:
+        overrides.append(f"data.root={Path(args.store).resolve().parent}")
     cfg = load_experiment(CONFIGS[policy], overrides)
     device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()) else "cpu")
     if args.store:
@@ -77,8 +92,19 @@ def setup(policy: str, method: str, args: argparse.Namespace):
             return ready[k % len(ready)]
         source = "random batches with the store's shapes (no --store given)"
     torch.manual_seed(0)
-    model = make_policy(cfg, dims).to(device)
-    optimizer = build_optimizer(model, cfg, device)
+    model = make_policy(cfg, dims)
+    cotrain = None
+    if cotrain_on:
+        import dataclasses
+
+        from finevln.train.loop import setup_grounding
+
+        # timing only: the pretrained weights change no cost, so they are not loaded (or built)
+        no_pretrain = dataclasses.replace(cfg, grounding=dataclasses.replace(cfg.grounding, pretrain=False))
+        cotrain, _ = setup_grounding(model, no_pretrain, DistInfo(0, 1, 0, device), device, log=lambda *_: None)
+    model = model.to(device)
+    extra = {"qa": (cfg.train.lr_lm, list(cotrain.head.parameters()))} if cotrain is not None else None
+    optimizer = build_optimizer(model, cfg, device, extra)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
     info = DistInfo(0, 1, 0, device)
     autocast = autocast_for(cfg, device)
@@ -91,7 +117,7 @@ def setup(policy: str, method: str, args: argparse.Namespace):
         start = clock()
         batch = batch_at(k).to(device)
         loaded = clock()
-        train_step(model, batch, optimizer, scheduler, loss_weights(k, total, cfg.fine), k, cfg, info, autocast)
+        train_step(model, batch, optimizer, scheduler, loss_weights(k, total, cfg.fine), k, cfg, info, autocast, cotrain)
         if device.type == "cuda":
             torch.cuda.synchronize()
         return loaded - start, clock() - loaded
@@ -100,27 +126,51 @@ def setup(policy: str, method: str, args: argparse.Namespace):
     return step, params, device, source, model.num_fine_tokens
 
 
+def load_cfg(policy: str):
+    from finevln.train.config import load_experiment
+
+    return load_experiment(CONFIGS[policy], [])
+
+
+def cotrain_modes(policy: str, args: argparse.Namespace) -> list[bool]:
+    """The co-training settings to time: the config's (first; its ratio is ``throughput``) and,
+    where that is on, also without it."""
+    on = bool(args.store) and args.cotrain == "config" and load_cfg(policy).grounding.cotrain_weight > 0
+    return [True, False] if on else [False]
+
+
 def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
-    """Both methods in one process, steps interleaved (baseline, FINE, baseline, ...), so load
-    changes on a shared machine hit both alike; the median step time is reported."""
+    """Both methods in one process, steps interleaved (baseline, FINE, baseline, ...; with and
+    without co-training where the config co-trains), so load changes on a shared machine hit
+    all alike; the median step time is reported."""
     import statistics
 
     import torch
 
     torch.set_num_threads(args.threads)
-    runs = {m: setup(policy, m, args) for m in METHODS}
-    times: dict[str, list[tuple[float, float]]] = {m: [] for m in METHODS}
+    runs = {(m, co): setup(policy, m, args, co) for co in cotrain_modes(policy, args) for m in METHODS}
+    times: dict[tuple[str, bool], list[tuple[float, float]]] = {key: [] for key in runs}
     for k in range(args.warmup + args.steps):
-        for m, (step, *_rest) in runs.items():
+        for key, (step, *_rest) in runs.items():
             t = step(k)
             if k >= args.warmup:
-                times[m].append(t)
+                times[key].append(t)
+    # FINE measures its terms' gradient norms into the backbone every train.grad_norm_every steps
+    # (an extra backward per term): time two such steps and spread their extra cost over the period
+    every = int(load_cfg(policy).train.grad_norm_every)
+    measured: dict[tuple[str, bool], float] = {}
+    if every:
+        for key, (step, *_rest) in runs.items():
+            measured[key] = statistics.median(sum(step(every * j)) for j in (1, 2))
     out = []
-    for m, (_step, params, device, source, tokens) in runs.items():
-        med = statistics.median(a + b for a, b in times[m])
-        out.append({"policy": policy, "method": m, "samples_per_s": args.batch_size / med, "step_ms": 1000 * med,
-                    "loader_ms": 1000 * statistics.median(a for a, _ in times[m]),
-                    "compute_ms": 1000 * statistics.median(b for _, b in times[m]),
+    for (m, co), (_step, params, device, source, tokens) in runs.items():
+        plain_step = statistics.median(a + b for a, b in times[(m, co)])
+        med = plain_step + (max(0.0, measured[(m, co)] - plain_step) / every if every else 0.0)
+        out.append({"policy": policy, "method": m, "cotrain": co, "samples_per_s": args.batch_size / med,
+                    "step_ms": 1000 * med, "plain_step_ms": 1000 * plain_step,
+                    "gradient_norm_step_ms": 1000 * measured[(m, co)] if every else None,
+                    "loader_ms": 1000 * statistics.median(a for a, _ in times[(m, co)]),
+                    "compute_ms": 1000 * statistics.median(b for _, b in times[(m, co)]),
                     "trainable_params": params, "device": str(device), "source": source, "fine_tokens": tokens,
                     "clock": clock_name(args, device)})
     return out
@@ -131,7 +181,7 @@ def memory_worker(policy: str, method: str, args: argparse.Namespace) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    step, *_ = setup(policy, method, args)
+    step, *_ = setup(policy, method, args, cotrain_modes(policy, args)[0])
     if torch.cuda.is_available() and args.device != "cpu":
         torch.cuda.reset_peak_memory_stats()
     for k in range(2):
@@ -152,6 +202,9 @@ def main() -> int:
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     parser.add_argument("--store", default=None, help="prepared store directory (default: random batches)")
     parser.add_argument("--policies", default="discrete,continuous")
+    parser.add_argument("--cotrain", default="config", choices=["config", "off"],
+                        help="config = the step the config trains (grounding co-training where it sets "
+                             "grounding.cotrain_weight > 0, needs --store; also timed without); off = never")
     parser.add_argument("--clock", default="auto", choices=["auto", "cpu", "wall"],
                         help="step timer: auto = CPU time of the process on a CPU (robust to other jobs on a shared "
                              "machine; use one thread), wall time on a GPU")
@@ -163,7 +216,8 @@ def main() -> int:
         return 0
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     common = ["--steps", str(args.steps), "--warmup", str(args.warmup), "--batch-size", str(args.batch_size),
-              "--threads", str(args.threads), "--device", args.device, "--clock", args.clock] + (["--store", args.store] if args.store else [])
+              "--threads", str(args.threads), "--device", args.device, "--clock", args.clock,
+              "--cotrain", args.cotrain] + (["--store", args.store] if args.store else [])
 
     def run(*worker: str):
         out = subprocess.run([sys.executable, __file__, "--worker", *worker, *common], env=env, capture_output=True,
@@ -175,22 +229,31 @@ def main() -> int:
     rows = []
     for policy in args.policies.split(","):
         speed = run("speed", policy)
+        memory = {m: run("memory", policy, m) for m in METHODS}  # with the config's co-training setting
         for r in speed:
-            r.update(run("memory", policy, r["method"]))
+            r.update(memory[r["method"]])
         rows += speed
-    by = {(r["policy"], r["method"]): r for r in rows}
+    by = {(r["policy"], r["method"], r["cotrain"]): r for r in rows}
     print(f"Training throughput, batch {args.batch_size}, {rows[0]['device']}, {args.threads} threads, median of "
           f"{args.steps} interleaved steps per method, {rows[0]['clock']} clock; data: {rows[0]['source']}\n")
-    print("| policy | method | FINE tokens | trainable params | samples/s | step (ms) | loader (ms) | compute (ms) | peak memory (MB) | FINE / baseline |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-    ratios = {}
-    for (policy, method), r in by.items():
-        base = by[(policy, "baseline")]
+    print("| policy | method | grounding co-training | FINE tokens | trainable params | samples/s | step (ms) | loader (ms) | "
+          "compute (ms) | peak memory (MB) | FINE / baseline |")
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    ratios: dict[str, dict[str, float]] = {}
+    for (policy, method, co), r in by.items():
+        base = by[(policy, "baseline", co)]
         ratio = r["samples_per_s"] / base["samples_per_s"]
         if method == "fine":
-            ratios[policy] = {"throughput": ratio, "peak_memory": r["peak_mem_mb"] / base["peak_mem_mb"]}
-        print(f"| {policy} | {method} | {r['fine_tokens']} | {r['trainable_params']:,} | {r['samples_per_s']:.1f} | "
-              f"{r['step_ms']:.0f} | {r['loader_ms']:.0f} | {r['compute_ms']:.0f} | {r['peak_mem_mb']:.0f} | {ratio:.3f} |")
+            first = policy not in ratios  # the config's own step comes first
+            entry = ratios.setdefault(policy, {})
+            if first:
+                entry.update(throughput=ratio, peak_memory=r["peak_mem_mb"] / base["peak_mem_mb"], cotrain=co)
+            if not co:
+                entry["throughput_without_cotrain"] = ratio
+        print(f"| {policy} | {method} | {'on' if co else 'off'} | {r['fine_tokens']} | {r['trainable_params']:,} | "
+              f"{r['samples_per_s']:.1f} | {r['step_ms']:.0f} | {r['loader_ms']:.0f} | {r['compute_ms']:.0f} | "
+              f"{r['peak_mem_mb']:.0f} | {ratio:.3f} |")
+    print("\n(peak memory: with the config's co-training setting; trainable params exclude the co-training answer head)")
     print()
     print(json.dumps({"benchmark": "train_throughput", "batch_size": args.batch_size, "threads": args.threads,
                       "rows": rows, "fine_over_baseline": ratios}))
