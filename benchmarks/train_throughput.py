@@ -93,6 +93,7 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
         source = "random batches with the store's shapes (no --store given)"
     torch.manual_seed(0)
     model = make_policy(cfg, dims)
+    info = DistInfo(0, 1, 0, device)
     cotrain = None
     if cotrain_on:
         import dataclasses
@@ -101,12 +102,11 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
 
         # timing only: the pretrained weights change no cost, so they are not loaded (or built)
         no_pretrain = dataclasses.replace(cfg, grounding=dataclasses.replace(cfg.grounding, pretrain=False))
-        cotrain, _ = setup_grounding(model, no_pretrain, DistInfo(0, 1, 0, device), device, log=lambda *_: None)
+        cotrain, _ = setup_grounding(model, no_pretrain, info, device, log=lambda *_: None)
     model = model.to(device)
     extra = {"qa": (cfg.train.lr_lm, list(cotrain.head.parameters()))} if cotrain is not None else None
     optimizer = build_optimizer(model, cfg, device, extra)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
-    info = DistInfo(0, 1, 0, device)
     autocast = autocast_for(cfg, device)
     total = args.warmup + args.steps
 
@@ -132,10 +132,10 @@ def load_cfg(policy: str):
     return load_experiment(CONFIGS[policy], [])
 
 
-def cotrain_modes(policy: str, args: argparse.Namespace) -> list[bool]:
-    """The co-training settings to time: the config's (first; its ratio is ``throughput``) and,
-    where that is on, also without it."""
-    on = bool(args.store) and args.cotrain == "config" and load_cfg(policy).grounding.cotrain_weight > 0
+def cotrain_modes(cfg, args: argparse.Namespace) -> list[bool]:
+    """The co-training settings to time for a policy's config: the config's (first; its ratio is
+    ``throughput``) and, where that is on, also without it."""
+    on = bool(args.store) and args.cotrain == "config" and cfg.grounding.cotrain_weight > 0
     return [True, False] if on else [False]
 
 
@@ -148,7 +148,8 @@ def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
     import torch
 
     torch.set_num_threads(args.threads)
-    runs = {(m, co): setup(policy, m, args, co) for co in cotrain_modes(policy, args) for m in METHODS}
+    cfg = load_cfg(policy)
+    runs = {(m, co): setup(policy, m, args, co) for co in cotrain_modes(cfg, args) for m in METHODS}
     times: dict[tuple[str, bool], list[tuple[float, float]]] = {key: [] for key in runs}
     for k in range(args.warmup + args.steps):
         for key, (step, *_rest) in runs.items():
@@ -157,7 +158,7 @@ def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
                 times[key].append(t)
     # FINE measures its terms' gradient norms into the backbone every train.grad_norm_every steps
     # (an extra backward per term): time two such steps and spread their extra cost over the period
-    every = int(load_cfg(policy).train.grad_norm_every)
+    every = int(cfg.train.grad_norm_every)
     measured: dict[tuple[str, bool], float] = {}
     if every:
         for key, (step, *_rest) in runs.items():
@@ -181,7 +182,7 @@ def memory_worker(policy: str, method: str, args: argparse.Namespace) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    step, *_ = setup(policy, method, args, cotrain_modes(policy, args)[0])
+    step, *_ = setup(policy, method, args, cotrain_modes(load_cfg(policy), args)[0])
     if torch.cuda.is_available() and args.device != "cpu":
         torch.cuda.reset_peak_memory_stats()
     for k in range(2):
