@@ -15,15 +15,21 @@ language model with random bf16 weights (needs a CUDA GPU with ~32 GB free: the
 weights are built in float32 on the GPU, then cast). ``--only sized`` runs (b)'s parameter
 counts alone (seconds, no timing): FINE at H = 3584 for each mlp_ratio and bottleneck width
 (``fine.oae_width`` / ``fine.qpool_width``) of ``SIZED``.
+
+(b) and (c) use FINE as ``experiments/qwen2_5_vl_7b/dualvln_fine.yaml`` configures it (the
+configs a GPU user runs: OAE / QPool at a bottleneck width of 512): ``rows[0]`` of
+``qwen2_5_vl_7b_sized`` is that configuration, the other rows are the alternatives of ``SIZED``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -36,13 +42,32 @@ EMBEDDED = dict(hidden=256, layers=4, heads=4, ffn=704, vocab=30522, text_dim=38
 QWEN_TEXT = dict(hidden_size=3584, num_hidden_layers=28, intermediate_size=18944, num_attention_heads=28,
                  num_key_value_heads=4, vocab_size=152064, tie_word_embeddings=False)
 QWEN_VISION = dict(depth=32, hidden_size=1280, intermediate_size=3420, out_hidden_size=3584, num_heads=16)
-# (mlp_ratio, OAE / QPool bottleneck width; 0 = H) of the 7B-sized rows; the first is the default
+# (mlp_ratio, OAE / QPool bottleneck width; 0 = H) of the 7B-sized rows after the configured one
 SIZED = [(4.0, 0), (2.0, 0), (1.0, 0), (4.0, 512), (4.0, 256), (1.0, 512), (1.0, 256)]
+QWEN_FINE_CONFIG = Path(__file__).resolve().parents[1] / "experiments" / "qwen2_5_vl_7b" / "dualvln_fine.yaml"
 
 
-def fine_inference(hidden: int, text_dim: int, feature_dim: int, grid, heads: int, device, dtype, **cfg_kw):
+def qwen_fine_config() -> FineConfig:
+    """FINE's settings in the 7B experiment configs (``experiments/qwen2_5_vl_7b/``)."""
+    from finevln.train.config import load_experiment
+
+    return load_experiment(QWEN_FINE_CONFIG).fine
+
+
+def sized_variant(cfg: FineConfig, mlp_ratio: float, width: int) -> FineConfig:
+    """``cfg`` at another mlp_ratio / OAE-QPool width (0 = H): 28 heads at full width, 8 at a
+    bottleneck (28 does not divide 512; the head count does not change the parameter count)."""
+    heads = 8 if width else 28
+    return dataclasses.replace(cfg, mlp_ratio=mlp_ratio, oae_width=width, qpool_width=width,
+                               oae_heads=heads, qpool_heads=heads)
+
+
+def fine_inference(hidden: int, text_dim: int, feature_dim: int, grid, heads: int, device, dtype,
+                   cfg: FineConfig | None = None, **cfg_kw):
+    """FINE's exported inference module at ``hidden`` (``cfg``, or a FineConfig of ``heads`` and
+    ``cfg_kw``), and the training module it came from."""
     torch.manual_seed(0)
-    cfg = FineConfig(oae_heads=heads, qpool_heads=heads, **cfg_kw)
+    cfg = cfg or FineConfig(oae_heads=heads, qpool_heads=heads, **cfg_kw)
     module = FineModule(cfg, hidden, text_dim, feature_dim, feature_dim, 16, grid_hw=grid)
     return module.export_for_inference().to(device=device, dtype=dtype), module
 
@@ -192,9 +217,9 @@ def count(module) -> int:
 
 def qwen_sized_counts(variants=SIZED) -> dict:
     """Parameter counts on the meta device: the Qwen2.5-VL-7B-sized model and FINE at H = 3584
-    (text width = the VLM's own input embeddings, f_enc = the merged vision features), one row
-    per (mlp_ratio, bottleneck width) of ``variants``. 28 heads at full width; 8 at a bottleneck
-    width (28 does not divide 512; the head count does not change the parameter count)."""
+    (text width = the VLM's own input embeddings, f_enc = the merged vision features). Row 0 is
+    FINE as the 7B experiment configs set it (``config`` names the file); then one row per
+    (mlp_ratio, bottleneck width) of ``variants`` other than that one, at the configured SGAD."""
     import transformers
 
     cfg = transformers.Qwen2_5_VLConfig(text_config=QWEN_TEXT, vision_config=QWEN_VISION,
@@ -203,16 +228,20 @@ def qwen_sized_counts(variants=SIZED) -> dict:
         vlm = transformers.Qwen2_5_VLForConditionalGeneration(cfg)
     total, vision = count(vlm), count(vlm.model.visual)
     h = QWEN_TEXT["hidden_size"]
+    configured = qwen_fine_config()
+    fine_cfgs = [(configured, str(QWEN_FINE_CONFIG.relative_to(QWEN_FINE_CONFIG.parents[2])))]
+    fine_cfgs += [(sized_variant(configured, ratio, width), None) for ratio, width in variants
+                  if (ratio, width) != (configured.mlp_ratio, configured.oae_width)
+                  or configured.oae_width != configured.qpool_width]
     rows = []
-    for ratio, width in variants:
-        heads = 8 if width else 28
+    for fine_cfg, source in fine_cfgs:
         with torch.device("meta"):
-            fine = FineModule(FineConfig(oae_heads=heads, qpool_heads=heads, mlp_ratio=ratio, oae_width=width,
-                                         qpool_width=width, sgad_width=1024, sgad_depth=2, sgad_heads=16),
-                              h, h, QWEN_VISION["out_hidden_size"], QWEN_VISION["out_hidden_size"], 2048,
+            fine = FineModule(fine_cfg, h, h, QWEN_VISION["out_hidden_size"], QWEN_VISION["out_hidden_size"], 2048,
                               grid_hw=(28, 37))  # a 518 x 392 frame at patch 14 (VGGT's grid)
         c = fine.count_parameters()
-        rows.append({"mlp_ratio": ratio, "width": width or h, **c, "share": c["inference_total"] / total})
+        rows.append({"mlp_ratio": fine_cfg.mlp_ratio, "width": fine_cfg.oae_width or h,
+                     "qpool_width": fine_cfg.qpool_width or h, **c, "share": c["inference_total"] / total,
+                     **({"config": source} if source else {})})
     return {"vlm_params": total, "vision_params": vision, "rows": rows}
 
 
@@ -239,11 +268,26 @@ QWEN_CONTEXT = 9 * 198 + 110 + 4
 
 
 @torch.no_grad()
+def make_tokens_ms(fine, inputs, reps: int, warmup: int = 1) -> float:
+    """Median wall time of FINE's token initialisers alone (make_tokens + mask)."""
+    pad = torch.ones(1, 8, dtype=torch.bool)
+    times = []
+    for r in range(warmup + reps):
+        t0 = time.perf_counter()
+        fine.make_tokens(**inputs)
+        fine.extend_attention_mask(pad, causal=True, dtype=torch.float32)
+        if r >= warmup:
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+@torch.no_grad()
 def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, layers: int = 28) -> dict:
     """ONE Qwen2.5-VL-7B decoder layer (hidden 3584, 28 heads, 4 KV heads, MLP 18944; random
     float32 weights, CPU) over the context with and without FINE's S + 1 tokens, plus FINE's token
     initialisers (make_tokens + mask) at H = 3584 with V_t = 196 merged tokens and f_enc = the
-    28 x 28 grid of 1280-wide vision features. The 28-layer estimate:
+    28 x 28 grid of 1280-wide vision features, FINE as the 7B experiment configs set it (OAE /
+    QPool at width 512); the initialisers at full width are timed too. The 28-layer estimate:
     ratio = (L * t_layer(Lc + S + 1) + t_tokens) / (L * t_layer(Lc))."""
     import transformers
 
@@ -252,17 +296,25 @@ def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, l
                                    attn_implementation="sdpa")
     lm = transformers.Qwen2Model(cfg).eval()
     h, grid, fdim = QWEN_TEXT["hidden_size"], (28, 28), QWEN_VISION["hidden_size"]
-    fine, module = fine_inference(h, h, fdim, grid, 28, "cpu", torch.float32)
+    configured = qwen_fine_config()
+    fine, module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32, cfg=configured)
     inputs = fine_inputs(module.cfg, 1, 196, grid, h, fdim, h, "cpu", torch.float32)
     t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", torch.float32)
     layer_plain = t["base_ms"]
     layer_fine = t["fine_ms"] - t["make_tokens_ms"]  # the layer over Lc + n tokens
     est = (layers * layer_fine + t["make_tokens_ms"]) / (layers * layer_plain)
+    full, full_module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32,
+                                       cfg=sized_variant(configured, configured.mlp_ratio, 0))
+    full_tokens = make_tokens_ms(full, inputs, reps, warmup)
     return {"context_tokens": context_len, "fine_tokens": t["fine_tokens"], "layers": layers, "reps": reps,
+            "oae_width": configured.oae_width or h, "qpool_width": configured.qpool_width or h,
             "layer_ms": layer_plain, "layer_with_fine_ms": layer_fine, "make_tokens_ms": t["make_tokens_ms"],
             "latency_ratio": est,
+            "make_tokens_full_width_ms": full_tokens,
+            "latency_ratio_full_width": (layers * layer_fine + full_tokens) / (layers * layer_plain),
             "formula": "(L * t_layer(Lc + S + 1) + t_make_tokens) / (L * t_layer(Lc)), L = 28",
-            "fine_inference_params": module.count_parameters()["inference_total"]}
+            "fine_inference_params": module.count_parameters()["inference_total"],
+            "fine_inference_params_full_width": full_module.count_parameters()["inference_total"]}
 
 
 def print_sized(big: dict) -> None:
@@ -270,7 +322,8 @@ def print_sized(big: dict) -> None:
           "P_imp + target proj |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for row in big["rows"]:
-        print(f"| {row['mlp_ratio']:g} | {row['width']} | {row['slots_oae'] / 1e6:.1f}M | {row['qpool'] / 1e6:.1f}M | "
+        mark = f" ({row['config']})" if row.get("config") else ""
+        print(f"| {row['mlp_ratio']:g} | {row['width']}{mark} | {row['slots_oae'] / 1e6:.1f}M | {row['qpool'] / 1e6:.1f}M | "
               f"{row['inference_total'] / 1e6:.1f}M | {100 * row['share']:.2f}% | {row['sgad'] / 1e6:.1f}M | "
               f"{row['p_imp'] / 1e6:.1f}M |")
     print(f"\nThe Qwen2.5-VL-7B-sized model has {big['vlm_params'] / 1e9:.3f}B parameters "
@@ -335,7 +388,8 @@ def main(argv=None) -> int:
               f"{r['base_ms']:.2f} / {r['fine_ms']:.2f} ms (x{r['ratio']:.3f}, {r['overhead_ms']:+.2f} ms) | - |")
         print(f"| (a) embedded default {r['policy']} policy: FINE inference params / policy | "
               f"{r['fine_inference_params'] / 1e6:.2f}M / {r['backbone_params'] / 1e6:.2f}M = {100 * r['share']:.1f}% | - |")
-    print(f"| (b) FINE inference params at H = 3584 (mlp_ratio 4, default) | {default['inference_total'] / 1e6:.1f}M "
+    print(f"| (b) FINE inference params at H = 3584 ({default['config']}: mlp_ratio {default['mlp_ratio']:g}, "
+          f"OAE / QPool width {default['width']}) | {default['inference_total'] / 1e6:.1f}M "
           f"= {100 * default['share']:.2f}% of {big['vlm_params'] / 1e9:.2f}B | "
           f"{PAPER['fine_params'] / 1e6:.0f}M = {100 * PAPER['share_of_8b']:.1f}% of 8B |")
     print(f"| (b) SGAD (width 1024, depth 2; training only) | {default['sgad'] / 1e6:.1f}M | "
@@ -347,8 +401,10 @@ def main(argv=None) -> int:
     print(f"| (c) one Qwen2.5-VL-7B decoder layer on CPU, {layer['context_tokens']} context tokens: plain / "
           f"+ {layer['fine_tokens']} FINE tokens / make_tokens | {layer['layer_ms']:.0f} / {layer['layer_with_fine_ms']:.0f} / "
           f"{layer['make_tokens_ms']:.1f} ms | - |")
-    print(f"| (c) 28-layer estimate {layer['formula']} | x{layer['latency_ratio']:.4f} | "
-          f"x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
+    print(f"| (c) 28-layer estimate {layer['formula']}, OAE / QPool width {layer['oae_width']} | "
+          f"x{layer['latency_ratio']:.4f} | x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
+    print(f"| (c) the same at full width (make_tokens {layer['make_tokens_full_width_ms']:.1f} ms) | "
+          f"x{layer['latency_ratio_full_width']:.4f} | - |")
     print()
     print_sized(big)
     print(f"Latency (a) is measured on {args.device} with {args.threads} thread(s), batch 1, median of "

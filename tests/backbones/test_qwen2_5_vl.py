@@ -172,3 +172,40 @@ def test_trains_with_and_without_fine(tmp_path, name, fine):
         for a, b in zip(log, again):
             assert {k: v for k, v in a.items() if k != "samples_per_s"} == {k: v for k, v in b.items() if k != "samples_per_s"}
     assert result.checkpoint.name == "step_00000004"
+
+
+@pytest.mark.parametrize("config", ["dualvln_fine", "text_fine"])
+def test_7b_configs_fine_section_builds_and_trains(config):
+    """The 7B experiment configs as a GPU user runs them, with the model swapped for a tiny random
+    one (hidden 32). Their FINE section sets OAE / QPool at the 512 bottleneck with 8 heads and
+    SGAD 1024 wide; 512 is refused on a 32-wide model, naming the field; scaled to 16 (the same
+    code path: projections down and back up) one forward / backward gives finite losses whose
+    gradients reach the bottleneck projections."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "experiments" / "qwen2_5_vl_7b"
+    tiny = [f"backbone.qwen.model_dir={tiny_qwen_dir()}", "backbone.qwen.expect_hidden_size=0",
+            "backbone.qwen.gradient_checkpointing=false", "backbone.fine_readout_heads=4",
+            "backbone.vlm.history_frames=2", "backbone.continuous.chunk=4", "backbone.continuous.width=32",
+            "backbone.continuous.cond_dim=32", "backbone.continuous.layers=1", "backbone.continuous.heads=4",
+            "fine.num_slots=3"]
+    cfg = load_experiment(root / f"{config}.yaml", tiny)
+    assert (cfg.fine.oae_width, cfg.fine.qpool_width, cfg.fine.oae_heads, cfg.fine.sgad_width) == (512, 512, 8, 1024)
+    dims = dataclasses.replace(DIMS, chunk=cfg.chunk)
+
+    def build(c):
+        return build_policy(c.backbone, c.fine, feature_dim=dims.feature_dim, grid_hw=dims.grid_hw,
+                            text_dim=dims.text_dim, semantic_dim=dims.semantic_dim, geometric_dim=dims.geometric_dim)
+
+    with pytest.raises(ValueError, match="oae_width=512 is wider than the backbone hidden size 32"):
+        build(cfg)
+    cfg = load_experiment(root / f"{config}.yaml", tiny + ["fine.oae_width=16", "fine.qpool_width=16",
+                                                          "fine.oae_heads=4", "fine.qpool_heads=4"])
+    torch.manual_seed(0)
+    policy = build(cfg)
+    out = policy(random_nav_batch(dims, 4, vocab=30522, seed=1), phase=2)  # 4: positives with other episodes to contrast
+    loss = out.action_loss + out.aux["exp"] + out.aux["imp"]
+    assert torch.isfinite(loss) and out.aux["exp"] > 0 and out.aux["imp"] > 0
+    loss.backward()
+    down = [p for n, p in policy.fine.named_parameters() if "qpool" in n and p.shape == (16, 32)]
+    assert down and all(p.grad is not None and p.grad.abs().sum() > 0 for p in down)

@@ -26,12 +26,16 @@ def test_benchmark_smoke(capsys):
     assert 8.0e9 < result["qwen2_5_vl_7b_sized"]["vlm_params"] < 8.6e9  # Qwen2.5-VL-7B is 8.29B
     layer = result["qwen2_5_vl_7b_layer_scaled"]
     assert layer["context_tokens"] == 32 and layer["fine_tokens"] == 11 and layer["latency_ratio"] > 0
+    assert layer["oae_width"] == 512 and layer["latency_ratio_full_width"] > 0  # the 7B configs' FINE
+    assert layer["fine_inference_params"] < layer["fine_inference_params_full_width"]
     assert "share" in result["qwen2_5_vl_7b_sized"]["rows"][0]
 
 
 def test_only_sized_counts_fine_at_7b_width_with_bottlenecks(capsys):
-    """``--only sized``: the parameter counts at H = 3584 alone (meta device, no timing); the
-    OAE / QPool bottleneck widths bring FINE's inference share under 1% of the 8.29B model."""
+    """``--only sized``: the parameter counts at H = 3584 alone (meta device, no timing). Row 0
+    is FINE as the 7B experiment configs set it (OAE / QPool at width 512: under the paper's 1.7%
+    of the 8.29B model); the OAE / QPool bottleneck widths bring the share under 1%, full width
+    is 3-5%."""
     pytest.importorskip("transformers")
     spec = importlib.util.spec_from_file_location("inference_overhead", SCRIPT)
     module = importlib.util.module_from_spec(spec)
@@ -39,7 +43,12 @@ def test_only_sized_counts_fine_at_7b_width_with_bottlenecks(capsys):
     assert module.main(["--only", "sized"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rows = result["qwen2_5_vl_7b_sized"]["rows"]
-    assert (rows[0]["mlp_ratio"], rows[0]["width"]) == (4.0, 3584) and 0.03 < rows[0]["share"] < 0.05
+    assert rows[0]["config"] == "experiments/qwen2_5_vl_7b/dualvln_fine.yaml"
+    assert (rows[0]["mlp_ratio"], rows[0]["width"], rows[0]["qpool_width"]) == (4.0, 512, 512)
+    assert rows[0]["share"] <= result["paper"]["share_of_8b"]
+    full = [r for r in rows if (r["mlp_ratio"], r["width"]) == (4.0, 3584)]
+    assert len(full) == 1 and 0.03 < full[0]["share"] < 0.05
+    assert len({(r["mlp_ratio"], r["width"]) for r in rows}) == len(rows)  # the configured row is not repeated
     narrow = [r for r in rows if r["width"] < 3584]
     assert {r["width"] for r in narrow} == {512, 256}
     assert all(r["share"] < 0.01 and r["sgad"] == rows[0]["sgad"] for r in narrow)

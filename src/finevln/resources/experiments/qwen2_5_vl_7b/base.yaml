@@ -50,8 +50,21 @@ backbone:
 fine:
   enabled: true
   num_slots: 10
-  sgad_width: 256
+  # OAE and QPool at a bottleneck width of 512 inside H = 3584 (input / output projections, the
+  # residual stream at H; the paper gives neither module's width): FINE's inference parameters
+  # 45.9M = 0.55% of the 8.29B model instead of 334M = 4.0% at full width (the paper: ~143M,
+  # 1.7%; benchmarks/inference_overhead.py). On the embedded benchmark the analogue (32 inside
+  # H = 128) scored above full width at 70% (results/design_choices/, row full_bottleneck:
+  # full - bottleneck -5.0 [-9.3, -1.0] SR over 3 seeds). fine.oae_width=0 fine.qpool_width=0
+  # restores full width (then oae_heads / qpool_heads must divide 3584, e.g. 28).
+  oae_width: 512
+  qpool_width: 512
+  oae_heads: 8
+  qpool_heads: 8
+  # SGAD (training only) at width 1024, depth 2: 45.3M parameters, the paper's 45.6M.
+  sgad_width: 1024
   sgad_depth: 2
+  sgad_heads: 16
 train:
   strategy: fsdp            # shard over the ranks (each decoder layer one unit); sharded checkpoints
   epochs: 2
