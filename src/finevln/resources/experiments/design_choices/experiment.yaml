@@ -16,3 +16,4 @@ claims:  # the paper's Table (design choices at 70%), R2R-CE val-unseen SR; base
   - {better: fine, worse: no_detector, paper: "(not in the paper) l_t from the detector at every observation vs none"}
   - {better: fine, worse: bottleneck_32, paper: "(not in the paper; issue 17) full-width OAE / QPool vs a 32-wide bottleneck"}
   - {better: world_model_learned, worse: cross_episode_only, paper: "(issue 20) negatives from the learned world model help too"}
+  - {better: world_model_learned, worse: world_model, paper: "(not in the paper; issue 20) the learned world model's negatives vs the simulator's"}
