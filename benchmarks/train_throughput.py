@@ -63,7 +63,7 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
     from finevln.train.distributed import DistInfo
     from finevln.train.loop import autocast_for, build_optimizer, make_policy, train_step
 
-    overrides = [*METHODS[method], f"train.batch_size={args.batch_size}", f"train.device={args.device}"]
+    overrides = [*args.set, *METHODS[method], f"train.batch_size={args.batch_size}", f"train.device={args.device}"]
     if args.store:
         overrides.append(f"data.root={Path(args.store).resolve().parent}")
     cfg = load_experiment(CONFIGS[policy], overrides)
@@ -126,10 +126,10 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
     return step, params, device, source, model.num_fine_tokens
 
 
-def load_cfg(policy: str):
+def load_cfg(policy: str, args: argparse.Namespace):
     from finevln.train.config import load_experiment
 
-    return load_experiment(CONFIGS[policy], [])
+    return load_experiment(CONFIGS[policy], list(args.set))
 
 
 def cotrain_modes(cfg, args: argparse.Namespace) -> list[bool]:
@@ -148,7 +148,7 @@ def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
     import torch
 
     torch.set_num_threads(args.threads)
-    cfg = load_cfg(policy)
+    cfg = load_cfg(policy, args)
     runs = {(m, co): setup(policy, m, args, co) for co in cotrain_modes(cfg, args) for m in METHODS}
     times: dict[tuple[str, bool], list[tuple[float, float]]] = {key: [] for key in runs}
     for k in range(args.warmup + args.steps):
@@ -182,7 +182,7 @@ def memory_worker(policy: str, method: str, args: argparse.Namespace) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    step, *_ = setup(policy, method, args, cotrain_modes(load_cfg(policy), args)[0])
+    step, *_ = setup(policy, method, args, cotrain_modes(load_cfg(policy, args), args)[0])
     if torch.cuda.is_available() and args.device != "cpu":
         torch.cuda.reset_peak_memory_stats()
     for k in range(2):
@@ -194,7 +194,7 @@ def memory_worker(policy: str, method: str, args: argparse.Namespace) -> dict:
     return {"policy": policy, "method": method, "peak_mem_mb": peak / 2**20}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
@@ -209,8 +209,11 @@ def main() -> int:
     parser.add_argument("--clock", default="auto", choices=["auto", "cpu", "wall"],
                         help="step timer: auto = CPU time of the process on a CPU (robust to other jobs on a shared "
                              "machine; use one thread), wall time on a GPU")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="override a field of both policies' configs (repeatable), e.g. "
+                             "--set backbone.vlm.hidden_size=256")
     parser.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.worker:
         kind, *rest = args.worker
         print(json.dumps(speed_worker(rest[0], args) if kind == "speed" else memory_worker(rest[0], rest[1], args)))
@@ -218,7 +221,8 @@ def main() -> int:
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     common = ["--steps", str(args.steps), "--warmup", str(args.warmup), "--batch-size", str(args.batch_size),
               "--threads", str(args.threads), "--device", args.device, "--clock", args.clock,
-              "--cotrain", args.cotrain] + (["--store", args.store] if args.store else [])
+              "--cotrain", args.cotrain] + (["--store", args.store] if args.store else []) \
+        + [f"--set={o}" for o in args.set]
 
     def run(*worker: str):
         out = subprocess.run([sys.executable, __file__, "--worker", *worker, *common], env=env, capture_output=True,
