@@ -6,6 +6,8 @@ a cached training-house bank, and prints the accuracy on the held-out (val_unsee
 next to the majority answer. Nothing is written; one torch thread.
 
     python scripts/grounding_curve.py --types exist --steps 1000 backbone.vlm.init_std=0.1
+    python scripts/grounding_curve.py --types exist,where,direction,near,closer,turn,doorway \
+        --steps 750 --align-steps 300      # stage-1 alignment first
 """
 
 from __future__ import annotations
@@ -46,6 +48,46 @@ class PerTypeAnswerHead(AnswerHead):
         return logits.masked_fill(~self.valid[qtypes], torch.finfo(logits.dtype).min)
 
 
+# the tower's semantic classes (finevln.envs.miniworld.views.SEMANTIC_CLASSES) as the instructions name them
+CLASS_NAMES = ("floor", "wall", "ceiling", "box", "ball", "barrel", "traffic cone", "rubber duck", "first-aid kit",
+               "office chair", "desk", "plant")
+
+
+def align_projector(vlm, tower, bank: GroundingBank, steps: int, gen: torch.Generator, tau: float = 0.1) -> None:
+    """A LLaVA-style stage-1 alignment before the questions: the projector (patch features -> H)
+    and the text projection (frozen MiniLM word embeddings -> H) learn, with a class-weighted
+    cross-entropy over cosines / tau, to put each patch token next to the projected name of the
+    semantic class the frozen tower predicts for it (the tower's own head: 95% held-out patch
+    accuracy). Category names only: the classes carry no colour."""
+    from finevln.encoders.text import load_tokenizer
+
+    if getattr(vlm, "text_proj", None) is None or not hasattr(vlm, "word_embeddings"):
+        raise SystemExit("--align-steps needs backbone.vlm.text_embedding=minilm_frozen")
+    tok = load_tokenizer()
+    names = [torch.tensor(tok(n, add_special_tokens=False)["input_ids"]) for n in CLASS_NAMES]
+    feats = bank.features
+    with torch.no_grad():
+        labels = torch.cat([tower.heads(feats[i:i + 256].float())[0].argmax(-1) for i in range(0, len(feats), 256)])
+    freq = torch.bincount(labels.flatten(), minlength=len(CLASS_NAMES)).float()
+    weight = (freq.sum() / freq.clamp(min=1)).sqrt()
+    weight = weight / weight.mean()
+    params = list(vlm.projector.parameters()) + list(vlm.text_proj.parameters())
+    opt = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.01)
+    for step in range(1, steps + 1):
+        idx = torch.randint(len(feats), (32,), generator=gen)
+        patches = torch.nn.functional.normalize(vlm.projector(feats[idx].float()), dim=-1)
+        text = torch.stack([vlm.text_proj(vlm.word_embeddings[ids]).mean(0) for ids in names])
+        logits = patches @ torch.nn.functional.normalize(text, dim=-1).T / tau
+        loss = torch.nn.functional.cross_entropy(logits.flatten(0, 1), labels[idx].flatten(), weight=weight)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 100 == 0 or step == steps:
+            hit = logits.argmax(-1) == labels[idx]
+            print(f"align {step}  loss {loss.item():.3f}  patch accuracy {hit.float().mean():.3f}  "
+                  f"object patches {hit[labels[idx] >= 3].float().mean():.3f}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("overrides", nargs="*", help="config overrides, e.g. backbone.vlm.init_std=0.1")
@@ -62,6 +104,8 @@ def main() -> None:
     ap.add_argument("--train-accuracy", action="store_true", help="also print the accuracy on 2000 training questions")
     ap.add_argument("--per-type-answers", action="store_true",
                     help="one answer layer per question type instead of one shared over the answer words")
+    ap.add_argument("--align-steps", type=int, default=0,
+                    help="first align patch tokens with their class names for this many steps (align_projector)")
     ap.add_argument("--train-bank", help="a cached bank directory (default: the config's training-house bank)")
     ap.add_argument("--held-out-bank", help="default: the config's val_unseen-house bank")
     args = ap.parse_args()
@@ -82,11 +126,13 @@ def main() -> None:
     train = subset(bank(args.train_bank, "train"), types)
     held = subset(bank(args.held_out_bank, "val_unseen"), types)
     first = subset(train, [QUESTION_TYPES.index(t) for t in args.first_types.split(",")]) if args.first_types else train
+    gen = torch.Generator().manual_seed(args.seed)
+    if args.align_steps:
+        align_projector(vlm, tower, train, args.align_steps, gen)  # all of its views (subset keeps the features)
     head = PerTypeAnswerHead(vlm.hidden_size) if args.per_type_answers else AnswerHead(vlm.hidden_size)
     params = [p for p in list(vlm.parameters()) + list(head.parameters()) if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.95), weight_decay=0.01)
     history = cfg.backbone.vlm.history_frames
-    gen = torch.Generator().manual_seed(args.seed)
     started, losses = time.time(), []
     for step in range(1, args.steps + 1):
         for g in opt.param_groups:
