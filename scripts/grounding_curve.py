@@ -19,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from finevln.datasets.scenes import CATEGORIES
+from finevln.envs.miniworld.views import SEMANTIC_CLASSES
 from finevln.grounding.bank import GroundingBank, load_bank
 from finevln.grounding.model import AnswerHead, evaluate_qa, qa_step
 from finevln.grounding.pretrain import _build_vlm, _tower, ensure_bank
@@ -48,9 +50,10 @@ class PerTypeAnswerHead(AnswerHead):
         return logits.masked_fill(~self.valid[qtypes], torch.finfo(logits.dtype).min)
 
 
-# the tower's semantic classes (finevln.envs.miniworld.views.SEMANTIC_CLASSES) as the instructions name them
-CLASS_NAMES = ("floor", "wall", "ceiling", "box", "ball", "barrel", "traffic cone", "rubber duck", "first-aid kit",
-               "office chair", "desk", "plant")
+# the tower's semantic classes (SEMANTIC_CLASSES: floor, wall, ceiling, then one per entity category)
+# named as the instructions name them ("traffic cone" for cone; a colour-free "box" for "{color} box")
+LAYOUT_CLASSES = SEMANTIC_CLASSES[: len(SEMANTIC_CLASSES) - len(CATEGORIES)]
+CLASS_NAMES = LAYOUT_CLASSES + tuple(spec["name"].replace("{color} ", "") for spec in CATEGORIES.values())
 
 
 def align_projector(vlm, tower, bank: GroundingBank, steps: int, gen: torch.Generator, tau: float = 0.1) -> None:
@@ -85,7 +88,7 @@ def align_projector(vlm, tower, bank: GroundingBank, steps: int, gen: torch.Gene
         if step % 100 == 0 or step == steps:
             hit = logits.argmax(-1) == labels[idx]
             print(f"align {step}  loss {loss.item():.3f}  patch accuracy {hit.float().mean():.3f}  "
-                  f"object patches {hit[labels[idx] >= 3].float().mean():.3f}", flush=True)
+                  f"object patches {hit[labels[idx] >= len(LAYOUT_CLASSES)].float().mean():.3f}", flush=True)
 
 
 def main() -> None:
