@@ -18,7 +18,13 @@ Prints Markdown, then one JSON line:
    instruction with its landmark parse, the current view, or the frame history): accuracy, the
    expert action's NLL, and the share of frames whose greedy action does not change. A policy
    whose actions survive a swapped instruction does not read it.
-6. with ``--probe``: a linear probe of grounding on the policy's head-query state (the
+6. with ``--pairs`` (a data root made with ``finevln generate ... shared_start=N``): the
+   training episodes that share a start position and heading, at the step where their expert
+   actions first differ. Up to there the members took the same actions from the same pose, so
+   their view and history are the same and only the instruction can tell them apart; reported:
+   how many groups part, at which step on average, the policy's accuracy on those frames, and
+   the share of groups in which its greedy actions there differ at all.
+7. with ``--probe``: a linear probe of grounding on the policy's head-query state (the
    grounding questions of ``finevln.grounding``; fitted on training-house questions, scored on
    val_unseen-house views), per question type next to the majority answer.
 """
@@ -107,6 +113,58 @@ def input_reliance(policy, dataset, samples: int, batch: int = 64) -> dict[str, 
             for name, v in sums.items()}
 
 
+def shared_start_groups(dataset, data_root: Path) -> list[list[int]]:
+    """Dataset indices of the first frames of training episodes that start at the same position
+    and heading (``shared_start`` groups), one list per group of two or more."""
+    import numpy as np
+
+    from finevln.datasets.reader import open_dataset
+
+    starts = {e.episode_id: (e.scene_id, tuple(np.round(e.start_position, 3)), round(float(e.start_yaw), 3))
+              for e in open_dataset(data_root, "train").episodes}
+    prepared = getattr(dataset, "prepared", dataset)  # a StoreDataset wraps the PreparedDataset
+    first = {prepared.entries[int(ep)]["episode_id"]: i
+             for i, (ep, t) in enumerate(zip(prepared._ep, prepared._t)) if t == 0}
+    groups: dict[tuple, list[int]] = {}
+    for eid, i in first.items():
+        groups.setdefault(starts[eid], []).append(i)
+    return [g for g in groups.values() if len(g) > 1]
+
+
+def pair_divergence_frames(policy, dataset, groups: list[list[int]]) -> dict[str, float]:
+    """Where the expert actions of a shared-start group first differ: after the same actions
+    from the same pose the members have the same view and history, so only the instruction can
+    tell them apart. The policy's accuracy on those frames, and the share of groups in which its
+    greedy actions there differ (it tells the instructions apart at all)."""
+    import torch
+
+    from finevln.train.loop import collate_of
+
+    prepared = getattr(dataset, "prepared", dataset)
+    frames = told = correct = diverged = 0
+    steps: list[int] = []
+    with torch.no_grad():
+        for g in groups:
+            n = min(int(prepared.entries[int(prepared._ep[i])]["num_frames"]) for i in g)
+            for t in range(n):
+                b = collate_of(dataset)([dataset[i + t] for i in g])
+                expert = b.action.view(len(g), -1)[:, 0]
+                if len(set(expert.tolist())) > 1:
+                    break
+            else:
+                continue  # one member's route is a prefix of the other's
+            pred = policy.act(b).view(len(g), -1)[:, 0]
+            diverged += 1
+            steps.append(t)
+            frames += len(g)
+            correct += int((pred == expert).sum())
+            told += int(len(set(pred.tolist())) > 1)
+    return {"groups": len(groups), "groups_diverging": diverged,
+            "mean_divergence_step": sum(steps) / len(steps) if steps else float("nan"),
+            "accuracy": correct / frames if frames else float("nan"),
+            "groups_policy_differs": told / diverged if diverged else float("nan")}
+
+
 def stop_at_start_ne(data_root: Path, split: str) -> dict[str, float]:
     """NE of an agent that calls STOP at once: the start-goal distance of every episode."""
     from finevln.datasets.reader import open_dataset
@@ -120,6 +178,8 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=1500, help="frames per split for the confusion matrix")
     ap.add_argument("--eval-dir", help="closed-loop results (default: RUN/eval_val_unseen)")
     ap.add_argument("--floor-split", default="val_unseen", help="split of the closed-loop results (for the stop-at-start NE)")
+    ap.add_argument("--pairs", action="store_true",
+                    help="also score the first frames of shared-start training episodes (shared_start=N data)")
     ap.add_argument("--probe", action="store_true", help="also fit the linear grounding probe on the query state")
     args = ap.parse_args()
 
@@ -173,6 +233,16 @@ def main() -> int:
         print(f"| {name} | {100 * v['accuracy']:.1f}% | {v['nll']:.3f} | {100 * v['agreement']:.1f}% |")
     print()
     out["input_reliance"] = rel
+    if args.pairs:
+        groups = shared_start_groups(train_set, Path(cfg.data.root))
+        if not groups:
+            raise SystemExit(f"{cfg.data.root}: no training episodes share a start (was it generated with shared_start=N?)")
+        pf = pair_divergence_frames(policy, train_set, groups)
+        print(f"## shared-start divergence frames (train, {pf['groups']} groups; the expert's actions part in "
+              f"{pf['groups_diverging']}, at step {pf['mean_divergence_step']:.1f} on average)\n")
+        print(f"accuracy on the frames where they part {100 * pf['accuracy']:.1f}%; the policy's actions there differ within "
+              f"{100 * pf['groups_policy_differs']:.1f}% of those groups\n")
+        out["shared_start_divergence"] = pf
     eval_dir = Path(args.eval_dir) if args.eval_dir else Path(args.run) / "eval_val_unseen"
     rows = load_results(eval_dir) if eval_dir.is_dir() else []
     if rows:

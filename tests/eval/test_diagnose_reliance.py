@@ -54,3 +54,57 @@ def test_swapping_the_read_input_changes_actions_and_the_ignored_one_does_not():
     assert reads["instruction swapped"]["agreement"] < 1.0  # the instruction changes across the episodes
     for v in looks.values():
         assert 0.0 <= v["accuracy"] <= 1.0 and v["nll"] > 0
+
+
+class _Pairs:
+    """Two shared-start pairs: member 1 has member 0's views, history and expert actions up to
+    step 3, where its action differs; its instruction differs throughout."""
+
+    def __init__(self):
+        import numpy as np
+
+        self.base = SyntheticDataset(SyntheticDataConfig(num_episodes=4, episode_length=8), num_slots=2,
+                                     history_frames=2, chunk=1)
+        n = [len(self.base.episodes[e - e % 2]["actions"]) for e in range(4)]
+        self.entries = [{"episode_id": f"ep{e}", "num_frames": k} for e, k in enumerate(n)]
+        self._ep = np.repeat(np.arange(4), n)
+        self._t = np.concatenate([np.arange(k) for k in n])
+        self.first = [int(v) for v in np.cumsum([0, *n])[:4]]
+        self.base_first = [i for i, (e, t) in enumerate(self.base.index) if t == 0]
+
+    def __len__(self):
+        return len(self._ep)
+
+    def __getitem__(self, i):
+        e, t = int(self._ep[i]), int(self._t[i])
+        s = dict(self.base[self.base_first[e - e % 2] + t])  # the pair's first member's frame
+        if e % 2:
+            s["instruction_ids"] = s["instruction_ids"] + 1
+            if t == 3:
+                s["action"] = torch.tensor(int(s["action"]) % 3 + 1)  # differs from the partner's
+        return s
+
+
+class _Acts:
+    """A policy whose greedy action is a function of one batch field."""
+
+    def __init__(self, reads_instruction: bool):
+        self.reads_instruction = reads_instruction
+
+    def act(self, batch):
+        if self.reads_instruction:
+            return (batch.instruction_ids[:, 0] % 3 + 1)[:, None]
+        return (1 + (batch.current_features.flatten(1).sum(1) > 0).long())[:, None]
+
+
+def test_pair_divergence_frames_separate_a_policy_that_reads_the_instruction():
+    mod = _script()
+    data = _Pairs()
+    groups = [data.first[0:2], data.first[2:4]]
+    reads = mod.pair_divergence_frames(_Acts(True), data, groups)
+    assert reads["groups"] == 2 and reads["groups_diverging"] == 2
+    assert reads["mean_divergence_step"] == 3.0  # the first step where the expert actions differ
+    assert reads["groups_policy_differs"] == 1.0
+    looks = mod.pair_divergence_frames(_Acts(False), data, groups)
+    assert looks["groups_policy_differs"] == 0.0  # same view and history: the same action
+    assert looks["accuracy"] <= 0.5  # at most one member of each pair can be right
