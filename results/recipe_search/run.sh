@@ -24,7 +24,7 @@ run() {  # name, overrides...
   fi
   if [ ! -f $OUT/${name}_diagnose.md ]; then
     .venv/bin/python scripts/diagnose_policy.py $OUT/$name --samples 1000 --eval-dir $OUT/${name}_eval_val_seen \
-        --floor-split val_seen --probe > $OUT/${name}_diagnose.md.tmp && mv $OUT/${name}_diagnose.md.tmp $OUT/${name}_diagnose.md
+        --floor-split val_seen --probe ${PAIRS:-} > $OUT/${name}_diagnose.md.tmp && mv $OUT/${name}_diagnose.md.tmp $OUT/${name}_diagnose.md
   fi
 }
 stage=${STAGE:-all}
@@ -48,4 +48,17 @@ if [ $stage = all ] || [ $stage = init_std ]; then
   # "What held exist / where back"): its own pretraining (a new cache key), then the same
   # one-epoch recipe as pre_co_D100
   run pre_co_i10_D100 data.budget=D100 $PRE $CO backbone.vlm.init_std=0.1
+fi
+if [ $stage = shared_start ]; then
+  # counterfactual instruction pairs (docs/benchmark.md, "Counterfactual instructions"): the same
+  # houses with the training episodes in pairs that share start position and heading and go to
+  # different goals, so that from a pair's first view only the instruction says where to go.
+  # val_seen / val_unseen are byte-identical to data/embedded's; the houses (so the vision tower,
+  # the grounding bank and the pretrained VLM, which are keyed by the houses) are shared with it:
+  #   python -c "from finevln.pipeline import ensure_pipeline; ensure_pipeline('data/shared2', generate_overrides=['shared_start=2'], workers=1)"
+  #   (after generating, cp -al data/embedded/{vision_tower,grounding_bank,pretrained_vlm} data/shared2/ to reuse them)
+  # --pairs: the policy on the training frames where a pair's expert actions part (same view
+  # and history, so only the instruction decides); FINE on the same data for comparison
+  DATA=${SHARED_DATA:-data/shared2} PAIRS=--pairs run pre_co_ss2_D100 data.budget=D100 $PRE $CO
+  DATA=${SHARED_DATA:-data/shared2} PAIRS=--pairs run pre_co_ss2_fine_D100 data.budget=D100 $PRE $CO fine.enabled=true
 fi
