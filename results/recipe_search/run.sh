@@ -52,7 +52,7 @@ fi
 if [ $stage = shared_start ]; then
   # counterfactual instruction pairs (docs/benchmark.md, "Counterfactual instructions"): the same
   # houses with the training episodes in pairs that share start position and heading and go to
-  # different goals, so that from a pair's first view only the instruction says where to go.
+  # different goals, so that where their expert actions part only the instruction says where to go.
   # val_seen / val_unseen are byte-identical to data/embedded's; the houses (so the vision tower,
   # the grounding bank and the pretrained VLM, which are keyed by the houses) are shared with it:
   #   python -c "from finevln.pipeline import ensure_pipeline; ensure_pipeline('data/shared2', generate_overrides=['shared_start=2'], workers=1)"
