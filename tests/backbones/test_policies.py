@@ -326,3 +326,42 @@ def test_default_vlm_fields_leave_run_keys_and_pretrained_identity_as_they_were(
     cfg = ExperimentConfig()
     other = from_dict(ExperimentConfig, {"backbone": {"vlm": {"init_std": 0.1}}})
     assert run_key(cfg) != run_key(other)
+
+
+def test_minilm_language_model_is_the_pretrained_encoder_and_trains_under_the_vlm_mask(dims):
+    """``backbone.vlm.lm: minilm``: the bundled all-MiniLM-L6-v2 layers as the VLM's LM. On text
+    alone under a full mask it is exactly MiniLM's encoder (the words enter as its own input
+    embeddings: text_proj starts as the identity); in the policy it runs under the causal
+    context mask and takes gradients; a shape MiniLM does not have is refused."""
+    from transformers import BertModel
+
+    from finevln.backbones.embedded.vlm import _minilm_word_embeddings, build_language_model
+    from finevln.encoders.text import default_model_path
+
+    cfg = VLMConfig(lm="minilm", hidden_size=384, num_heads=12, num_layers=2, max_positions=512)
+    lm = build_language_model(cfg).eval()
+    ids = torch.tensor([[101, 3328, 2627, 1996, 2417, 3482, 102]])
+    bert = BertModel.from_pretrained(str(default_model_path()), local_files_only=True, num_hidden_layers=2).eval()
+    with torch.no_grad():
+        ref = bert(input_ids=ids).last_hidden_state
+        out = lm(inputs_embeds=_minilm_word_embeddings()[ids], attention_mask=torch.zeros(1, 1, 7, 7),
+                 position_ids=torch.arange(7)[None]).last_hidden_state
+    assert torch.allclose(ref, out, atol=1e-4)
+
+    torch.manual_seed(0)
+    bcfg = tiny_backbone("discrete", lm="minilm", hidden_size=384, num_heads=12, num_layers=1, max_positions=512,
+                         text_embedding="minilm_frozen", vocab_size=30522)
+    backbone = build_backbone(bcfg, dims.feature_dim, dims.grid_hw)
+    assert torch.equal(backbone.vlm.text_proj.weight, torch.eye(384))
+    batch = random_nav_batch(dims, 2, with_fine=False)
+    ctx = backbone.encode_context(batch)
+    h_t = backbone.query_states(backbone.run_lm(ctx.inputs_embeds, ctx.mask4d, ctx.position_ids), ctx)
+    loss, _ = backbone.action_loss(h_t, None, batch)
+    loss.backward()
+    assert backbone.vlm.lm.layers[0].attention.self.query.weight.grad.abs().sum() > 0
+    assert backbone.vlm.projector[0].weight.grad.abs().sum() > 0
+    for bad, field in ((dict(hidden_size=256, num_heads=4), "backbone.vlm.lm"),
+                       (dict(hidden_size=384, num_heads=12, num_layers=7, max_positions=512), "backbone.vlm.num_layers"),
+                       (dict(hidden_size=384, num_heads=12, max_positions=1024), "backbone.vlm.max_positions")):
+        with pytest.raises(ConfigError, match=field):
+            VLMConfig(lm="minilm", **bad)

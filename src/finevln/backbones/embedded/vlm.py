@@ -79,9 +79,47 @@ def _instruction_encoder() -> FrozenInstructionEncoder:
     return FrozenInstructionEncoder()
 
 
+class MiniLMLanguageModel(nn.Module):
+    """``backbone.vlm.lm: minilm``: the first ``num_layers`` layers of the pretrained
+    all-MiniLM-L6-v2 encoder (a BERT; the wheel's own weights, loaded offline) as the VLM's
+    language model, so that the LM starts out reading words as the paper's pretrained VLM does.
+
+    It runs over ``inputs_embeds`` like the decoders: its absolute position embeddings, the
+    token-type-0 embedding and the embedding LayerNorm are added as in ``BertEmbeddings``, then
+    the layers under the VLM's own additive 4-D mask (causal context + FINE isolation), so the
+    mask semantics are those of the other LMs. Dropout is 0, as for the decoders."""
+
+    def __init__(self, cfg: VLMConfig) -> None:
+        super().__init__()
+        from transformers import BertModel
+
+        from finevln.encoders.text import default_model_path
+
+        bert = BertModel.from_pretrained(str(default_model_path()), local_files_only=True,
+                                         attn_implementation=cfg.attn_implementation,
+                                         hidden_dropout_prob=0.0, attention_probs_dropout_prob=0.0)
+        self.position_embeddings = bert.embeddings.position_embeddings
+        self.token_type = nn.Parameter(bert.embeddings.token_type_embeddings.weight[0].detach().clone())
+        self.norm = bert.embeddings.LayerNorm
+        self.layers = nn.ModuleList(list(bert.encoder.layer)[: cfg.num_layers])
+
+    def forward(self, inputs_embeds: torch.Tensor, attention_mask: torch.Tensor,
+                position_ids: torch.Tensor):
+        from transformers.modeling_outputs import BaseModelOutput
+
+        h = self.norm(inputs_embeds + self.position_embeddings(position_ids) + self.token_type)
+        for layer in self.layers:
+            out = layer(h, attention_mask=attention_mask)
+            h = out[0] if isinstance(out, tuple) else out
+        return BaseModelOutput(last_hidden_state=h)
+
+
 def build_language_model(cfg: VLMConfig) -> nn.Module:
     """A randomly initialised transformers ``LlamaModel`` or ``Qwen2Model`` (decoder stack only;
-    its token embedding table is unused because the context arrives as ``inputs_embeds``)."""
+    its token embedding table is unused because the context arrives as ``inputs_embeds``), or
+    the pretrained MiniLM layers (``lm: minilm``, ``MiniLMLanguageModel``)."""
+    if cfg.lm == "minilm":
+        return MiniLMLanguageModel(cfg)
     common = dict(
         vocab_size=1,  # unused embedding table, kept minimal
         hidden_size=cfg.hidden_size,
@@ -136,6 +174,10 @@ class SmallVLM(nn.Module):
             # Not persistent: the frozen table comes from the installed MiniLM, not the checkpoint.
             self.register_buffer("word_embeddings", table, persistent=False)
             self.text_proj = nn.Linear(table.shape[1], h)
+            if cfg.lm == "minilm":  # the words enter the pretrained LM as its own input embeddings
+                with torch.no_grad():
+                    self.text_proj.weight.copy_(torch.eye(h))
+                    self.text_proj.bias.zero_()
         elif cfg.text_embedding == "minilm_contextual":
             self._instruction_encoder = [_instruction_encoder()]  # in a list: kept out of the module tree
             self.text_proj = nn.Linear(self._instruction_encoder[0].dim, h)
