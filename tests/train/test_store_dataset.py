@@ -162,3 +162,13 @@ def test_trainer_store_dataset_reads_it(store):
     assert batch.fine is not None and batch.history_features.shape[1] == 3
     assert ds.dims.num_slots == 2 and int(ds.action_counts().sum()) == len(ds)
     assert ds.landmark_parser == "gt"  # read from the store's manifest
+
+
+def test_steps_to_go_counts_down_to_each_episodes_last_frame(store):
+    out, _ = store
+    ds = PreparedDataset(out, "train", num_slots=2)
+    lengths = [e["num_frames"] for e in ds.entries]
+    expected = [n - 1 - t for n in lengths for t in range(n)]
+    assert [ds.steps_to_go(i) for i in range(len(ds))] == expected
+    stops = [i for i in range(len(ds)) if float(ds[i]["stop"]) == 1.0]
+    assert stops and all(ds.steps_to_go(i) == 0 for i in stops)  # the expert's STOP is the last frame

@@ -121,6 +121,10 @@ class PreparedDataset(Dataset):
     def __len__(self) -> int:
         return len(self._ep)
 
+    def steps_to_go(self, index: int) -> int:
+        """Frames between sample ``index`` and its episode's last frame (0 at the last)."""
+        return int(self.entries[int(self._ep[index])]["num_frames"]) - 1 - int(self._t[index])
+
     @property
     def episode_ids(self) -> list[str]:
         return [e["episode_id"] for e in self.entries]

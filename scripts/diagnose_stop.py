@@ -1,0 +1,117 @@
+"""Does a trained continuous-trajectory policy know when to stop? Teacher-forced stop
+probabilities on evenly spread frames of the run's training and validation splits.
+
+    python scripts/diagnose_stop.py runs/reproduce/fe1895ee75c0b64e [--samples 3000]
+
+The continuous head (InternVLA-N1 DualVLN class) has a stop logit trained with a BCE whose
+positives are the expert's STOP frames only (one per episode, ~2.4% of frames) and a positive
+weight ``backbone.continuous.stop_pos_weight``; at test time it stops above
+``stop_threshold``. This prints, per split: p(stop) at the expert's STOP frames and at the other
+frames (mean and quantiles), the share of each above the threshold, the AUROC of p(stop) for
+"the expert stops here", and p(stop) over the last steps before the expert's STOP. A stop head
+whose STOP-frame probabilities sit below the threshold never stops in closed loop however well
+it ranks the frames. Prints Markdown, then one JSON line. Nothing is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def stop_probabilities(policy, dataset, samples: int, batch: int = 64):
+    """(p(stop), expert stops, steps before the episode's last frame) on evenly spread frames."""
+    import torch
+
+    from finevln.train.loop import collate_of
+
+    n = min(len(dataset), samples)
+    idx = torch.linspace(0, len(dataset) - 1, n).long().tolist()
+    probs, stops, to_go = [], [], []
+    with torch.no_grad():
+        for k in range(0, n, batch):
+            items = [dataset[i] for i in idx[k : k + batch]]
+            b = collate_of(dataset)(items)
+            h_t, fine_tokens = policy.encode(b)
+            cond = policy.backbone.condition(h_t, fine_tokens)
+            probs.append(torch.sigmoid(policy.backbone.head.stop_logit(cond).float()))
+            stops.append(b.stop.bool())
+            to_go += [getattr(dataset, "prepared", dataset).steps_to_go(i) for i in idx[k : k + batch]]
+    return torch.cat(probs), torch.cat(stops), torch.tensor(to_go)
+
+
+def auroc(scores, labels) -> float:
+    """Probability that a random positive outscores a random negative (ties count half)."""
+    import torch
+
+    pos, neg = scores[labels], scores[~labels]
+    if not len(pos) or not len(neg):
+        return float("nan")
+    greater = (pos[:, None] > neg[None, :]).float().mean()
+    ties = (pos[:, None] == neg[None, :]).float().mean()
+    return float(greater + 0.5 * ties)
+
+
+def summarise(p, stop, to_go, threshold: float) -> dict:
+    import torch
+
+    def q(x):
+        return {f"q{int(100 * v)}": float(torch.quantile(x, v)) for v in (0.1, 0.5, 0.9)} if len(x) else {}
+
+    near = {str(k): float(p[to_go == k].mean()) for k in range(0, 6) if (to_go == k).any()}
+    return {"frames": int(len(p)), "stop_frames": int(stop.sum()),
+            "p_stop_at_stop": {"mean": float(p[stop].mean()) if stop.any() else float("nan"), **q(p[stop])},
+            "p_stop_elsewhere": {"mean": float(p[~stop].mean()), **q(p[~stop])},
+            "above_threshold_at_stop": float((p[stop] > threshold).float().mean()) if stop.any() else float("nan"),
+            "above_threshold_elsewhere": float((p[~stop] > threshold).float().mean()),
+            "auroc": auroc(p, stop), "p_stop_by_steps_to_go": near}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", help="run directory (continuous policy) or checkpoint directory")
+    ap.add_argument("--samples", type=int, default=3000, help="frames per split")
+    args = ap.parse_args()
+
+    import torch
+
+    from finevln.core.config import from_dict
+    from finevln.train.checkpoint import load_model_weights, resolve_checkpoint
+    from finevln.train.config import ExperimentConfig
+    from finevln.train.datasets import build_datasets
+    from finevln.train.loop import make_policy
+
+    torch.set_num_threads(1)
+    ckpt = resolve_checkpoint(args.run)
+    cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
+    if cfg.backbone.name != "continuous":
+        raise SystemExit(f"{ckpt}: backbone {cfg.backbone.name!r}; this diagnosis is for the continuous policy")
+    train_set, val_set = build_datasets(cfg)
+    policy = make_policy(cfg, train_set.dims)
+    load_model_weights(policy, ckpt)
+    policy.eval()
+    head = cfg.backbone.continuous
+    out: dict = {"run": str(args.run), "stop_threshold": head.stop_threshold, "stop_pos_weight": head.stop_pos_weight}
+    print(f"# stop head of {args.run} (threshold {head.stop_threshold}, pos_weight {head.stop_pos_weight})\n")
+    print("| split | frames | STOP frames | p(stop) at STOP: mean / median | elsewhere: mean / q90 | "
+          "> threshold at STOP | > threshold elsewhere | AUROC |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, ds in (("train", train_set), ("val", val_set)):
+        if ds is None:
+            continue
+        s = summarise(*stop_probabilities(policy, ds, args.samples), head.stop_threshold)
+        out[name] = s
+        a, e = s["p_stop_at_stop"], s["p_stop_elsewhere"]
+        print(f"| {name} | {s['frames']} | {s['stop_frames']} | {a['mean']:.3f} / {a.get('q50', float('nan')):.3f} | "
+              f"{e['mean']:.3f} / {e['q90']:.3f} | {100 * s['above_threshold_at_stop']:.1f}% | "
+              f"{100 * s['above_threshold_elsewhere']:.1f}% | {s['auroc']:.3f} |")
+    for name in ("train", "val"):
+        if name in out:
+            near = ", ".join(f"{k}: {v:.3f}" for k, v in out[name]["p_stop_by_steps_to_go"].items())
+            print(f"\n{name}: mean p(stop) by steps before the expert's STOP: {near}")
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
