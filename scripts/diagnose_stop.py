@@ -32,9 +32,7 @@ def stop_probabilities(policy, dataset, samples: int, batch: int = 64):
         for k in range(0, n, batch):
             items = [dataset[i] for i in idx[k : k + batch]]
             b = collate_of(dataset)(items)
-            h_t, fine_tokens = policy.encode(b)
-            cond = policy.backbone.condition(h_t, fine_tokens)
-            probs.append(torch.sigmoid(policy.backbone.head.stop_logit(cond).float()))
+            probs.append(policy.act(b)[1].float())  # the (trajectory, p(stop)) the agent acts on
             stops.append(b.stop.bool())
             to_go += [getattr(dataset, "prepared", dataset).steps_to_go(i) for i in idx[k : k + batch]]
     return torch.cat(probs), torch.cat(stops), torch.tensor(to_go)
@@ -44,12 +42,19 @@ def auroc(scores, labels) -> float:
     """Probability that a random positive outscores a random negative (ties count half)."""
     import torch
 
-    pos, neg = scores[labels], scores[~labels]
-    if not len(pos) or not len(neg):
+    n_pos, n_neg = int(labels.sum()), int((~labels).sum())
+    if not n_pos or not n_neg:
         return float("nan")
-    greater = (pos[:, None] > neg[None, :]).float().mean()
-    ties = (pos[:, None] == neg[None, :]).float().mean()
-    return float(greater + 0.5 * ties)
+    # Mann-Whitney U from mid-ranks (ties share their mean rank): no P x N matrix
+    s = scores.double()
+    order = torch.argsort(s)
+    ranks = torch.empty_like(s)
+    ranks[order] = torch.arange(1, len(s) + 1, dtype=torch.float64)
+    uniq, inverse = torch.unique(s, return_inverse=True)
+    mid = torch.zeros(len(uniq), dtype=torch.float64).index_add_(0, inverse, ranks)
+    mid /= torch.bincount(inverse, minlength=len(uniq)).double()
+    u = float(mid[inverse][labels].sum()) - n_pos * (n_pos + 1) / 2
+    return u / (n_pos * n_neg)
 
 
 def summarise(p, stop, to_go, threshold: float) -> dict:
@@ -75,6 +80,7 @@ def main() -> int:
 
     import torch
 
+    from finevln.backbones.continuous.modeling import ContinuousPolicy
     from finevln.core.config import from_dict
     from finevln.train.checkpoint import load_model_weights, resolve_checkpoint
     from finevln.train.config import ExperimentConfig
@@ -84,10 +90,12 @@ def main() -> int:
     torch.set_num_threads(1)
     ckpt = resolve_checkpoint(args.run)
     cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
-    if cfg.backbone.name != "continuous":
-        raise SystemExit(f"{ckpt}: backbone {cfg.backbone.name!r}; this diagnosis is for the continuous policy")
+    if cfg.data.source != "store":
+        raise SystemExit(f"{ckpt}: data.source={cfg.data.source!r}; this diagnosis reads a prepared store (data.source=store)")
     train_set, val_set = build_datasets(cfg)
     policy = make_policy(cfg, train_set.dims)
+    if not isinstance(policy.backbone, ContinuousPolicy):
+        raise SystemExit(f"{ckpt}: backbone {cfg.backbone.name!r}; this diagnosis is for a continuous-trajectory policy")
     load_model_weights(policy, ckpt)
     policy.eval()
     head = cfg.backbone.continuous

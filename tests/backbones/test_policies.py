@@ -347,6 +347,24 @@ def test_minilm_language_model_is_the_pretrained_encoder_and_trains_under_the_vl
         out = lm(inputs_embeds=_minilm_word_embeddings()[ids], attention_mask=torch.zeros(1, 1, 7, 7),
                  position_ids=torch.arange(7)[None]).last_hidden_state
     assert torch.allclose(ref, out, atol=1e-4)
+    # the VLM's mask is applied (a layer that dropped it would attend both ways), the same with
+    # either attention implementation
+    torch.manual_seed(0)
+    x = torch.randn(2, 6, 384)
+    mask = causal_context_mask(torch.ones(2, 6, dtype=torch.bool))
+    pos = torch.arange(6)[None]
+    outs = []
+    for impl in ("eager", "sdpa"):
+        m = build_language_model(VLMConfig(lm="minilm", hidden_size=384, num_heads=12, num_layers=2,
+                                           max_positions=512, attn_implementation=impl)).eval()
+        with torch.no_grad():
+            a = m(inputs_embeds=x, attention_mask=mask, position_ids=pos).last_hidden_state
+            y = x.clone()
+            y[:, -1] += torch.randn(2, 384)  # not a constant: the embedding LayerNorm would remove it
+            b = m(inputs_embeds=y, attention_mask=mask, position_ids=pos).last_hidden_state
+        assert torch.allclose(a[:, :-1], b[:, :-1], atol=1e-5) and not torch.allclose(a[:, -1], b[:, -1], atol=1e-3)
+        outs.append(a)
+    assert torch.allclose(outs[0], outs[1], atol=1e-4)
 
     torch.manual_seed(0)
     bcfg = tiny_backbone("discrete", lm="minilm", hidden_size=384, num_heads=12, num_layers=1, max_positions=512,
@@ -362,6 +380,7 @@ def test_minilm_language_model_is_the_pretrained_encoder_and_trains_under_the_vl
     assert backbone.vlm.projector[0].weight.grad.abs().sum() > 0
     for bad, field in ((dict(hidden_size=256, num_heads=4), "backbone.vlm.lm"),
                        (dict(hidden_size=384, num_heads=12, num_layers=7, max_positions=512), "backbone.vlm.num_layers"),
-                       (dict(hidden_size=384, num_heads=12, max_positions=1024), "backbone.vlm.max_positions")):
+                       (dict(hidden_size=384, num_heads=12, max_positions=1024), "backbone.vlm.max_positions"),
+                       (dict(hidden_size=384, num_heads=12, max_positions=512, init_std=0.1), "backbone.vlm.init_std")):
         with pytest.raises(ConfigError, match=field):
             VLMConfig(lm="minilm", **bad)

@@ -38,3 +38,42 @@ def test_summary_separates_ranking_from_crossing_the_threshold():
     assert s["stop_frames"] == 2 and abs(s["p_stop_at_stop"]["mean"] - 0.275) < 1e-6
     assert abs(s["p_stop_by_steps_to_go"]["1"] - 0.045) < 1e-6
     assert m.summarise(p, stop, to_go, threshold=0.2)["above_threshold_at_stop"] == 1.0
+
+
+class _StopFromStep:
+    """A policy whose p(stop) is a known function of the frame: step_index / 100."""
+
+    def act(self, batch):
+        return None, batch.step_index.float() / 100
+
+
+class _Frames:
+    """A synthetic split behind the attribute the script reads steps-to-go from."""
+
+    def __init__(self):
+        from finevln.train.config import SyntheticDataConfig
+        from finevln.train.datasets.base import SyntheticDataset
+
+        self.prepared = self
+        self.data = SyntheticDataset(SyntheticDataConfig(num_episodes=3, episode_length=7), num_slots=2,
+                                     history_frames=2, chunk=1)
+
+    def __len__(self):
+        return len(self.data)
+
+    def __getitem__(self, i):
+        return self.data[i]
+
+    def steps_to_go(self, i):
+        e, t = self.data.index[i]
+        return len(self.data.episodes[e]["actions"]) - 1 - t
+
+
+def test_stop_probabilities_are_the_policys_own_and_line_up_with_the_frames():
+    m = _script()
+    ds = _Frames()
+    p, stop, to_go = m.stop_probabilities(_StopFromStep(), ds, samples=len(ds), batch=4)
+    steps = torch.tensor([t for _, t in ds.data.index], dtype=torch.float32)
+    assert torch.allclose(p, steps / 100)
+    assert to_go.tolist() == [ds.steps_to_go(i) for i in range(len(ds))]
+    assert stop.tolist() == [float(ds[i]["stop"]) == 1.0 for i in range(len(ds))]

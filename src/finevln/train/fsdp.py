@@ -32,12 +32,14 @@ from finevln.core.config import ConfigError
 
 def decoder_layers(policy: nn.Module) -> list[nn.Module]:
     """The language model's decoder layers, in order (the FSDP units below the root): the
-    modules of a transformers class whose name ends in ``DecoderLayer``. torch's own
+    modules of a transformers class whose name ends in ``DecoderLayer`` (or ``BertLayer``, the
+    layers of ``backbone.vlm.lm: minilm``). torch's own
     ``nn.TransformerDecoderLayer`` (SGAD, the flow head) stays in the root on purpose: SGAD runs
     only on a batch with valid slots, and a unit that one rank runs and another skips would
     leave the other rank's all-gather waiting."""
     return [m for m in policy.modules()
-            if type(m).__name__.endswith("DecoderLayer") and type(m).__module__.startswith("transformers.")]
+            if (type(m).__name__.endswith("DecoderLayer") or type(m).__name__ == "BertLayer")
+            and type(m).__module__.startswith("transformers.")]
 
 
 def check_unit_dtypes(policy: nn.Module, units: list[nn.Module]) -> None:

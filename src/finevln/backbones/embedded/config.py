@@ -79,6 +79,12 @@ class VLMConfig:
                 bad("num_layers", f"'minilm' has {s['max_layers']} layers, got num_layers={self.num_layers}")
             if self.max_positions > s["max_positions"]:
                 bad("max_positions", f"'minilm' has {s['max_positions']} absolute positions, got {self.max_positions}")
+            # fields of the random decoders that the pretrained MiniLM layers do not have
+            for name, neutral in (("num_kv_heads", 0), ("intermediate_size", 0), ("init_std", 0.02),
+                                  ("rope_theta", 10000.0)):
+                if getattr(self, name) != neutral:
+                    bad(name, f"has no effect with lm='minilm' (pretrained weights, absolute positions); "
+                              f"leave it at {neutral}, got {getattr(self, name)}")
         if self.hidden_size % self.num_heads:
             bad("num_heads", f"hidden_size={self.hidden_size} is not divisible by num_heads={self.num_heads}")
         if (self.hidden_size // self.num_heads) % 2:

@@ -98,6 +98,11 @@ class MiniLMLanguageModel(nn.Module):
         bert = BertModel.from_pretrained(str(default_model_path()), local_files_only=True,
                                          attn_implementation=cfg.attn_implementation,
                                          hidden_dropout_prob=0.0, attention_probs_dropout_prob=0.0)
+        c = bert.config
+        if (c.hidden_size, c.num_attention_heads) != (cfg.hidden_size, cfg.num_heads) or c.num_hidden_layers < cfg.num_layers:
+            raise ValueError(f"{default_model_path()}: MiniLM has hidden_size={c.hidden_size}, "
+                             f"num_heads={c.num_attention_heads}, {c.num_hidden_layers} layers; backbone.vlm asks for "
+                             f"{cfg.hidden_size}, {cfg.num_heads}, {cfg.num_layers}")
         self.position_embeddings = bert.embeddings.position_embeddings
         self.token_type = nn.Parameter(bert.embeddings.token_type_embeddings.weight[0].detach().clone())
         self.norm = bert.embeddings.LayerNorm
