@@ -185,22 +185,13 @@ def main() -> int:
 
     import torch
 
-    from finevln.core.config import from_dict
     from finevln.eval.evaluator import load_results
-    from finevln.train.checkpoint import load_model_weights, resolve_checkpoint
-    from finevln.train.config import ExperimentConfig
-    from finevln.train.loop import make_policy
-    from finevln.train.datasets import build_datasets
+    from finevln.train.loop import load_trained_run
 
     torch.set_num_threads(1)
-    ckpt = resolve_checkpoint(args.run)
-    cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
+    cfg, ckpt, policy, train_set, val_set = load_trained_run(args.run)
     if cfg.backbone.name != "discrete":
         raise SystemExit(f"{ckpt}: backbone {cfg.backbone.name!r}; this diagnosis is for the discrete policy")
-    train_set, val_set = build_datasets(cfg)
-    policy = make_policy(cfg, train_set.dims)
-    load_model_weights(policy, ckpt)
-    policy.eval()
     out: dict = {"run": str(args.run)}
     for name, ds in (("train", train_set), ("val", val_set)):
         if ds is None:

@@ -81,23 +81,14 @@ def main() -> int:
     import torch
 
     from finevln.backbones.continuous.modeling import ContinuousPolicy
-    from finevln.core.config import from_dict
-    from finevln.train.checkpoint import load_model_weights, resolve_checkpoint
-    from finevln.train.config import ExperimentConfig
-    from finevln.train.datasets import build_datasets
-    from finevln.train.loop import make_policy
+    from finevln.train.loop import load_trained_run
 
     torch.set_num_threads(1)
-    ckpt = resolve_checkpoint(args.run)
-    cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
+    cfg, ckpt, policy, train_set, val_set = load_trained_run(args.run)
     if cfg.data.source != "store":
         raise SystemExit(f"{ckpt}: data.source={cfg.data.source!r}; this diagnosis reads a prepared store (data.source=store)")
-    train_set, val_set = build_datasets(cfg)
-    policy = make_policy(cfg, train_set.dims)
     if not isinstance(policy.backbone, ContinuousPolicy):
         raise SystemExit(f"{ckpt}: backbone {cfg.backbone.name!r}; this diagnosis is for a continuous-trajectory policy")
-    load_model_weights(policy, ckpt)
-    policy.eval()
     head = cfg.backbone.continuous
     out: dict = {"run": str(args.run), "stop_threshold": head.stop_threshold, "stop_pos_weight": head.stop_pos_weight}
     print(f"# stop head of {args.run} (threshold {head.stop_threshold}, pos_weight {head.stop_pos_weight})\n")
