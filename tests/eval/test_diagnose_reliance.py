@@ -1,23 +1,17 @@
 """``scripts/diagnose_policy.py``'s input-reliance probe: swapping an input the policy reads
 changes its actions, swapping one it ignores does not."""
 
-import importlib.util
-from pathlib import Path
 
 import torch
+from script_helpers import load_script
 from torch import nn
 
 from finevln.train.config import SyntheticDataConfig
 from finevln.train.datasets.base import SyntheticDataset
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "diagnose_policy.py"
-
 
 def _script():
-    spec = importlib.util.spec_from_file_location("diagnose_policy", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/diagnose_policy.py")
 
 
 class _Head(nn.Module):

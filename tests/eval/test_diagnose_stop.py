@@ -1,20 +1,14 @@
 """``scripts/diagnose_stop.py``: the stop head's ranking (AUROC) and calibration against its
 threshold, on known scores."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import torch
-
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "diagnose_stop.py"
+from script_helpers import load_script
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("diagnose_stop", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/diagnose_stop.py")
 
 
 def test_auroc_ranks_and_counts_ties_half():
