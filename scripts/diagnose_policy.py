@@ -186,7 +186,7 @@ def main() -> int:
     import torch
 
     from finevln.eval.evaluator import load_results
-    from finevln.train.loop import load_trained_run
+    from finevln.eval.agent import load_trained_run
 
     torch.set_num_threads(1)
     cfg, ckpt, policy, train_set, val_set = load_trained_run(args.run)

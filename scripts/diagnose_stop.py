@@ -27,6 +27,7 @@ def stop_probabilities(policy, dataset, samples: int, batch: int = 64):
 
     n = min(len(dataset), samples)
     idx = torch.linspace(0, len(dataset) - 1, n).long().tolist()
+    frames = getattr(dataset, "prepared", dataset)  # what knows each frame's place in its episode
     probs, stops, to_go = [], [], []
     with torch.no_grad():
         for k in range(0, n, batch):
@@ -34,7 +35,7 @@ def stop_probabilities(policy, dataset, samples: int, batch: int = 64):
             b = collate_of(dataset)(items)
             probs.append(policy.act(b)[1].float())  # the (trajectory, p(stop)) the agent acts on
             stops.append(b.stop.bool())
-            to_go += [getattr(dataset, "prepared", dataset).steps_to_go(i) for i in idx[k : k + batch]]
+            to_go += [frames.steps_to_go(i) for i in idx[k : k + batch]]
     return torch.cat(probs), torch.cat(stops), torch.tensor(to_go)
 
 
@@ -81,7 +82,7 @@ def main() -> int:
     import torch
 
     from finevln.backbones.continuous.modeling import ContinuousPolicy
-    from finevln.train.loop import load_trained_run
+    from finevln.eval.agent import load_trained_run
 
     torch.set_num_threads(1)
     cfg, ckpt, policy, train_set, val_set = load_trained_run(args.run)

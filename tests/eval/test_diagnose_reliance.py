@@ -1,13 +1,12 @@
 """``scripts/diagnose_policy.py``'s input-reliance probe: swapping an input the policy reads
 changes its actions, swapping one it ignores does not."""
 
-
 import torch
-from script_helpers import load_script
 from torch import nn
 
 from finevln.train.config import SyntheticDataConfig
 from finevln.train.datasets.base import SyntheticDataset
+from script_helpers import load_script
 
 
 def _script():

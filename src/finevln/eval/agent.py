@@ -52,6 +52,18 @@ def load_checkpoint_policy(path: str | Path, model_dir: str | Path | None = None
     return ckpt, cfg, meta, dims, policy
 
 
+def load_trained_run(run: str | Path, model_dir: str | Path | None = None) -> tuple[ExperimentConfig, Path, Any, Any, Any]:
+    """A finished run for diagnosis: ``(config, checkpoint dir, policy in eval mode with the
+    checkpoint's weights, training split, validation split or None)``, from a run directory or
+    a checkpoint directory (``load_checkpoint_policy``), with the data the run's config names."""
+    from finevln.train.datasets import build_datasets
+
+    ckpt, cfg, _, _, policy = load_checkpoint_policy(run, model_dir)
+    policy.eval()
+    train_set, val_set = build_datasets(cfg)
+    return cfg, ckpt, policy, train_set, val_set
+
+
 def check_checkpoint(path: str | Path, model_dir: str | Path | None = None) -> None:
     """Build the policy of a checkpoint once and load its weights: what eval (in the parent,
     before any worker starts), serve and export call so an incompatible checkpoint is one

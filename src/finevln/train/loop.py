@@ -170,25 +170,6 @@ def make_policy(cfg: ExperimentConfig, dims: DataDims) -> FinePolicy:
                         text_dim=dims.text_dim, semantic_dim=dims.semantic_dim, geometric_dim=dims.geometric_dim)
 
 
-def load_trained_run(run: str | Path) -> tuple[ExperimentConfig, Path, FinePolicy, NavDataset, NavDataset | None]:
-    """A finished run for diagnosis: ``(config, checkpoint dir, policy in eval mode with the
-    checkpoint's weights, training split, validation split or None)``, from a run directory or
-    a checkpoint directory, with the data the run's config names."""
-    import json
-
-    from finevln.core.config import from_dict
-    from finevln.train.checkpoint import resolve_checkpoint
-    from finevln.train.datasets import build_datasets
-
-    ckpt = resolve_checkpoint(run)
-    cfg = from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text()))
-    train_set, val_set = build_datasets(cfg)
-    policy = make_policy(cfg, train_set.dims)
-    load_model_weights(policy, ckpt)
-    policy.eval()
-    return cfg, ckpt, policy, train_set, val_set
-
-
 def train_step(model: torch.nn.Module, batch: NavBatch, optimizer: torch.optim.Optimizer,
                scheduler: torch.optim.lr_scheduler.LRScheduler, weights: LossWeights, step: int,
                cfg: ExperimentConfig, info: DistInfo, autocast: Any, cotrain: "CoTraining | None" = None) -> dict[str, float]:
