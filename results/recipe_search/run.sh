@@ -62,3 +62,9 @@ if [ $stage = shared_start ]; then
   DATA=${SHARED_DATA:-data/shared2} PAIRS=--pairs run pre_co_ss2_D100 data.budget=D100 $PRE $CO
   DATA=${SHARED_DATA:-data/shared2} PAIRS=--pairs run pre_co_ss2_fine_D100 data.budget=D100 $PRE $CO fine.enabled=true
 fi
+if [ $stage = exist_where ]; then
+  # grounding pretraining and co-training on exist + where only (the pilot's two types): every
+  # other type shares the batch and stops exist from being learnt (docs/grounding.md, "What held
+  # exist / where back"); its own pretraining (a new cache key) and question bank
+  run pre_co_ew_D100 data.budget=D100 $PRE $CO "grounding.question_types=[exist,where]"
+fi
