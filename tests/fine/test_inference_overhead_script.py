@@ -1,21 +1,16 @@
 """The inference-overhead benchmark script still runs and ends in one JSON line (a smoke
 run with two repetitions; the numbers themselves are not asserted)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "inference_overhead.py"
+from script_helpers import load_script
 
 
 @pytest.mark.slow
 def test_benchmark_smoke(capsys):
     pytest.importorskip("transformers")
-    spec = importlib.util.spec_from_file_location("inference_overhead", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("benchmarks/inference_overhead.py")
     assert module.main(["--reps", "2", "--warmup", "0", "--context", "16", "--layer-reps", "1",
                         "--layer-context", "32"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
@@ -37,9 +32,7 @@ def test_only_sized_counts_fine_at_7b_width_with_bottlenecks(capsys):
     of the 8.29B model); the OAE / QPool bottleneck widths bring the share under 1%, full width
     is 3-5%."""
     pytest.importorskip("transformers")
-    spec = importlib.util.spec_from_file_location("inference_overhead", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("benchmarks/inference_overhead.py")
     assert module.main(["--only", "sized"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rows = result["qwen2_5_vl_7b_sized"]["rows"]

@@ -3,23 +3,18 @@
 from the store's data root) and again without it, and reports both ratios (a smoke run of one
 step each; the numbers themselves are not asserted)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+from script_helpers import load_script
 
 pytestmark = pytest.mark.sim
-
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "train_throughput.py"
 
 
 def test_cotraining_path_on_a_real_store(tiny_pipeline, capsys):
     from finevln.cli.demo import TINY_OVERRIDES
 
-    spec = importlib.util.spec_from_file_location("train_throughput", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("benchmarks/train_throughput.py")
     assert module.main(["--store", str(tiny_pipeline / "prepared"), "--steps", "1", "--warmup", "0",
                         "--threads", "1", "--batch-size", "4", "--policies", "discrete",
                         *[f"--set={o}" for o in TINY_OVERRIDES]]) == 0
