@@ -9,7 +9,7 @@ demo: setup
 	.venv/bin/finevln demo
 
 test: setup
-	.venv/bin/python -m pytest -q
+	.venv/bin/python -m pytest -q --durations=25
 
 test-fast: setup
 	.venv/bin/python -m pytest -q -m "not slow"

@@ -113,11 +113,55 @@ def replay(run_dir, world, episodes=None, teacher_forced=False):
     return out
 
 
+def expert_probabilities(run_dir, world, episodes=None):
+    """Teacher-forced through ``PolicyAgent`` in the simulator: per episode, the policy's
+    probability of the expert's action at every step (the env executes the expert's action)."""
+    from finevln.envs import make_env
+    from finevln.eval.agent import PolicyAgent
+
+    root, _tower, demos = world
+    demos = demos if episodes is None else [demos[i] for i in episodes]
+    agent = PolicyAgent.from_checkpoint(run_dir, tower_dir=root / "vision_tower")
+    env = make_env(root)
+    out = []
+    try:
+        for demo in demos:
+            obs = env.reset(demo.episode)
+            agent.reset(demo.episode)
+            probs = []
+            for t, want in enumerate(int(a) for a in demo.actions):
+                with torch.no_grad():
+                    logits = agent.policy.backbone.logits(*agent.policy.encode(agent.observe_batch(obs)))[0, 0]
+                probs.append(float(logits.float().softmax(-1)[want]))
+                if want == 0 or t + 1 >= len(demo.actions):
+                    break
+                obs = env.step(want)
+            out.append(probs)
+    finally:
+        env.close()
+    return out
+
+
+# The expert action's teacher-forced probability that counts as overfit: far enough from a tie
+# (0.5 at most for the runner-up) that another CPU's float kernels cannot flip the argmax, so the
+# closed-loop replay below meets the same frames and repeats the same actions on any machine.
+OVERFIT_MARGIN = 0.8
+
+
 def test_discrete_policy_overfits_and_replays_the_expert(world, tmp_path):
-    result, _ = overfit(world, tmp_path, "discrete", steps=250, batch_size=64)
+    """Overfit until the expert's action wins by a margin at every teacher-forced step (a longer
+    run if 250 steps leave a frame short of it), then replay closed loop: every expert action,
+    STOP included, in order."""
+    for steps in (250, 500):
+        result, _ = overfit(world, tmp_path / f"s{steps}", "discrete", steps=steps, batch_size=64)
+        probs = expert_probabilities(result.run_dir, world)
+        if min(min(p) for p in probs) >= OVERFIT_MARGIN:
+            break
     assert result.last["L_action"] < 0.05
+    worst = [(e, t, round(p, 3)) for e, ps in enumerate(probs) for t, p in enumerate(ps) if p < OVERFIT_MARGIN]
+    assert not worst, f"expert action below {OVERFIT_MARGIN} after {steps} steps at (episode, step, p): {worst}"
     for matched, total, stopped, _dist in replay(result.run_dir, world):
-        assert matched == total and stopped  # every expert action, STOP included
+        assert matched == total and stopped, (matched, total)  # every expert action, STOP included
 
 
 def test_continuous_policy_overfits_and_replays_the_expert(world, tmp_path):
