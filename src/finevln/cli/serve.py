@@ -2,7 +2,7 @@
 export``) behind a robot-facing HTTP API (FastAPI on uvicorn): sessions, one step per camera
 frame, the action or waypoint back with a latency breakdown. JSON with base64 PNG/JPEG images;
 nothing on the wire is unpickled. ``--token-file`` turns on bearer-token auth; ``--ssl-certfile``
-and ``--ssl-keyfile`` serve HTTPS (uvicorn's TLS). See README "Deploy on a robot"."""
+and ``--ssl-keyfile`` serve HTTPS (uvicorn's TLS). See docs/deploy.md."""
 
 from __future__ import annotations
 

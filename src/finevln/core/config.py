@@ -201,7 +201,7 @@ def config_hash(cfg: Any) -> str:
 # Experiment-config fields added after run keys were in use, each with the value that does what
 # the runs keyed before the field existed did, in the order they were added. ``run_key`` leaves a
 # field out while it holds that value, so adding an option (off by default) does not give every
-# finished run a new key and orphan it (results/PROTOCOL.md, 2026-12-18 afternoon). Add a field
+# finished run a new key and orphan it (results/PROTOCOL.md). Add a field
 # here, at the end, only with a default that changes nothing a run computes.
 KEY_NEUTRAL_DEFAULTS: dict[tuple[str, ...], Any] = {
     ("grounding", "object_view_prob"): 0.0,

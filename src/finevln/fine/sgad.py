@@ -13,7 +13,7 @@ paper): the queries are the patches p in B_{t+, j} only (packed, padded to the l
 the call, padding masked out of the self-attention), which is also what Eq. (lexp) averages
 over. On the embedded default a future box covers 2.75 of the 64 patches on average (max 10),
 so decoding only those is several times cheaper than decoding the whole grid and masking the
-loss afterwards (what finevln did before 2026-12-16; benchmarks/train_throughput.py).
+loss afterwards (what an earlier version of finevln did; benchmarks/train_throughput.py).
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@ The small VLM's mean head-query state (the state the navigation head reads) is c
 frozen, for grounding questions of the training houses' bank and of the held-out bank
 (val_unseen houses); one multinomial logistic regression per question type is fitted on the
 first and scored on the second. Pretraining should raise it; navigation fine-tuning that
-erases the grounding lowers it (the issue's pilot: 0.81 / 0.68 after pretraining, 0.63 / 0.50
-after one epoch of navigation without co-training).
+erases the grounding lowers it (docs/grounding.md, "The probe", has
+the measured figures).
 """
 
 from __future__ import annotations

@@ -43,8 +43,8 @@ class GenerateConfig:
     train_houses: int = 60
     train_episodes_per_house: int = 12
     val_seen_episodes: int = 20  # spread over the train houses
-    # 10 unseen houses x 10 = 100 val_unseen episodes (issue 16: a 95% interval of about +-8
-    # SR points on one run's mean SR near 20%, against +-12 with the earlier 5 x 8 = 40)
+    # 10 unseen houses x 10 = 100 val_unseen episodes (results/PROTOCOL.md: a 95% interval of
+    # about +-8 SR points on one run's mean SR near 20%, against +-12 with the earlier 5 x 8 = 40)
     val_unseen_houses: int = 10
     val_unseen_episodes_per_house: int = 10
     width: int = 96
@@ -57,10 +57,11 @@ class GenerateConfig:
     rgb_format: str = "png"
     jpeg_quality: int = 95
     max_route_tries: int = 40  # route draws per episode before it is given up (and counted)
-    # Counterfactual instructions (issue 15's lever): n > 1 = the training episodes of a house come
-    # in groups of n (0..n-1, n..2n-1, ...) that share their start position and heading and go to
-    # n different goal landmarks, so from a group's first view only the instruction tells where
-    # to go. 1 = every episode draws its own start (the default; val splits are never grouped).
+    # Counterfactual instructions (a lever to make the policy read its instruction): n > 1 = the
+    # training episodes of a house come in groups of n (0..n-1, n..2n-1, ...) that share their
+    # start position and heading and go to n different goal landmarks, so from a group's first
+    # view only the instruction tells where to go. 1 = every episode draws its own start (the
+    # default; val splits are never grouped).
     shared_start: int = 1
     house: HouseConfig = field(default_factory=lambda: HouseConfig(max_rooms=3))
     route: RouteConfig = field(default_factory=lambda: RouteConfig(max_landmarks=2, max_length=14.0))
@@ -124,7 +125,7 @@ class GenerateConfig:
 
 # The one presets table behind every ``--preset`` (generate, demo, reproduce) and
 # ``ensure_pipeline(preset=...)``. The default is called "embedded" everywhere: it is the
-# embedded benchmark of the README and of data/embedded.
+# embedded benchmark of docs/benchmark.md and of data/embedded.
 PRESETS = {"embedded": GenerateConfig, "tiny": GenerateConfig.tiny, "one_room": GenerateConfig.one_room}
 DEFAULT_PRESET = "embedded"
 PRESET_HELP = ("embedded: the default benchmark (60 + 10 houses of 2-3 rooms); tiny: a few 64x64 episodes, a "
