@@ -11,7 +11,7 @@ backbone:
   name: discrete
   vlm:
     lm: llama
-    hidden_size: 128        # sized for a 2-core CPU: ~150-300 samples/s (benchmarks/train_throughput.py)
+    hidden_size: 128        # sized for a 2-core CPU (throughput: benchmarks/train_throughput.py)
     num_layers: 3
     num_heads: 4
     text_embedding: minilm_frozen
@@ -27,16 +27,15 @@ fine:
   num_slots: 10
   sgad_width: 64           # SGAD stays lightweight next to the backbone, as in the paper
   sgad_depth: 1
-  # lambda of Eq. (infonce): the paper gives no value; 0.2 won over 0.07 on val_seen under the rule
-  # fixed in advance in results/protocol_pilot/ (val NLL 0.869 vs 0.862, a tie within 0.01, broken
-  # by val_seen SR 20.0 vs 15.0)
+  # lambda of Eq. (infonce): the paper gives no value; 0.2 against 0.07 was decided on val_seen by
+  # the rule fixed in advance in results/protocol_pilot/ (the runs and figures are there)
   temperature: 0.2
 grounding:
-  # The paper's regime (issue 15): the VLM is pretrained on grounding questions about views of the
+  # The paper's regime: the VLM is pretrained on grounding questions about views of the
   # training houses (never on demonstrations; the same for every budget, method and seed;
   # `finevln pretrain-vlm`, cached), and the questions stay as a co-training loss during navigation
-  # (the same for baseline and FINE). The best recipe of results/recipe_search/ on val_seen; it moves
-  # 6% of greedy actions under an instruction swap (1.6% without), short of issue 15's goal.
+  # (the same for baseline and FINE). The recipe of results/recipe_search/ under which the policy's
+  # actions depend most on its instruction (val_seen; the figures are in that folder's README).
   pretrain: true
   cotrain_weight: 0.5
   cotrain_batch: 32

@@ -13,7 +13,7 @@ backbone:
   name: discrete
   vlm:
     lm: llama
-    hidden_size: 128        # sized for a 2-core CPU: ~150-300 samples/s (benchmarks/train_throughput.py)
+    hidden_size: 128        # sized for a 2-core CPU (throughput: benchmarks/train_throughput.py)
     num_layers: 3
     num_heads: 4
     text_embedding: minilm_frozen

@@ -54,8 +54,8 @@ fine:
   # residual stream at H; the paper gives neither module's width): FINE's inference parameters
   # 45.9M = 0.55% of the 8.29B model instead of 334M = 4.0% at full width (the paper: ~143M,
   # 1.7%; benchmarks/inference_overhead.py). On the embedded benchmark the analogue (32 inside
-  # H = 128) scored above full width at 70% (results/design_choices/, row full_bottleneck:
-  # full - bottleneck -5.0 [-9.3, -1.0] SR over 3 seeds). fine.oae_width=0 fine.qpool_width=0
+  # H = 128) is the design-choices row full_bottleneck (its figures: results/design_choices/ and
+  # docs/qwen2_5_vl.md, "FINE's size in the 7B configs"). fine.oae_width=0 fine.qpool_width=0
   # restores full width (then oae_heads / qpool_heads must divide 3584, e.g. 28).
   oae_width: 512
   qpool_width: 512
