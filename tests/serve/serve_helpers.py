@@ -46,3 +46,22 @@ def make_tiny_run(tmp: Path, *, fine: bool = True, steps: int = 4, extra: tuple[
         "train.progress=false", f"train.ckpt_every={steps}", *extra], data={"name": "serve-tiny"})
     train(cfg, resume=False, datasets=(ds, None))
     return root, tmp / "run"
+
+
+def blank_png(width: int, height: int, *, rows: int | None = None) -> str:
+    """Base64 of a black 1-bit grey PNG of any declared size, streamed so that neither side of
+    the test holds its pixels: rows of zeros compress about 1000:1, so 20000 x 20000 is ~65 KB
+    on the wire. ``rows``: write only that many rows (a truncated file with an intact header)."""
+    import base64
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    z = zlib.compressobj(9)
+    row = bytes(1 + (width + 7) // 8)  # filter byte 0, then the row's bits
+    idat = b"".join(z.compress(row) for _ in range(height if rows is None else rows)) + z.flush()
+    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0))
+           + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+    return base64.b64encode(png).decode("ascii")

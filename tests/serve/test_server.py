@@ -6,12 +6,15 @@ import base64
 import http.client
 import json
 import threading
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from PIL import Image
 
-from finevln.serve.client import PolicyClient, ServerError
+from finevln.serve.client import PolicyClient, ServerError, encode_png
+from serve_helpers import blank_png
 
 FRAME = (64, 64, 3)
 
@@ -21,13 +24,19 @@ def frames(seed, n):
     return [rng.integers(0, 255, FRAME, dtype=np.uint8) for _ in range(n)]
 
 
-def raw(url_port, method, path, body=b"", headers=None):
+def raw_response(url_port, method, path, body=b"", headers=None):
+    """(status, headers with lower-case names, the JSON body)."""
     conn = http.client.HTTPConnection("127.0.0.1", url_port, timeout=10)
     conn.request(method, path, body=body, headers=headers or {})
     resp = conn.getresponse()
     data = resp.read()
     conn.close()
-    return resp.status, json.loads(data)
+    return resp.status, {k.lower(): v for k, v in resp.getheaders()}, json.loads(data)
+
+
+def raw(url_port, method, path, body=b"", headers=None):
+    status, _headers, payload = raw_response(url_port, method, path, body, headers)
+    return status, payload
 
 
 def test_lifecycle(start_server):
@@ -130,7 +139,7 @@ def test_bad_input_is_a_4xx_json_error_and_the_server_carries_on(start_server):
     c.step(good, frames(0, 1)[0])
     auth = {"Authorization": "Bearer t", "Content-Type": "application/json"}
     png = base64.b64encode(b"\x89PNG\r\n\x1a\n" + b"garbage" * 20).decode()
-    small = c.step.__globals__["encode_png"](np.zeros((32, 48, 3), np.uint8))
+    small = encode_png(np.zeros((32, 48, 3), np.uint8))
     step = f"/v1/sessions/{good}/step"
     cases = [
         ("POST", step, json.dumps({"rgb": png}), 422, "bad_image", "not a readable PNG or JPEG"),
@@ -185,3 +194,98 @@ def test_a_detector_policy_needs_boxes_and_takes_the_robots(start_server, detect
     assert reply["step"] == 1 and reply["action"]["name"]
     assert c.health()["status"] == "ok"
 
+
+
+JSON = {"Content-Type": "application/json"}
+
+
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")  # printed once by the server
+def test_an_image_too_large_to_decode_is_a_413_read_from_its_header(start_server):
+    """A small body can declare a huge image (a decompression bomb): its size is read from the
+    header and refused before a pixel is decoded, whether PIL's own guard fires (20000 x 20000:
+    its error; 10000 x 10000: its warning) or only the server's limit (5000 x 5000); the expected
+    frame size is checked from the header too, so a truncated file of the wrong aspect is refused
+    for its size. The server carries on."""
+    srv = start_server()
+    c = PolicyClient(srv.url)
+    sid = c.create_session("Walk to the red chair and stop.")["session_id"]
+    step = f"/v1/sessions/{sid}/step"
+    bomb = blank_png(20000, 20000)
+    assert len(bomb) < 100_000
+    good = encode_png(frames(0, 1)[0])
+    cases = [
+        ({"rgb": bomb}, 413, "image_too_large", "field 'rgb'"),
+        ({"rgb": blank_png(10000, 10000)}, 413, "image_too_large", "field 'rgb'"),
+        ({"rgb": blank_png(5000, 5000)}, 413, "image_too_large", "5000x5000"),
+        ({"rgb": good, "depth": bomb}, 413, "image_too_large", "field 'depth'"),
+        ({"rgb": blank_png(64, 32, rows=0)}, 422, "wrong_image_size", "64x32"),
+        ({"rgb": good, "depth": blank_png(32, 32, rows=0)}, 422, "wrong_image_size", "depth is 32x32"),
+        ({"rgb": blank_png(64, 64, rows=0)}, 422, "bad_image", "field 'rgb' is not a readable PNG"),
+    ]
+    for body, status, code, text in cases:
+        got, payload = raw(srv.port, "POST", step, json.dumps(body).encode(), JSON)
+        assert (got, payload["error"]["code"]) == (status, code), (code, payload)
+        assert text in payload["error"]["message"], payload
+    with warnings.catch_warnings():  # PIL's warning raised as an error (python -W error) is the client's too
+        warnings.simplefilter("error", Image.DecompressionBombWarning)
+        got, payload = raw(srv.port, "POST", step, json.dumps({"rgb": blank_png(10000, 10000)}).encode(), JSON)
+    assert (got, payload["error"]["code"]) == (413, "image_too_large"), payload
+    assert c.step(sid, frames(0, 1)[0])["step"] == 1  # nothing refused reached the session
+    assert c.health()["status"] == "ok" and srv.thread.is_alive()
+
+
+def test_a_body_not_sent_as_json_is_a_415_and_no_cors_headers_are_sent(start_server):
+    """A browser sends a cross-origin text/plain (or form) POST without a CORS preflight: the
+    server takes only application/json bodies, so on a server without a token a web page cannot
+    open or step sessions; it sends no CORS headers, so the preflight a JSON POST needs fails."""
+    srv = start_server()
+    body = json.dumps({"instruction": "Walk to the red chair and stop."}).encode()
+    origin = {"Origin": "https://evil.example"}
+    for headers in ({"Content-Type": "text/plain"}, {"Content-Type": "application/x-www-form-urlencoded"},
+                    {"Content-Type": "multipart/form-data; boundary=x"}, {}):
+        got, payload = raw(srv.port, "POST", "/v1/sessions", body, {**origin, **headers})
+        assert (got, payload["error"]["code"]) == (415, "unsupported_media_type"), (headers, payload)
+        assert "application/json" in payload["error"]["message"]
+    assert PolicyClient(srv.url).health()["sessions"] == 0
+    got, headers, created = raw_response(srv.port, "POST", "/v1/sessions", body,
+                                         {**origin, "Content-Type": "application/json; charset=utf-8"})
+    assert got == 201 and not any(h.startswith("access-control-") for h in headers)
+    sid = created["session_id"]
+    step = {"rgb": encode_png(frames(0, 1)[0])}
+    text_plain = {"Content-Type": "text/plain"}
+    assert raw(srv.port, "POST", f"/v1/sessions/{sid}/step", json.dumps(step).encode(), text_plain)[0] == 415
+    assert raw(srv.port, "POST", f"/v1/sessions/{sid}/reset")[0] == 200  # a reset without a body needs no type
+    got, headers, _ = raw_response(srv.port, "OPTIONS", "/v1/sessions", headers={
+        **origin, "Access-Control-Request-Method": "POST", "Access-Control-Request-Headers": "content-type"})
+    assert got >= 400 and not any(h.startswith("access-control-") for h in headers)
+
+
+def test_a_box_outside_the_image_is_a_422_naming_it(start_server, detector_export):
+    """A box is in pixels of the frame sent: one partly outside is clipped to the frame; one
+    entirely outside, empty after clipping, or not finite is refused naming its place in the list,
+    before the session's state moves."""
+    srv = start_server(export=detector_export)
+    c = PolicyClient(srv.url)
+    sid = c.create_session("Walk to the red chair, then the table.", landmarks=["red chair", "table"])["session_id"]
+    rgb = frames(0, 1)[0]
+    inside = {"slot": 0, "box": [10, 12, 30, 40]}
+    step = f"/v1/sessions/{sid}/step"
+    rgb_b64 = encode_png(rgb)
+    cases = [
+        ([inside, {"slot": 1, "box": [100, 10, 120, 30]}], "boxes[1]", "entirely outside the 64x64 image"),
+        ([{"phrase": "table", "box": [-40, -40, -5, -5]}], "boxes[0]", "entirely outside the 64x64 image"),
+        ([{"slot": 0, "box": [64, 0, 80, 20]}], "boxes[0]", "entirely outside the 64x64 image"),
+        ([{"slot": 0, "box": [10, 10, 10, 20]}], "boxes[0]", "x0 < x1"),
+        ([{"slot": 0, "box": [30, 10, 20, 20]}], "boxes[0]", "x0 < x1"),
+        ([{"slot": 0, "box": [float("nan"), 10, 20, 20]}], "boxes[0]", "finite"),
+        ([{"slot": 0, "box": [0, 0, 1e400, 20]}], "boxes[0]", "finite"),
+    ]
+    for boxes, where, text in cases:
+        got, payload = raw(srv.port, "POST", step, json.dumps({"rgb": rgb_b64, "boxes": boxes}).encode(), JSON)
+        assert got == 422 and payload["error"]["message"].startswith(where), (boxes, payload)
+        assert text in payload["error"]["message"], payload
+    reply = c.step(sid, rgb, boxes=[inside, {"slot": 1, "box": [-10, 50, 30, 90]}])  # partly outside: clipped
+    assert reply["step"] == 1 and reply["boxes"] == "client"
+    session = srv.service.sessions.get(sid)
+    (boxes, valid), _source = srv.service._boxes({"boxes": [{"slot": 1, "box": [-10, 48, 32, 96]}]}, session, rgb)
+    assert boxes[0, 1].tolist() == [0.0, 0.75, 0.5, 1.0] and valid[0].tolist() == [False, True]

@@ -14,6 +14,21 @@ and the server keeps running). Bodies are read with a size cap before parsing; n
 wire is unpickled or executed. ``token``: every endpoint but health needs
 ``Authorization: Bearer <token>``. TLS: pass ``ssl_certfile``/``ssl_keyfile`` to ``serve``
 (uvicorn's own options).
+
+Untrusted input: a body must be sent as ``Content-Type: application/json`` (415
+``unsupported_media_type`` otherwise; a reset may have no body). An image's size is read from its
+header before a pixel is decoded: more than ``MAX_IMAGE_PIXELS`` (4096 x 4096, PIL's decompression
+bomb guard included) is 413 ``image_too_large``, a frame of the wrong aspect (or a depth image not
+the rgb's size) 422 ``wrong_image_size``, an undecodable one 422 ``bad_image``; each names its
+field. ``boxes`` are pixels of the frame sent: a box partly outside it is clipped to it, one
+entirely outside it is 422 ``box_outside_image`` naming its place (``boxes[2]: ... entirely
+outside the 64x64 image``); an empty or non-finite box is 422 ``bad_field``.
+
+CORS: the server sends no CORS headers, so a web page of another origin can neither read its
+answers nor pass the preflight a JSON POST needs, and the JSON-only rule keeps it from opening
+sessions with the "simple" (text/plain or form) POSTs a browser sends without one. A browser
+client served from its own origin needs ``create_app(...)`` wrapped in FastAPI's
+``CORSMiddleware`` with an explicit ``allow_origins`` list (never ``"*"`` on a tokenless server).
 """
 
 # no `from __future__ import annotations`: FastAPI reads the handlers' annotations as objects
@@ -67,6 +82,12 @@ def create_app(service: PolicyService, *, token: str | None = None, max_body_byt
             raise ServeError(401, "unauthorized", "wrong bearer token")
 
     async def read_json(request: Request, required: bool = True) -> Any:
+        # only application/json: a browser sends text/plain or form bodies across origins without
+        # a CORS preflight, and this server answers no preflight (no CORS headers)
+        media_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if media_type and media_type != "application/json":
+            raise ServeError(415, "unsupported_media_type", f"Content-Type is {media_type!r}; send the body as "
+                             "JSON with 'Content-Type: application/json'")
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > max_body_bytes:
             raise ServeError(413, "body_too_large", f"body is {declared} bytes; the limit is {max_body_bytes}")
@@ -81,6 +102,9 @@ def create_app(service: PolicyService, *, token: str | None = None, max_body_byt
             if required:
                 raise ServeError(400, "empty_body", "the body is empty; send a JSON object")
             return {}
+        if not media_type:
+            raise ServeError(415, "unsupported_media_type", "the body has no Content-Type; send it as JSON with "
+                             "'Content-Type: application/json'")
         try:
             body = json.loads(raw)
         except (ValueError, UnicodeDecodeError) as e:

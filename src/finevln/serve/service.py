@@ -17,12 +17,14 @@ import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from finevln.serve.sessions import ServeError, Session, SessionStore
 
+# below PIL's own DecompressionBombWarning threshold (~89 M pixels), so every image PIL warns
+# about (or refuses, past twice that) is refused here as too large, before decoding
 MAX_IMAGE_PIXELS = 4096 * 4096
 
 
@@ -40,8 +42,13 @@ def _field(body: Any, name: str, kinds: tuple[type, ...], required: bool = True)
     return value
 
 
-def decode_image(data: str, name: str, *, mode: str) -> np.ndarray:
-    """base64 PNG/JPEG -> ``(H, W, 3) uint8`` (mode "rgb") or ``(H, W) uint16`` (mode "depth")."""
+def decode_image(data: str, name: str, *, mode: str,
+                 expect_size: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """base64 PNG/JPEG -> ``(H, W, 3) uint8`` (mode "rgb") or ``(H, W) uint16`` (mode "depth").
+
+    ``Image.open`` reads only the header, so the declared size is checked (at most
+    ``MAX_IMAGE_PIXELS``: 413; ``expect_size(width, height)``, the caller's expected size) before a
+    pixel is decoded: a few KB of PNG can declare gigabytes of pixels."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -51,16 +58,22 @@ def decode_image(data: str, name: str, *, mode: str) -> np.ndarray:
     try:
         with Image.open(io.BytesIO(raw), formats=["PNG", "JPEG"]) as img:
             if img.width * img.height > MAX_IMAGE_PIXELS:
-                raise ServeError(422, "bad_image", f"field {name!r}: {img.width}x{img.height} is too large")
+                raise ServeError(413, "image_too_large", f"field {name!r}: {img.width}x{img.height} is too large; "
+                                 f"at most {MAX_IMAGE_PIXELS} pixels")
+            if expect_size is not None:
+                expect_size(img.width, img.height)
+            if mode == "depth" and img.mode not in ("I;16", "I;16B", "I", "L"):
+                raise ServeError(422, "bad_image", f"field {name!r}: depth must be a 16-bit grey PNG in millimetres, "
+                                 f"got mode {img.mode}")
             img.load()
             if mode == "rgb":
                 return np.array(img.convert("RGB"), dtype=np.uint8)  # writable copy
-            if img.mode not in ("I;16", "I;16B", "I", "L"):
-                raise ServeError(422, "bad_image", f"field {name!r}: depth must be a 16-bit grey PNG in millimetres, "
-                                 f"got mode {img.mode}")
             return np.array(img, dtype=np.uint16)
     except ServeError:
         raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        # PIL's own guard in Image.open, from the header (its warning is an exception under -W error)
+        raise ServeError(413, "image_too_large", f"field {name!r}: {e}; at most {MAX_IMAGE_PIXELS} pixels") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise ServeError(422, "bad_image", f"field {name!r} is not a readable PNG or JPEG ({type(e).__name__}: {e})") from None
 
@@ -87,11 +100,11 @@ def _intrinsics(value: Any) -> list[list[float]] | None:
     return k
 
 
-def check_size(rgb: np.ndarray, trained_hw: tuple[int, int] | None) -> None:
+def check_size(width: int, height: int, trained_hw: tuple[int, int] | None) -> None:
     """The policy's processor (the vision tower; Qwen2.5-VL's own resize) resizes every frame to its
     input size, so any size works whose aspect ratio is the training frames' (a different one would
     stretch the view); tiny frames are refused."""
-    h, w = rgb.shape[:2]
+    w, h = width, height
     if min(h, w) < 16:
         raise ServeError(422, "wrong_image_size", f"rgb is {w}x{h}; at least 16 px a side")
     if trained_hw is not None:
@@ -99,6 +112,25 @@ def check_size(rgb: np.ndarray, trained_hw: tuple[int, int] | None) -> None:
         if abs(w / h - tw / th) > 0.01 * tw / th:
             raise ServeError(422, "wrong_image_size", f"rgb is {w}x{h} (aspect {w / h:.3f}); this policy was trained "
                              f"on {tw}x{th} frames (aspect {tw / th:.3f}): send that size or one of the same aspect")
+
+
+def _client_box(value: Any, where: str, width: int, height: int) -> np.ndarray:
+    """A client's box ``[x0, y0, x1, y1]`` in pixels of the frame sent -> normalised xyxy. A box
+    partly outside the frame is clipped to it; one entirely outside (nothing left after clipping),
+    empty, or not finite is refused: a degenerate box would reach l_t as a landmark seen nowhere."""
+    try:
+        b = np.asarray(value, dtype=np.float64).reshape(4)
+    except (TypeError, ValueError):
+        raise ServeError(422, "bad_field", f"{where}.box must be 4 numbers x0, y0, x1, y1 in pixels") from None
+    if not np.isfinite(b).all():
+        raise ServeError(422, "bad_field", f"{where}.box={b.tolist()} must be finite numbers")
+    if b[2] <= b[0] or b[3] <= b[1]:
+        raise ServeError(422, "bad_field", f"{where}.box={b.tolist()} must satisfy x0 < x1, y0 < y1")
+    clipped = b.clip(0, [width, height, width, height])
+    if clipped[2] <= clipped[0] or clipped[3] <= clipped[1]:
+        raise ServeError(422, "box_outside_image", f"{where}: box {b.tolist()} is entirely outside the "
+                         f"{width}x{height} image")
+    return (clipped / np.array([width, height, width, height])).astype(np.float32)
 
 
 class PolicyService:
@@ -245,13 +277,7 @@ class PolicyService:
                     j = phrases.index(item["phrase"])
                 else:
                     raise ServeError(422, "bad_field", f"boxes[{i}].phrase={item.get('phrase')!r} is not one of {phrases}")
-                try:
-                    b = np.asarray(item["box"], dtype=np.float32).reshape(4)
-                except (TypeError, ValueError):
-                    raise ServeError(422, "bad_field", f"boxes[{i}].box must be 4 numbers x0, y0, x1, y1 in pixels") from None
-                if not np.isfinite(b).all() or b[2] < b[0] or b[3] < b[1]:
-                    raise ServeError(422, "bad_field", f"boxes[{i}].box={b.tolist()} must satisfy x0 <= x1, y0 <= y1")
-                boxes[0, j] = torch.from_numpy((b / np.array([w, h, w, h], np.float32)).clip(0, 1))
+                boxes[0, j] = torch.from_numpy(_client_box(item["box"], f"boxes[{i}]", w, h))
                 valid[0, j] = True
             return (boxes, valid), "client"
         det = self.served.get("detector") or {}
@@ -277,14 +303,15 @@ class PolicyService:
         session = self.sessions.get(sid)
         rgb_b64 = _field(body, "rgb", (str,))
         depth_b64 = _field(body, "depth", (str,), required=False)
-        rgb = decode_image(rgb_b64, "rgb", mode="rgb")
-        check_size(rgb, self.image_hw)
+        rgb = decode_image(rgb_b64, "rgb", mode="rgb", expect_size=lambda w, h: check_size(w, h, self.image_hw))
         depth_used = "none"
         if depth_b64 is not None:
-            depth = decode_image(depth_b64, "depth", mode="depth")
-            if depth.shape[:2] != rgb.shape[:2]:
-                raise ServeError(422, "wrong_image_size", f"depth is {depth.shape[1]}x{depth.shape[0]}, rgb is "
-                                 f"{rgb.shape[1]}x{rgb.shape[0]}; they must match")
+            def same_as_rgb(w: int, h: int) -> None:
+                if (h, w) != rgb.shape[:2]:
+                    raise ServeError(422, "wrong_image_size", f"depth is {w}x{h}, rgb is "
+                                     f"{rgb.shape[1]}x{rgb.shape[0]}; they must match")
+
+            decode_image(depth_b64, "depth", mode="depth", expect_size=same_as_rgb)
             depth_used = "accepted, not read by this policy (RGB only)"
         t_decode = time.perf_counter()
         with session.lock:
