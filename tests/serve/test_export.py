@@ -85,3 +85,58 @@ def test_cli_export_and_eval_load_it(tiny_export, tmp_path, capsys):
     assert "exported" in capsys.readouterr().out
     assert main(["export", str(run), "--out", str(tmp_path / "e")]) == 2  # not empty, no --force
     assert "not empty" in capsys.readouterr().err
+
+
+def test_export_force_replaces_an_export_and_refuses_any_other_folder(tiny_export, tmp_path, capsys):
+    from finevln.cli import main
+
+    _root, run, _ = tiny_export
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("not an export")
+    assert main(["export", str(run), "--out", str(mine), "--force"]) == 2
+    err = capsys.readouterr().err
+    assert "not a finevln export" in err and str(mine) in err
+    assert (mine / "notes.txt").read_text() == "not an export"  # nothing deleted
+    assert main(["export", str(run), "--out", str(tmp_path / "e")]) == 0
+    capsys.readouterr()
+    assert main(["export", str(run), "--out", str(tmp_path / "e"), "--force"]) == 0
+    assert "deleted the earlier export" in capsys.readouterr().err
+    from finevln.cli import command_parser
+
+    force = next(a for a in command_parser("export")._actions if "--force" in a.option_strings)
+    assert "deleted" in force.help and "manifest.json" in force.help
+
+
+def test_export_on_a_full_disk_is_one_line_naming_the_file_and_leaves_nothing(tiny_export, tmp_path, capsys,
+                                                                             monkeypatch):
+    import safetensors.torch
+
+    from finevln.cli import main
+
+    _root, run, _ = tiny_export
+
+    def full_disk(state, path, metadata=None):  # safetensors' own report of a failed write
+        from safetensors import SafetensorError
+
+        raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+    monkeypatch.setattr(safetensors.torch, "save_file", full_disk)
+    assert main(["export", str(run), "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err  # (with the text encoder's loading bar)
+    said = [line for line in err.splitlines() if line.startswith("finevln export: ")]
+    assert len(said) == 1 and "model.safetensors: No space left on device" in said[0] and "Traceback" not in err, err
+    assert not list(tmp_path.iterdir())  # no half export, no temporary folder
+
+
+def test_eval_checks_an_exports_manifest_before_reading_its_config(tiny_export, tmp_path, capsys):
+    from finevln.cli import main
+
+    root, _run, export = tiny_export
+    bad = tmp_path / "bad"
+    shutil.copytree(export, bad)
+    (bad / "config.json").unlink()
+    (bad / "config.json").symlink_to(bad / "README.md")  # not JSON
+    assert main(["eval", str(bad), "--data", str(root), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "config.json" in err[0] and "manifest" in err[0] and "Expecting value" not in err[0], err

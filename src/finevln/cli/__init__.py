@@ -5,11 +5,12 @@ when their command runs, so ``finevln --help`` stays fast."""
 from __future__ import annotations
 
 import argparse
-import errno
 import importlib
 import os
 import sys
 import traceback
+
+from finevln.core.errors import expected_error, one_line
 
 COMMANDS: dict[str, str] = {
     "demo": "finevln.cli.demo",
@@ -66,27 +67,6 @@ def command_parser(name: str, module=None) -> argparse.ArgumentParser:
     module.add_arguments(sub)
     sub.add_argument("--debug", action="store_true", help="show the traceback of an error (or set FINEVLN_DEBUG=1)")
     return sub
-
-
-def expected_error(e: BaseException) -> bool:
-    """Errors a user can act on: finevln's own (``FinevlnError``, ``ConfigError``), the OS's
-    (missing file, no space left, read-only or forbidden output, an endpoint that refuses the
-    connection: all ``OSError``) and ``ValueError``, which finevln raises for bad data with the
-    file and episode named. Anything else is a bug and keeps its traceback."""
-    from finevln.core.errors import FinevlnError
-
-    return isinstance(e, (FinevlnError, OSError, ValueError))
-
-
-def one_line(e: BaseException) -> str:
-    if isinstance(e, OSError) and e.errno and e.strerror:  # raised by the OS: name the file and what to do
-        where = f"{e.filename}: " if e.filename else ""
-        hint = {errno.ENOSPC: "; free some space and rerun the same command (finished work is kept)",
-                errno.EROFS: "; choose a writable output directory",
-                errno.EACCES: "; choose an output directory you may write to"}.get(e.errno or 0, "")
-        return f"{where}{e.strerror}{hint}"
-    text = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)  # KeyError's str() is a repr
-    return " ".join(text.split()) or type(e).__name__
 
 
 def debug_enabled(argv: list[str]) -> bool:

@@ -22,20 +22,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vision-tower", help="vision tower directory (default: the run's; embedded backbones)")
     parser.add_argument("--model-dir", help="Qwen2.5-VL backbones: the model directory the run was trained with, "
                         "where it is on this machine (default: the run's backbone.qwen.model_dir); not copied")
-    parser.add_argument("--force", action="store_true", help="replace an existing --out folder")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an earlier export in --out: every file in that folder is deleted; refused "
+                             "for a folder that is not a finevln export (no manifest.json)")
 
 
 def run(args: argparse.Namespace) -> int:
     import json
+    from pathlib import Path
 
+    from finevln.eval.exported import is_export
     from finevln.serve.export import export_policy
 
-    try:
-        out = export_policy(args.run, args.out, data_root=args.data, tower_dir=args.vision_tower,
-                            model_dir=args.model_dir, force=args.force)
-    except (FileNotFoundError, FileExistsError, ValueError) as e:
-        print(f"finevln export: {e}", file=sys.stderr)
-        return 2
+    replaced = args.force and is_export(args.out)
+    out = export_policy(args.run, args.out, data_root=args.data, tower_dir=args.vision_tower,
+                        model_dir=args.model_dir, force=args.force)
+    if replaced:
+        print(f"finevln export: --force: deleted the earlier export in {Path(args.out)} and everything in it",
+              file=sys.stderr)
     manifest = json.loads((out / "manifest.json").read_text())
     total = sum(f["bytes"] for f in manifest["files"].values())
     print(f"exported {args.run} -> {out}: {len(manifest['files'])} files, {total / 1e6:.2f} MB; "

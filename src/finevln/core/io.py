@@ -15,7 +15,9 @@ from typing import Any, Iterator
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; rename it onto ``path`` on success."""
+    """Yield a temporary path next to ``path``; rename it onto ``path`` on success. A failed
+    write comes out as the ``OSError`` behind it naming ``path`` (``os_error_behind``), also
+    when the writer is a library that reports it otherwise (torch.save, safetensors)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # the pid in the name lets clean_stale_tmp tell a dead writer's leftover from a live one's
@@ -25,9 +27,51 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp_path
         os.replace(tmp_path, path)
+    except Exception as e:
+        from finevln.core.errors import FinevlnError
+
+        cause = None if isinstance(e, (ValueError, FinevlnError)) else os_error_behind(e)
+        if cause is None or cause.filename not in (None, str(tmp_path), tmp_path):
+            raise  # not a failed write (finevln's own errors say what is wrong), or one naming its own file
+        raise OSError(cause.errno, cause.strerror, str(path)) from e
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+_OS_ERROR_IN_TEXT = re.compile(r"\(os error (\d+)\)|code: (\d+), kind")
+
+
+def os_error_behind(e: BaseException) -> OSError | None:
+    """The operating system's error behind a failed write, with its errno: ``e`` itself, the
+    ``OSError`` a library's own exception was raised during (torch.save into a file object
+    reports a short write as ``RuntimeError: [enforce fail at inline_container.cc...]`` while
+    handling it), or the one a Rust library prints into its message (safetensors: ``No space
+    left on device (os error 28)``). None when there is none."""
+    seen: set[int] = set()
+    link: BaseException | None = e
+    while link is not None and id(link) not in seen:
+        if isinstance(link, OSError) and link.errno:
+            return link
+        seen.add(id(link))
+        link = link.__cause__ or link.__context__
+    m = _OS_ERROR_IN_TEXT.search(str(e))
+    if m:
+        code = int(m.group(1) or m.group(2))
+        return OSError(code, os.strerror(code))
+    return None
+
+
+def torch_save(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` atomically, through a file object, so that a failed write (a full disk)
+    is the ``OSError`` naming ``path`` and not torch's bare ``RuntimeError``."""
+    import torch
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
 
 
 _TMP_PID = re.compile(r"^\..+?\.(\d+)(?:\.[^.]+)?\.tmp$")

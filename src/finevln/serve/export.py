@@ -128,23 +128,16 @@ def export_policy(run: str | Path, out: str | Path, *, data_root: str | Path | N
                   force: bool = False) -> Path:
     """Write the deployable folder for ``run`` (a run or checkpoint directory) to ``out``.
     ``model_dir``: a Qwen2.5-VL run's model directory on this machine (default the run's)."""
-    import torch  # noqa: F401  (safetensors.torch)
-    from safetensors.torch import save_file
-
-    from finevln.core.actions import Action, FORWARD_STEP_M, TURN_STEP_DEG
-    from finevln.core.config import to_dict
-    from finevln.encoders.vision.tower import TOWER_META, TOWER_WEIGHTS, _MEAN, _STD, load_vision_tower
     from finevln.eval.agent import PolicyAgent
-    from finevln.train.checkpoint import git_sha, resolve_checkpoint
+    from finevln.train.checkpoint import resolve_checkpoint
 
     ckpt = resolve_checkpoint(run)
     run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else None
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not force:
-        raise FileExistsError(f"{out}: exists and is not empty; pick another --out or pass --force")
+    check_target(out, force)
     # also checks the frame features fit: the tower's, or the Qwen model directory's own f_enc
     agent = PolicyAgent.from_checkpoint(ckpt, tower_dir=tower_dir, model_dir=model_dir)
-    cfg, dims, policy = agent.cfg, agent.dims, agent.policy
+    cfg = agent.cfg
     root = Path(data_root or cfg.data.root)
     src_tower = Path(tower_dir or cfg.data.tower_dir()) if agent.tower is not None else None
     frame_encoder = frame_encoder_record(agent.processor) if agent.tower is None else None
@@ -153,6 +146,43 @@ def export_policy(run: str | Path, out: str | Path, *, data_root: str | Path | N
     tmp = out.parent / f".{out.name}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    try:
+        _write_export(tmp, ckpt, run_dir, agent, root, src_tower, frame_encoder, meta, out.name)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a failed export (a full disk) leaves nothing behind
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return out
+
+
+def check_target(out: Path, force: bool) -> None:
+    """Refuse to write into a non-empty ``out`` unless ``force`` and it is an earlier export (it
+    holds an export manifest): ``--force`` never deletes a folder of something else."""
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return
+    if not force:
+        raise FileExistsError(f"{out}: exists and is not empty; pick another --out, or pass --force to replace "
+                              "the earlier export there")
+    if not fmt.is_export(out):
+        raise FileExistsError(f"{out}: not a finevln export (no {fmt.MANIFEST} of format {fmt.EXPORT_FORMAT}), so "
+                              "--force does not delete it; pick another --out or empty it yourself")
+
+
+def _write_export(tmp: Path, ckpt: Path, run_dir: Path | None, agent: Any, root: Path, src_tower: Path | None,
+                  frame_encoder: dict[str, Any] | None, meta: dict[str, Any], folder: str) -> None:
+    """Every file of the export, written into the temporary folder ``tmp``."""
+    import torch  # noqa: F401  (safetensors.torch)
+    from safetensors.torch import save_file
+
+    from finevln.core.actions import Action, FORWARD_STEP_M, TURN_STEP_DEG
+    from finevln.core.config import to_dict
+    from finevln.core.io import atomic_path
+    from finevln.encoders.vision.tower import TOWER_META, TOWER_WEIGHTS, _MEAN, _STD, load_vision_tower
+    from finevln.train.checkpoint import git_sha
+
+    cfg, dims, policy = agent.cfg, agent.dims, agent.policy
     # the full training module, to take its inference part and list what is dropped
     from finevln.train.loop import make_policy
     from finevln.train.checkpoint import load_model_weights
@@ -161,7 +191,8 @@ def export_policy(run: str | Path, out: str | Path, *, data_root: str | Path | N
     load_model_weights(full, ckpt)
     state = inference_state(full)
     dropped = sorted({".".join(k.split(".")[:2]) for k in full.state_dict() if k.startswith(TRAINING_ONLY_PREFIXES)})
-    save_file(state, str(tmp / fmt.WEIGHTS))
+    with atomic_path(tmp / fmt.WEIGHTS) as part:  # a failed write is the OSError naming the file
+        save_file(state, str(part))
     atomic_write_json(tmp / fmt.CONFIG, to_dict(cfg))
     atomic_write_json(tmp / fmt.META, {**meta, "source_checkpoint": str(ckpt.resolve()), "export_git_sha": git_sha(),
                                        "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
@@ -217,17 +248,13 @@ def export_policy(run: str | Path, out: str | Path, *, data_root: str | Path | N
         "backbone_buffers": fitted,
         "fine_target_statistics": "training only (standardise the L_exp targets); not needed at inference"})
     evals = _evaluations(run_dir)
-    atomic_write_text(tmp / fmt.CARD, model_card(served, cfg, meta, evals, dropped, out.name))
+    atomic_write_text(tmp / fmt.CARD, model_card(served, cfg, meta, evals, dropped, folder))
     files = file_manifest(tmp, exclude=(fmt.MANIFEST,))
     manifest = {"format": fmt.EXPORT_FORMAT, "files": files, "dropped_training_only": dropped, "parses": parses,
                 "evaluations": evals}
     if frame_encoder is not None:  # what the folder needs besides its files
         manifest["requires"] = {"model_dir": {k: frame_encoder[k] for k in ("model_dir", "tokenizer", "f_enc")}}
     atomic_write_json(tmp / fmt.MANIFEST, manifest)
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    return out
 
 
 def model_card(served: dict[str, Any], cfg: Any, meta: dict[str, Any], evals: list[dict[str, Any]],

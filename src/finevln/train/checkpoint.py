@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from finevln.core.config import to_dict
-from finevln.core.io import atomic_path, atomic_write_json, read_json
+from finevln.core.io import atomic_path, atomic_write_json, read_json, torch_save
 
 MODEL_FILE = "model.safetensors"
 SHARDED_DIR = "sharded"  # torch.distributed.checkpoint of the model and optimizer (train.strategy=fsdp)
@@ -151,8 +151,7 @@ def save_checkpoint(run_dir: str | Path, step: int, model: torch.nn.Module, cfg:
     root = checkpoint_dir(run_dir)
     path = root / f"step_{step:08d}"
     path.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path / f"state_rank{rank}.pt") as tmp:
-        torch.save(rank_state, tmp)
+    torch_save(rank_state, path / f"state_rank{rank}.pt")
     sharded = sharded_optimizer is not None
     if sharded:
         save_sharded_state(path / SHARDED_DIR, model, sharded_optimizer, rank=rank, barrier=barrier)
