@@ -212,3 +212,90 @@ def test_checkpoint_not_fitting_its_config_is_one_error_before_any_worker(synthe
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert rc == 2 and len(err) == 1 and "does not fit" in err[0] and "missing" in err[0] and "unexpected" in err[0]
     assert not list(out.glob("episodes.rank*.jsonl")) and not (out / "metrics.json").exists()
+
+
+def _without_dataset_json(root: Path, dest: Path) -> Path:
+    """``root`` as a data root without its ``dataset.json`` (links to everything else)."""
+    dest.mkdir()
+    for child in root.iterdir():
+        if child.name != "dataset.json":
+            (dest / child.name).symlink_to(child)
+    return dest
+
+
+def test_a_data_root_without_dataset_json_is_refused_unless_the_command_gives_both_settings(tiny_root, tmp_path, capsys):
+    from finevln.cli import main
+    from finevln.core.errors import FinevlnError
+
+    bare = _without_dataset_json(tiny_root, tmp_path / "bare")
+    for settings in (EvalSettings(), EvalSettings(max_steps=150), EvalSettings(success_distance=1.5)):
+        with pytest.raises(FinevlnError, match="dataset.json: missing.*--success-distance and --max-steps"):
+            evaluate(bare, "val_unseen", tmp_path / "out", AgentSpec("expert"), workers=1, settings=settings,
+                     progress=False)
+    assert main(["eval", "--expert", "--data", str(bare), "--out", str(tmp_path / "cli"), "--no-progress"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and str(bare / "dataset.json") in err[0]
+    summary = evaluate(bare, "val_unseen", tmp_path / "given", AgentSpec("expert"), workers=1, progress=False,
+                       settings=EvalSettings(max_steps=120, success_distance=1.25))
+    assert summary["episodes"] == 3 and summary["settings_from"] == "command"
+    recorded = json.loads((tmp_path / "given" / "settings.rank0.json").read_text())
+    assert (recorded["max_steps"], recorded["success_distance"]) == (120, 1.25)
+    assert json.loads((tmp_path / "given" / "metrics.json").read_text())["success_distance"] == 1.25
+
+
+def test_the_settings_come_from_dataset_json_and_say_so(tiny_root, tmp_path):
+    summary = evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=1, progress=False)
+    meta = json.loads((tiny_root / "dataset.json").read_text())
+    assert summary["success_distance"] == meta["success_distance"] and summary["settings_from"] == "dataset.json"
+
+
+def test_an_identity_without_results_is_replaced(tmp_path):
+    from finevln.eval.evaluator import check_resume_settings
+
+    check_resume_settings(tmp_path, 0, {"split": "val_unseen", "max_steps": 10})
+    check_resume_settings(tmp_path, 0, {"split": "val_unseen", "max_steps": 20})  # nothing evaluated under the first
+    assert json.loads((tmp_path / "settings.rank0.json").read_text())["max_steps"] == 20
+    (tmp_path / "episodes.rank0.jsonl").write_text(json.dumps({"episode_id": "a"}) + "\n")
+    with pytest.raises(ValueError, match="another identity"):
+        check_resume_settings(tmp_path, 0, {"split": "val_unseen", "max_steps": 30})
+
+
+def test_a_refused_checkpoint_leaves_no_identity_and_the_fixed_one_evaluates(synthetic_run, tiny_root, tmp_path,
+                                                                           monkeypatch, capsys):
+    import shutil
+
+    from finevln.cli import main
+    from finevln.train.checkpoint import resolve_checkpoint
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(resolve_checkpoint(synthetic_run), ckpt)
+    good = (ckpt / "config.json").read_text()
+    cfg = json.loads(good)
+    cfg["backbone"]["vlm"]["num_layers"] += 1
+    (ckpt / "config.json").write_text(json.dumps(cfg))
+    out = tmp_path / "out"
+    argv = ["eval", str(ckpt), "--data", str(tiny_root), "--out", str(out), "--workers", "1", "--limit", "1",
+            "--no-progress"]
+    assert main(argv) == 2 and "does not fit" in capsys.readouterr().err
+    assert not (out / "settings.rank0.json").exists()
+    (ckpt / "config.json").write_text(good)  # the fix
+    # the synthetic run has no vision tower for these houses: the expert plays its part, so the
+    # evaluation itself (identity, rollouts, records) is the real one
+    monkeypatch.setattr(AgentSpec, "build", lambda self, root, split: evaluator.ExpertAgent(root, split))
+    assert main(argv) == 0, capsys.readouterr().err
+    assert len(read_jsonl(out / "episodes.rank0.jsonl")) == 1
+
+
+def test_an_agent_that_cannot_be_built_stops_the_evaluation_once_with_its_error(synthetic_run, tiny_root, tmp_path,
+                                                                               capsys):
+    from finevln.cli import main
+
+    # the synthetic run's config names a data root whose vision tower is not here: every worker
+    # fails to build its agent the same way
+    out = tmp_path / "out"
+    rc = main(["eval", str(synthetic_run), "--data", str(tiny_root), "--out", str(out), "--workers", "2",
+               "--no-progress"])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert rc == 2 and len(err) == 1, err
+    assert "vision_tower" in err[0] and "crashed" not in err[0]
+    assert not (out / "failed.rank0.jsonl").exists() and not list(out.glob("episodes.rank*.jsonl"))

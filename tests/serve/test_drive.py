@@ -26,3 +26,15 @@ def test_drive_equals_eval(start_server, tiny_export, tmp_path, capsys):
     for r in map(json.loads, (tmp_path / "drive" / "episodes.jsonl").read_text().splitlines()):
         assert r["trajectory"] == rows[r["episode_id"]]["trajectory"] and r["steps"] == rows[r["episode_id"]]["steps"]
     assert dr["requests"] == sum(r["steps"] for r in rows.values())  # one HTTP step per command
+
+
+def test_drive_errors_name_the_server_url(tiny_export, tmp_path, capsys):
+    from finevln.cli import main
+    from serve_helpers import free_port
+
+    root, _run, _export = tiny_export
+    url = f"http://127.0.0.1:{free_port()}"  # nobody listens there
+    assert main(["drive", "--server", url, "--data", str(root), "--out", str(tmp_path), "--limit", "1",
+                 "--no-progress"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith(f"finevln drive: {url}: ") and "refused" in err[0], err

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 
 from finevln.cli.numbers import LIMIT, count, positive_float, positive_int  # noqa: F401
-import json
 import sys
 from pathlib import Path
 
@@ -28,14 +27,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="output directory (default: RUN/eval_<split>)")
     parser.add_argument("--workers", type=positive_int, default=2, help="worker processes, one env each, >= 1 (default 2)")
     parser.add_argument("--limit", type=LIMIT, default=0, help="evaluate only the first N >= 0 episodes (sorted by scene, id; 0 = all, the default)")
-    parser.add_argument("--max-steps", type=positive_int, help="step limit per episode, >= 1 (default: 500 as VLN-CE, 150 for the embedded houses)")
-    parser.add_argument("--success-distance", type=positive_float, help="success threshold in metres, > 0 (default: the data's)")
+    parser.add_argument("--max-steps", type=positive_int,
+                        help="step limit per episode, >= 1 (default: the data's dataset.json, 150 for the embedded "
+                             "houses; --env habitat: the task's, 500 as VLN-CE; a data root without dataset.json "
+                             "needs both --max-steps and --success-distance)")
+    parser.add_argument("--success-distance", type=positive_float,
+                        help="success threshold in metres, > 0 (default: the data's dataset.json; --env habitat: "
+                             "the task's, 3.0 as VLN-CE)")
     parser.add_argument("--fastdtw", action="store_true", help="approximate DTW as VLN-CE's default (exact otherwise)")
     parser.add_argument("--expert", action="store_true", help="evaluate the recorded expert actions")
     parser.add_argument("--detector-at-inference", action="store_true",
-                        help="feed FINE's location token with simulator detections of the parsed landmarks at test "
-                             "time (the paper discards the detector: a diagnostic of the train/test gap of l_t); "
-                             "results go to RUN/eval_<split>_detector by default")
+                        help="feed FINE's location token l_t with simulator detections of the parsed landmarks at "
+                             "test time even for a run whose config feeds the learned no-box token there "
+                             "(fine.location_token_at_inference=false: the no-detector variant, or an older run). "
+                             "The default already follows the run's config, which by default (as the compiled "
+                             "paper) detects at every observation; results go to RUN/eval_<split>_detector")
     parser.add_argument("--wait", action="store_true",
                         help="if another process is evaluating into the same output directory, wait for it (default: refuse)")
     parser.add_argument("--env", default=None,
@@ -53,12 +59,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def checkpoint_data_root(checkpoint: str) -> tuple[Path, str]:
-    """(checkpoint directory, data root it was trained on)."""
+    """(checkpoint directory, data root it was trained on). An exported folder is checked
+    against its manifest before its config is read."""
+    from finevln.core.io import read_json
+    from finevln.eval.exported import is_export, verify_export
     from finevln.train.checkpoint import resolve_checkpoint
 
     ckpt = resolve_checkpoint(checkpoint)
-    cfg = json.loads((ckpt / "config.json").read_text())
-    return ckpt, cfg["data"]["root"]
+    if is_export(ckpt):
+        verify_export(ckpt)
+    cfg = read_json(ckpt / "config.json")
+    try:
+        return ckpt, cfg["data"]["root"]
+    except (KeyError, TypeError):
+        raise ValueError(f"{ckpt / 'config.json'}: no data.root; is this a finevln run?") from None
 
 
 def known_splits(data_root: str | Path) -> list[str]:
@@ -148,11 +162,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.checkpoint:
             print("finevln eval: give a CHECKPOINT (run directory) or --expert", file=sys.stderr)
             return 2
-        try:
-            ckpt, trained_root = checkpoint_data_root(args.checkpoint)
-        except (FileNotFoundError, ValueError, KeyError) as e:
-            print(f"finevln eval: {e}", file=sys.stderr)
-            return 2
+        ckpt, trained_root = checkpoint_data_root(args.checkpoint)
         data_root = Path(args.data or trained_root)
         spec = AgentSpec("checkpoint", str(ckpt), args.device, detector_at_inference=args.detector_at_inference,
                          model_dir=args.model_dir or "")
@@ -169,18 +179,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"finevln eval: split {args.split!r} does not exist in {data_root}; known splits: "
               f"{', '.join(splits) or 'none (is this a finevln data directory?)'}", file=sys.stderr)
         return 2
-    try:
-        settings = EvalSettings(max_steps=args.max_steps, success_distance=args.success_distance,
-                                exact_dtw=not args.fastdtw)
-        languages = tuple(x.strip() for x in args.languages.split(",") if x.strip()) if args.languages else None
-        summary = evaluate(data_root, args.split, out, spec, workers=args.workers, settings=settings,
-                           env_kwargs=env_kwargs, limit=args.limit or None, languages=languages,
-                           progress=not args.no_progress, wait=args.wait)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"finevln eval: {e}", file=sys.stderr)
-        return 2
+    settings = EvalSettings(max_steps=args.max_steps, success_distance=args.success_distance, exact_dtw=not args.fastdtw)
+    languages = tuple(x.strip() for x in args.languages.split(",") if x.strip()) if args.languages else None
+    summary = evaluate(data_root, args.split, out, spec, workers=args.workers, settings=settings,
+                       env_kwargs=env_kwargs, limit=args.limit or None, languages=languages,
+                       progress=not args.no_progress, wait=args.wait)
     print(metrics_table([("agent", summary)]))
-    print(f"\nper-episode results and trajectories: {out}/episodes.rank*.jsonl; aggregate: {out}/metrics.json")
+    print(f"\nsuccess distance {summary['success_distance']} m, step limit {summary['max_steps']} "
+          f"(from {summary['settings_from']})")
+    print(f"per-episode results and trajectories: {out}/episodes.rank*.jsonl; aggregate: {out}/metrics.json")
     missing = summary.get("episodes_missing") or []
     if missing or summary["episodes"] != summary["episodes_expected"]:
         # never a table over fewer episodes than asked for with exit status 0

@@ -28,6 +28,7 @@ from typing import Any, Iterable, Protocol
 import numpy as np
 
 from finevln.core.actions import Action, Observation
+from finevln.core.errors import FinevlnError, expected_error, one_line
 from finevln.core.io import atomic_write_json
 
 
@@ -52,7 +53,8 @@ class AgentSpec:
     path: str = ""
     device: str = "cpu"
     # FINE's location token l_t fed with the simulator's detections of the parsed landmarks at
-    # test time (the paper discards the detector; a diagnostic of the train/test gap of l_t).
+    # test time even where the run's config feeds the learned no-box token there (the no-detector
+    # variant, an older run); the compiled paper's default detects at every observation anyway.
     detector_at_inference: bool = False
     # a Qwen2.5-VL policy's model directory on this machine ("" = the one its config records)
     model_dir: str = ""
@@ -108,8 +110,8 @@ def default_max_steps(data_root: str | os.PathLike, split: str | None = None) ->
 
 @dataclass(frozen=True)
 class EvalSettings:
-    max_steps: int | None = None  # None: default_max_steps(data_root)
-    success_distance: float | None = None  # None: the benchmark's default threshold
+    max_steps: int | None = None  # None: the data's (resolve_settings)
+    success_distance: float | None = None  # None: the data's (resolve_settings)
     exact_dtw: bool = True  # InternNav uses exact DTW; VLN-CE defaults to fastdtw
     retries: int = 2
 
@@ -118,6 +120,41 @@ class EvalSettings:
             raise ValueError(f"max_steps must be positive, got {self.max_steps}")
         if self.success_distance is not None and self.success_distance <= 0:
             raise ValueError(f"success_distance must be positive, got {self.success_distance}")
+
+
+def resolve_settings(data_root: str | os.PathLike, split: str, settings: EvalSettings,
+                     env_kwargs: dict[str, Any] | None = None) -> tuple[EvalSettings, str]:
+    """``settings`` with the step limit and the success distance filled in, and where they come
+    from: the command (what ``settings`` gives), the data root's ``dataset.json`` (``finevln
+    generate`` writes it: ``default_max_steps``, ``default_success_distance``), or for
+    ``--env habitat`` the task's settings (R2R-CE / RxR-CE: 3.0 m, 500 steps). Any other data
+    root without ``dataset.json`` is refused naming it, unless the command gives both: another
+    benchmark's defaults would change the numbers without a word."""
+    from dataclasses import replace
+
+    from finevln.datasets.vlnce import default_success_distance
+
+    if settings.max_steps is not None and settings.success_distance is not None:
+        return settings, "command"
+    env = dict(env_kwargs or {})
+    meta = Path(data_root) / "dataset.json"
+    if meta.is_file():
+        max_steps, success_distance, source = (default_max_steps(data_root, split),
+                                               float(default_success_distance(data_root)), "dataset.json")
+    elif env.get("name") == "habitat":
+        from finevln.envs.habitat import task_config
+
+        task = task_config(str(env.get("task", "r2r")),
+                           **{k: v for k, v in env.items() if k not in ("name", "scenes_dir", "task")})
+        max_steps, success_distance, source = task.max_steps, task.success_distance, f"habitat task {task.task}"
+    else:
+        raise FinevlnError(f"{meta}: missing, so the success distance and step limit this data was made for are "
+                           "unknown; give both --success-distance and --max-steps (R2R-CE: 3.0 and 500), or "
+                           "evaluate on a data root written by `finevln generate`")
+    given = [name for name in ("max_steps", "success_distance") if getattr(settings, name) is not None]
+    filled = replace(settings, max_steps=settings.max_steps or max_steps,
+                     success_distance=settings.success_distance or success_distance)
+    return filled, source + (f" ({', '.join(given)} from the command)" if given else "")
 
 
 # --------------------------------------------------------------------------- rollout
@@ -185,6 +222,12 @@ def score(result: dict[str, Any], episode: Any, settings: EvalSettings, default_
 _WORKER: dict[str, Any] = {}
 
 
+class AgentSetupError(FinevlnError):
+    """A worker could not build its environment or agent (a file the run's config names is
+    missing here, ...). Every episode would fail the same way, so the evaluation stops once with
+    this message before any episode is marked failed."""
+
+
 def _worker_init(data_root: str, split: str, spec: AgentSpec, env_kwargs: dict[str, Any]) -> None:
     import torch
 
@@ -192,13 +235,24 @@ def _worker_init(data_root: str, split: str, spec: AgentSpec, env_kwargs: dict[s
     from finevln.datasets.reader import open_dataset
     from finevln.envs import make_env
 
-    _WORKER["dataset"] = open_dataset(data_root, split)
-    _WORKER["episodes"] = {e.episode_id: e for e in _WORKER["dataset"].episodes}
-    _WORKER["env"] = make_env(data_root, **env_kwargs)
-    _WORKER["agent"] = spec.build(data_root, split)
+    try:
+        _WORKER["dataset"] = open_dataset(data_root, split)
+        _WORKER["episodes"] = {e.episode_id: e for e in _WORKER["dataset"].episodes}
+        _WORKER["env"] = make_env(data_root, **env_kwargs)
+        _WORKER["agent"] = spec.build(data_root, split)
+    except Exception as e:  # an initializer's error only breaks the pool: the first task reports it
+        _WORKER["setup_error"] = e
+
+
+def _setup_error_message(e: BaseException) -> str:
+    what = one_line(e) if expected_error(e) else f"{type(e).__name__}: {one_line(e)}"
+    return f"{what} (while a worker built its agent; no episode was run; --debug shows where)"
 
 
 def _worker_run(episode_id: str, settings: EvalSettings, default_threshold: float) -> dict[str, Any]:
+    if "setup_error" in _WORKER:
+        error = _WORKER["setup_error"]
+        raise AgentSetupError(_setup_error_message(error)) from error
     episode = _WORKER["episodes"][episode_id]
     started = time.perf_counter()
     try:
@@ -329,7 +383,6 @@ def evaluation_identity(data_root: str | os.PathLike, split: str, spec: AgentSpe
 def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings, env_kwargs, rank, world_size,
               limit, languages, progress) -> dict[str, Any]:
     from finevln.datasets.reader import open_dataset
-    from finevln.datasets.vlnce import default_success_distance
 
     world_size = int(os.environ.get("WORLD_SIZE", 1)) if world_size is None else world_size
     if limit is not None and limit < 0:
@@ -346,20 +399,18 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
         episodes = episodes[:limit]
     mine = shard_episodes(episodes, rank, world_size)
     results_path = out / f"episodes.rank{rank}.jsonl"
-    threshold = float(default_success_distance(data_root))
-    if settings.max_steps is None:
-        from dataclasses import replace
-
-        settings = replace(settings, max_steps=default_max_steps(data_root, split))
-    identity = evaluation_identity(data_root, split, spec, settings, settings.success_distance or threshold, {
-        "env": dict(env_kwargs or {}).get("name", "miniworld"), "languages": sorted(languages or ())})
-    check_resume_settings(out, rank, identity)
+    settings, settings_from = resolve_settings(data_root, split, settings, env_kwargs)
+    threshold = float(settings.success_distance)
     if spec.kind == "checkpoint":
-        # once, here, before any worker starts: weights that do not fit their config are one
-        # clear error (naming missing / unexpected keys), not every worker crashing in turn
+        # once, here, before any worker starts and before the identity is recorded: weights that
+        # do not fit their config are one clear error (naming missing / unexpected keys), not
+        # every worker crashing in turn, and leave nothing behind
         from finevln.eval.agent import check_checkpoint
 
         check_checkpoint(spec.path, spec.model_dir or None)
+    identity = evaluation_identity(data_root, split, spec, settings, threshold, {
+        "env": dict(env_kwargs or {}).get("name", "miniworld"), "languages": sorted(languages or ())})
+    check_resume_settings(out, rank, identity)
     previous = read_jsonl(results_path)
     if results_path.exists():  # drop a torn last line so new records start on a fresh line
         from finevln.core.io import atomic_write_text
@@ -392,6 +443,11 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
                         eid = futures[fut]
                         try:
                             res = fut.result()
+                        except AgentSetupError:
+                            pool.shutdown(wait=False, cancel_futures=True)
+                            if bar is not None:
+                                bar.close()
+                            raise
                         except BrokenProcessPool:
                             raise
                         except Exception as e:  # pickling or worker-side failure
@@ -438,8 +494,9 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
         agent=spec.kind,
         checkpoint=spec.path,
         detector_at_inference=spec.detector_at_inference,
-        success_distance=settings.success_distance or threshold,
+        success_distance=threshold,
         max_steps=settings.max_steps,
+        settings_from=settings_from,
         dtw="exact" if settings.exact_dtw else "fastdtw",
         env=dict(env_kwargs or {}).get("name", "miniworld"),
         episodes_expected=len(selected),
@@ -459,7 +516,9 @@ def check_resume_settings(out: Path, rank: int, identity: dict[str, Any]) -> Non
     the summary covers those two only). A record from before content identities (it names the
     checkpoint by path and not the data) cannot be verified and is refused."""
     path = out / f"settings.rank{rank}.json"
-    if path.exists() or any(out.glob("episodes.rank*.jsonl")):
+    # an identity without a result (left by an evaluation that stopped before its first episode)
+    # holds nothing to protect: it is replaced
+    if any(read_jsonl(p) for p in out.glob("episodes.rank*.jsonl")):
         try:
             old = json.loads(path.read_text())
         except (OSError, ValueError):

@@ -7,19 +7,17 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from finevln.core.io import atomic_write_json
-from finevln.eval.evaluator import EvalSettings, aggregate, default_max_steps, rollout, score
+from finevln.eval.evaluator import EvalSettings, aggregate, resolve_settings, rollout, score
 from finevln.serve.client import PolicyClient, RemoteAgent
 
 
 def drive(server: str, data_root: str | Path, split: str, out: str | Path, *, token: str | None = None,
           limit: int | None = None, settings: EvalSettings = EvalSettings(), progress: bool = True) -> dict[str, Any]:
     from finevln.datasets.reader import open_dataset
-    from finevln.datasets.vlnce import default_success_distance
     from finevln.envs import make_env
 
     out = Path(out)
@@ -27,9 +25,8 @@ def drive(server: str, data_root: str | Path, split: str, out: str | Path, *, to
     episodes = sorted(open_dataset(data_root, split).episodes, key=lambda e: (e.scene_id, e.episode_id))
     if limit is not None:
         episodes = episodes[:limit]
-    if settings.max_steps is None:
-        settings = replace(settings, max_steps=default_max_steps(data_root, split))
-    threshold = float(default_success_distance(data_root))
+    settings, settings_from = resolve_settings(data_root, split, settings)
+    threshold = float(settings.success_distance)
     env = make_env(data_root)
     agent = RemoteAgent(PolicyClient(server, token=token))
     rows = []
@@ -59,7 +56,7 @@ def drive(server: str, data_root: str | Path, split: str, out: str | Path, *, to
     summary = aggregate(rows)
     lat = agent.latencies
     summary.update(split=split, agent="remote", server=server, max_steps=settings.max_steps,
-                   success_distance=settings.success_distance or threshold,
+                   success_distance=threshold, settings_from=settings_from,
                    dtw="exact" if settings.exact_dtw else "fastdtw", episodes_expected=len(episodes),
                    requests=len(lat))
     if lat:
