@@ -100,3 +100,122 @@ def test_zero_means_no_limit_in_every_command():
         parser = command_parser(name)
         action = next(a for a in parser._actions if flag in a.option_strings)
         assert action.type("0") == 0 and "0 = all" in action.help, (name, flag)
+
+
+class _FullDisk:
+    """A file whose writes fail with ENOSPC once ``room`` bytes are written, as on a full disk."""
+
+    def __init__(self, path, room: int = 256):
+        self._f, self._room = open(path, "wb"), room
+
+    def write(self, data) -> int:
+        self._room -= len(data)
+        if self._room < 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._f.close()
+
+
+def test_train_on_a_full_disk_is_one_line_naming_the_checkpoint_file(tmp_path, capsys, monkeypatch):
+    import builtins
+
+    import finevln.core.io as io
+
+    def open_on_a_full_disk(path, mode="r", *args, **kwargs):
+        if "state_rank" in str(path) and "w" in mode:
+            return _FullDisk(path)
+        return builtins.open(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(io, "open", open_on_a_full_disk, raising=False)
+    assert main(["train", str(TINY), f"output_dir={tmp_path}", "train.steps=4"]) == 2
+    err = _stderr_lines(capsys)
+    assert len(err) == 1 and "state_rank0.pt" in err[0] and "No space left on device" in err[0], err
+    assert "free some space" in err[0] and ".tmp" not in err[0]
+    assert not list(tmp_path.rglob("*.tmp"))  # the temporary file is gone
+
+
+def test_a_library_writer_failing_on_a_full_disk_is_the_os_error_naming_the_file(tmp_path):
+    """safetensors reports a failed write as its own exception with the OS error in the text;
+    torch.save as a RuntimeError raised while handling the OSError of the file it writes to."""
+    import subprocess
+    import sys
+
+    script = f"""
+import resource, signal
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (20000, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+import torch
+from safetensors.torch import save_file
+from finevln.core.io import atomic_path, torch_save
+for name in ("weights.safetensors", "state.pt"):
+    try:
+        if name.endswith(".pt"):
+            torch_save({{"x": torch.zeros(100000)}}, {str(tmp_path)!r} + "/" + name)
+        else:
+            with atomic_path({str(tmp_path)!r} + "/" + name) as tmp:
+                save_file({{"x": torch.zeros(100000)}}, str(tmp))
+    except OSError as e:
+        print(name, e.errno, e.filename)
+"""
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == [f"weights.safetensors {errno.EFBIG} {tmp_path / 'weights.safetensors'}",
+                                        f"state.pt {errno.EFBIG} {tmp_path / 'state.pt'}"]
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("port", ["70000", "0", "http"])
+def test_serve_port_out_of_range_is_refused_by_the_parser(port, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["serve", "some_export", "--port", port])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "--port" in err and "1 to 65535" in err and "serving" not in err
+
+
+@pytest.mark.parametrize("summary, expect", [
+    ({"rows": []}, "expected a list of rows"),
+    ([["fine", 100]], "row 0: expected an object"),
+    ([{"row": "fine_100", "policy": "discrete", "budget": 100, "method": "fine", "seed": 0, "episodes": 20,
+       "NE": 3.0, "OS": 0.5, "SPL": 0.3, "nDTW": 0.4}], "row 0 (fine_100): no SR"),
+    ([{"policy": "discrete", "budget": 100, "method": "fine", "seed": 0, "episodes": 20,
+       "NE": 3.0, "OS": 0.5, "SR": "high", "SPL": 0.3, "nDTW": 0.4}], "row 0: SR must be a number"),
+])
+def test_report_on_a_misshapen_summary_names_the_file_row_and_field(summary, expect, tmp_path, capsys):
+    import json
+
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    assert main(["report", str(tmp_path)]) == 2
+    err = _stderr_lines(capsys)
+    assert len(err) == 1 and str(tmp_path / "summary.json") in err[0] and expect in err[0], err
+
+
+def test_train_on_a_missing_data_root_exits_2_naming_it(tmp_path, capsys):
+    nowhere = tmp_path / "nowhere"
+    assert main(["train", str(TINY), f"output_dir={tmp_path / 'run'}", "data.source=demonstrations",
+                 f"data.root={nowhere}"]) == 2
+    err = _stderr_lines(capsys)
+    assert len(err) == 1 and err[0].startswith("finevln train: ") and str(nowhere) in err[0], err
+
+
+def test_train_resuming_with_another_config_exits_2(tmp_path, capsys):
+    assert main(["train", str(TINY), f"output_dir={tmp_path}", "train.steps=4"]) == 0
+    capsys.readouterr()
+    assert main(["train", str(TINY), f"output_dir={tmp_path}", "train.steps=4", "train.lr_lm=0.01"]) == 2
+    err = _stderr_lines(capsys)
+    assert len(err) == 1 and "another config" in err[0] and "train.lr_lm" in err[0], err
+
+
+def test_prepare_on_a_missing_data_root_exits_2_naming_it(tmp_path, capsys):
+    nowhere = tmp_path / "nowhere"
+    assert main(["prepare", "--data", str(nowhere), "--out", str(tmp_path / "store"), "--no-progress"]) == 2
+    err = _stderr_lines(capsys)
+    assert len(err) == 1 and err[0].startswith("finevln prepare: ") and str(nowhere) in err[0], err

@@ -60,10 +60,10 @@ def test_prepare_cli_resumes_checks_and_reads_back(data, tmp_path, capsys):
 
 @pytest.mark.sim
 def test_prepare_cli_wrong_layout_and_missing_tower(data, tmp_path, capsys):
-    assert main(["prepare", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "s")]) == 1
+    assert main(["prepare", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "s")]) == 2
     assert "no split 'train'" in capsys.readouterr().err
     assert main(["prepare", "--data", str(data), "--out", str(tmp_path / "s"), "--split", "val_seen",
-                 "--vision-tower", str(tmp_path / "no_tower"), "--no-progress"]) == 1
+                 "--vision-tower", str(tmp_path / "no_tower"), "--no-progress"]) == 2
     assert "pretrain" in capsys.readouterr().err
 
 

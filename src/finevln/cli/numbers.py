@@ -13,17 +13,20 @@ import math
 from typing import Callable
 
 
-def int_at_least(low: int) -> Callable[[str], int]:
+def int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An integer >= ``low`` (and <= ``high`` when given)."""
+    what = f"an integer >= {low}" if high is None else f"an integer from {low} to {high}"
+
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {value}")
         return value
 
-    parse.__name__ = f"integer >= {low}"
+    parse.__name__ = what
     return parse
 
 
@@ -40,3 +43,4 @@ def positive_float(text: str) -> float:
 positive_int = int_at_least(1)
 count = int_at_least(0)
 LIMIT = int_at_least(0)  # 0 = no limit (see the module docstring)
+PORT = int_at_least(1, 65535)  # a TCP port

@@ -112,16 +112,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.data or not args.out:
         print("finevln prepare: --data and --out are required (or --check STORE)", file=sys.stderr)
         return 2
-    from finevln.core.config import ConfigError
+    from finevln.core.errors import one_line
     from finevln.prepare.pipeline import build_components, prepare_split
-    from finevln.prepare.store import StoreError
 
-    try:
-        config = build_config(args)
-        shard = parse_shard(args.shard)
-    except (ConfigError, ValueError) as e:
-        print(f"finevln prepare: {e}", file=sys.stderr)
-        return 2
+    config = build_config(args)
+    shard = parse_shard(args.shard)
     from finevln.datasets.reader import open_dataset
 
     summary = {}
@@ -136,9 +131,9 @@ def run(args: argparse.Namespace) -> int:
                                    shard=shard, progress=not args.no_progress, max_episodes=args.max_episodes or None,
                                    retry_skipped=args.retry_skipped, wait=args.wait)
             env = getattr(comps.world_model, "env", None) or env  # one simulator per process, reused
-        except (ConfigError, StoreError, FileNotFoundError, ValueError, KeyError) as e:
-            print(f"finevln prepare: {e}", file=sys.stderr)
-            return 1
+        except KeyError as e:  # the others (ConfigError, StoreError, OSError, ValueError): main's one line
+            print(f"finevln prepare: {one_line(e)}", file=sys.stderr)
+            return 2
         summary[split] = {"dir": str(report.split_dir), "prepared": report.prepared, "done_before": report.done_before,
                           "skipped": report.skipped, "skipped_episodes": report.skipped_episodes, "frames": report.frames, "bytes": report.bytes_written,
                           "complete": report.manifest is not None}

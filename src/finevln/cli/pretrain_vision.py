@@ -29,29 +29,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from finevln.core.config import ConfigError
     from finevln.encoders.vision.pretrain import PretrainConfig
     from finevln.encoders.vision.tower import VisionTowerConfig
     from finevln.encoders.vision.views import TqdmProgress, ensure_vision_tower
 
-    try:
-        cfg = PretrainConfig()
-        changes = {k: v for k, v in (("num_views", args.views), ("val_views", args.val_views), ("epochs", args.epochs),
-                                     ("batch_size", args.batch_size), ("seed", args.seed)) if v is not None}
-        cfg = replace(cfg, **changes)
-        tower_cfg = VisionTowerConfig()
-        tower_changes = {k: v for k, v in (("width", args.width), ("depth", args.depth)) if v is not None}
-        tower_cfg = replace(tower_cfg, **tower_changes)
-    except ConfigError as e:
-        print(f"finevln pretrain-vision: {e}", file=sys.stderr)
-        return 2
+    cfg = PretrainConfig()
+    changes = {k: v for k, v in (("num_views", args.views), ("val_views", args.val_views), ("epochs", args.epochs),
+                                 ("batch_size", args.batch_size), ("seed", args.seed)) if v is not None}
+    cfg = replace(cfg, **changes)
+    tower_cfg = VisionTowerConfig()
+    tower_changes = {k: v for k, v in (("width", args.width), ("depth", args.depth)) if v is not None}
+    tower_cfg = replace(tower_cfg, **tower_changes)
     progress = TqdmProgress("pretrain vision")
     try:
         _tower, meta = ensure_vision_tower(args.data, args.out, tower_cfg, cfg, force=args.force,
                                            log=lambda m: print(m, file=sys.stderr), progress=progress)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"finevln pretrain-vision: {e}", file=sys.stderr)
-        return 1
     finally:
         progress.close()
     print(json.dumps({"out": str(args.out or f"{args.data}/vision_tower"), "data_hash": meta["data_hash"],

@@ -33,22 +33,14 @@ def accuracy_table(table: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from finevln.core.config import ConfigError
     from finevln.core.io import read_json
     from finevln.grounding.pretrain import META, ensure_pretrained_vlm
     from finevln.train.config import load_experiment
 
-    try:
-        cfg = load_experiment(args.config, args.overrides)
-        out = ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
-                                    log=lambda m: print(m, file=sys.stderr), progress=not args.no_progress,
-                                    force=args.force)
-    except ConfigError as e:
-        print(f"finevln pretrain-vlm: {e}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, ValueError) as e:
-        print(f"finevln pretrain-vlm: {e}", file=sys.stderr)
-        return 1
+    cfg = load_experiment(args.config, args.overrides)
+    out = ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
+                                log=lambda m: print(m, file=sys.stderr), progress=not args.no_progress,
+                                force=args.force)
     meta = read_json(out / META)
     table = meta.get("held_out_accuracy") or {}
     if table:

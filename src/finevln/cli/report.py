@@ -19,17 +19,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from finevln.core.config import ConfigError
-    from finevln.eval.report import write_report
-    from finevln.eval.reproduce import load_spec
     from finevln.core.io import read_json
+    from finevln.eval.report import check_rows, write_report
+    from finevln.eval.reproduce import load_spec
 
     for d in args.results:
         path = Path(d) / "summary.json"
-        try:
-            rows = read_json(path)
-        except (FileNotFoundError, ValueError) as e:
-            print(f"finevln report: {e}", file=sys.stderr)
-            return 2
+        rows = check_rows(read_json(path), path)  # a missing, malformed or misshapen file: main's one line
         if not rows:
             print(f"finevln report: {path} has no rows yet", file=sys.stderr)
             return 2

@@ -10,20 +10,26 @@ import argparse
 import os
 import sys
 
+from finevln.cli.numbers import PORT, positive_float, positive_int
+
 HELP = __doc__
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("export", help="an exported policy folder (finevln export RUN --out DIR)")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--port", type=PORT, default=8000, help="TCP port, 1 to 65535 (default 8000)")
     parser.add_argument("--token-file", help="file holding the bearer token clients must send (or env FINEVLN_SERVE_TOKEN)")
-    parser.add_argument("--max-sessions", type=int, default=16)
-    parser.add_argument("--idle-timeout", type=float, default=300.0, help="seconds before an idle session expires")
-    parser.add_argument("--max-body-mb", type=float, default=8.0, help="largest request body accepted")
+    parser.add_argument("--max-sessions", type=positive_int, default=16, help="sessions open at once, >= 1 (default 16)")
+    parser.add_argument("--idle-timeout", type=positive_float, default=300.0,
+                        help="seconds before an idle session expires, > 0 (default 300)")
+    parser.add_argument("--max-body-mb", type=positive_float, default=8.0,
+                        help="largest request body accepted in MB, > 0 (default 8)")
     parser.add_argument("--detector-at-inference", action="store_true",
-                        help="feed l_t with boxes (from the request, else the configured detector); the paper's "
-                             "default is the learned no-box token")
+                        help="feed l_t with boxes (from the request, else the configured detector) even for a run "
+                             "whose config feeds the learned no-box token at test time (the no-detector variant); by "
+                             "default the run's config decides, which (as the compiled paper) detects at every "
+                             "observation")
     parser.add_argument("--ssl-certfile", help="TLS certificate (PEM): serve HTTPS")
     parser.add_argument("--ssl-keyfile", help="TLS private key (PEM)")
     parser.add_argument("--model-dir", help="Qwen2.5-VL policies: the model directory it was trained with, where it "

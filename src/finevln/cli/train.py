@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 HELP = __doc__
 
@@ -22,24 +21,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from finevln.core.config import ConfigError, to_dict
+    """Errors (a bad config, a missing data root, a resume with another config, a loss that is
+    not finite, a full disk) are ``finevln.cli.main``'s: one line, exit 2."""
+    from finevln.core.config import to_dict
     from finevln.train.config import load_experiment
 
-    try:
-        cfg = load_experiment(args.config, args.overrides)
-    except ConfigError as e:
-        print(f"finevln train: {e}", file=sys.stderr)
-        return 2
+    cfg = load_experiment(args.config, args.overrides)
     if args.print_config:
         print(json.dumps(to_dict(cfg), indent=2))
         return 0
-    from finevln.train.loop import NonFiniteLossError, train
+    from finevln.train.loop import train
 
-    try:
-        result = train(cfg, resume=not args.no_resume, wait=args.wait)
-    except (ConfigError, NonFiniteLossError, FileNotFoundError) as e:
-        print(f"finevln train: {e}", file=sys.stderr)
-        return 1
+    result = train(cfg, resume=not args.no_resume, wait=args.wait)
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:

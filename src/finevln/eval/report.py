@@ -32,6 +32,29 @@ PERCENT_METRICS = {"OS", "SR", "SPL", "nDTW", "sDTW"}
 BASELINE_METHODS = ("baseline", "control")
 
 
+ROW_KEYS = ("policy", "budget", "method", "seed", "episodes")  # what every summary row holds, with REPORT_METRICS
+
+
+def check_rows(rows: Any, where: str | Path) -> list[dict[str, Any]]:
+    """``rows`` (a ``summary.json``) if it is a list of rows with every field a report reads
+    (``ROW_KEYS`` and ``REPORT_METRICS``, numbers where numbers are meant); else ``ValueError``
+    naming the file, the row and the field."""
+    if not isinstance(rows, list):
+        raise ValueError(f"{where}: expected a list of rows (objects with {', '.join(ROW_KEYS)} and the metrics), "
+                         f"got a JSON {type(rows).__name__}")
+    for i, row in enumerate(rows):
+        if not isinstance(row, dict):
+            raise ValueError(f"{where}: row {i}: expected an object, got a JSON {type(row).__name__}")
+        name = f"row {i}" + (f" ({row['row']})" if isinstance(row.get("row"), str) else "")
+        missing = [k for k in (*ROW_KEYS, *REPORT_METRICS) if k not in row]
+        if missing:
+            raise ValueError(f"{where}: {name}: no {', '.join(missing)}")
+        for k in ("budget", "seed", "episodes", *REPORT_METRICS):
+            if isinstance(row[k], bool) or not isinstance(row[k], (int, float)):
+                raise ValueError(f"{where}: {name}: {k} must be a number, got {row[k]!r}")
+    return rows
+
+
 def t_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float, float]:
     """(mean, half-width) of a Student-t interval; half-width is nan for one value."""
     from scipy import stats
