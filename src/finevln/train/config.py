@@ -3,6 +3,7 @@ dotted overrides, resolved into frozen dataclasses: data, backbone, fine, train.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -215,6 +216,30 @@ def load_experiment(path: str | Path | None = None, overrides: list[str] | None 
     return from_dict(ExperimentConfig, raw)
 
 
+# Fields that name a file or directory. A run records them absolute (``with_absolute_paths``),
+# so its folder's config works from any directory; "" keeps its meaning (derived from another
+# field, or none).
+PATH_FIELDS = ("output_dir", "data.root", "data.store", "data.vision_tower", "grounding.checkpoint",
+               "backbone.qwen.model_dir")
+
+
+def with_absolute_paths(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` with every ``PATH_FIELDS`` value absolute against the current directory (``~``
+    expanded, ``..`` folded, symbolic links kept), as ``train`` records it in the run folder."""
+    from dataclasses import replace
+
+    def absolute(section: Any, dotted: str) -> Any:
+        name, _, rest = dotted.partition(".")
+        value = getattr(section, name)
+        if rest:
+            return replace(section, **{name: absolute(value, rest)})
+        return replace(section, **{name: os.path.abspath(os.path.expanduser(value)) if value else value})
+
+    for dotted in PATH_FIELDS:
+        cfg = absolute(cfg, dotted)
+    return cfg
+
+
 # Fields that may differ between a checkpoint's config and the resuming run: they change
 # logging, not the optimisation trajectory.
 RESUME_MAY_DIFFER = ("grounding.ckpt_every", "train.log_every", "train.ckpt_every", "train.eval_every", "train.eval_batches",
@@ -224,9 +249,10 @@ RESUME_MAY_DIFFER = ("grounding.ckpt_every", "train.log_every", "train.ckpt_ever
 def config_differences(saved: dict[str, Any], current: ExperimentConfig) -> list[str]:
     """Dotted fields whose values differ (ignoring ``RESUME_MAY_DIFFER``). A field the saved
     config lacks (added to finevln after the checkpoint) counts at its default: a checkpoint
-    of an older version resumes unless a value it was trained with changed."""
-    try:
-        saved = to_dict(from_dict(ExperimentConfig, saved))
+    of an older version resumes unless a value it was trained with changed. Paths compare
+    absolute (``with_absolute_paths``), as a run records them."""
+    try:  # a run from before absolute paths recorded them relative to where it was started: here
+        saved = to_dict(with_absolute_paths(from_dict(ExperimentConfig, saved)))
     except (ConfigError, TypeError, ValueError):  # a field it has is gone now: compare as saved
         pass
-    return dict_differences(saved, to_dict(current), RESUME_MAY_DIFFER)
+    return dict_differences(saved, to_dict(with_absolute_paths(current)), RESUME_MAY_DIFFER)

@@ -31,7 +31,7 @@ from finevln.fine.module import training_only_parameters
 from finevln.fine.schedule import LossWeights, loss_weights
 from finevln.train.checkpoint import (META_FILE, git_sha, latest_checkpoint, load_model_weights, load_rank_state, load_sharded_state, rng_state,
                                      save_checkpoint, set_rng_state)
-from finevln.train.config import ExperimentConfig, config_differences
+from finevln.train.config import ExperimentConfig, config_differences, with_absolute_paths
 from finevln.core.batch import DataDims
 from finevln.train.datasets.base import NavDataset, collate_samples
 from finevln.train.distributed import DistInfo, any_rank, barrier, cleanup_distributed, mean_across_ranks, setup_distributed
@@ -390,6 +390,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
 
     from finevln.core.locks import output_lock, rank_lock_name
 
+    cfg = with_absolute_paths(cfg)  # the run folder's config works from any directory
     sharded = cfg.train.strategy == "fsdp"
     info = setup_distributed(cfg.train.device, group_for_one=sharded)
     device = info.device
