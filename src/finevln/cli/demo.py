@@ -4,10 +4,16 @@
 2. pretrain the frozen vision tower on random views of the training houses (or reuse it);
 3. draw the nested budgets and prepare the store of future supervision (landmark parse,
    simulator detections, future frames, teacher targets, simulator counterfactuals);
-4. train the plain baseline and FINE on the same budget, same seed, same number of steps;
-5. evaluate both on val_unseen with the VLN-CE metrics;
-6. print a Markdown table and write plots: training curves of every loss term, SR/SPL by
-   method, top-down trajectories of both agents on a few episodes.
+4. start the backbone from its grounding-pretrained VLM (shipped with the package for the
+   embedded default, else pretrained here) and build the co-training question bank;
+5. train the plain baseline and FINE on the same budget, same seed, same number of steps;
+6. evaluate both on val_unseen with the VLN-CE metrics;
+7. print a Markdown table and write plots: training curves of every loss term, SR/SPL by
+   method, top-down trajectories of both agents on a few episodes, and each stage's time.
+
+The default is the protocol's D30 row (table 1 of ``results/PROTOCOL.md``, seed 0: 30% of the
+demonstrations, where the paper expects FINE's gain to be largest), which fits in about 20
+minutes on 2 cores; ``--budget D100`` runs the full-budget row (about 25 minutes more).
 
 Every step is cached: a rerun (or a rerun after an interruption) continues where it stopped.
 """
@@ -40,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                       "outputs/demo-tiny with --preset tiny)")
     parser.add_argument("--policy", default="discrete", choices=("discrete", "continuous"),
                         help="policy class: discrete (NaVILA-like) or continuous (InternVLA-N1-like)")
-    parser.add_argument("--budget", default="D100", help="demonstration budget: D100, D70 or D30 (default D100)")
+    parser.add_argument("--budget", default="D30", choices=("D30", "D70", "D100"),
+                        help="demonstration budget (default D30, the protocol's scarce-data row; D100 trains 3x longer)")
     parser.add_argument("--seed", type=count, default=0, help="training seed, >= 0 (default 0)")
     parser.add_argument("--workers", type=positive_int, default=2,
                         help="processes for generation, evaluation, and training (baseline and FINE train side by "
@@ -73,8 +80,10 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     say = lambda m: print(f"[demo {time.time() - started:6.0f}s] {m}", flush=True)  # noqa: E731
 
-    say(f"1-3/6 data, vision tower, budgets, prepared store in {args.data}")
+    stages: dict[str, float] = {}
+    say(f"1-3/7 data, vision tower, budgets, prepared store in {args.data}")
     pipe = ensure_pipeline(args.data, workers=args.workers, log=say, preset=preset)
+    stages.update(pipe.seconds)
 
     base = EXPERIMENTS_DIR / f"base_{args.policy}.yaml"
     methods = {"baseline": ["fine.enabled=false"], "FINE": ["fine.enabled=true"]}
@@ -93,46 +102,78 @@ def run(args: argparse.Namespace) -> int:
         run_dir = out / "runs" / f"{name}-{run_key(cfg)[:8]}"
         configs[name] = replace(cfg, output_dir=str(run_dir))
         runs[name] = run_dir
-    if any(c.grounding.pretrain for c in configs.values()):
-        from finevln.grounding.pretrain import ensure_pretrained_for
+    t = time.time()
+    if any(c.grounding.used for c in configs.values()):
+        from finevln.grounding.pretrain import ensure_cotrain_banks, ensure_pretrained_for
 
-        say("4/6 the backbone's grounding pretraining (training houses only; cached, the same for both methods)")
+        say("4/7 the backbone's grounding pretraining and question bank (training houses only; cached, the same "
+            "for both methods)")
         for path in ensure_pretrained_for(list(configs.values()), log=say, threads=max(1, args.workers)):
             say(f"    pretrained VLM in {path}")
-    say(f"4/6 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}"
+        # built here once, so the two training processes do not wait on each other for it
+        for n in ensure_cotrain_banks(list(configs.values()), log=say, threads=max(1, args.workers)):
+            say(f"    co-training question bank: {n} questions")
+    stages["grounding"] = time.time() - t
+    t = time.time()
+    say(f"5/7 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}"
         + (" side by side" if args.workers >= 2 else ""))
     for name, last in _train_all(configs, parallel=args.workers >= 2).items():
         say(f"    {name}: {last['steps']} steps, last losses " +
             ", ".join(f"{k} {v:.3f}" for k, v in last["last"].items() if k.startswith("L_")))
+    stages["training"] = time.time() - t
 
+    t = time.time()
     results: dict[str, dict] = {}
     for name, run_dir in runs.items():
-        say(f"5/6 evaluating {name} on val_unseen")
+        say(f"6/7 evaluating {name} on val_unseen")
         results[name] = evaluate(pipe.data_root, "val_unseen", run_dir / "eval_val_unseen",
                                  AgentSpec("checkpoint", str(run_dir)), workers=args.workers,
                                  settings=EvalSettings(), limit=args.eval_limit or None)
+    stages["evaluation"] = time.time() - t
 
-    say("6/6 table and plots")
+    say("7/7 table and plots")
+    t = time.time()
     table = metrics_table(list(results.items()))
     curves = plots.training_curves(runs, out / "training_curves.png")
     bars = plots.metric_bars(results, out / "sr_spl.png")
     records = {name: load_results(run_dir / "eval_val_unseen") for name, run_dir in runs.items()}
     shown = _interesting_episodes(records, 4)
     trajs = plots.trajectories(pipe.data_root, "val_unseen", shown, records, out / "trajectories.png")
+    stages["report"] = time.time() - t
+    stages["total"] = time.time() - started
+    times = stage_table(stages)
     atomic_write_json(out / "results.json", {"policy": args.policy, "budget": args.budget, "seed": args.seed,
-                                             "results": results, "pipeline_seconds": pipe.seconds,
-                                             "total_seconds": time.time() - started})
+                                             "results": results, "stage_seconds": stages,
+                                             "total_seconds": stages["total"]})
     atomic_write_text(out / "results.md", f"# finevln demo ({args.policy} policy, budget {args.budget}, seed {args.seed})\n\n"
                       f"{table}\n\n![training curves](training_curves.png)\n\n![SR/SPL](sr_spl.png)\n\n"
-                      f"![trajectories](trajectories.png)\n")
+                      f"![trajectories](trajectories.png)\n\n## Stage times (this run; a cached stage takes ~0 s)\n\n"
+                      f"{times}\n")
     print()
     print(table)
     print()
-    print(f"finished in {(time.time() - started) / 60:.1f} min. Outputs in {out}/:")
+    print(times)
+    print()
+    print(f"finished in {stages['total'] / 60:.1f} min. Outputs in {out}/:")
     for p in (out / "results.md", curves, bars, trajs, *(r / "metrics.csv" for r in runs.values())):
         print(f"  {p}")
     print(f"  TensorBoard: tensorboard --logdir {out / 'runs'}")
     return 0
+
+
+STAGES = {"generate": "generate houses, episodes, expert demonstrations", "vision_tower": "frozen vision tower",
+          "prepare": "prepared store (train, val_seen)", "grounding": "grounding-pretrained VLM + question bank",
+          "training": "baseline and FINE training", "evaluation": "both evaluated on val_unseen",
+          "report": "table and plots", "total": "total"}
+
+
+def stage_table(seconds: dict[str, float]) -> str:
+    """A Markdown table of the stage times (minutes) of one demo run."""
+    lines = ["| stage | minutes |", "|---|---|"]
+    for key, label in STAGES.items():
+        if key in seconds:
+            lines.append(f"| {label} | {seconds[key] / 60:.1f} |")
+    return "\n".join(lines)
 
 
 def _train_one(cfg_dict: dict, threads: int) -> dict:

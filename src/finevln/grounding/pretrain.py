@@ -109,11 +109,15 @@ def ensure_bank(data_root: Path, split: str, g: GroundingConfig, tower: Any, tow
                           progress=progress, object_view_prob=fields.get("object_view_prob", 0.0))
 
 
-def pretrained_dir(data_root: Path, backbone_cfg: "BackboneConfig", g: GroundingConfig, ident: dict[str, Any]) -> Path:
+def pretrained_dir(data_root: Path, backbone_cfg: "BackboneConfig", g: GroundingConfig, ident: dict[str, Any],
+                   houses: list[str] | None = None) -> Path:
+    """``<data_root>/pretrained_vlm/<key>``; ``houses``: the training houses' scene ids (default:
+    those of the train split's episodes)."""
     from finevln.encoders.vision.views import scene_keys
 
+    houses = split_scenes(data_root, "train") if houses is None else houses
     key = config_hash({"version": PRETRAIN_VERSION, "identity": ident, "grounding": _pretrain_fields(g),
-                       "houses": scene_keys(data_root, split_scenes(data_root, "train"))})
+                       "houses": scene_keys(data_root, houses)})
     return data_root / "pretrained_vlm" / key
 
 
@@ -143,6 +147,10 @@ def ensure_pretrained_vlm(data_root: str | Path, tower_dir: str | Path, backbone
     with output_lock(out, "finevln pretrain-vlm", wait=True, log=log):
         if (out / META).is_file() and (out / WEIGHTS).is_file() and not force:
             log(f"pretrained VLM: reusing {out}")
+            return out
+        from finevln.core.shipped import install_shipped
+
+        if not force and install_shipped("pretrained_vlm", out.name, out, log=log):  # the embedded default's
             return out
         _pretrain(data_root, out, vlm, tower, tower_hash, backbone_cfg, g, ident, log=log, progress=progress)
     return out
@@ -268,5 +276,31 @@ def ensure_pretrained_for(configs: list[Any], *, log: Callable[[str], None] = pr
     try:
         return [ensure_pretrained_vlm(c.data.root, c.data.tower_dir(), c.backbone, c.grounding, log=log, progress=progress)
                 for c in todo.values()]
+    finally:
+        torch.set_num_threads(before)
+
+
+def ensure_cotrain_banks(configs: list[Any], *, log: Callable[[str], None] = print, progress: bool = True,
+                         threads: int = 0) -> list[int]:
+    """Build, once each, the training houses' question banks that configs with grounding
+    co-training read (``demo`` calls this before it starts the training jobs, so they never
+    wait on one another's bank). Returns each bank's question count."""
+    todo: dict[str, Any] = {}
+    for cfg in configs:
+        if cfg.grounding.cotrain_weight > 0:
+            key = config_hash({"root": str(cfg.data.root), "tower": str(cfg.data.tower_dir()),
+                               "tokens": cfg.backbone.vlm.max_instruction_tokens, "bank": _bank_fields(cfg.grounding, "train")})
+            todo.setdefault(key, cfg)
+    before = torch.get_num_threads()
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        counts = []
+        for cfg in todo.values():
+            tower, tower_hash = _tower(Path(cfg.data.tower_dir()))
+            bank = ensure_bank(Path(cfg.data.root), "train", cfg.grounding, tower, tower_hash,
+                               cfg.backbone.vlm.max_instruction_tokens, log=log, progress=progress)
+            counts.append(len(bank))
+        return counts
     finally:
         torch.set_num_threads(before)

@@ -68,6 +68,13 @@ def num_semantic_classes() -> int:
     return len(_views_api()[1])
 
 
+def tower_key(data_root: str | Path, scenes: list[str], tower_cfg: VisionTowerConfig, cfg: PretrainConfig) -> str:
+    """The cache key (data hash) of the tower pretrained on ``scenes`` of ``data_root``."""
+    if tower_cfg.num_classes != num_semantic_classes():
+        tower_cfg = replace(tower_cfg, num_classes=num_semantic_classes())
+    return data_hash(scene_keys(data_root, scenes), tower_cfg, cfg)
+
+
 def ensure_vision_tower(
     data_root: str | Path,
     out_dir: str | Path | None = None,
@@ -91,12 +98,18 @@ def ensure_vision_tower(
     if tower_cfg.num_classes != n_classes:
         tower_cfg = replace(tower_cfg, num_classes=n_classes)
     scenes = training_scene_ids(data_root)
-    key = data_hash(scene_keys(data_root, scenes), tower_cfg, cfg)
+    key = tower_key(data_root, scenes, tower_cfg, cfg)
     if not force:
         tower = cached_tower(out_dir, key)
         if tower is not None:
             log(f"vision tower: reusing {out_dir} (data hash {key})")
             return tower, json.loads((out_dir / TOWER_META).read_text())
+        from finevln.core.shipped import install_shipped
+
+        if install_shipped("vision_tower", key, out_dir, log=log):  # the embedded default's, built by the same code
+            tower = cached_tower(out_dir, key)
+            if tower is not None:
+                return tower, json.loads((out_dir / TOWER_META).read_text())
     log(f"vision tower: rendering {cfg.num_views} + {cfg.val_views} views of {len(scenes)} training houses")
     train_views = render_views(data_root, scenes, cfg.num_views, cfg.seed, tower_cfg.image_size)
     val_views = render_views(data_root, scenes, cfg.val_views, cfg.seed + 1, tower_cfg.image_size) if cfg.val_views else None
