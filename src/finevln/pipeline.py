@@ -61,14 +61,16 @@ def _prepare_shard(data_root: str, store: str, split: str, raw: dict, shard: tup
     config = from_dict(PrepareConfig, raw, "prepare")
     report = prepare_split(open_dataset(data_root, split), store, split, config, build_components(config, data_root),
                            data_root=data_root, shard=shard, progress=progress)
-    return {"prepared": report.prepared, "frames": report.frames, "skipped": dict(report.skipped)}
+    return {"prepared": report.prepared, "frames": report.frames, "skipped": dict(report.skipped),
+            "rebuilt": len(report.rebuilt)}
 
 
 def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ...] = STORE_SPLITS,
                  parser: str = "rules", log: Callable[[str], None] = print, workers: int = 1) -> None:
     """Prepare each split (resumable: finished episodes are kept, the rest is done); with
     ``workers`` > 1, that many shard processes side by side (one thread each; the progress bar
-    follows shard 0, the last shard to finish writes the manifest)."""
+    follows shard 0, the last shard to finish writes the manifest). A split is reused only when
+    every chunk matches the size and SHA-256 it was written with; the others are rebuilt."""
     from finevln.core.config import apply_overrides, from_dict, to_dict
     from finevln.prepare.pipeline import PrepareConfig
     from finevln.datasets.reader import open_dataset
@@ -82,7 +84,9 @@ def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ..
     for split in splits:
         dataset = open_dataset(data_root, split)
         split_store = SplitStore(store, split)
-        if split_store.manifest_path.exists() and all(split_store.is_done(e.episode_id) for e in dataset.episodes):
+        ids = [e.episode_id for e in dataset.episodes]
+        if (split_store.manifest_path.exists() and all(split_store.is_done(e) for e in ids)
+                and not split_store.untrusted_chunks(ids)):  # else prepare rebuilds those chunks
             log(f"prepared store: reusing {store / split}")
             continue
         n = max(1, min(workers, len(dataset.episodes)))
@@ -101,7 +105,9 @@ def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ..
         for r in reports:
             for k, v in r["skipped"].items():
                 skipped[k] = skipped.get(k, 0) + v
-        log(f"prepared {split}: {sum(r['prepared'] for r in reports)} episodes, "
+        rebuilt = sum(r["rebuilt"] for r in reports)
+        log(f"prepared {split}: {sum(r['prepared'] for r in reports)} episodes"
+            + (f" ({rebuilt} rebuilt: they differed from their record)" if rebuilt else "") + ", "
             f"{sum(r['frames'] for r in reports)} frames; skipped {skipped or 'none'}")
 
 

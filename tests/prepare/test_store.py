@@ -104,3 +104,63 @@ def test_cli_check_exit_codes(copy, capsys):
     chunk.write_bytes(bytes(data))
     assert main(["prepare", "--check", str(copy)]) == 1
     assert "ep0.safetensors: SHA-256" in capsys.readouterr().err
+
+
+def flip_tensor_byte(chunk, name="semantic"):
+    """Flip one byte inside the data of tensor ``name``: the file stays a valid safetensors chunk."""
+    data = bytearray(chunk.read_bytes())
+    header_len = int.from_bytes(data[:8], "little")
+    start, end = json.loads(data[8 : 8 + header_len])[name]["data_offsets"]
+    data[8 + header_len + (start + end) // 2] ^= 0x10
+    chunk.write_bytes(bytes(data))
+
+
+def test_training_refuses_a_corrupted_chunk_naming_it(copy):
+    from finevln.train.datasets.store import PreparedDataset
+
+    assert len(PreparedDataset(copy, "train", num_slots=2)) > 0
+    flip_tensor_byte(copy / "train" / "chunks" / "ep1.safetensors")
+    with pytest.raises(StoreError) as err:
+        PreparedDataset(copy, "train", num_slots=2)
+    message = str(err.value)
+    assert message.startswith(str(copy / "train" / "chunks" / "ep1.safetensors") + ": SHA-256 differs from manifest.json")
+    assert "rerun finevln prepare" in message and "\n" not in message
+    # a subset without the corrupted episode trains; opening the chunk later is checked too
+    ok = PreparedDataset(copy, "train", num_slots=2, episode_ids=["ep0"])
+    ok.entries.append(next(e for e in ok.manifest["episodes"] if e["episode_id"] == "ep1"))
+    with pytest.raises(StoreError, match="ep1.safetensors: SHA-256 differs"):
+        ok._handle(1)
+
+
+def test_rerunning_prepare_rebuilds_a_corrupted_chunk_instead_of_listing_it(store, copy, capsys):
+    chunk = copy / "train" / "chunks" / "ep1.safetensors"
+    flip_tensor_byte(chunk)
+    report = prepare_split(ToySource(toy_episodes(2)), copy, "train", CFG, toy_components(), data_root="toy",
+                           progress=False)
+    assert list(report.rebuilt) == ["ep1"] and report.prepared == 1 and "SHA-256 differs" in report.rebuilt["ep1"]
+    assert "rebuilding" in capsys.readouterr().err
+    assert check_store(copy) == {"train": []}
+    assert chunk.read_bytes() == (store / "train" / "chunks" / "ep1.safetensors").read_bytes()
+    assert SplitStore(copy, "train").manifest() == SplitStore(store, "train").manifest()
+
+
+def test_prepare_rebuilds_a_chunk_without_a_write_record(copy):
+    """A chunk nobody recorded (planted, or left by a writer killed before its record) is not
+    listed as it is, even when the split has no manifest yet."""
+    (copy / "train" / "manifest.json").unlink()
+    (copy / "train" / "written" / "ep0.json").unlink()
+    report = prepare_split(ToySource(toy_episodes(2)), copy, "train", CFG, toy_components(), data_root="toy",
+                           progress=False)
+    assert report.rebuilt == {"ep0": "no record of the size and SHA-256 it was written with"}
+    assert check_store(copy) == {"train": []}
+
+
+def test_a_store_from_before_write_records_is_adopted_from_its_manifest(store, copy):
+    shutil.rmtree(copy / "train" / "written")
+    flip_tensor_byte(copy / "train" / "chunks" / "nolm.safetensors")
+    report = prepare_split(ToySource(toy_episodes(2)), copy, "train", CFG, toy_components(), data_root="toy",
+                           progress=False)
+    assert list(report.rebuilt) == ["nolm"] and report.prepared == 1  # the others were checked, not redone
+    assert check_store(copy) == {"train": []}
+    assert sorted(p.name for p in (copy / "train" / "written").iterdir()) == sorted(
+        p.name for p in (store / "train" / "written").iterdir())

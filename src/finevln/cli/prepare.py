@@ -140,10 +140,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"finevln prepare: {e}", file=sys.stderr)
             return 1
         summary[split] = {"dir": str(report.split_dir), "prepared": report.prepared, "done_before": report.done_before,
+                          "rebuilt": sorted(report.rebuilt),
                           "skipped": report.skipped, "skipped_episodes": report.skipped_episodes, "frames": report.frames, "bytes": report.bytes_written,
                           "complete": report.manifest is not None}
         state = "complete, manifest written" if report.manifest else "this shard done; other episodes pending"
-        print(f"{split}: {report.prepared} prepared, {report.done_before} already done, "
+        rebuilt = f" ({len(report.rebuilt)} rebuilt: they differed from their record)" if report.rebuilt else ""
+        print(f"{split}: {report.prepared} prepared{rebuilt}, {report.done_before} already done, "
               f"{sum(report.skipped.values())} skipped -> {report.split_dir} ({state})", file=sys.stderr)
         if report.manifest:
             sims = report.manifest["counts"]["negative_similarity"]

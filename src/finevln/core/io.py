@@ -104,6 +104,37 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
+_HASHED: dict[tuple[str, int, int, int], str] = {}
+
+
+def sha256_once(path: str | os.PathLike) -> str:
+    """``sha256_file``, computed once per process for each (path, inode, size, mtime_ns): an
+    artefact verified wherever it is used costs one read per process, and a file replaced or
+    rewritten since (another inode, size or modification time) is hashed again."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    if key not in _HASHED:
+        _HASHED[key] = sha256_file(path)
+    return _HASHED[key]
+
+
+def file_mismatch(path: str | os.PathLike, want: dict[str, Any], record: str = "the manifest") -> str | None:
+    """Why ``path`` differs from the ``{"bytes", "sha256"}`` that ``record`` (a name for the
+    message) lists for it: missing, another size, another SHA-256 or none recorded; None when
+    it matches. ``bytes`` may be absent (only the hash is recorded)."""
+    path = Path(path)
+    if not path.is_file():
+        return "missing"
+    if not want.get("sha256"):
+        return f"no SHA-256 recorded in {record}"
+    if "bytes" in want and path.stat().st_size != int(want["bytes"]):
+        return f"{path.stat().st_size} bytes, {record} says {want['bytes']}"
+    if sha256_once(path) != want["sha256"]:
+        return f"SHA-256 differs from {record}"
+    return None
+
+
 def file_manifest(directory: str | os.PathLike, exclude: tuple[str, ...] = ()) -> dict[str, dict[str, Any]]:
     """``{relative posix path: {"bytes", "sha256"}}`` of every file under ``directory``."""
     root = Path(directory)
@@ -122,13 +153,9 @@ def manifest_mismatches(directory: str | os.PathLike, files: dict[str, dict[str,
     root = Path(directory)
     problems = []
     for rel, want in sorted(files.items()):
-        p = root / rel
-        if not p.is_file():
-            problems.append(f"{rel}: missing")
-        elif p.stat().st_size != int(want["bytes"]):
-            problems.append(f"{rel}: {p.stat().st_size} bytes, the manifest says {want['bytes']}")
-        elif sha256_file(p) != want["sha256"]:
-            problems.append(f"{rel}: SHA-256 differs from the manifest")
+        problem = file_mismatch(root / rel, want)
+        if problem:
+            problems.append(f"{rel}: {problem}")
     for p in sorted(root.rglob("*")):
         rel = p.relative_to(root).as_posix()
         if p.is_file() and rel not in files and rel not in exclude:

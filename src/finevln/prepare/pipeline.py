@@ -17,6 +17,7 @@ parser answer) is a counted skip or flag, never a crash that loses finished work
 from __future__ import annotations
 
 import functools
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
@@ -222,6 +223,7 @@ class PrepareReport:
     prepared: int = 0
     skipped: dict[str, int] = field(default_factory=dict)
     skipped_episodes: list[str] = field(default_factory=list)  # ids skipped by this run, in order
+    rebuilt: dict[str, str] = field(default_factory=dict)  # existing chunks that differed from their record: why
     bytes_written: int = 0
     frames: int = 0
     manifest: dict | None = None  # set when this run completed the split
@@ -467,8 +469,12 @@ def _prepare_split(
         for episode_id in mine:
             if store.skip_path(episode_id).exists() and not store.chunk_path(episode_id).exists():
                 store.skip_path(episode_id).unlink()
+    rebuilt = store.untrusted_chunks(mine)  # prepared again, never listed as they are
+    for episode_id, problem in rebuilt.items():
+        store.discard(episode_id)
+        print(f"prepare {split}: rebuilding {store.chunk_path(episode_id)} ({problem})", file=sys.stderr)
     todo = [e for e in mine if not store.is_done(e)]
-    report = PrepareReport(split_dir=store.dir, done_before=len(mine) - len(todo))
+    report = PrepareReport(split_dir=store.dir, done_before=len(mine) - len(todo), rebuilt=rebuilt)
     if max_episodes is not None:
         todo = todo[:max_episodes]
     from tqdm import tqdm

@@ -5,6 +5,7 @@ Layout, one directory per split::
     <store>/<split>/store_config.json      written first: config, its hash, identities, episode list
     <store>/<split>/chunks/<episode>.safetensors   one chunk per finished episode (atomic)
     <store>/<split>/chunks/<episode>.skip.json     an episode that could not be prepared, and why
+    <store>/<split>/written/<episode>.json         the size and SHA-256 a chunk was written with
     <store>/<split>/manifest.json          written once every episode is done: counts, skip
                                            reasons, and the size and SHA-256 of every chunk
 
@@ -12,6 +13,11 @@ A chunk is the unit of work: it is written atomically when its episode is finish
 interrupted run keeps every finished episode and a rerun continues with the others. Its
 contents are a deterministic function of the inputs and the config, so the resumed store is
 byte-identical to an uninterrupted one; the manifest holds no timestamps for the same reason.
+
+Integrity: a chunk's size and SHA-256 are recorded from the bytes its writer encoded, and the
+manifest takes them from those records, never from the file on disk. ``prepare`` rebuilds an
+existing chunk that differs from its record (or has none) instead of listing it, and training
+verifies every chunk it reads against the manifest (hashed once per process).
 Arrays are stored with ``safetensors`` (teacher features float16); ``CHUNK_ARRAYS`` lists
 them with their shapes.
 """
@@ -27,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from finevln.core.io import atomic_write_bytes, atomic_write_json, read_json, sha256_file
+from finevln.core.io import atomic_write_bytes, atomic_write_json, file_mismatch, read_json, sha256_once
 
 FORMAT = "finevln-prepared-store"
 FORMAT_VERSION = 1
@@ -143,6 +149,9 @@ class SplitStore:
     def skip_path(self, episode_id: str) -> Path:
         return self.chunks / f"{chunk_stem(episode_id)}.skip.json"
 
+    def record_path(self, episode_id: str) -> Path:
+        return self.dir / "written" / f"{chunk_stem(episode_id)}.json"
+
     # -- preparation ---------------------------------------------------------------------
     def begin(self, record: dict[str, Any]) -> dict[str, Any]:
         """Start or resume: write ``store_config.json``, or check that the existing one was
@@ -168,7 +177,48 @@ class SplitStore:
     def write_episode(self, episode_id: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> int:
         data = encode_chunk(arrays, {"episode_id": episode_id, **meta})
         atomic_write_bytes(self.chunk_path(episode_id), data)
+        atomic_write_json(self.record_path(episode_id), {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()})
         return len(data)
+
+    def written(self, episode_id: str, listed: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+        """The size and SHA-256 the chunk of ``episode_id`` was written with: its record, else
+        (a store from before records) its entry in the manifest, given as ``listed``; None if
+        neither exists."""
+        path = self.record_path(episode_id)
+        return read_json(path) if path.is_file() else listed.get(episode_id)
+
+    def listed(self) -> dict[str, dict[str, Any]]:
+        """The manifest's entries by episode id; empty without a readable manifest."""
+        try:
+            return {e["episode_id"]: e for e in read_json(self.manifest_path).get("episodes", [])}
+        except (FileNotFoundError, ValueError, AttributeError, KeyError, TypeError):
+            return {}
+
+    def untrusted_chunks(self, episode_ids: list[str]) -> dict[str, str]:
+        """The existing chunks among ``episode_ids`` that differ from the size and SHA-256 they
+        were written with, or have no such record, each with what is wrong. A chunk of a store
+        from before records that matches its manifest entry gets its record from that entry."""
+        listed = self.listed()
+        out = {}
+        for episode_id in episode_ids:
+            path = self.chunk_path(episode_id)
+            if not path.exists():
+                continue
+            want = self.written(episode_id, listed)
+            if want is None:
+                out[episode_id] = "no record of the size and SHA-256 it was written with"
+            elif problem := file_mismatch(path, want, "its write record"):
+                out[episode_id] = problem
+            elif not self.record_path(episode_id).exists():
+                atomic_write_json(self.record_path(episode_id), {"bytes": int(want["bytes"]), "sha256": want["sha256"]})
+        return out
+
+    def discard(self, episode_id: str) -> None:
+        """Remove a chunk to rebuild it, and the manifest that may list it (rewritten when the
+        split is complete again)."""
+        self.chunk_path(episode_id).unlink(missing_ok=True)
+        self.record_path(episode_id).unlink(missing_ok=True)
+        self.manifest_path.unlink(missing_ok=True)
 
     def write_skip(self, episode_id: str, reason: str, detail: str) -> None:
         atomic_write_json(self.skip_path(episode_id), {"episode_id": episode_id, "reason": reason, "detail": detail})
@@ -188,6 +238,7 @@ class SplitStore:
         skip_reasons: dict[str, int] = {}
         episode_counts: dict[str, int] = {}
         frames = 0
+        before = self.listed()
         for episode_id in episodes:
             path = self.chunk_path(episode_id)
             if not path.exists():
@@ -202,8 +253,12 @@ class SplitStore:
             for k, v in meta.get("episode_counts", {}).items():
                 episode_counts[k] = episode_counts.get(k, 0) + int(v)
             frames += int(meta["num_frames"])
+            written = self.written(episode_id, before)  # never the file's own hash: that would bless any change
+            if written is None:
+                raise StoreError(f"{path}: no record of the size and SHA-256 it was written with; rerun finevln "
+                                 "prepare to rebuild it")
             listed.append({"episode_id": episode_id, "chunk": f"chunks/{path.name}", "num_frames": int(meta["num_frames"]),
-                           "bytes": path.stat().st_size, "sha256": sha256_file(path)})
+                           "bytes": int(written["bytes"]), "sha256": written["sha256"]})
         manifest = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -237,6 +292,16 @@ class SplitStore:
         if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
             raise StoreError(f"{self.manifest_path}: not a {FORMAT} v{FORMAT_VERSION} manifest")
         return manifest
+
+    def verified_chunk(self, entry: dict[str, Any], manifest: dict[str, Any]) -> Path:
+        """The path of a chunk the manifest lists, after checking its size and SHA-256 against
+        the manifest (hashed once per process); ``StoreError`` naming the chunk otherwise."""
+        path = self.dir / entry["chunk"]
+        problem = file_mismatch(path, entry, self.manifest_path.name)
+        if problem:
+            raise StoreError(f"{path}: {problem}; rerun finevln prepare --data {manifest.get('data_root') or 'DATA'} "
+                             f"--out {self.root} --split {self.split} to rebuild it")
+        return path
 
 
 def _cosine_summary(values: list[np.ndarray]) -> dict[str, float | int]:
@@ -311,7 +376,7 @@ def check_split(root: str | Path, split: str, *, deep: bool = True) -> list[str]
         if path.stat().st_size != entry["bytes"]:
             problems.append(f"{path}: size {path.stat().st_size} != {entry['bytes']} in the manifest")
             continue
-        if deep and sha256_file(path) != entry["sha256"]:
+        if deep and sha256_once(path) != entry["sha256"]:
             problems.append(f"{path}: SHA-256 differs from the manifest (corrupted or modified)")
             continue
         try:

@@ -20,6 +20,9 @@ semantic target.
 * Samples are flat dicts keyed by ``NavBatch`` field names, FINE targets under
   ``fine.<field>`` (``finevln.train.datasets.base.Sample``); ``data_dims`` gives the trainer's ``DataDims`` and
   ``action_counts()`` the expert-action histogram (``finevln.train.datasets.demos.StoreDataset``).
+* Every chunk is checked against the manifest's size and SHA-256 when the dataset is built
+  and again (a ``stat``, unless the file changed) when it is opened; a mismatch is a
+  ``StoreError`` naming the chunk.
 * ``targets="frames"``: for the ``OnlineTargetProvider``: samples carry their future frames
   (pixels from the demonstrations) instead of cached target features; use
   ``collate_with_frames`` to get ``(NavBatch, FutureFrames)``.
@@ -103,6 +106,8 @@ class PreparedDataset(Dataset):
             entries = [e for e in entries if e["episode_id"] in wanted]
         if not entries:
             raise ValueError(f"{self.store.dir}: no episodes to train on")
+        for entry in entries:  # every chunk read is the one the manifest lists (hashed once per process)
+            self.store.verified_chunk(entry, self.manifest)
         self.entries = entries
         lengths = np.array([e["num_frames"] for e in entries])
         self._ep = np.repeat(np.arange(len(entries)), lengths)
@@ -158,7 +163,7 @@ class PreparedDataset(Dataset):
         if key not in self._handles:
             if len(self._handles) >= 4 * self._cache_size:
                 self._handles.clear()
-            path = self.store.dir / self.entries[ep]["chunk"]
+            path = self.store.verified_chunk(self.entries[ep], self.manifest)  # a stat unless the file changed
             try:
                 self._handles[key] = safe_open(str(path), framework="np")
             except Exception as e:
