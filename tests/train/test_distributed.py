@@ -38,4 +38,4 @@ def test_two_process_gloo_matches_one_process(tmp_path):
     assert len(la) == len(lb) == 6 and max(abs(x - y) for x, y in zip(la, lb)) < 1e-5
     assert la[0] != la[-1]  # it trained
     # both ranks wrote their optimizer/RNG state, rank 0 the model
-    assert (tmp_path / "two" / "checkpoints" / "step_00000006" / "state_rank1.pt").is_file()
+    assert (tmp_path / "two" / "checkpoints" / "step_00000006" / "state_rank1.safetensors").is_file()

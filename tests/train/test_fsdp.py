@@ -20,6 +20,7 @@ import torch
 from safetensors.torch import load_file
 
 from finevln.core.config import ConfigError
+from finevln.core.state import load_state
 from finevln.train.checkpoint import consolidate_checkpoint, resolve_checkpoint
 from finevln.train.config import load_experiment
 from finevln.train.loop import train
@@ -102,7 +103,7 @@ def test_two_fsdp_ranks_match_one_process_resume_exactly_and_export(tmp_path):
     step3, step6 = ckpts / "step_00000003", ckpts / "step_00000006"
     assert (step3 / "sharded" / ".metadata").is_file() and not (step3 / "model.safetensors").exists()
     assert (step6 / "sharded" / ".metadata").is_file() and (step6 / "model.safetensors").is_file()
-    assert (step6 / "state_rank1.pt").is_file() and "optimizer" not in torch.load(step6 / "state_rank0.pt", weights_only=False)
+    assert (step6 / "state_rank1.safetensors").is_file() and "optimizer" not in load_state(step6 / "state_rank0.safetensors")
     meta = json.loads((step6 / "meta.json").read_text())
     assert meta["sharded"] and meta["strategy"] == "fsdp" and meta["world_size"] == 2
 

@@ -13,7 +13,8 @@ Cached under ``<data.root>/pretrained_vlm/<key>/`` (``vlm.safetensors``, ``answe
 ``pretrained.json`` with the identity it was built for and the held-out accuracy table); the key
 covers the training houses, the vision tower, the VLM config, the head-query count, the
 tokenizer and the pretraining fields of ``grounding:``. Resumable: an interrupted run continues
-from ``partial.pt`` (model, optimiser, schedule; batches are a pure function of the step).
+from ``partial.safetensors`` (model, optimiser, schedule; batches are a pure function of the
+step; ``finevln.core.state``, nothing unpickled).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import torch
 
 from finevln.core.config import ConfigError, config_hash, dict_differences, to_dict, without_neutral_defaults
 from finevln.core.io import atomic_path, atomic_write_json, read_json
+from finevln.core.state import load_state, save_state
 from finevln.grounding.bank import GroundingBank, bank_key, build_bank, load_bank, split_scenes
 from finevln.grounding.config import PRETRAIN_FIELDS, GroundingConfig
 from finevln.grounding.model import AnswerHead, evaluate_qa, qa_step
@@ -35,7 +37,7 @@ if TYPE_CHECKING:
     from finevln.backbones.config import BackboneConfig
 
 PRETRAIN_VERSION = 1
-WEIGHTS, HEAD_WEIGHTS, META, PARTIAL = "vlm.safetensors", "answer_head.safetensors", "pretrained.json", "partial.pt"
+WEIGHTS, HEAD_WEIGHTS, META, PARTIAL = "vlm.safetensors", "answer_head.safetensors", "pretrained.json", "partial.safetensors"
 EMBEDDED_BACKBONES = ("discrete", "continuous")
 HELD_OUT_SPLIT = "val_unseen"
 
@@ -172,8 +174,9 @@ def _pretrain(data_root: Path, out: Path, vlm: Any, tower: Any, tower_hash: str,
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr(s, g))
     start, curve = 0, []
     partial = out / PARTIAL
+    (out / "partial.pt").unlink(missing_ok=True)  # older versions' pickled state: never loaded
     if partial.is_file():
-        state = torch.load(partial, weights_only=False)
+        state = load_state(partial)
         vlm.load_state_dict(state["vlm"])
         head.load_state_dict(state["head"])
         opt.load_state_dict(state["opt"])
@@ -197,9 +200,8 @@ def _pretrain(data_root: Path, out: Path, vlm: Any, tower: Any, tower_hash: str,
             bar.set_postfix(loss=f"{loss_sum / k:.3f}", acc=f"{acc_sum / k:.2f}")
             loss_sum = acc_sum = 0.0
         if (step + 1) % g.ckpt_every == 0 and step + 1 < g.steps:
-            with atomic_path(partial) as tmp:
-                torch.save({"vlm": vlm.state_dict(), "head": head.state_dict(), "opt": opt.state_dict(),
-                            "sched": sched.state_dict(), "step": step + 1, "curve": curve}, tmp)
+            save_state(partial, {"vlm": vlm.state_dict(), "head": head.state_dict(), "opt": opt.state_dict(),
+                                 "sched": sched.state_dict(), "step": step + 1, "curve": curve})
     bar.close()
     table = {}
     if held_out is not None:

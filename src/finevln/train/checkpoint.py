@@ -1,14 +1,17 @@
 """Checkpoints: model weights as safetensors, optimizer + schedule + RNG + data position,
-the resolved config and the git SHA; written atomically.
+the resolved config and the git SHA; written atomically. Nothing is pickled: the per-rank
+state is a safetensors file with its non-tensor part as JSON (``finevln.core.state``), so
+resuming a run folder from someone else runs no code; a run folder with the older pickled
+``state_rank<r>.pt`` is refused, not unpickled.
 
-Layout: ``<run>/checkpoints/step_00000100/{model.safetensors, state_rank0.pt, config.json,
-meta.json}`` and ``<run>/checkpoints/latest.json`` pointing at the newest complete one. Each
+Layout: ``<run>/checkpoints/step_00000100/{model.safetensors, state_rank0.safetensors,
+config.json, meta.json}`` and ``<run>/checkpoints/latest.json`` pointing at the newest complete one. Each
 file is written atomically and the pointer last, so a run killed mid-save resumes from the
 previous checkpoint; older ones beyond ``keep`` are removed only after the pointer moved.
 
 ``train.strategy=fsdp`` adds ``sharded/``: every rank's shards of the model and the optimizer
 (torch.distributed.checkpoint, written to ``.sharded.partial`` and renamed), which resume reads;
-``state_rank<r>.pt`` then holds the scheduler, RNG and step only. ``model.safetensors`` (the full
+``state_rank<r>.safetensors`` then holds the scheduler, RNG and step only. ``model.safetensors`` (the full
 weights, gathered onto rank 0) is written at the last step, so eval and export read an fsdp run
 like any other; ``consolidate_checkpoint`` writes it for an earlier checkpoint, in one process.
 """
@@ -28,7 +31,9 @@ import numpy as np
 import torch
 
 from finevln.core.config import to_dict
+from finevln.core.errors import FinevlnError
 from finevln.core.io import atomic_path, atomic_write_json, read_json
+from finevln.core.state import load_state, save_state
 
 MODEL_FILE = "model.safetensors"
 SHARDED_DIR = "sharded"  # torch.distributed.checkpoint of the model and optimizer (train.strategy=fsdp)
@@ -99,7 +104,7 @@ def save_sharded_state(directory: Path, model: torch.nn.Module, optimizer: torch
 
 def load_sharded_state(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> None:
     """Every rank: the sharded model and optimizer of checkpoint ``path`` (any number of ranks
-    may read it; the RNG and data position in ``state_rank<r>.pt`` need the same number)."""
+    may read it; the RNG and data position in ``state_rank<r>.safetensors`` need the same number)."""
     import torch.distributed.checkpoint as dcp
     from torch.distributed.checkpoint.state_dict import get_state_dict, set_state_dict
 
@@ -151,8 +156,7 @@ def save_checkpoint(run_dir: str | Path, step: int, model: torch.nn.Module, cfg:
     root = checkpoint_dir(run_dir)
     path = root / f"step_{step:08d}"
     path.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path / f"state_rank{rank}.pt") as tmp:
-        torch.save(rank_state, tmp)
+    save_state(path / state_file(rank), rank_state)
     sharded = sharded_optimizer is not None
     if sharded:
         save_sharded_state(path / SHARDED_DIR, model, sharded_optimizer, rank=rank, barrier=barrier)
@@ -222,10 +226,20 @@ def load_model_weights(model: torch.nn.Module, path: Path) -> None:
                          f"(missing {list(missing)[:8]}, unexpected {list(unexpected)[:8]})")
 
 
+def state_file(rank: int) -> str:
+    return f"state_rank{rank}.safetensors"
+
+
 def load_rank_state(path: Path, rank: int) -> dict[str, Any]:
-    file = path / f"state_rank{rank}.pt"
+    """One rank's optimizer, scheduler, RNG and step (tensors on the CPU)."""
+    file = path / state_file(rank)
     if not file.is_file():
+        pickled = path / f"state_rank{rank}.pt"
+        if pickled.is_file():
+            raise FinevlnError(f"{pickled}: a training state in the pickle format of older finevln versions, which is not "
+                               "loaded (unpickling can run code); this run cannot resume: train into another output_dir "
+                               "or pass --no-resume")
         world = json.loads((path / META_FILE).read_text()).get("world_size")
         raise FileNotFoundError(f"{file}: missing; the checkpoint was written by {world} rank(s), resume with the same "
                                 "number of processes")
-    return torch.load(file, map_location="cpu", weights_only=False)
+    return load_state(file)
