@@ -1,3 +1,4 @@
+import json
 import numpy as np
 import pytest
 import torch
@@ -74,3 +75,28 @@ def test_pretrain_vision_cli_names_a_missing_data_directory(tmp_path, capsys):
 
     assert main(["pretrain-vision", "--data", str(tmp_path / "nowhere")]) == 1
     assert "nowhere" in capsys.readouterr().err
+
+
+def flip_last_byte(path):
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0x01  # inside the last tensor's data: still a loadable safetensors file
+    path.write_bytes(bytes(data))
+
+
+def test_a_tampered_tower_is_refused_and_not_reused_from_the_cache(tmp_path):
+    from finevln.core.errors import IntegrityError
+    from finevln.encoders.vision.tower import TOWER_META, TOWER_WEIGHTS
+
+    key = "k"
+    save_tower(VisionTower(TINY), tmp_path, {"data_hash": key})
+    assert cached_tower(tmp_path, key) is not None
+    flip_last_byte(tmp_path / TOWER_WEIGHTS)
+    with pytest.raises(IntegrityError, match=r"tower.safetensors: SHA-256 differs from tower.json; rebuild"):
+        load_vision_tower(tmp_path)
+    said = []
+    assert cached_tower(tmp_path, key, said.append) is None and "rebuilding" in said[0]  # ensure_vision_tower rebuilds
+    meta = json.loads((tmp_path / TOWER_META).read_text())
+    del meta["weights_sha256"]
+    (tmp_path / TOWER_META).write_text(json.dumps(meta))
+    with pytest.raises(IntegrityError, match="no SHA-256 recorded in tower.json"):
+        load_vision_tower(tmp_path)

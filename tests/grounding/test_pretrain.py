@@ -107,6 +107,47 @@ def test_mismatched_checkpoint_is_refused(tiny_pipeline):
         train(bad)
 
 
+
+def _flip_last_byte(path):
+    raw = bytearray(path.read_bytes())
+    raw[-1] ^= 0x01  # inside the last tensor: still a loadable safetensors file
+    path.write_bytes(bytes(raw))
+
+
+def test_a_tampered_bank_or_checkpoint_is_rebuilt_or_refused(tiny_pipeline, tmp_path):
+    import shutil
+
+    from finevln.core.errors import IntegrityError
+    from finevln.grounding import pretrain as gp
+    from finevln.grounding.bank import BANK_FILE, load_bank
+
+    cfg = _cfg(tiny_pipeline)
+    out = gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
+                                   progress=False, log=lambda m: None)
+    tower, tower_hash = gp._tower(cfg.data.tower_dir())
+    vlm = gp._build_vlm(cfg.backbone, tower)
+    ident = gp.identity(cfg.backbone, vlm, tower_hash)
+    copy = tmp_path / "vlm"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns(".lock"))
+    _flip_last_byte(copy / gp.WEIGHTS)
+    with pytest.raises(IntegrityError, match="vlm.safetensors: SHA-256 differs from pretrained.json"):
+        gp.load_pretrained(vlm, copy, ident)
+    # the cache: a tampered checkpoint is pretrained again, a tampered bank built again
+    banks = sorted((tiny_pipeline / "grounding_bank").glob("train-*"))
+    for bank in banks:
+        _flip_last_byte(bank / BANK_FILE)
+        with pytest.raises(IntegrityError, match="bank.safetensors: SHA-256 differs from meta.json"):
+            load_bank(bank)
+    _flip_last_byte(out / gp.HEAD_WEIGHTS)
+    logs = []
+    assert gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
+                                    progress=False, log=logs.append) == out
+    text = "\n".join(logs)
+    assert "answer_head.safetensors: SHA-256 differs" in text and "pretraining it again" in text
+    assert "grounding bank: rebuilding it" in text
+    gp.load_pretrained(vlm, out, ident)
+    gp.load_answer_head(out, vlm.hidden_size)
+
 def test_train_starts_from_it_and_cotrains(tiny_pipeline, tmp_path):
     from safetensors.torch import load_file
 

@@ -3,6 +3,7 @@ is safetensors + JSON (``finevln.core.state``); a pickle planted in its place, o
 pickled ``state_rank0.pt``, is refused without being unpickled."""
 
 import pathlib
+import pickle
 
 import numpy as np
 import pytest
@@ -88,3 +89,32 @@ def test_an_old_pickled_state_is_refused_not_unpickled(run_copy, tmp_path, capsy
     err = capsys.readouterr().err.strip()
     assert err.startswith("finevln train: ") and "--no-resume" in err and "\n" not in err
     assert not pwned.exists()
+
+
+def test_a_planted_sharded_metadata_pickle_is_refused_without_running(tmp_path):
+    """train.strategy=fsdp: torch.distributed.checkpoint unpickles ``sharded/.metadata``;
+    finevln reads it first with an unpickler that builds only checkpoint records."""
+    import warnings
+
+    import torch.distributed.checkpoint as dcp
+
+    from finevln.train.checkpoint import SHARDED_DIR, check_sharded_metadata, consolidate_checkpoint
+
+    model = torch.nn.Linear(3, 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        dcp.save({"model": model.state_dict(), "optim": {"param_groups": [{"lr": 0.1, "betas": (0.9, 0.95)}]}},
+                 checkpoint_id=str(tmp_path / SHARDED_DIR), no_dist=True)
+    check_sharded_metadata(tmp_path / SHARDED_DIR)
+    assert torch.equal(load_state_dict_of(consolidate_checkpoint(tmp_path))["weight"], model.weight.detach())
+    pwned = tmp_path / "pwned"
+    (tmp_path / SHARDED_DIR / ".metadata").write_bytes(pickle.dumps(Payload(pwned)))  # what dcp.load unpickles
+    with pytest.raises(FinevlnError, match=r"\.metadata: not the metadata of a sharded checkpoint"):
+        consolidate_checkpoint(tmp_path)
+    assert not pwned.exists()
+
+
+def load_state_dict_of(path):
+    from safetensors.torch import load_file
+
+    return load_file(str(path))

@@ -10,7 +10,8 @@ B is the current frame; A sits in the last history slot when a question uses his
 
 ``<data_root>/grounding_bank/<split>-<key>/`` holds ``bank.safetensors`` (features float16,
 question ids, answers, types, pair index, history flags) and ``meta.json`` (per-type counts,
-the questions that could not be asked, the key's inputs). The key covers the split's scene
+the questions that could not be asked, the key's inputs, the bank file's SHA-256, which
+``load_bank`` checks). The key covers the split's scene
 files, the vision tower, the tokenizer and the bank fields of the config, so a change to any
 of them builds a new bank; an interrupted build leaves no partial file (atomic writes).
 """
@@ -28,7 +29,8 @@ import numpy as np
 import torch
 
 from finevln.core.config import config_hash
-from finevln.core.io import atomic_path, atomic_write_json
+from finevln.core.errors import IntegrityError
+from finevln.core.io import atomic_path, atomic_write_json, file_mismatch, read_json, sha256_file
 from finevln.grounding.questions import ANSWERS, QUESTION_TYPES, TYPE_ANSWERS, PathOracle, Question, questions_for_pair
 
 BANK_VERSION = 2
@@ -232,16 +234,22 @@ def build_bank(data_root: str | Path, split: str, *, n_pairs: int, seed: int, qt
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / BANK_FILE) as tmp:
         save_file(tensors, str(tmp))
+        meta["sha256"] = sha256_file(tmp)
     atomic_write_json(out_dir / BANK_META, meta)
     log(f"grounding bank: {len(questions)} questions ({asked}); could not be asked: {missing or 'none'}")
     return load_bank(out_dir)
 
 
 def load_bank(path: str | Path) -> GroundingBank:
+    """The bank in ``path``; ``IntegrityError`` if its file differs from the SHA-256 in its
+    ``meta.json`` (or the bank predates it)."""
     from safetensors.torch import load_file
 
     path = Path(path)
     if not (path / BANK_FILE).is_file() or not (path / BANK_META).is_file():
         raise FileNotFoundError(f"{path}: not a grounding bank (needs {BANK_FILE} and {BANK_META})")
-    t = load_file(str(path / BANK_FILE))
-    return GroundingBank(meta=json.loads((path / BANK_META).read_text()), **t)
+    meta = read_json(path / BANK_META)
+    problem = file_mismatch(path / BANK_FILE, {"sha256": meta.get("sha256")}, BANK_META)
+    if problem:
+        raise IntegrityError(f"{path / BANK_FILE}: {problem}; delete {path} and it is built again")
+    return GroundingBank(meta=meta, **load_file(str(path / BANK_FILE)))

@@ -10,7 +10,8 @@ read, so the checkpoint counts against no budget and is the same for every budge
 seed; baseline and FINE both start from it.
 
 Cached under ``<data.root>/pretrained_vlm/<key>/`` (``vlm.safetensors``, ``answer_head.safetensors``,
-``pretrained.json`` with the identity it was built for and the held-out accuracy table); the key
+``pretrained.json`` with the identity it was built for, the held-out accuracy table and the
+size and SHA-256 of both weight files, checked wherever they are loaded); the key
 covers the training houses, the vision tower, the VLM config, the head-query count, the
 tokenizer and the pretraining fields of ``grounding:``. Resumable: an interrupted run continues
 from ``partial.safetensors`` (model, optimiser, schedule; batches are a pure function of the
@@ -27,7 +28,8 @@ from typing import TYPE_CHECKING, Any, Callable
 import torch
 
 from finevln.core.config import ConfigError, config_hash, dict_differences, to_dict, without_neutral_defaults
-from finevln.core.io import atomic_path, atomic_write_json, read_json
+from finevln.core.errors import IntegrityError
+from finevln.core.io import atomic_path, atomic_write_json, file_mismatch, read_json, sha256_file
 from finevln.core.state import load_state, save_state
 from finevln.grounding.bank import GroundingBank, bank_key, build_bank, load_bank, split_scenes
 from finevln.grounding.config import PRETRAIN_FIELDS, GroundingConfig
@@ -105,6 +107,8 @@ def ensure_bank(data_root: Path, split: str, g: GroundingConfig, tower: Any, tow
             return bank
         except FileNotFoundError:
             pass
+        except IntegrityError as e:
+            log(f"grounding bank: rebuilding it; the cached one is not reused ({e})")
         return build_bank(data_root, split, n_pairs=fields["pairs"], seed=fields["seed"],
                           qtypes=tuple(g.question_types), min_pixels=g.min_pixels, history_prob=g.history_prob,
                           tower=tower, tokenize=processor.instruction_ids, out_dir=out, key_inputs=fields, log=log,
@@ -143,9 +147,12 @@ def ensure_pretrained_vlm(data_root: str | Path, tower_dir: str | Path, backbone
     ident = identity(backbone_cfg, vlm, tower_hash)
     out = pretrained_dir(data_root, backbone_cfg, g, ident)
     with output_lock(out, "finevln pretrain-vlm", wait=True, log=log):
-        if (out / META).is_file() and (out / WEIGHTS).is_file() and not force:
-            log(f"pretrained VLM: reusing {out}")
-            return out
+        if (out / META).is_file() and not force:
+            problem = checkpoint_problem(out)
+            if problem is None:
+                log(f"pretrained VLM: reusing {out}")
+                return out
+            log(f"pretrained VLM: pretraining it again; the cached one is not reused ({problem})")
         _pretrain(data_root, out, vlm, tower, tower_hash, backbone_cfg, g, ident, log=log, progress=progress)
     return out
 
@@ -207,11 +214,12 @@ def _pretrain(data_root: Path, out: Path, vlm: Any, tower: Any, tower_hash: str,
     if held_out is not None:
         table = evaluate_qa(vlm, head, held_out, history, torch.device("cpu"))
     train_table = evaluate_qa(vlm, head, bank, history, torch.device("cpu"), limit=2000)
-    with atomic_path(out / WEIGHTS) as tmp:
-        save_file({k: v.contiguous() for k, v in vlm.state_dict().items()}, str(tmp))
-    with atomic_path(out / HEAD_WEIGHTS) as tmp:
-        save_file({k: v.contiguous() for k, v in head.state_dict().items()}, str(tmp))
-    meta = {"version": PRETRAIN_VERSION, "identity": ident, "grounding": _pretrain_fields(g),
+    files = {}
+    for name, module in ((WEIGHTS, vlm), (HEAD_WEIGHTS, head)):
+        with atomic_path(out / name) as tmp:
+            save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp))
+            files[name] = {"bytes": tmp.stat().st_size, "sha256": sha256_file(tmp)}
+    meta = {"files": files, "version": PRETRAIN_VERSION, "identity": ident, "grounding": _pretrain_fields(g),
             "backbone": backbone_cfg.name, "data_root": str(data_root), "train_bank": bank.meta,
             "held_out_bank": held_out.meta if held_out is not None else None, "held_out_split": HELD_OUT_SPLIT,
             "held_out_accuracy": table, "train_accuracy_first_2000": train_table, "curve": curve,
@@ -221,6 +229,23 @@ def _pretrain(data_root: Path, out: Path, vlm: Any, tower: Any, tower_hash: str,
     log(f"pretrained VLM: written to {out} in {time.time() - started:.0f} s")
     for q, row in table.items():
         log(f"  held-out {q:9s} accuracy {row['accuracy']:.3f} (majority {row['majority']:.3f}, n={row['n']})")
+
+
+def checkpoint_problem(path: Path) -> str | None:
+    """Why the pretrained checkpoint in ``path`` cannot be used as it is (a weight file missing
+    or differing from the size and SHA-256 in ``pretrained.json``), None if it can."""
+    files = read_json(path / META).get("files", {})
+    for name in (WEIGHTS, HEAD_WEIGHTS):
+        problem = file_mismatch(path / name, files.get(name, {}), META)
+        if problem:
+            return f"{path / name}: {problem}"
+    return None
+
+
+def _verified(path: Path) -> None:
+    problem = checkpoint_problem(path)
+    if problem:
+        raise IntegrityError(f"{problem}; build it again with finevln pretrain-vlm --force")
 
 
 def load_pretrained(vlm: Any, path: str | Path, expected: dict[str, Any]) -> dict[str, Any]:
@@ -238,6 +263,7 @@ def load_pretrained(vlm: Any, path: str | Path, expected: dict[str, Any]) -> dic
     if diffs:
         raise ConfigError(f"{path}: the pretrained VLM was built for another config or tokenizer; refusing to load it. "
                           "Differences: " + "; ".join(diffs[:10]))
+    _verified(path)
     vlm.load_state_dict(load_file(str(path / WEIGHTS)), strict=True)
     return meta
 
@@ -246,6 +272,7 @@ def load_answer_head(path: str | Path, hidden: int) -> AnswerHead:
     from safetensors.torch import load_file
 
     head = AnswerHead(hidden)
+    _verified(Path(path))
     head.load_state_dict(load_file(str(Path(path) / HEAD_WEIGHTS)), strict=True)
     return head
 

@@ -102,6 +102,37 @@ def save_sharded_state(directory: Path, model: torch.nn.Module, optimizer: torch
         os.replace(tmp, directory)
 
 
+def check_sharded_metadata(directory: Path) -> None:
+    """Refuse a sharded checkpoint whose metadata pickle names anything but the plain records
+    torch.distributed.checkpoint writes (``dcp.load`` unpickles it with no restriction): read
+    here first by an unpickler that can build only those, so a planted payload never runs."""
+    import pickle
+
+    import torch.distributed.checkpoint.filesystem as dcp_fs
+    import torch.distributed.checkpoint.metadata as dcp_meta
+
+    allowed = {(dcp_fs.__name__, "_StorageInfo"), ("torch", "Size"), ("torch.serialization", "_get_layout"),
+               ("pathlib", "PosixPath"), ("pathlib", "WindowsPath"), ("collections", "OrderedDict")}
+
+    class Restricted(pickle.Unpickler):
+        def find_class(self, module: str, name: str) -> Any:
+            value = getattr(dcp_meta, name, None) if module == dcp_meta.__name__ else None
+            dtype = module == "torch" and isinstance(getattr(torch, name, None), torch.dtype)
+            if (module, name) in allowed or dtype or isinstance(value, type):
+                return super().find_class(module, name)
+            raise pickle.UnpicklingError(f"{module}.{name} is not part of a checkpoint's metadata")
+
+    for file in [directory / ".metadata", *sorted(directory.glob("__*.metadata"))]:
+        try:
+            with open(file, "rb") as f:
+                Restricted(f).load()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{file}: no sharded checkpoint (train.strategy=fsdp) here") from None
+        except Exception as e:  # a bad pickle raises many types
+            raise FinevlnError(f"{file}: not the metadata of a sharded checkpoint, refused without loading it "
+                               f"({type(e).__name__}: {e})") from e
+
+
 def load_sharded_state(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> None:
     """Every rank: the sharded model and optimizer of checkpoint ``path`` (any number of ranks
     may read it; the RNG and data position in ``state_rank<r>.safetensors`` need the same number)."""
@@ -109,8 +140,7 @@ def load_sharded_state(path: Path, model: torch.nn.Module, optimizer: torch.opti
     from torch.distributed.checkpoint.state_dict import get_state_dict, set_state_dict
 
     directory = path / SHARDED_DIR
-    if not (directory / ".metadata").is_file():
-        raise FileNotFoundError(f"{directory}: no sharded checkpoint (train.strategy=fsdp) here")
+    check_sharded_metadata(directory)
     model_state, optim_state = get_state_dict(model, optimizer)
     dcp.load({"model": model_state, "optim": optim_state}, checkpoint_id=str(directory))
     set_state_dict(model, optimizer, model_state_dict=model_state, optim_state_dict=optim_state)
@@ -131,6 +161,7 @@ def consolidate_checkpoint(path: str | Path) -> Path:
     from torch.distributed.checkpoint.metadata import TensorStorageMetadata
 
     path = Path(path)
+    check_sharded_metadata(path / SHARDED_DIR)
     reader = dcp.FileSystemReader(str(path / SHARDED_DIR))
     entries = reader.read_metadata().state_dict_metadata
     state = {key[len("model."):]: torch.empty(m.size, dtype=m.properties.dtype) for key, m in entries.items()

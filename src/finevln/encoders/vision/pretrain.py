@@ -22,7 +22,8 @@ import torch
 from torch import nn
 
 from finevln.core.config import ConfigError, to_dict
-from finevln.core.io import atomic_path, atomic_write_json
+from finevln.core.errors import IntegrityError
+from finevln.core.io import atomic_path, atomic_write_json, sha256_file
 from finevln.encoders.vision.tower import TOWER_META, TOWER_WEIGHTS, VisionTower, VisionTowerConfig, load_vision_tower
 
 MIN_DEPTH_M = 0.05
@@ -211,16 +212,22 @@ def save_tower(tower: VisionTower, directory: str | Path, meta: dict[str, Any]) 
     state = {k: v.detach().cpu().contiguous() for k, v in tower.state_dict().items()}
     with atomic_path(directory / TOWER_WEIGHTS) as tmp:
         save_file(state, str(tmp))
-    digest = hashlib.sha256((directory / TOWER_WEIGHTS).read_bytes()).hexdigest()
+        digest = sha256_file(tmp)  # of the bytes this process wrote, before they are in place
     atomic_write_json(directory / TOWER_META, {**meta, "tower": to_dict(tower.cfg), "weights_sha256": digest})
 
 
-def cached_tower(directory: str | Path, expected_hash: str) -> VisionTower | None:
-    """The tower cached in ``directory`` if its data hash matches, else None."""
+def cached_tower(directory: str | Path, expected_hash: str,
+                 log: Callable[[str], None] = lambda m: None) -> VisionTower | None:
+    """The tower cached in ``directory`` if its data hash matches and its weights match their
+    recorded SHA-256, else None (``log`` says why a tower that is there is not reused)."""
     meta_path = Path(directory) / TOWER_META
     if not meta_path.is_file() or not (Path(directory) / TOWER_WEIGHTS).is_file():
         return None
     meta = json.loads(meta_path.read_text())
     if meta.get("data_hash") != expected_hash:
         return None
-    return load_vision_tower(directory)
+    try:
+        return load_vision_tower(directory)
+    except IntegrityError as e:
+        log(f"vision tower: rebuilding it; the cached one is not reused ({e})")
+        return None

@@ -21,6 +21,8 @@ import torch
 from torch import nn
 
 from finevln.core.config import ConfigError, from_dict, to_dict
+from finevln.core.errors import IntegrityError
+from finevln.core.io import file_mismatch
 
 # Fixed input normalisation: frames are rendered, not photographed, so dataset statistics
 # would only tie the tower to one split.
@@ -150,7 +152,9 @@ TOWER_META = "tower.json"
 
 
 def load_vision_tower(directory: str | Path, device: str | torch.device = "cpu") -> VisionTower:
-    """Load a pretrained tower written by ``finevln pretrain-vision``; frozen, eval mode."""
+    """Load a pretrained tower written by ``finevln pretrain-vision``; frozen, eval mode. The
+    weights must match the SHA-256 in ``tower.json`` (hashed once per process), else
+    ``IntegrityError`` naming the file."""
     from safetensors.torch import load_file
 
     directory = Path(directory)
@@ -163,6 +167,10 @@ def load_vision_tower(directory: str | Path, device: str | torch.device = "cpu")
     meta = json.loads(meta_path.read_text())
     if "tower" not in meta:
         raise ValueError(f"{meta_path}: no 'tower' section (not written by finevln pretrain-vision)")
+    problem = file_mismatch(weights, {"sha256": meta.get("weights_sha256")}, TOWER_META)
+    if problem:
+        raise IntegrityError(f"{weights}: {problem}; rebuild the tower with `finevln pretrain-vision --data DATA_DIR "
+                             f"--out {directory} --force`")
     cfg = from_dict(VisionTowerConfig, meta["tower"], "tower")
     tower = VisionTower(cfg)
     state = load_file(str(weights))

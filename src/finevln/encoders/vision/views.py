@@ -93,7 +93,7 @@ def ensure_vision_tower(
     scenes = training_scene_ids(data_root)
     key = data_hash(scene_keys(data_root, scenes), tower_cfg, cfg)
     if not force:
-        tower = cached_tower(out_dir, key)
+        tower = cached_tower(out_dir, key, log)
         if tower is not None:
             log(f"vision tower: reusing {out_dir} (data hash {key})")
             return tower, json.loads((out_dir / TOWER_META).read_text())

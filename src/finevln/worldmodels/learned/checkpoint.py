@@ -5,7 +5,7 @@ trained for another resolution or action space.
 The JSON records ``image_hw`` (the frames' height and width), ``action_space`` (the discrete
 action set: its size, names, forward step and turn angle), ``budget`` and the hash of the
 episodes it saw, the network and training settings, and the SHA-256 of the weights (the
-model's ``identity`` in the prepared store's manifest)."""
+model's ``identity`` in the prepared store's manifest), which every load checks."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ from typing import Any
 
 import torch
 
-from finevln.core.io import sha256_file
+from finevln.core.errors import IntegrityError
+from finevln.core.io import file_mismatch, sha256_file
 from finevln.core.actions import FORWARD_STEP_M, NUM_ACTIONS, TURN_STEP_DEG, Action
 from finevln.core.config import from_dict, to_dict
 from finevln.worldmodels.learned.model import NextFrameNet, WorldModelNetConfig
@@ -61,11 +62,21 @@ def save_model(directory: str | Path, net: NextFrameNet, meta: dict[str, Any]) -
     directory.mkdir(parents=True, exist_ok=True)
     tmp = directory / (WEIGHTS + ".tmp")
     save_file({k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}, str(tmp))
+    digest = sha256_file(tmp)  # of the bytes this process wrote, before they are in place
     tmp.replace(directory / WEIGHTS)
-    meta = dict(meta, format=FORMAT, net=to_dict(net.cfg), image_hw=list(net.cfg.image_hw),
-                weights_sha256=sha256_file(directory / WEIGHTS))
+    meta = dict(meta, format=FORMAT, net=to_dict(net.cfg), image_hw=list(net.cfg.image_hw), weights_sha256=digest)
     atomic_write_json(directory / META, meta)
     return meta
+
+
+def verified(path: Path, sha256: str | None, record: str) -> Path:
+    """``path`` if it matches the SHA-256 that ``record`` holds for it (hashed once per
+    process), else ``IntegrityError`` naming it."""
+    problem = file_mismatch(path, {"sha256": sha256}, record)
+    if problem:
+        raise IntegrityError(f"{path}: {problem}; train the world model again with `finevln train-world-model` "
+                             f"(into another --out, or delete {path.parent})")
+    return path
 
 
 def read_meta(directory: str | Path) -> dict[str, Any]:
@@ -90,7 +101,7 @@ def load_model(directory: str | Path, image_hw: tuple[int, int] | None = None) -
     check_compatible(meta, image_hw, str(directory))
     cfg = from_dict(WorldModelNetConfig, meta["net"], "world_model.net")
     net = NextFrameNet(cfg)
-    state = load_file(str(directory / WEIGHTS))
+    state = load_file(str(verified(directory / WEIGHTS, meta.get("weights_sha256"), META)))
     missing, unexpected = net.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise ValueError(f"{directory / WEIGHTS}: does not match {META} (missing {missing}, unexpected {unexpected})")

@@ -28,7 +28,8 @@ import torch
 from torch.nn import functional as F
 
 from finevln.core.config import ConfigError, config_hash, to_dict
-from finevln.worldmodels.learned.checkpoint import META, action_space, frames_to_tensor, read_meta, save_model
+from finevln.core.io import sha256_file
+from finevln.worldmodels.learned.checkpoint import META, WEIGHTS, action_space, frames_to_tensor, read_meta, save_model, verified
 from finevln.worldmodels.learned.model import NextFrameNet, WorldModelNetConfig
 
 STATE_WEIGHTS = "train_state.safetensors"
@@ -178,6 +179,7 @@ def train_world_model(data_root: str | Path, out: str | Path, cfg: WorldModelTra
     if (out / META).is_file():
         meta = read_meta(out)
         if meta.get("run_hash") == run_hash and meta.get("finished"):
+            verified(out / WEIGHTS, meta.get("weights_sha256"), META)
             return TrainReport(out, meta, resumed_from_step=int(meta.get("steps", 0)))
     clips = load_clips(data_root, episodes, cfg.net.image_hw)
     rows = windows(clips, cfg.unroll)
@@ -197,10 +199,8 @@ def train_world_model(data_root: str | Path, out: str | Path, cfg: WorldModelTra
         if state.get("run_hash") != run_hash:
             raise ValueError(f"{state_json}: a run with other settings or episodes is in {out}; choose another --out "
                              "or delete it")
-        from finevln.worldmodels.learned.checkpoint import WEIGHTS
-
-        net.load_state_dict(load_file(str(out / WEIGHTS)))
-        _load_adam_state(opt, params, load_file(str(out / STATE_WEIGHTS)))
+        net.load_state_dict(load_file(str(verified(out / WEIGHTS, state.get("weights_sha256"), STATE_META))))
+        _load_adam_state(opt, params, load_file(str(verified(out / STATE_WEIGHTS, state.get("state_sha256"), STATE_META))))
         step, history, epoch_seconds = int(state["step"]), list(state["history"]), list(state["epoch_seconds"])
     resumed = step
     base_meta = {"budget": cfg.budget, "split": "train", "episodes": len(episodes),
@@ -213,9 +213,11 @@ def train_world_model(data_root: str | Path, out: str | Path, cfg: WorldModelTra
                                          epoch_seconds=epoch_seconds))
         tmp = out / (STATE_WEIGHTS + ".tmp")
         save_file(_adam_state(opt, params), str(tmp))
+        state_sha256 = sha256_file(tmp)
         tmp.replace(out / STATE_WEIGHTS)
         atomic_write_json(state_json, {"run_hash": run_hash, "step": step, "history": history,
-                                       "epoch_seconds": epoch_seconds, "weights_sha256": meta["weights_sha256"]})
+                                       "epoch_seconds": epoch_seconds, "weights_sha256": meta["weights_sha256"],
+                                       "state_sha256": state_sha256})
         return meta
 
     net.train()
