@@ -84,19 +84,18 @@ def flip_last_byte(path):
 
 
 def test_a_tampered_tower_is_refused_and_not_reused_from_the_cache(tmp_path):
-    from finevln.core.errors import IntegrityError
     from finevln.encoders.vision.tower import TOWER_META, TOWER_WEIGHTS
 
     key = "k"
     save_tower(VisionTower(TINY), tmp_path, {"data_hash": key})
     assert cached_tower(tmp_path, key) is not None
     flip_last_byte(tmp_path / TOWER_WEIGHTS)
-    with pytest.raises(IntegrityError, match=r"tower.safetensors: SHA-256 differs from tower.json; rebuild"):
+    with pytest.raises(ValueError, match=r"tower.safetensors: SHA-256 differs from tower.json; rebuild"):
         load_vision_tower(tmp_path)
     said = []
     assert cached_tower(tmp_path, key, said.append) is None and "rebuilding" in said[0]  # ensure_vision_tower rebuilds
     meta = json.loads((tmp_path / TOWER_META).read_text())
     del meta["weights_sha256"]
     (tmp_path / TOWER_META).write_text(json.dumps(meta))
-    with pytest.raises(IntegrityError, match="no SHA-256 recorded in tower.json"):
+    with pytest.raises(ValueError, match="no SHA-256 recorded in tower.json"):
         load_vision_tower(tmp_path)

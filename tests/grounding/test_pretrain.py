@@ -117,7 +117,6 @@ def _flip_last_byte(path):
 def test_a_tampered_bank_or_checkpoint_is_rebuilt_or_refused(tiny_pipeline, tmp_path):
     import shutil
 
-    from finevln.core.errors import IntegrityError
     from finevln.grounding import pretrain as gp
     from finevln.grounding.bank import BANK_FILE, load_bank
 
@@ -130,13 +129,13 @@ def test_a_tampered_bank_or_checkpoint_is_rebuilt_or_refused(tiny_pipeline, tmp_
     copy = tmp_path / "vlm"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns(".lock"))
     _flip_last_byte(copy / gp.WEIGHTS)
-    with pytest.raises(IntegrityError, match="vlm.safetensors: SHA-256 differs from pretrained.json"):
+    with pytest.raises(ValueError, match="vlm.safetensors: SHA-256 differs from pretrained.json"):
         gp.load_pretrained(vlm, copy, ident)
     # the cache: a tampered checkpoint is pretrained again, a tampered bank built again
     banks = sorted((tiny_pipeline / "grounding_bank").glob("train-*"))
     for bank in banks:
         _flip_last_byte(bank / BANK_FILE)
-        with pytest.raises(IntegrityError, match="bank.safetensors: SHA-256 differs from meta.json"):
+        with pytest.raises(ValueError, match="bank.safetensors: SHA-256 differs from meta.json"):
             load_bank(bank)
     _flip_last_byte(out / gp.HEAD_WEIGHTS)
     logs = []

@@ -237,3 +237,14 @@ def write_toy_interndata(root, split: str = "train", episodes: list[Episode] | N
         rows.append({"episode_index": idx, "length": n, "tasks": [episode.instruction]})
     lr.write_scene_meta(scene_dir, rows, {}, cam, extra={"entities": {str(e[0]): e[1] for e in ENTITIES}})
     return root
+
+
+def flip_tensor_byte(chunk, name="semantic"):
+    """Flip one byte inside the data of tensor ``name``: the file stays a valid safetensors chunk."""
+    import json
+
+    data = bytearray(chunk.read_bytes())
+    header_len = int.from_bytes(data[:8], "little")
+    start, end = json.loads(data[8 : 8 + header_len])[name]["data_offsets"]
+    data[8 + header_len + (start + end) // 2] ^= 0x10
+    chunk.write_bytes(bytes(data))

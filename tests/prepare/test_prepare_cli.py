@@ -102,3 +102,33 @@ def test_second_unsharded_prepare_is_refused_naming_the_pid(data, tmp_path, caps
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert rc == 2 and len(err) == 1 and f"pid {os.getpid()}" in err[0]
     assert not list((out / "train").rglob("*.npz"))
+
+
+@pytest.mark.sim
+def test_a_corrupted_chunk_is_refused_by_train_and_rebuilt_by_prepare(data, tmp_path, capsys):
+    """One flipped byte in a chunk's float16 ``semantic`` tensor: ``finevln train`` refuses the
+    store naming the chunk (exit 2) and rerunning ``finevln prepare`` rebuilds it (not re-blessed)."""
+    from prep_helpers import flip_tensor_byte
+
+    out = tmp_path / "store"
+    assert main(["prepare", "--data", str(data), "--out", str(out), "--split", "train", "--no-progress"]) == 0
+    chunk = sorted((out / "train" / "chunks").glob("*.safetensors"))[0]
+    clean = chunk.read_bytes()
+    config = tmp_path / "run.yaml"
+    config.write_text("name: from-store\n")
+    train = ["train", str(config), f"output_dir={tmp_path / 'run'}", "data.source=store", f"data.root={data}",
+             f"data.store={out}", "data.val_split=", "backbone.vlm.hidden_size=32", "backbone.vlm.num_layers=1",
+             "backbone.vlm.history_frames=2", "backbone.vlm.history_tokens=1", "fine.num_slots=2", "fine.sgad_width=32",
+             "fine.sgad_depth=1", "fine.contrastive_dim=16", "train.steps=1", "train.batch_size=2",
+             "train.progress=false"]
+    assert main(train + ["--no-resume"]) == 0
+    flip_tensor_byte(chunk)
+    assert main(["prepare", "--check", str(out)]) == 1
+    capsys.readouterr()
+    assert main(train + ["--no-resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == err.splitlines()[-1] and f"{chunk}: SHA-256 differs from manifest.json; rerun finevln prepare" in err
+    assert main(["prepare", "--data", str(data), "--out", str(out), "--split", "train", "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert len(summary["train"]["rebuilt"]) == 1 and summary["train"]["prepared"] == 1
+    assert main(["prepare", "--check", str(out)]) == 0 and chunk.read_bytes() == clean

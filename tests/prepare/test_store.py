@@ -9,7 +9,7 @@ from finevln.prepare.pipeline import PrepareConfig, prepare_split
 from finevln.prepare.store import CHUNK_ARRAYS, SplitStore, StoreError, check_store, chunk_stem, encode_chunk, read_chunk
 from finevln.prepare.targets import TargetConfig
 
-from prep_helpers import ToySource, toy_components, toy_episodes
+from prep_helpers import ToySource, flip_tensor_byte, toy_components, toy_episodes
 
 CFG = PrepareConfig(targets=TargetConfig(max_slots=2), parser=ParserConfig(name="gt"))
 
@@ -104,15 +104,6 @@ def test_cli_check_exit_codes(copy, capsys):
     chunk.write_bytes(bytes(data))
     assert main(["prepare", "--check", str(copy)]) == 1
     assert "ep0.safetensors: SHA-256" in capsys.readouterr().err
-
-
-def flip_tensor_byte(chunk, name="semantic"):
-    """Flip one byte inside the data of tensor ``name``: the file stays a valid safetensors chunk."""
-    data = bytearray(chunk.read_bytes())
-    header_len = int.from_bytes(data[:8], "little")
-    start, end = json.loads(data[8 : 8 + header_len])[name]["data_offsets"]
-    data[8 + header_len + (start + end) // 2] ^= 0x10
-    chunk.write_bytes(bytes(data))
 
 
 def test_training_refuses_a_corrupted_chunk_naming_it(copy):

@@ -35,22 +35,18 @@ def finished_run(tmp_path_factory):
     return out
 
 
-def _plant(run, tmp_path, name):
+def _plant(finished_run, tmp_path, name):
+    """A copy of the finished run whose rank state is replaced by a pickle payload named ``name``."""
+    import shutil
+
+    run = shutil.copytree(finished_run, tmp_path / "run")
     ckpt = latest_checkpoint(run)
     for old in ckpt.glob("state_rank0.*"):
         old.unlink()
     pwned = tmp_path / "pwned"
     torch.save({"optimizer": Payload(pwned)}, ckpt / name)  # what torch.load(weights_only=False) runs
     assert not pwned.exists()
-    return pwned
-
-
-@pytest.fixture
-def run_copy(finished_run, tmp_path):
-    import shutil
-
-    shutil.copytree(finished_run, tmp_path / "run")
-    return tmp_path / "run"
+    return run, pwned
 
 
 def test_state_round_trips_exactly(tmp_path):
@@ -72,17 +68,17 @@ def test_state_round_trips_exactly(tmp_path):
         save_state(tmp_path / "p.safetensors", {"x": Payload(tmp_path / "never")})
 
 
-def test_a_pickle_in_place_of_the_state_is_refused_without_running(run_copy, tmp_path):
-    pwned = _plant(run_copy, tmp_path, "state_rank0.safetensors")
+def test_a_pickle_in_place_of_the_state_is_refused_without_running(finished_run, tmp_path):
+    run_copy, pwned = _plant(finished_run, tmp_path, "state_rank0.safetensors")
     with pytest.raises(ValueError, match="state_rank0.safetensors: not a finevln training state"):
         train(load_experiment(TINY, [f"output_dir={run_copy}"]))
     assert not pwned.exists()
 
 
-def test_an_old_pickled_state_is_refused_not_unpickled(run_copy, tmp_path, capsys):
+def test_an_old_pickled_state_is_refused_not_unpickled(finished_run, tmp_path, capsys):
     from finevln.cli import main
 
-    pwned = _plant(run_copy, tmp_path, "state_rank0.pt")
+    run_copy, pwned = _plant(finished_run, tmp_path, "state_rank0.pt")
     with pytest.raises(FinevlnError, match="state_rank0.pt: a training state in the pickle format"):
         train(load_experiment(TINY, [f"output_dir={run_copy}"]))
     assert main(["train", str(TINY), f"output_dir={run_copy}"]) == 2

@@ -213,7 +213,6 @@ def test_learned_counterfactuals_are_redetected_and_non_finite_ones_counted(data
 def test_tampered_weights_or_training_state_are_refused(data, trained, tmp_path):
     import shutil
 
-    from finevln.core.errors import IntegrityError
     from finevln.worldmodels.learned.checkpoint import load_model
     from finevln.worldmodels.learned.train import train_world_model
 
@@ -226,12 +225,12 @@ def test_tampered_weights_or_training_state_are_refused(data, trained, tmp_path)
     shutil.copytree(trained, copy)
     load_model(copy)
     flip(copy / "world_model.safetensors")
-    with pytest.raises(IntegrityError, match="world_model.safetensors: SHA-256 differs from world_model.json"):
+    with pytest.raises(ValueError, match="world_model.safetensors: SHA-256 differs from world_model.json"):
         load_model(copy)
-    with pytest.raises(IntegrityError, match="world_model.safetensors: SHA-256 differs"):  # finished: not reused
+    with pytest.raises(ValueError, match="world_model.safetensors: SHA-256 differs"):  # finished: not reused
         train_world_model(data, copy, _cfg(budget="D30"))
     cfg = _cfg(budget="D100", epochs=2, save_every=2, max_episodes=1)
     train_world_model(data, tmp_path / "part", cfg, stop_after_steps=3)
     flip(tmp_path / "part" / "train_state.safetensors")
-    with pytest.raises(IntegrityError, match="train_state.safetensors: SHA-256 differs from train_state.json"):
+    with pytest.raises(ValueError, match="train_state.safetensors: SHA-256 differs from train_state.json"):
         train_world_model(data, tmp_path / "part", cfg)
