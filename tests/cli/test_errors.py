@@ -102,49 +102,31 @@ def test_zero_means_no_limit_in_every_command():
         assert action.type("0") == 0 and "0 = all" in action.help, (name, flag)
 
 
-class _FullDisk:
-    """A file whose writes fail with ENOSPC once ``room`` bytes are written, as on a full disk."""
-
-    def __init__(self, path, room: int = 256):
-        self._f, self._room = open(path, "wb"), room
-
-    def write(self, data) -> int:
-        self._room -= len(data)
-        if self._room < 0:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return self._f.write(data)
-
-    def __getattr__(self, name):
-        return getattr(self._f, name)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self._f.close()
-
-
 def test_train_on_a_full_disk_is_one_line_naming_the_checkpoint_file(tmp_path, capsys, monkeypatch):
-    import builtins
+    """The training state is written by safetensors, which reports a full disk as its own
+    exception with the OS error in the text (as it does for real: see the next test)."""
+    import safetensors
+    import safetensors.torch
 
-    import finevln.core.io as io
+    real = safetensors.torch.save_file
 
-    def open_on_a_full_disk(path, mode="r", *args, **kwargs):
-        if "state_rank" in str(path) and "w" in mode:
-            return _FullDisk(path)
-        return builtins.open(path, mode, *args, **kwargs)
+    def save_on_a_full_disk(tensors, filename, metadata=None):
+        if "state_rank" not in str(filename):
+            return real(tensors, filename, metadata=metadata)
+        with open(filename, "wb") as f:
+            f.write(b"partial")
+        raise safetensors.SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
 
-    monkeypatch.setattr(io, "open", open_on_a_full_disk, raising=False)
+    monkeypatch.setattr(safetensors.torch, "save_file", save_on_a_full_disk)
     assert main(["train", str(TINY), f"output_dir={tmp_path}", "train.steps=4"]) == 2
     err = _stderr_lines(capsys)
-    assert len(err) == 1 and "state_rank0.pt" in err[0] and "No space left on device" in err[0], err
+    assert len(err) == 1 and "state_rank0.safetensors" in err[0] and "No space left on device" in err[0], err
     assert "free some space" in err[0] and ".tmp" not in err[0]
     assert not list(tmp_path.rglob("*.tmp"))  # the temporary file is gone
 
 
 def test_a_library_writer_failing_on_a_full_disk_is_the_os_error_naming_the_file(tmp_path):
-    """safetensors reports a failed write as its own exception with the OS error in the text;
-    torch.save as a RuntimeError raised while handling the OSError of the file it writes to."""
+    """safetensors reports a failed write as its own exception with the OS error in the text."""
     import subprocess
     import sys
 
@@ -154,11 +136,12 @@ signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (20000, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 import torch
 from safetensors.torch import save_file
-from finevln.core.io import atomic_path, torch_save
-for name in ("weights.safetensors", "state.pt"):
+from finevln.core.io import atomic_path
+from finevln.core.state import save_state
+for name in ("weights.safetensors", "state.safetensors"):
     try:
-        if name.endswith(".pt"):
-            torch_save({{"x": torch.zeros(100000)}}, {str(tmp_path)!r} + "/" + name)
+        if name.startswith("state"):
+            save_state({str(tmp_path)!r} + "/" + name, {{"x": torch.zeros(100000), "step": 3}})
         else:
             with atomic_path({str(tmp_path)!r} + "/" + name) as tmp:
                 save_file({{"x": torch.zeros(100000)}}, str(tmp))
@@ -169,7 +152,7 @@ for name in ("weights.safetensors", "state.pt"):
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == [f"weights.safetensors {errno.EFBIG} {tmp_path / 'weights.safetensors'}",
-                                        f"state.pt {errno.EFBIG} {tmp_path / 'state.pt'}"]
+                                        f"state.safetensors {errno.EFBIG} {tmp_path / 'state.safetensors'}"]
     assert not list(tmp_path.iterdir())
 
 

@@ -10,6 +10,11 @@ class FinevlnError(Exception):
     """An expected failure whose message names the file, field, episode or URL at fault."""
 
 
+class IntegrityError(FinevlnError, ValueError):
+    """A file that differs from the size or SHA-256 its manifest records (or has no record):
+    corrupted, modified or not written by finevln; it is refused, never used or re-blessed."""
+
+
 def expected_error(e: BaseException) -> bool:
     """Errors a user can act on: finevln's own (``FinevlnError``, ``ConfigError``), the OS's
     (missing file, no space left, read-only or forbidden output, an endpoint that refuses the
