@@ -113,9 +113,12 @@ def ensure_store(data_root: str | Path, store: str | Path, splits: tuple[str, ..
 
 def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrides: list[str] | None = DEMO_DATA,
                     store: str | Path | None = None, parser: str = "rules", workers: int = 2,
-                    log: Callable[[str], None] = print, preset: str = "embedded") -> PipelineResult:
+                    log: Callable[[str], None] = print, preset: str = "embedded",
+                    while_preparing: Callable[[], dict[str, float] | None] | None = None) -> PipelineResult:
     """``preset="tiny"``: a few 64 x 64 episodes and a small, briefly pretrained tower (a smoke
-    run of the whole chain in about a minute; the numbers mean nothing)."""
+    run of the whole chain in about a minute; the numbers mean nothing). ``while_preparing``:
+    work that needs the tower but not the store (the demo's grounding bank), run in this
+    process while the store is prepared; the seconds it returns are added to ``seconds``."""
     from finevln.datasets.budgets import budget_file, ensure_budgets
     from finevln.datasets.reader import open_dataset
     from finevln.encoders.vision.views import TqdmProgress, ensure_vision_tower
@@ -151,6 +154,26 @@ def ensure_pipeline(data_root: str | Path = "data/embedded", *, generate_overrid
     ensure_budgets(data_root, [(e.episode_id, e.scene_id) for e in train.episodes])
 
     t = time.time()
-    ensure_store(data_root, store, parser=parser, log=log, workers=workers)
+    if while_preparing is None:
+        ensure_store(data_root, store, parser=parser, log=log, workers=workers)
+    else:  # the store's shard processes run while this process does other work with the tower
+        import threading
+
+        failed: list[BaseException] = []
+
+        def prepare() -> None:
+            try:
+                ensure_store(data_root, store, parser=parser, log=log, workers=workers)
+            except BaseException as e:  # re-raised below, in the caller's thread
+                failed.append(e)
+
+        worker = threading.Thread(target=prepare, name="prepare", daemon=True)
+        worker.start()
+        try:
+            seconds.update(while_preparing() or {})
+        finally:
+            worker.join()
+        if failed:
+            raise failed[0]
     seconds["prepare"] = time.time() - t
     return PipelineResult(data_root, store, data_root / "vision_tower", budget_file(data_root), seconds)

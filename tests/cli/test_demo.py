@@ -43,6 +43,9 @@ def test_demo_runs_the_chain_and_reuses_it(tiny_data, tmp_path, capsys):
         assert (out / png).stat().st_size > 10_000
     table = (out / "results.md").read_text()
     assert "| baseline |" in table and "| FINE |" in table
+    stages = results["stage_seconds"]  # each stage's time, in the results and the report
+    assert {"generate", "vision_tower", "prepare", "grounding", "training", "evaluation", "total"} <= set(stages)
+    assert 0 < stages["training"] < stages["total"] and "| total |" in table
     assert "Outputs in" in capsys.readouterr().out
 
     assert demo.run(_args(tmp_path, tiny_data)) == 0  # everything cached: data, tower, store, runs, evaluations

@@ -65,10 +65,9 @@ def run(args: argparse.Namespace) -> int:
     from finevln.cli.eval import metrics_table
     from finevln.eval import plots
     from finevln.eval.reproduce import EXPERIMENTS_DIR
-    from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate, load_results
+    from finevln.eval.evaluator import load_results
     from finevln.pipeline import ensure_pipeline
     from finevln.train.config import load_experiment
-    from finevln.train.loop import train
     from finevln.core.io import atomic_write_json, atomic_write_text
 
     started = time.time()
@@ -81,10 +80,8 @@ def run(args: argparse.Namespace) -> int:
     say = lambda m: print(f"[demo {time.time() - started:6.0f}s] {m}", flush=True)  # noqa: E731
 
     stages: dict[str, float] = {}
-    say(f"1-3/7 data, vision tower, budgets, prepared store in {args.data}")
-    pipe = ensure_pipeline(args.data, workers=args.workers, log=say, preset=preset)
-    stages.update(pipe.seconds)
-
+    data_root = Path(args.data)
+    store = data_root / "prepared"
     base = EXPERIMENTS_DIR / f"base_{args.policy}.yaml"
     methods = {"baseline": ["fine.enabled=false"], "FINE": ["fine.enabled=true"]}
     preset_overrides = list(TINY_OVERRIDES) if tiny else []
@@ -95,41 +92,49 @@ def run(args: argparse.Namespace) -> int:
     from finevln.core.config import run_key
 
     for name, extra in methods.items():
-        cfg = load_experiment(base, [f"data.root={pipe.data_root}", f"data.store={pipe.store}",
+        cfg = load_experiment(base, [f"data.root={data_root}", f"data.store={store}",
                                      f"data.budget={args.budget}", f"train.seed={args.seed}", f"name=demo-{name}",
                                      *extra, *preset_overrides, *args.overrides])
         # keyed by the resolved config: a rerun with the same settings resumes, other settings train anew
         run_dir = out / "runs" / f"{name}-{run_key(cfg)[:8]}"
         configs[name] = replace(cfg, output_dir=str(run_dir))
         runs[name] = run_dir
-    t = time.time()
-    if any(c.grounding.used for c in configs.values()):
-        from finevln.grounding.pretrain import ensure_cotrain_banks, ensure_pretrained_for
 
-        say("4/7 the backbone's grounding pretraining and question bank (training houses only; cached, the same "
-            "for both methods)")
-        for path in ensure_pretrained_for(list(configs.values()), log=say, threads=max(1, args.workers)):
-            say(f"    pretrained VLM in {path}")
-        # built here once, so the two training processes do not wait on each other for it
-        for n in ensure_cotrain_banks(list(configs.values()), log=say, threads=max(1, args.workers)):
-            say(f"    co-training question bank: {n} questions")
-    stages["grounding"] = time.time() - t
-    t = time.time()
-    say(f"5/7 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}"
-        + (" side by side" if args.workers >= 2 else ""))
-    for name, last in _train_all(configs, parallel=args.workers >= 2).items():
-        say(f"    {name}: {last['steps']} steps, last losses " +
-            ", ".join(f"{k} {v:.3f}" for k, v in last["last"].items() if k.startswith("L_")))
-    stages["training"] = time.time() - t
+    def grounding() -> dict[str, float]:
+        """The backbone's grounding-pretrained VLM and the co-training question bank: they need
+        the tower, not the store, so they are built while the store is prepared."""
+        t = time.time()
+        if any(c.grounding.used for c in configs.values()):
+            from finevln.grounding.pretrain import ensure_cotrain_banks, ensure_pretrained_for
+
+            say("4/7 the backbone's grounding pretraining and question bank (training houses only; cached, the "
+                "same for both methods), while the store is prepared")
+            for path in ensure_pretrained_for(list(configs.values()), log=say, threads=max(1, args.workers)):
+                say(f"    pretrained VLM in {path}")
+            # built here once, so the two training processes do not wait on each other for it
+            for n in ensure_cotrain_banks(list(configs.values()), log=say, threads=max(1, args.workers)):
+                say(f"    co-training question bank: {n} questions")
+        return {"grounding": time.time() - t}
+
+    say(f"1-4/7 data, vision tower, budgets, prepared store in {args.data}")
+    pipe = ensure_pipeline(data_root, workers=args.workers, log=say, preset=preset, while_preparing=grounding)
+    stages.update(pipe.seconds)
 
     t = time.time()
+    say(f"5-6/7 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}, "
+        "then evaluating each on val_unseen" + (" side by side (one core each)" if args.workers >= 2 else ""))
+    done = _train_and_evaluate_all(configs, str(pipe.data_root), args.eval_limit or None, parallel=args.workers >= 2,
+                                   eval_workers=args.workers)
     results: dict[str, dict] = {}
-    for name, run_dir in runs.items():
-        say(f"6/7 evaluating {name} on val_unseen")
-        results[name] = evaluate(pipe.data_root, "val_unseen", run_dir / "eval_val_unseen",
-                                 AgentSpec("checkpoint", str(run_dir)), workers=args.workers,
-                                 settings=EvalSettings(), limit=args.eval_limit or None)
-    stages["evaluation"] = time.time() - t
+    for name, d in done.items():
+        results[name] = d["results"]
+        say(f"    {name}: {d['steps']} steps in {d['train_seconds'] / 60:.1f} min, last losses " +
+            ", ".join(f"{k} {v:.3f}" for k, v in d["last"].items() if k.startswith("L_")) +
+            f"; evaluated in {d['eval_seconds'] / 60:.1f} min")
+    # the two jobs overlap (one evaluates while the other still trains): each stage's time is the
+    # longer job's
+    stages["training"] = max(d["train_seconds"] for d in done.values())
+    stages["evaluation"] = time.time() - t - stages["training"]
 
     say("7/7 table and plots")
     t = time.time()
@@ -162,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 STAGES = {"generate": "generate houses, episodes, expert demonstrations", "vision_tower": "frozen vision tower",
-          "prepare": "prepared store (train, val_seen)", "grounding": "grounding-pretrained VLM + question bank",
+          "prepare": "prepared store (train, val_seen), with the next line inside it",
+          "grounding": "grounding-pretrained VLM + question bank (while the store is prepared)",
           "training": "baseline and FINE training", "evaluation": "both evaluated on val_unseen",
           "report": "table and plots", "total": "total"}
 
@@ -176,29 +182,42 @@ def stage_table(seconds: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
-def _train_one(cfg_dict: dict, threads: int) -> dict:
+def _train_and_evaluate(cfg_dict: dict, threads: int, data_root: str, limit: int | None, eval_workers: int,
+                        progress: bool) -> dict:
+    """Train one config (resuming a run that was interrupted), then evaluate it on val_unseen
+    (``eval_workers`` worker processes; a rerun reuses the finished episodes)."""
     import torch
 
     from finevln.core.config import from_dict
+    from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate
     from finevln.train.config import ExperimentConfig
     from finevln.train.loop import train
 
     if threads:
         torch.set_num_threads(threads)
+    t = time.time()
     result = train(from_dict(ExperimentConfig, cfg_dict))
-    return {"steps": result.steps, "last": result.last}
+    trained = time.time()
+    metrics = evaluate(data_root, "val_unseen", result.run_dir / "eval_val_unseen", AgentSpec("checkpoint", str(result.run_dir)),
+                       workers=eval_workers, settings=EvalSettings(), limit=limit, progress=progress)
+    return {"steps": result.steps, "last": result.last, "results": metrics, "train_seconds": trained - t,
+            "eval_seconds": time.time() - trained}
 
 
-def _train_all(configs: dict, parallel: bool) -> dict[str, dict]:
-    """Train every config; with ``parallel`` in one spawned process each (one thread each, so
-    two runs use two cores without OpenMP oversubscription) under one progress bar that
-    follows the runs' metrics.csv. A rerun resumes each from its last checkpoint."""
+def _train_and_evaluate_all(configs: dict, data_root: str, limit: int | None, parallel: bool,
+                            eval_workers: int) -> dict[str, dict]:
+    """Train and evaluate every config; with ``parallel`` in one spawned process each (one
+    thread and one evaluation worker each, so the two use two cores without OpenMP
+    oversubscription, and the one that finishes training first evaluates while the other
+    still trains), under one progress bar that follows the runs' metrics.csv and episode
+    files. A rerun resumes each job where it stopped."""
     from dataclasses import replace
 
     from finevln.core.config import to_dict
 
     if not parallel or len(configs) < 2:
-        return {name: _train_one(to_dict(cfg), 0) for name, cfg in configs.items()}
+        return {name: _train_and_evaluate(to_dict(cfg), 0, data_root, limit, eval_workers, True)
+                for name, cfg in configs.items()}
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -206,23 +225,38 @@ def _train_all(configs: dict, parallel: bool) -> dict[str, dict]:
 
     quiet = {n: replace(c, train=replace(c.train, progress=False)) for n, c in configs.items()}
     with ProcessPoolExecutor(len(configs), mp_context=mp.get_context("spawn")) as pool:
-        futures = {name: pool.submit(_train_one, to_dict(cfg), 1) for name, cfg in quiet.items()}
-        bar = tqdm(total=0, desc="training " + " + ".join(configs), unit="step", dynamic_ncols=True)
+        futures = {name: pool.submit(_train_and_evaluate, to_dict(cfg), 1, data_root, limit, 1, False)
+                   for name, cfg in quiet.items()}
+        bar = tqdm(total=0, desc="train + evaluate " + " + ".join(configs), unit="step", dynamic_ncols=True)
         while not all(f.done() for f in futures.values()):
-            totals, steps = _progress([c.run_dir() for c in configs.values()])
+            totals, steps = _progress([c.run_dir() for c in configs.values()], _episodes(data_root, limit))
             bar.total, bar.n = totals, steps
+            bar.set_postfix_str("training steps, then evaluation episodes")
             bar.refresh()
             time.sleep(2.0)
         bar.close()
         return {name: f.result() for name, f in futures.items()}
 
 
-def _progress(run_dirs: list[Path]) -> tuple[int, int]:
-    """(total steps, steps done) over the runs, from run.json and the last metrics.csv row."""
+def _episodes(data_root: str, limit: int | None) -> int:
+    from finevln.datasets.reader import open_dataset
+
+    n = len(open_dataset(data_root, "val_unseen").episodes)
+    return min(n, limit) if limit else n
+
+
+def _progress(run_dirs: list[Path], episodes: int) -> tuple[int, int]:
+    """(total units, units done) over the runs: training steps (run.json, the last metrics.csv
+    row), then evaluation episodes (the lines of the evaluation's episode files)."""
     import json
 
     total = done = 0
     for d in run_dirs:
+        total += episodes
+        try:
+            done += sum(1 for f in (d / "eval_val_unseen").glob("episodes.rank*.jsonl") for _ in open(f))
+        except OSError:
+            pass
         try:
             total += int(json.loads((d / "run.json").read_text())["total_steps"])
             with open(d / "metrics.csv") as f:
