@@ -1,5 +1,6 @@
 """A non-editable install must find everything the package reads at run time: the experiment
-configs (package data, found through ``EXPERIMENTS_DIR``). Builds the wheel once and looks
+configs (package data, found through ``EXPERIMENTS_DIR``) and the weights shipped for the
+embedded default (``finevln.core.shipped``). Builds the wheel once and looks
 inside it."""
 
 from __future__ import annotations
@@ -36,3 +37,8 @@ def test_wheel_ships_the_experiment_configs(tmp_path):
     want = {f"finevln/resources/experiments/{p.relative_to(EXPERIMENTS_DIR).as_posix()}"
             for p in EXPERIMENTS_DIR.rglob("*") if p.is_file()}
     assert want and want <= shipped
+    from finevln.core.shipped import SHIPPED_ROOT  # the embedded default's weights (finevln.core.shipped)
+
+    weights = {f"finevln/resources/weights/{p.relative_to(SHIPPED_ROOT).as_posix()}"
+               for p in SHIPPED_ROOT.rglob("*") if p.is_file()}
+    assert weights and weights <= names
