@@ -73,7 +73,7 @@ def test_pretraining_learns_labels_and_caches(tmp_path):
 def test_pretrain_vision_cli_names_a_missing_data_directory(tmp_path, capsys):
     from finevln.cli import main
 
-    assert main(["pretrain-vision", "--data", str(tmp_path / "nowhere")]) == 1
+    assert main(["pretrain-vision", "--data", str(tmp_path / "nowhere")]) == 2  # an expected error
     assert "nowhere" in capsys.readouterr().err
 
 

@@ -290,12 +290,13 @@ def test_an_agent_that_cannot_be_built_stops_the_evaluation_once_with_its_error(
                                                                                capsys):
     from finevln.cli import main
 
-    # the synthetic run's config names a data root whose vision tower is not here: every worker
-    # fails to build its agent the same way
+    # the synthetic run was not trained on these houses' vision tower (or names one that is not
+    # here, depending on what the session's tiny root holds): every worker fails to build its
+    # agent the same way
     out = tmp_path / "out"
     rc = main(["eval", str(synthetic_run), "--data", str(tiny_root), "--out", str(out), "--workers", "2",
                "--no-progress"])
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert rc == 2 and len(err) == 1, err
-    assert "vision_tower" in err[0] and "crashed" not in err[0]
+    assert "tower" in err[0] and "while a worker built its agent" in err[0] and "crashed" not in err[0]
     assert not (out / "failed.rank0.jsonl").exists() and not list(out.glob("episodes.rank*.jsonl"))

@@ -132,9 +132,9 @@ def test_prepare_names_what_is_missing(qwen_store, tmp_path, capsys):
     broken = tmp_path / "broken"
     shutil.copytree(tiny_qwen_dir(), broken)
     (broken / "tokenizer.json").unlink()
-    assert prepare(data, out, *QWEN, "--model-dir", str(broken)) == 1
+    assert prepare(data, out, *QWEN, "--model-dir", str(broken)) == 2
     assert "missing tokenizer.json" in capsys.readouterr().err
-    assert prepare(data, out, *QWEN, "--model-dir", tiny_qwen_dir()) == 1  # targets.grid_hw left at (8, 8)
+    assert prepare(data, out, *QWEN, "--model-dir", tiny_qwen_dir()) == 2  # targets.grid_hw left at (8, 8)
     err = capsys.readouterr().err
     assert "has a (4, 4) patch grid" in err and "set targets.grid_hw=[4, 4]" in err
     assert not (out / "train").exists()  # refused before anything was written
