@@ -1,11 +1,10 @@
-"""``finevln demo`` and ``finevln reproduce --jobs 2`` end to end on the tiny preset: data,
-tower, store, baseline and FINE trained side by side in two processes, both evaluated, table
-and plots written, and a rerun reuses everything."""
+"""``finevln demo`` and ``finevln reproduce --jobs 2`` end to end on the tiny preset (both
+through the experiment runner): data, tower, store, baseline and FINE trained side by side in
+two processes, both evaluated (and, for the experiment, diagnosed), table and plots written,
+and a rerun reuses everything; ``finevln diagnose`` on the demo's run."""
 
 import argparse
 import json
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -53,18 +52,19 @@ def test_demo_runs_the_chain_and_reuses_it(tiny_data, tmp_path, capsys):
     assert json.loads((out / "results.json").read_text())["results"] == results["results"]
     assert len(list((out / "runs").iterdir())) == 2  # reused, not retrained under new names
 
-    # scripts/diagnose_policy.py on the demo's baseline: confusion over the sampled frames, the
+    # ``finevln diagnose`` on the demo's baseline: confusion over the sampled frames, the
     # closed-loop episodes the demo evaluated, the stop-at-start floor
+    from finevln.cli import main
+
     (run,) = (out / "runs").glob("baseline-*")
-    script = Path(__file__).resolve().parents[2] / "scripts" / "diagnose_policy.py"
-    proc = subprocess.run([sys.executable, str(script), str(run), "--samples", "40"], capture_output=True, text=True,
-                          check=True)
-    diag = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert main(["diagnose", str(run), "--samples", "40"]) == 0
+    printed = capsys.readouterr().out
+    diag = json.loads(printed.strip().splitlines()[-1])
     assert sum(map(sum, diag["train"]["confusion"])) == 40
     assert 0.0 <= diag["no_false_stop_per_episode"] <= 1.0
     assert diag["closed_loop"]["episodes"] == 2 and diag["closed_loop"]["NE_stop_at_start"] > 0
-    assert "| STOP |" in proc.stdout
-    assert diag["input_reliance"]["as given"]["agreement"] == 1.0 and "| instruction swapped |" in proc.stdout
+    assert "| STOP |" in printed
+    assert diag["input_reliance"]["as given"]["agreement"] == 1.0 and "| instruction swapped |" in printed
 
 
 def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkeypatch, capfd):
@@ -72,7 +72,8 @@ def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkey
 
     exp = tmp_path / "experiments" / "tiny_table"
     exp.mkdir(parents=True)
-    (exp / "experiment.yaml").write_text("title: tiny\nseeds: [0]\neval_split: val_unseen\neval_workers: 1\neval_limit: 1\n")
+    (exp / "experiment.yaml").write_text("title: tiny\nseeds: [0]\neval_split: val_unseen\neval_workers: 1\neval_limit: 1\n"
+                                        "diagnose: {samples: 20}\n")
     base = (tmp_path / "experiments" / "base.yaml")
     base.write_text(textwrap.dedent(f"""\
         name: base
@@ -93,6 +94,9 @@ def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkey
     assert sorted(r["row"] for r in rows) == ["r_baseline", "r_fine"]
     assert all(r["episodes"] == 1 for r in rows)
     assert len({r["run_dir"] for r in rows}) == 2
-    assert (tmp_path / "results" / "tiny_table" / "report.md").is_file()
+    report = (tmp_path / "results" / "tiny_table" / "report.md").read_text()
+    for r in rows:  # diagnosed against its own evaluation (the experiment's diagnose: section)
+        assert (Path(r["eval_dir"]) / "diagnose.md").is_file() and 0 <= r["diagnosis"]["changed_under_swap"] <= 1
+        assert f"| {r['row']} |" in report.split("## Diagnosis", 1)[1]
     assert main(argv) == 0  # a rerun finds every row done
     assert len(json.loads((tmp_path / "results" / "tiny_table" / "summary.json").read_text())) == 2

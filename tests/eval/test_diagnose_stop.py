@@ -1,14 +1,15 @@
-"""``scripts/diagnose_stop.py``: the stop head's ranking (AUROC) and calibration against its
-threshold, on known scores."""
+"""``finevln.eval.diagnose_stop`` (``finevln diagnose`` on a continuous run): the stop head's
+ranking (AUROC) and calibration against its threshold, on known scores."""
 
 import math
 
 import torch
-from script_helpers import load_script
+
+from finevln.eval import diagnose_stop
 
 
 def _script():
-    return load_script("scripts/diagnose_stop.py")
+    return diagnose_stop
 
 
 def test_auroc_ranks_and_counts_ties_half():
@@ -42,7 +43,7 @@ class _StopFromStep:
 
 
 class _Frames:
-    """A synthetic split behind the attribute the script reads steps-to-go from."""
+    """A synthetic split behind the attribute the diagnosis reads steps-to-go from."""
 
     def __init__(self):
         from finevln.train.config import SyntheticDataConfig

@@ -148,3 +148,20 @@ def test_cli_report_uses_an_experiments_claims_only_for_results_of_that_name(tmp
     old = (tmp_path / "results" / "superseded" / "design_choices" / "report.md").read_text()
     assert "## Against the paper" in current and "S = 10 beats S = 2" in current
     assert "## Against the paper" not in old and old.startswith("# design_choices")
+
+
+def test_diagnosed_rows_get_the_diagnosis_table_the_recipe_search_had(tmp_path):
+    from finevln.eval.diagnose import diagnosis_table
+
+    rows = [{**_row("discrete", 100, "pre_co", 0, 0.15), "row": "pre_co_D100", "recipe": "pretraining + co-training",
+             "train_steps": 926, "train_seconds": 1320.0,
+             "diagnosis": {"changed_under_swap": 0.0624, "nll_rise": -0.0057, "teacher_forced_accuracy": 0.62,
+                           "probe_exist": 0.7467, "probe_where": None, "probe_direction": 0.4133,
+                           "pairs_told_apart": None}},
+            {**_row("discrete", 100, "floor", 0, 0.2), "row": "floor_D100"}]  # not diagnosed: no line
+    table = diagnosis_table(rows)
+    assert table.splitlines()[2] == ("| pre_co_D100 | pretraining + co-training | D100 | 926 | 15.0 | 1.00 | 15.0 | 6.2% | "
+                                     "-0.0057 | 0.75 / - / 0.41 | - | 22 |")
+    assert len(table.splitlines()) == 3
+    assert "## Diagnosis" in write_report(rows, tmp_path, "recipes").read_text()
+    assert "## Diagnosis" not in write_report(rows[1:], tmp_path, "recipes").read_text()

@@ -1,4 +1,5 @@
-"""Experiment specs: every committed row loads, shared rows share one run, bad names are clear."""
+"""Experiment specs: every committed row loads (the paper's tables and the pilots that replaced
+the results/*/run.sh scripts), shared rows share one run, bad names are clear."""
 
 from pathlib import Path
 
@@ -8,12 +9,15 @@ from finevln.core.config import ConfigError, load_yaml
 from finevln.eval.reproduce import known_experiments, load_row, load_spec
 
 ROOT = Path(__file__).resolve().parents[2] / "experiments"
+# single-seed, val_seen-only experiments (lab notes in results/<name>/README.md); their methods
+# name recipes, not the paper's baseline / fine / control
+PILOTS = {"pilot_faithful_fine", "protocol_pilot", "recipe_search"}
 
 
 def test_every_committed_row_loads_with_its_method():
     names = known_experiments(ROOT)
-    assert {"budget_table", "branch_ablation", "design_choices"} <= set(names)
-    for name in names:
+    assert {"budget_table", "branch_ablation", "design_choices"} <= set(names) and PILOTS <= set(names)
+    for name in sorted(set(names) - PILOTS):
         spec = load_spec(name, ROOT)
         assert len(spec.seeds) >= 3
         for path in spec.rows:
@@ -22,6 +26,35 @@ def test_every_committed_row_loads_with_its_method():
             assert cfg.fine.enabled == (row["method"] != "baseline")
             if row["method"] == "control":
                 assert cfg.fine.aux_weights_zero and not cfg.fine.trains_aux
+
+
+def test_pilots_are_experiments_evaluated_on_val_seen_and_diagnosed():
+    for name in PILOTS:
+        spec = load_spec(name, ROOT)
+        assert spec.seeds == (0,) and spec.eval_split == "val_seen"
+        for path in spec.rows:
+            row, cfg = load_row(path, [], 0, Path("runs"))
+            assert cfg.data.budget == f"D{row['budget']}", path
+    assert load_spec("recipe_search", ROOT).diagnose == {"samples": 1000, "probe": True}
+    row, cfg = load_row(ROOT / "recipe_search" / "pre_co_ss2_D100.yaml", [], 0, Path("runs"))
+    assert row["diagnose"] == {"pairs": True} and cfg.data.root == "data/shared2"
+    assert load_spec("pilot_faithful_fine", ROOT).diagnose is None
+    # the protocol pilot's D100 baseline is the recipe search's pre_co_D100: one run
+    a = load_row(ROOT / "protocol_pilot" / "base_D100.yaml", [], 0, Path("runs"))[1]
+    b = load_row(ROOT / "recipe_search" / "pre_co_D100.yaml", [], 0, Path("runs"))[1]
+    assert a.output_dir == b.output_dir
+
+
+def test_a_malformed_diagnose_section_is_refused(tmp_path):
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "r.yaml").write_text("row: {policy: discrete, budget: 70, method: fine}\n")
+    (tmp_path / "t" / "experiment.yaml").write_text("title: t\nseeds: [0]\ndiagnose: {samples: 10, colour: 1}\n")
+    with pytest.raises(ConfigError, match=r"experiment.yaml: diagnose must be a mapping with fields from"):
+        load_spec("t", tmp_path)
+    (tmp_path / "t" / "experiment.yaml").write_text("title: t\nseeds: [0]\n")
+    (tmp_path / "t" / "r.yaml").write_text("row: {policy: discrete, budget: 70, method: fine}\ndiagnose: [pairs]\n")
+    with pytest.raises(ConfigError, match=r"r.yaml: diagnose must be a mapping"):
+        load_row(load_spec("t", tmp_path).rows[0], [], 0, tmp_path)
 
 
 def test_budget_table_rows():
@@ -82,8 +115,8 @@ def test_row_without_record_is_refused(tmp_path):
 def test_summary_rows_from_several_processes_are_merged(tmp_path):
     import multiprocessing as mp
 
-    from finevln.eval.reproduce import add_summary_row
     from finevln.core.io import read_json
+    from finevln.eval.runner import add_summary_row
 
     path = tmp_path / "summary.json"
     ctx = mp.get_context("fork")
@@ -100,20 +133,21 @@ def test_summary_rows_from_several_processes_are_merged(tmp_path):
 
 
 def _write_rows(path, worker):
-    from finevln.eval.reproduce import add_summary_row
+    from finevln.eval.runner import add_summary_row
 
     for seed in range(5):
         add_summary_row(path, {"row": f"r{worker}", "seed": seed, "SR": 0.0})
 
 
 def test_a_run_locked_by_another_process_is_skipped(tmp_path):
-    from finevln.eval.reproduce import _flock
+    from finevln.core.locks import flock
+    from finevln.eval.runner import RUN_LOCK
 
-    with _flock(tmp_path / "run" / "reproduce.lock", blocking=False) as first:
+    with flock(tmp_path / "run" / RUN_LOCK, blocking=False) as first:
         assert first
-        with _flock(tmp_path / "run" / "reproduce.lock", blocking=False) as second:  # a second open file = another holder
+        with flock(tmp_path / "run" / RUN_LOCK, blocking=False) as second:  # a second open file = another holder
             assert not second
-    with _flock(tmp_path / "run" / "reproduce.lock", blocking=False) as again:
+    with flock(tmp_path / "run" / RUN_LOCK, blocking=False) as again:
         assert again
 
 

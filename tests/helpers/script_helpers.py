@@ -7,7 +7,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def load_script(relative: str):
-    """``load_script("scripts/diagnose_stop.py")``: the module, executed (its ``main`` not run)."""
+    """``load_script("benchmarks/train_throughput.py")``: the module, executed (its ``main`` not run)."""
     path = ROOT / relative
     spec = importlib.util.spec_from_file_location(path.stem, path)
     mod = importlib.util.module_from_spec(spec)

@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     say(f"5-6/7 training {' and '.join(methods)} ({args.policy} policy, budget {args.budget}) -> {out / 'runs'}, "
         "then evaluating each on val_unseen" + (" side by side (one core each)" if args.workers >= 2 else ""))
     done = _train_and_evaluate_all(configs, str(pipe.data_root), args.eval_limit or None, parallel=args.workers >= 2,
-                                   eval_workers=args.workers)
+                                   eval_workers=args.workers, log=say)
     results: dict[str, dict] = {}
     for name, d in done.items():
         results[name] = d["results"]
@@ -182,89 +182,25 @@ def stage_table(seconds: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
-def _train_and_evaluate(cfg_dict: dict, threads: int, data_root: str, limit: int | None, eval_workers: int,
-                        progress: bool) -> dict:
-    """Train one config (resuming a run that was interrupted), then evaluate it on val_unseen
-    (``eval_workers`` worker processes; a rerun reuses the finished episodes)."""
-    import torch
-
-    from finevln.core.config import from_dict
-    from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate
-    from finevln.train.config import ExperimentConfig
-    from finevln.train.loop import train
-
-    if threads:
-        torch.set_num_threads(threads)
-    t = time.time()
-    result = train(from_dict(ExperimentConfig, cfg_dict))
-    trained = time.time()
-    metrics = evaluate(data_root, "val_unseen", result.run_dir / "eval_val_unseen", AgentSpec("checkpoint", str(result.run_dir)),
-                       workers=eval_workers, settings=EvalSettings(), limit=limit, progress=progress)
-    return {"steps": result.steps, "last": result.last, "results": metrics, "train_seconds": trained - t,
-            "eval_seconds": time.time() - trained}
-
-
 def _train_and_evaluate_all(configs: dict, data_root: str, limit: int | None, parallel: bool,
-                            eval_workers: int) -> dict[str, dict]:
-    """Train and evaluate every config; with ``parallel`` in one spawned process each (one
-    thread and one evaluation worker each, so the two use two cores without OpenMP
-    oversubscription, and the one that finishes training first evaluates while the other
-    still trains), under one progress bar that follows the runs' metrics.csv and episode
-    files. A rerun resumes each job where it stopped."""
-    from dataclasses import replace
+                            eval_workers: int, log) -> dict[str, dict]:
+    """Train and evaluate every config with the experiment runner (``finevln.eval.runner``):
+    with ``parallel`` in one spawned process each (one thread and one evaluation worker each, so
+    the two use two cores without OpenMP oversubscription, and the one that finishes training
+    first evaluates while the other still trains), under one progress bar that follows the runs'
+    metrics.csv and episode files. A rerun resumes each job where it stopped."""
+    from finevln.core.locks import LockedError
+    from finevln.eval.runner import RunJob, run_jobs
 
-    from finevln.core.config import to_dict
-
-    if not parallel or len(configs) < 2:
-        return {name: _train_and_evaluate(to_dict(cfg), 0, data_root, limit, eval_workers, True)
-                for name, cfg in configs.items()}
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    from tqdm.auto import tqdm
-
-    quiet = {n: replace(c, train=replace(c.train, progress=False)) for n, c in configs.items()}
-    with ProcessPoolExecutor(len(configs), mp_context=mp.get_context("spawn")) as pool:
-        futures = {name: pool.submit(_train_and_evaluate, to_dict(cfg), 1, data_root, limit, 1, False)
-                   for name, cfg in quiet.items()}
-        bar = tqdm(total=0, desc="train + evaluate " + " + ".join(configs), unit="step", dynamic_ncols=True)
-        while not all(f.done() for f in futures.values()):
-            totals, steps = _progress([c.run_dir() for c in configs.values()], _episodes(data_root, limit))
-            bar.total, bar.n = totals, steps
-            bar.set_postfix_str("training steps, then evaluation episodes")
-            bar.refresh()
-            time.sleep(2.0)
-        bar.close()
-        return {name: f.result() for name, f in futures.items()}
-
-
-def _episodes(data_root: str, limit: int | None) -> int:
-    from finevln.datasets.reader import open_dataset
-
-    n = len(open_dataset(data_root, "val_unseen").episodes)
-    return min(n, limit) if limit else n
-
-
-def _progress(run_dirs: list[Path], episodes: int) -> tuple[int, int]:
-    """(total units, units done) over the runs: training steps (run.json, the last metrics.csv
-    row), then evaluation episodes (the lines of the evaluation's episode files)."""
-    import json
-
-    total = done = 0
-    for d in run_dirs:
-        total += episodes
-        try:
-            done += sum(1 for f in (d / "eval_val_unseen").glob("episodes.rank*.jsonl") for _ in open(f))
-        except OSError:
-            pass
-        try:
-            total += int(json.loads((d / "run.json").read_text())["total_steps"])
-            with open(d / "metrics.csv") as f:
-                last = f.readlines()[-1]
-            done += int(last.split(",", 1)[0]) if last[:1].isdigit() else 0
-        except (OSError, ValueError, KeyError, IndexError):
-            continue
-    return total, done
+    jobs = [RunJob(name, cfg, data_root, eval_split="val_unseen", eval_workers=1 if parallel else eval_workers,
+                   eval_limit=limit) for name, cfg in configs.items()]
+    outs = run_jobs(jobs, processes=len(jobs) if parallel else 1, progress=True, log=log,
+                    desc="train + evaluate " + " + ".join(configs))
+    for job, out in zip(jobs, outs):
+        if out is None:
+            raise LockedError(f"{job.run_dir}: another process is training or evaluating this run; rerun when it has "
+                              "finished")
+    return dict(zip(configs, outs))
 
 
 def _interesting_episodes(records: dict[str, list[dict]], n: int) -> list[str]:

@@ -8,8 +8,10 @@ Extra ``section.field=value`` arguments override every row (e.g. ``train.epochs=
 data.root=data/embedded``). The data (generation, vision tower, budgets, prepared store) must
 exist: ``finevln demo`` or ``finevln reproduce --prepare`` makes it.
 
-``--jobs N`` runs N worker processes (one thread each) that share the rows through run locks;
-several invocations in different terminals share them the same way."""
+``--jobs N`` runs N worker processes (one thread each; the experiment runner,
+``finevln.eval.runner``); several invocations in different terminals share the rows through
+run locks. An experiment with a ``diagnose:`` section also diagnoses every run
+(``finevln diagnose``, written next to its evaluation)."""
 
 from __future__ import annotations
 
@@ -42,16 +44,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="worker processes side by side, one torch thread each (default 1; use the number of cores)")
 
 
-def _job(kwargs: dict, job: int) -> int:
-    import torch
-
-    from finevln.eval.reproduce import run_experiment
-
-    torch.set_num_threads(1)
-    run_experiment(**kwargs, log=lambda m: print(f"[job {job}] {m}", flush=True))
-    return job
-
-
 def run(args: argparse.Namespace) -> int:
     from finevln.core.config import ConfigError
     from finevln.eval.reproduce import known_experiments, run_experiment
@@ -79,18 +71,7 @@ def run(args: argparse.Namespace) -> int:
         from finevln.eval.reproduce import ensure_pretraining
 
         ensure_pretraining(args.experiment, **kwargs, threads=args.jobs)  # once, before the jobs start
-        if args.jobs > 1:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            from finevln.eval.reproduce import load_spec
-
-            load_spec(args.experiment, args.experiments)  # an unknown name fails here, once
-            with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:
-                for f in [pool.submit(_job, {"name": args.experiment, **kwargs}, j) for j in range(args.jobs)]:
-                    f.result()
-        # collects every row (with --jobs, also those whose shared run another job finished)
-        run_experiment(args.experiment, **kwargs)
+        run_experiment(args.experiment, **kwargs, jobs=args.jobs)
     except (ConfigError, FileNotFoundError) as e:
         print(f"finevln reproduce: {e}", file=sys.stderr)
         return 2

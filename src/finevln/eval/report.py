@@ -351,6 +351,12 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str,
     out.mkdir(parents=True, exist_ok=True)
     parts = [f"# {title}", "", "Mean ± 95% CI over seeds (Student t). SR, OS, SPL, nDTW in %; NE in metres.", ""]
     parts += [summary_table(rows), ""]
+    if any(r.get("diagnosis") for r in rows):
+        from finevln.eval.diagnose import diagnosis_table
+
+        parts += ["## Diagnosis", "", "Per run (`finevln diagnose` against the run's own evaluation): actions changed "
+                  "and the expert action's NLL rise when the instruction comes from another frame, the linear "
+                  "grounding probe on held-out houses, shared-start pairs told apart.", "", diagnosis_table(rows), ""]
     methods = sorted({r["method"] for r in rows} - set(BASELINE_METHODS))
     episodes = collect_episodes(rows, out / "episodes.jsonl")
     if episodes:

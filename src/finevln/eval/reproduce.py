@@ -1,10 +1,12 @@
-"""Experiments behind the paper's tables: ``experiments/<name>/`` holds an ``experiment.yaml``
-(title, seeds, evaluation split) and one YAML per table row (``base:`` a policy config, a
-``row:`` record naming policy / budget / method, and the row's overrides).
+"""Experiments: the paper's tables and every committed pilot. ``experiments/<name>/`` holds an
+``experiment.yaml`` (title, seeds, evaluation split, optional ``diagnose:``) and one YAML per
+row (``base:`` a policy config, a ``row:`` record naming policy / budget / method, and the
+row's overrides).
 
-``run_experiment`` trains and evaluates every row x seed (skipping finished runs, resuming
-interrupted ones: training resumes from its last checkpoint, evaluation from its progress
-file), appends each finished run to ``results/<name>/summary.json`` and rewrites the report.
+``run_experiment`` hands every row x seed to the experiment runner (``finevln.eval.runner``:
+skipping finished runs, resuming interrupted ones: training resumes from its last checkpoint,
+evaluation from its progress file; ``jobs`` processes), appends each finished run to
+``results/<name>/summary.json`` and rewrites the report.
 
 Several invocations of the same command (in other terminals, or with other experiments that
 share runs) split the work: a run is trained and evaluated under an exclusive lock on its run
@@ -21,8 +23,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml
-from finevln.core.io import atomic_write_json, read_json
-from finevln.core.locks import flock as _flock
+from finevln.eval.runner import add_summary_row, read_summary, summary_has
 
 # The experiment configs ship inside the package (package data), so a wheel install finds them;
 # the repository's top-level ``experiments`` is a link to this folder.
@@ -44,6 +45,10 @@ class ExperimentSpec:
     # The paper's signs, checked in report.md ("Against the paper"): each {better: METHOD, worse:
     # METHOD, paper: "what the paper reports"} with optional budget and policy.
     claims: tuple[dict[str, Any], ...] = ()
+    # Diagnose every run after its evaluation (``finevln diagnose`` against that evaluation;
+    # ``DiagnoseOptions`` fields: samples, pairs, probe); None: no diagnosis. A row file may add
+    # its own ``diagnose:`` mapping on top.
+    diagnose: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if not self.seeds:
@@ -81,6 +86,8 @@ def load_spec(name: str, root: str | Path | None = None) -> ExperimentSpec:
                           f"{sorted(ExperimentSpec.__dataclass_fields__)}")
     raw["seeds"] = tuple(int(s) for s in raw.get("seeds", ()))
     raw["claims"] = tuple(raw.get("claims") or ())
+    if "diagnose" in raw:
+        raw["diagnose"] = diagnose_options(raw["diagnose"], d / "experiment.yaml")
     spec = ExperimentSpec(**raw)
     methods = {(load_yaml(p).get("row") or {}).get("method") for p in rows}
     for k, c in enumerate(spec.claims):  # checked now, not after the experiment has run
@@ -107,6 +114,8 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
     row = raw.pop("row", None)
     if not isinstance(row, dict) or set(ROW_FIELDS) - set(row):
         raise ConfigError(f"{path}: needs a 'row:' mapping with {', '.join(ROW_FIELDS)}")
+    if "diagnose" in raw:
+        row = {**row, "diagnose": diagnose_options(raw.pop("diagnose"), path)}
     raw["name"] = "run"
     raw = apply_overrides(raw, list(overrides) + [f"train.seed={seed}"])
     try:
@@ -116,6 +125,22 @@ def load_row(path: Path, overrides: list[str], seed: int, runs_dir: Path):
     key = run_key(replace(cfg, output_dir=""))
     cfg = replace(cfg, name=f"run-{key}", output_dir=str(Path(runs_dir) / key))
     return {**row, "row": path.stem}, cfg
+
+
+def diagnose_options(raw: Any, where: Path) -> dict[str, Any]:
+    """A ``diagnose:`` mapping of an experiment or row file, checked against ``DiagnoseOptions``."""
+    from finevln.eval.diagnose import DiagnoseOptions
+
+    known = sorted(DiagnoseOptions.__dataclass_fields__)
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict) or set(raw) - set(known):
+        raise ConfigError(f"{where}: diagnose must be a mapping with fields from {known}, got {raw!r}")
+    try:
+        DiagnoseOptions(**raw)
+    except TypeError as e:
+        raise ConfigError(f"{where}: diagnose: {e}") from e
+    return dict(raw)
 
 
 def equivalent_keys(cfg: Any) -> set[str]:
@@ -147,36 +172,12 @@ def find_shared(results: Path, spec: ExperimentSpec, limit: int, keys: set[str],
             continue  # results of something that is not an experiment of this checkout
         if (ospec.eval_split, ospec.max_steps, ospec.eval_limit) != (spec.eval_split, spec.max_steps, limit):
             continue
-        for r in _read_summary(other):
+        for r in read_summary(other):
             if Path(str(r.get("run_dir", ""))).name in keys and r.get("eval_split", spec.eval_split) == spec.eval_split:
                 episodes = collect_episodes([r], other.parent / "episodes.jsonl").get(episodes_key(r))
                 if episodes and len(episodes) == int(r["episodes"]):
                     return other.parent.name, r, episodes
     return None
-
-
-def _read_summary(summary_path: Path) -> list[dict[str, Any]]:
-    return read_json(summary_path) if summary_path.exists() else []
-
-
-def add_summary_row(summary_path: Path, entry: dict[str, Any],
-                    episodes: dict[str, dict[str, float]] | None = None) -> list[dict[str, Any]]:
-    """Merge ``entry`` into ``summary_path`` (replacing the same row and seed) under a lock,
-    re-reading the file first so rows written by other processes are kept. ``episodes`` (a row
-    reused from another table) are copied into this table's ``episodes.jsonl`` as well: the paired
-    statistics need them when the run directory is not on this machine."""
-    from finevln.eval.report import collect_episodes, run_key, write_episodes
-
-    with _flock(summary_path.with_name(summary_path.name + ".lock")):
-        if episodes is not None:
-            cache = summary_path.with_name("episodes.jsonl")
-            cached = collect_episodes([], cache)
-            cached[run_key(entry)] = episodes
-            write_episodes(cached, cache)
-        key = (entry["row"], int(entry["seed"]))
-        summary = [r for r in _read_summary(summary_path) if (r["row"], int(r["seed"])) != key] + [entry]
-        atomic_write_json(summary_path, summary)
-    return summary
 
 
 def ensure_pretraining(name: str, *, overrides: list[str] | None = None, seeds: list[int] | None = None,
@@ -203,11 +204,13 @@ def run_experiment(
     runs_dir: str | Path = "runs/reproduce",
     experiments_root: str | Path | None = None,
     eval_limit: int | None = None,
+    jobs: int = 1,
     log: Callable[[str], None] = print,
 ) -> list[dict[str, Any]]:
-    from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate
+    """Every row x seed of experiment ``name`` through the runner (``jobs`` processes, one thread
+    each), then its report; the summary rows and the report are kept up to date as runs finish."""
     from finevln.eval.report import write_report
-    from finevln.train.loop import train
+    from finevln.eval.runner import run_jobs
 
     spec = load_spec(name, experiments_root)
     results = Path(results_dir or Path("results") / name)
@@ -219,60 +222,62 @@ def run_experiment(
         raise ConfigError(f"experiment {name}: unknown row(s) {missing}; known: {', '.join(p.stem for p in spec.rows)}")
     seed_list = [int(s) for s in (seeds if seeds is not None else spec.seeds)]
     limit = spec.eval_limit if eval_limit is None else eval_limit
-    commands = results / "commands.txt"
-    with open(commands, "a") as f:
+    with open(results / "commands.txt", "a") as f:
         f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} finevln reproduce {name} "
                 f"--seeds {','.join(map(str, seed_list))}"
                 + (f" --rows {','.join(rows)}" if rows else "")
                 + (f" --eval-limit {eval_limit}" if eval_limit else "")
+                + (f" --jobs {jobs}" if jobs > 1 else "")
                 + f" {' '.join(overrides or [])}\n")
-    total = len(row_files) * len(seed_list)
-    k = 0
-    for seed in seed_list:  # seeds outermost: a partial run still has every row at seed 0
+    pending = experiment_jobs(spec, row_files, seed_list, limit, summary_path, overrides or [], Path(runs_dir),
+                              experiments_root, log)
+
+    def finished(job, out) -> None:
+        m = out["results"]
+        log(f"    {job.label}: SR {100 * m['SR']:.1f}  SPL {100 * m['SPL']:.1f}  NE {m['NE']:.2f}  "
+            f"({m['episodes']} episodes, train {out['train_seconds']:.0f}s)")
+        write_report(read_summary(summary_path), results, spec.title, claims=spec.claims)
+
+    outcomes = run_jobs(pending, processes=jobs, progress=jobs > 1, log=log, on_result=finished)
+    # a run that two rows share was skipped by one of the jobs (the other held its lock): collect it
+    again = [j for j, out in zip(pending, outcomes) if out is None and not summary_has(summary_path, j.row)]
+    if again and jobs > 1:
+        run_jobs(again, processes=1, progress=False, log=log, on_result=finished)
+    summary = read_summary(summary_path)
+    if summary:
+        write_report(summary, results, spec.title, claims=spec.claims)
+    return summary
+
+
+def experiment_jobs(spec: ExperimentSpec, row_files: list[Path], seeds: list[int], limit: int, summary_path: Path,
+                    overrides: list[str], runs_dir: Path, experiments_root: str | Path | None,
+                    log: Callable[[str], None]) -> list:
+    """The runner's jobs for the row x seed runs not yet in ``summary_path``, seeds outermost (a
+    partial run still has every row at seed 0); a row another table finished the same way is
+    recorded from that table's results instead (``find_shared``)."""
+    from finevln.eval.diagnose import DiagnoseOptions
+    from finevln.eval.report import write_report
+    from finevln.eval.runner import RunJob
+
+    results, total, k, jobs = summary_path.parent, len(row_files) * len(seeds), 0, []
+    for seed in seeds:
         for path in row_files:
             k += 1
-            row, cfg = load_row(path, overrides or [], seed, Path(runs_dir))
-            run_dir = cfg.run_dir()
-
-            def finished() -> bool:
-                return (row["row"], seed) in {(r["row"], int(r["seed"])) for r in _read_summary(summary_path)}
-
-            if finished():
+            row, cfg = load_row(path, overrides, seed, runs_dir)
+            diagnose = {**(spec.diagnose or {}), **(row.pop("diagnose", None) or {})}
+            row = {**row, "seed": seed}
+            if summary_has(summary_path, row):
                 continue
             shared = find_shared(results, spec, limit, equivalent_keys(cfg), experiments_root)
             if shared is not None:
                 table, other, episodes = shared
-                entry = {**other, **row, "seed": seed, "shared_with": f"{table}/{other['row']}"}
-                add_summary_row(summary_path, entry, episodes)
-                log(f"[{k}/{total}] {name}: {row['row']} seed {seed}: the same run as {table}/{other['row']} "
+                add_summary_row(summary_path, {**other, **row, "shared_with": f"{table}/{other['row']}"}, episodes)
+                log(f"[{k}/{total}] {spec.name}: {row['row']} seed {seed}: the same run as {table}/{other['row']} "
                     f"({other['run_dir']}); its result is reused")
-                write_report(_read_summary(summary_path), results, spec.title, claims=spec.claims)
+                write_report(read_summary(summary_path), results, spec.title, claims=spec.claims)
                 continue
-            with _flock(run_dir / "reproduce.lock", blocking=False) as mine:
-                if not mine:
-                    log(f"[{k}/{total}] {name}: {row['row']} seed {seed}: {run_dir} is being run by another process; "
-                        "skipped here (rerun to collect it)")
-                    continue
-                if finished():  # another process completed it between the check and the lock
-                    continue
-                log(f"[{k}/{total}] {name}: {row['row']} seed {seed} -> {run_dir}")
-                started = time.time()
-                result = train(cfg)  # resumes, or returns at once when the shared run is already trained
-                train_s = time.time() - started
-                eval_dir = run_dir / f"eval_{spec.eval_split}"
-                metrics = evaluate(cfg.data.root, spec.eval_split, eval_dir, AgentSpec("checkpoint", str(run_dir)),
-                                   workers=spec.eval_workers, settings=EvalSettings(max_steps=spec.max_steps or None),
-                                   limit=limit or None, progress=False)
-                entry = {**row, "seed": seed, "episodes": metrics["episodes"],
-                         **{m: metrics[m] for m in ("NE", "OS", "SR", "SPL", "nDTW", "sDTW")},
-                         "episodes_failed": metrics["episodes_failed"], "train_steps": result.steps,
-                         "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - started - train_s, 1),
-                         "run_dir": str(run_dir), "eval_split": spec.eval_split, "eval_dir": str(eval_dir)}
-                summary = add_summary_row(summary_path, entry)  # inside the run lock: no second process re-enters
-            log(f"    SR {100 * entry['SR']:.1f}  SPL {100 * entry['SPL']:.1f}  NE {entry['NE']:.2f}  "
-                f"({entry['episodes']} episodes, train {train_s:.0f}s)")
-            write_report(summary, results, spec.title, claims=spec.claims)
-    summary = _read_summary(summary_path)
-    if summary:
-        write_report(summary, results, spec.title, claims=spec.claims)
-    return summary
+            jobs.append(RunJob(f"[{k}/{total}] {spec.name}: {row['row']} seed {seed}", cfg, cfg.data.root,
+                               eval_split=spec.eval_split, eval_workers=spec.eval_workers, eval_limit=limit or None,
+                               max_steps=spec.max_steps or None, summary=str(summary_path), row=row,
+                               diagnose=DiagnoseOptions(**diagnose) if spec.diagnose is not None or diagnose else None))
+    return jobs

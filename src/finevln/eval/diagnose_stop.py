@@ -1,7 +1,6 @@
 """Does a trained continuous-trajectory policy know when to stop? Teacher-forced stop
-probabilities on evenly spread frames of the run's training and validation splits.
-
-    python scripts/diagnose_stop.py runs/reproduce/fe1895ee75c0b64e [--samples 3000]
+probabilities on evenly spread frames of the run's training and validation splits
+(``finevln diagnose RUN`` on a continuous run).
 
 The continuous head (InternVLA-N1 DualVLN class) has a stop logit trained with a BCE whose
 positives are the expert's STOP frames only (one per episode, ~2.4% of frames) and a positive
@@ -10,13 +9,14 @@ weight ``backbone.continuous.stop_pos_weight``; at test time it stops above
 frames (mean and quantiles), the share of each above the threshold, the AUROC of p(stop) for
 "the expert stops here", and p(stop) over the last steps before the expert's STOP. A stop head
 whose STOP-frame probabilities sit below the threshold never stops in closed loop however well
-it ranks the frames. Prints Markdown, then one JSON line. Nothing is written.
+it ranks the frames. Prints Markdown, then (``finevln.eval.diagnose``) one JSON line. Nothing is
+written.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+from pathlib import Path
+from typing import Any, Callable
 
 
 def stop_probabilities(policy, dataset, samples: int, batch: int = 64):
@@ -73,45 +73,33 @@ def summarise(p, stop, to_go, threshold: float) -> dict:
             "auroc": auroc(p, stop), "p_stop_by_steps_to_go": near}
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("run", help="run directory (continuous policy) or checkpoint directory")
-    ap.add_argument("--samples", type=int, default=3000, help="frames per split")
-    args = ap.parse_args()
-
-    import torch
-
+def diagnose_stop(run: str | Path, cfg, ckpt: Path, policy, train_set, val_set, samples: int,
+                  emit: Callable[[str], None]) -> dict[str, Any]:
+    """The stop head's Markdown table (to ``emit``) and its numbers, per split, of a loaded run."""
     from finevln.backbones.continuous.modeling import ContinuousPolicy
-    from finevln.eval.agent import load_trained_run
 
-    torch.set_num_threads(1)
-    cfg, ckpt, policy, train_set, val_set = load_trained_run(args.run)
     if cfg.data.source != "store":
-        raise SystemExit(f"{ckpt}: data.source={cfg.data.source!r}; this diagnosis reads a prepared store (data.source=store)")
+        raise ValueError(f"{ckpt}: data.source={cfg.data.source!r}; this diagnosis reads a prepared store (data.source=store)")
     if not isinstance(policy.backbone, ContinuousPolicy):
-        raise SystemExit(f"{ckpt}: backbone {cfg.backbone.name!r}; this diagnosis is for a continuous-trajectory policy")
+        raise ValueError(f"{ckpt}: backbone {cfg.backbone.name!r}; the diagnosis is for the discrete policy "
+                         "or a continuous-trajectory policy")
     head = cfg.backbone.continuous
-    out: dict = {"run": str(args.run), "stop_threshold": head.stop_threshold, "stop_pos_weight": head.stop_pos_weight}
-    print(f"# stop head of {args.run} (threshold {head.stop_threshold}, pos_weight {head.stop_pos_weight})\n")
-    print("| split | frames | STOP frames | p(stop) at STOP: mean / median | elsewhere: mean / q90 | "
-          "> threshold at STOP | > threshold elsewhere | AUROC |")
-    print("|---|---|---|---|---|---|---|---|")
+    out: dict = {"run": str(run), "stop_threshold": head.stop_threshold, "stop_pos_weight": head.stop_pos_weight}
+    emit(f"# stop head of {run} (threshold {head.stop_threshold}, pos_weight {head.stop_pos_weight})\n")
+    emit("| split | frames | STOP frames | p(stop) at STOP: mean / median | elsewhere: mean / q90 | "
+         "> threshold at STOP | > threshold elsewhere | AUROC |")
+    emit("|---|---|---|---|---|---|---|---|")
     for name, ds in (("train", train_set), ("val", val_set)):
         if ds is None:
             continue
-        s = summarise(*stop_probabilities(policy, ds, args.samples), head.stop_threshold)
+        s = summarise(*stop_probabilities(policy, ds, samples), head.stop_threshold)
         out[name] = s
         a, e = s["p_stop_at_stop"], s["p_stop_elsewhere"]
-        print(f"| {name} | {s['frames']} | {s['stop_frames']} | {a['mean']:.3f} / {a.get('q50', float('nan')):.3f} | "
-              f"{e['mean']:.3f} / {e['q90']:.3f} | {100 * s['above_threshold_at_stop']:.1f}% | "
-              f"{100 * s['above_threshold_elsewhere']:.1f}% | {s['auroc']:.3f} |")
+        emit(f"| {name} | {s['frames']} | {s['stop_frames']} | {a['mean']:.3f} / {a.get('q50', float('nan')):.3f} | "
+             f"{e['mean']:.3f} / {e['q90']:.3f} | {100 * s['above_threshold_at_stop']:.1f}% | "
+             f"{100 * s['above_threshold_elsewhere']:.1f}% | {s['auroc']:.3f} |")
     for name in ("train", "val"):
         if name in out:
             near = ", ".join(f"{k}: {v:.3f}" for k, v in out[name]["p_stop_by_steps_to_go"].items())
-            print(f"\n{name}: mean p(stop) by steps before the expert's STOP: {near}")
-    print(json.dumps(out))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+            emit(f"\n{name}: mean p(stop) by steps before the expert's STOP: {near}")
+    return out

@@ -1,16 +1,17 @@
-"""``scripts/diagnose_policy.py``'s input-reliance probe: swapping an input the policy reads
-changes its actions, swapping one it ignores does not."""
+"""``finevln.eval.diagnose`` (``finevln diagnose``): the input-reliance probe (swapping an input
+the policy reads changes its actions, swapping one it ignores does not), the shared-start pair
+frames, and the headline numbers an experiment's summary row keeps."""
 
 import torch
 from torch import nn
 
 from finevln.train.config import SyntheticDataConfig
 from finevln.train.datasets.base import SyntheticDataset
-from script_helpers import load_script
+from finevln.eval import diagnose as diagnose_module
 
 
 def _script():
-    return load_script("scripts/diagnose_policy.py")
+    return diagnose_module
 
 
 class _Head(nn.Module):
@@ -101,3 +102,14 @@ def test_pair_divergence_frames_separate_a_policy_that_reads_the_instruction():
     looks = mod.pair_divergence_frames(_Acts(False), data, groups)
     assert looks["groups_policy_differs"] == 0.0  # same view and history: the same action
     assert looks["accuracy"] <= 0.5  # at most one member of each pair can be right
+
+
+def test_headline_keeps_the_reliance_and_probe_numbers_of_a_diagnosis():
+    out = {"input_reliance": {"as given": {"accuracy": 0.6, "nll": 0.9, "agreement": 1.0},
+                              "instruction swapped": {"accuracy": 0.5, "nll": 1.1, "agreement": 0.75}},
+           "grounding_probe": {"exist": {"probe_accuracy": 0.8, "majority": 0.7}}}
+    h = diagnose_module.headline(out)
+    assert h["changed_under_swap"] == 0.25 and abs(h["nll_rise"] - 0.2) < 1e-12
+    assert h["teacher_forced_accuracy"] == 0.6 and h["probe_exist"] == 0.8
+    assert h["probe_where"] is None and h["pairs_told_apart"] is None
+    assert diagnose_module.headline({"train": {}}) == {}  # a stop-head diagnosis has no reliance

@@ -1,10 +1,7 @@
-"""Why does a trained discrete policy fail? Teacher-forced action confusion, the false-STOP
-hazard, closed-loop stopping behaviour, and whether the goal is visible when the expert stops.
+"""Why does a trained policy fail? ``finevln diagnose RUN`` (and the experiment runner, for
+experiments with a ``diagnose:`` section) prints Markdown, then one JSON line.
 
-    python scripts/diagnose_policy.py runs/reproduce/042bd04adad052b0            # one run
-    python scripts/diagnose_policy.py RUN --samples 1500 --eval-dir RUN/eval_val_unseen
-
-Prints Markdown, then one JSON line:
+For a discrete policy:
 
 1. the confusion matrix of greedy actions against the expert's on evenly spread frames of the
    run's training and validation splits (teacher forcing: the expert's own history);
@@ -18,23 +15,26 @@ Prints Markdown, then one JSON line:
    instruction with its landmark parse, the current view, or the frame history): accuracy, the
    expert action's NLL, and the share of frames whose greedy action does not change. A policy
    whose actions survive a swapped instruction does not read it.
-6. with ``--pairs`` (a data root made with ``finevln generate ... shared_start=N``): the
+6. with ``pairs`` (a data root made with ``finevln generate ... shared_start=N``): the
    training episodes that share a start position and heading, at the step where their expert
    actions first differ. Up to there the members took the same actions from the same pose, so
    their view and history are the same and only the instruction can tell them apart; reported:
    how many groups part, at which step on average, the policy's accuracy on those frames, and
    the share of groups in which its greedy actions there differ at all.
-7. with ``--probe``: a linear probe of grounding on the policy's head-query state (the
+7. with ``probe``: a linear probe of grounding on the policy's head-query state (the
    grounding questions of ``finevln.grounding``; fitted on training-house questions, scored on
    val_unseen-house views), per question type next to the majority answer.
+
+For a continuous-trajectory policy: the stop head (``finevln.eval.diagnose_stop``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 from finevln.core.actions import Action
 
@@ -172,102 +172,168 @@ def stop_at_start_ne(data_root: Path, split: str) -> dict[str, float]:
     return {e.episode_id: math.dist(e.start_position, e.goal_position) for e in open_dataset(data_root, split).episodes}
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("run", help="run directory (discrete policy) or checkpoint directory")
-    ap.add_argument("--samples", type=int, default=1500, help="frames per split for the confusion matrix")
-    ap.add_argument("--eval-dir", help="closed-loop results (default: RUN/eval_val_unseen)")
-    ap.add_argument("--floor-split", default="val_unseen", help="split of the closed-loop results (for the stop-at-start NE)")
-    ap.add_argument("--pairs", action="store_true",
-                    help="also score the first frames of shared-start training episodes (shared_start=N data)")
-    ap.add_argument("--probe", action="store_true", help="also fit the linear grounding probe on the query state")
-    args = ap.parse_args()
+@dataclass(frozen=True)
+class DiagnoseOptions:
+    """What ``diagnose`` computes: ``samples`` frames per split (None: 1500 for the discrete
+    policy, 3000 for the stop head), the shared-start pairs, the linear grounding probe."""
 
+    samples: int | None = None
+    pairs: bool = False
+    probe: bool = False
+
+
+def diagnose(run: str | Path, options: DiagnoseOptions = DiagnoseOptions(), *, eval_dir: str | Path | None = None,
+             floor_split: str = "val_unseen", emit: Callable[[str], None] = print) -> dict[str, Any]:
+    """Diagnose the trained run (or checkpoint directory) ``run``: ``emit`` gets the Markdown
+    line by line, then the JSON line of the returned dict. ``eval_dir`` holds its closed-loop
+    results on ``floor_split`` (default ``RUN/eval_val_unseen``)."""
     import torch
 
-    from finevln.eval.evaluator import load_results
     from finevln.eval.agent import load_trained_run
 
     torch.set_num_threads(1)
-    cfg, ckpt, policy, train_set, val_set = load_trained_run(args.run)
+    cfg, ckpt, policy, train_set, val_set = load_trained_run(run)
     if cfg.backbone.name != "discrete":
-        raise SystemExit(f"{ckpt}: backbone {cfg.backbone.name!r}; this diagnosis is for the discrete policy")
-    out: dict = {"run": str(args.run)}
+        from finevln.eval.diagnose_stop import diagnose_stop
+
+        out = diagnose_stop(run, cfg, ckpt, policy, train_set, val_set, options.samples or 3000, emit)
+    else:
+        out = {"run": str(run)}
+        samples = options.samples or 1500
+        _confusion_sections(policy, train_set, val_set, samples, out, emit)
+        _reliance_section(policy, val_set if val_set is not None else train_set, val_set is not None, samples, out, emit)
+        if options.pairs:
+            _pairs_section(policy, train_set, Path(cfg.data.root), out, emit)
+        _closed_loop_section(Path(eval_dir) if eval_dir else Path(run) / "eval_val_unseen", Path(cfg.data.root),
+                             floor_split, out, emit)
+        if options.probe:
+            _probe_section(cfg, policy, out, emit)
+    emit(json.dumps(out))
+    return out
+
+
+def _confusion_sections(policy, train_set, val_set, samples: int, out: dict, emit: Callable[[str], None]) -> None:
     for name, ds in (("train", train_set), ("val", val_set)):
         if ds is None:
             continue
-        mat, goal_visible = confusion(policy, ds, args.samples)
+        mat, goal_visible = confusion(policy, ds, samples)
         recall = {a: float(mat[i, i] / mat[i].sum()) if mat[i].sum() else float("nan") for i, a in enumerate(ACTIONS)}
         false_stop = float(mat[FORWARD, STOP] / mat[FORWARD].sum()) if mat[FORWARD].sum() else float("nan")
-        print(f"## {name}: teacher-forced greedy actions ({int(mat.sum())} frames)\n")
-        print("| expert \\ policy | " + " | ".join(ACTIONS) + " | recall |")
-        print("|---|" + "---|" * (len(ACTIONS) + 1))
+        emit(f"## {name}: teacher-forced greedy actions ({int(mat.sum())} frames)\n")
+        emit("| expert \\ policy | " + " | ".join(ACTIONS) + " | recall |")
+        emit("|---|" + "---|" * (len(ACTIONS) + 1))
         for i, a in enumerate(ACTIONS):
-            print(f"| {a} | " + " | ".join(str(int(v)) for v in mat[i]) + f" | {100 * recall[a]:.0f}% |")
-        print(f"\naccuracy {100 * float(mat.diag().sum() / mat.sum()):.1f}% (FORWARD share "
-              f"{100 * float(mat[FORWARD].sum() / mat.sum()):.1f}%); STOP said on {100 * false_stop:.1f}% of FORWARD frames\n")
+            emit(f"| {a} | " + " | ".join(str(int(v)) for v in mat[i]) + f" | {100 * recall[a]:.0f}% |")
+        emit(f"\naccuracy {100 * float(mat.diag().sum() / mat.sum()):.1f}% (FORWARD share "
+             f"{100 * float(mat[FORWARD].sum() / mat.sum()):.1f}%); STOP said on {100 * false_stop:.1f}% of FORWARD frames\n")
         out[name] = {"confusion": mat.tolist(), "recall": recall, "false_stop_per_forward": false_stop}
         if name == "train":
             # one STOP per demonstration: FORWARD frames per STOP frame = FORWARD steps of a mean episode
             survive = (1 - false_stop) ** (mat[FORWARD].sum() / mat[STOP].sum()) if mat[STOP].sum() else float("nan")
             seen = sum(goal_visible) / len(goal_visible) if goal_visible else float("nan")
-            print(f"chance of no false STOP over the FORWARD steps of a mean episode: {100 * float(survive):.0f}%")
-            print(f"goal landmark visible (detector box) on {100 * seen:.0f}% of {len(goal_visible)} STOP frames\n")
+            emit(f"chance of no false STOP over the FORWARD steps of a mean episode: {100 * float(survive):.0f}%")
+            emit(f"goal landmark visible (detector box) on {100 * seen:.0f}% of {len(goal_visible)} STOP frames\n")
             out["no_false_stop_per_episode"] = float(survive)
             out["goal_visible_at_stop"] = seen
-    probe = val_set if val_set is not None else train_set
-    rel = input_reliance(policy, probe, args.samples)
-    print(f"## input reliance ({'val' if val_set is not None else 'train'}, {min(len(probe), args.samples)} frames, "
-          "one input from another frame)\n")
-    print("| inputs | accuracy | NLL of the expert action | same action as with the real inputs |\n|---|---|---|---|")
+
+
+def _reliance_section(policy, probe, is_val: bool, samples: int, out: dict, emit: Callable[[str], None]) -> None:
+    rel = input_reliance(policy, probe, samples)
+    emit(f"## input reliance ({'val' if is_val else 'train'}, {min(len(probe), samples)} frames, "
+         "one input from another frame)\n")
+    emit("| inputs | accuracy | NLL of the expert action | same action as with the real inputs |\n|---|---|---|---|")
     for name, v in rel.items():
-        print(f"| {name} | {100 * v['accuracy']:.1f}% | {v['nll']:.3f} | {100 * v['agreement']:.1f}% |")
-    print()
+        emit(f"| {name} | {100 * v['accuracy']:.1f}% | {v['nll']:.3f} | {100 * v['agreement']:.1f}% |")
+    emit("")
     out["input_reliance"] = rel
-    if args.pairs:
-        groups = shared_start_groups(train_set, Path(cfg.data.root))
-        if not groups:
-            raise SystemExit(f"{cfg.data.root}: no training episodes share a start (was it generated with shared_start=N?)")
-        pf = pair_divergence_frames(policy, train_set, groups)
-        print(f"## shared-start divergence frames (train, {pf['groups']} groups; the expert's actions part in "
-              f"{pf['groups_diverging']}, at step {pf['mean_divergence_step']:.1f} on average)\n")
-        print(f"accuracy on the frames where they part {100 * pf['accuracy']:.1f}%; the policy's actions there differ within "
-              f"{100 * pf['groups_policy_differs']:.1f}% of those groups\n")
-        out["shared_start_divergence"] = pf
-    eval_dir = Path(args.eval_dir) if args.eval_dir else Path(args.run) / "eval_val_unseen"
+
+
+def _pairs_section(policy, train_set, data_root: Path, out: dict, emit: Callable[[str], None]) -> None:
+    groups = shared_start_groups(train_set, data_root)
+    if not groups:
+        raise ValueError(f"{data_root}: no training episodes share a start (was it generated with shared_start=N?)")
+    pf = pair_divergence_frames(policy, train_set, groups)
+    emit(f"## shared-start divergence frames (train, {pf['groups']} groups; the expert's actions part in "
+         f"{pf['groups_diverging']}, at step {pf['mean_divergence_step']:.1f} on average)\n")
+    emit(f"accuracy on the frames where they part {100 * pf['accuracy']:.1f}%; the policy's actions there differ within "
+         f"{100 * pf['groups_policy_differs']:.1f}% of those groups\n")
+    out["shared_start_divergence"] = pf
+
+
+def _closed_loop_section(eval_dir: Path, data_root: Path, floor_split: str, out: dict,
+                         emit: Callable[[str], None]) -> None:
+    from finevln.eval.evaluator import load_results
+
     rows = load_results(eval_dir) if eval_dir.is_dir() else []
-    if rows:
-        floor = stop_at_start_ne(Path(cfg.data.root), args.floor_split)
-        ne = sum(r["NE"] for r in rows) / len(rows)
-        ne0 = sum(floor[r["episode_id"]] for r in rows if r["episode_id"] in floor) / len(rows)
-        stopped = sum(bool(r["called_stop"]) for r in rows)
-        steps = sorted(int(r["steps"]) for r in rows)
-        print(f"## closed loop ({eval_dir}, {len(rows)} episodes)\n")
-        print(f"called STOP in {stopped}; steps {steps}")
-        print(f"NE {ne:.2f} m; stopping at the start would give {ne0:.2f} m; SR {100 * sum(r['SR'] for r in rows) / len(rows):.1f}, "
-              f"OS {100 * sum(r['OS'] for r in rows) / len(rows):.1f}\n")
-        out["closed_loop"] = {"episodes": len(rows), "called_stop": stopped, "NE": ne, "NE_stop_at_start": ne0,
-                              "steps": steps}
-    if args.probe:
-        from finevln.grounding.config import GroundingConfig
-        from finevln.grounding.pretrain import HELD_OUT_SPLIT, _tower, ensure_bank
-        from finevln.grounding.probe import linear_probe
-
-        g = cfg.grounding if cfg.grounding.used else GroundingConfig()
-        tower, tower_hash = _tower(cfg.data.tower_dir())
-        root, tokens = Path(cfg.data.root), cfg.backbone.vlm.max_instruction_tokens
-        banks = [ensure_bank(root, s, g, tower, tower_hash, tokens, progress=False, log=lambda m: None)
-                 for s in ("train", HELD_OUT_SPLIT)]
-        probe = linear_probe(policy.backbone.vlm, *banks, cfg.backbone.vlm.history_frames)
-        print("## linear grounding probe on the head-query state\n")
-        print("| question | probe accuracy (held-out houses) | majority |\n|---|---|---|")
-        for q, v in probe.items():
-            print(f"| {q} | {v['probe_accuracy']:.3f} | {v['majority']:.3f} |")
-        print()
-        out["grounding_probe"] = probe
-    print(json.dumps(out))
-    return 0
+    if not rows:
+        return
+    floor = stop_at_start_ne(data_root, floor_split)
+    ne = sum(r["NE"] for r in rows) / len(rows)
+    ne0 = sum(floor[r["episode_id"]] for r in rows if r["episode_id"] in floor) / len(rows)
+    stopped = sum(bool(r["called_stop"]) for r in rows)
+    steps = sorted(int(r["steps"]) for r in rows)
+    emit(f"## closed loop ({eval_dir}, {len(rows)} episodes)\n")
+    emit(f"called STOP in {stopped}; steps {steps}")
+    emit(f"NE {ne:.2f} m; stopping at the start would give {ne0:.2f} m; SR {100 * sum(r['SR'] for r in rows) / len(rows):.1f}, "
+         f"OS {100 * sum(r['OS'] for r in rows) / len(rows):.1f}\n")
+    out["closed_loop"] = {"episodes": len(rows), "called_stop": stopped, "NE": ne, "NE_stop_at_start": ne0,
+                          "steps": steps}
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+def _probe_section(cfg, policy, out: dict, emit: Callable[[str], None]) -> None:
+    from finevln.grounding.config import GroundingConfig
+    from finevln.grounding.pretrain import HELD_OUT_SPLIT, _tower, ensure_bank
+    from finevln.grounding.probe import linear_probe
+
+    g = cfg.grounding if cfg.grounding.used else GroundingConfig()
+    tower, tower_hash = _tower(cfg.data.tower_dir())
+    root, tokens = Path(cfg.data.root), cfg.backbone.vlm.max_instruction_tokens
+    banks = [ensure_bank(root, s, g, tower, tower_hash, tokens, progress=False, log=lambda m: None)
+             for s in ("train", HELD_OUT_SPLIT)]
+    probe = linear_probe(policy.backbone.vlm, *banks, cfg.backbone.vlm.history_frames)
+    emit("## linear grounding probe on the head-query state\n")
+    emit("| question | probe accuracy (held-out houses) | majority |\n|---|---|---|")
+    for q, v in probe.items():
+        emit(f"| {q} | {v['probe_accuracy']:.3f} | {v['majority']:.3f} |")
+    emit("")
+    out["grounding_probe"] = probe
+
+
+def headline(out: dict[str, Any]) -> dict[str, float | None]:
+    """The diagnosis numbers an experiment's summary row keeps (the report's diagnosis table):
+    actions changed by an instruction swap, the expert NLL's rise under it, teacher-forced
+    accuracy, the grounding probe per question type, the share of shared-start pairs told apart."""
+    rel = out.get("input_reliance")
+    if not rel:
+        return {}
+    probe = out.get("grounding_probe", {})
+    return {"changed_under_swap": 1 - rel["instruction swapped"]["agreement"],
+            "nll_rise": rel["instruction swapped"]["nll"] - rel["as given"]["nll"],
+            "teacher_forced_accuracy": rel["as given"]["accuracy"],
+            **{f"probe_{q}": probe.get(q, {}).get("probe_accuracy") for q in ("exist", "where", "direction")},
+            "pairs_told_apart": out.get("shared_start_divergence", {}).get("groups_policy_differs")}
+
+
+def diagnosis_table(rows: list[dict[str, Any]]) -> str:
+    """One line per diagnosed run (rows with a ``diagnosis``, ``finevln.eval.diagnose.headline``),
+    in row order: its recipe (the row record's ``recipe``, else its method), budget, updates, the
+    evaluation's SR / NE / OS, the share of actions an instruction swap changes and the expert
+    NLL's rise under it, the grounding probe, the shared-start pairs told apart, training time."""
+    def share(v: float | None, digits: int = 2) -> str:
+        return "-" if v is None else f"{v:.{digits}f}"
+
+    lines = ["| run | recipe | budget | updates | SR | NE | OS | actions changed by an instruction swap | NLL rise | "
+             "probe exist / where / direction | pairs told apart | train min |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    seeds = len({int(r["seed"]) for r in rows}) > 1
+    for r in rows:
+        d = r.get("diagnosis")
+        if not d:
+            continue
+        name = f"{r['row']} (seed {r['seed']})" if seeds else r["row"]
+        probe = " / ".join(share(d.get(f"probe_{q}")) for q in ("exist", "where", "direction"))
+        pairs = "-" if d.get("pairs_told_apart") is None else f"{100 * d['pairs_told_apart']:.1f}%"
+        lines.append(f"| {name} | {r.get('recipe', r['method'])} | D{r['budget']} | {r.get('train_steps', '-')} | "
+                     f"{100 * r['SR']:.1f} | {r['NE']:.2f} | {100 * r['OS']:.1f} | {100 * d['changed_under_swap']:.1f}% | "
+                     f"{d['nll_rise']:+.4f} | {probe} | {pairs} | {r.get('train_seconds', 0) / 60:.0f} |")
+    return "\n".join(lines)

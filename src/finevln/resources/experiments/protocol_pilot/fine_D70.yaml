@@ -1,0 +1,5 @@
+# FINE at D70, lambda 0.07.
+base: ../base_discrete.yaml
+row: {policy: discrete, budget: 70, method: fine}
+data: {budget: D70}
+fine: {enabled: true, temperature: 0.07}
