@@ -45,14 +45,21 @@ def test_pilots_are_experiments_evaluated_on_val_seen_and_diagnosed():
     assert a.output_dir == b.output_dir
 
 
+def _experiment(root, experiment: str, row: str = "") -> None:
+    """``root/t/``: an experiment.yaml with ``experiment`` after its title and seeds, one row file."""
+    (root / "t").mkdir(exist_ok=True)
+    (root / "t" / "experiment.yaml").write_text("title: t\nseeds: [0]\n" + experiment)
+    (root / "t" / "r.yaml").write_text("row: {policy: discrete, budget: 70, method: fine}\n" + row)
+
+
 def test_a_malformed_diagnose_section_is_refused(tmp_path):
-    (tmp_path / "t").mkdir()
-    (tmp_path / "t" / "r.yaml").write_text("row: {policy: discrete, budget: 70, method: fine}\n")
-    (tmp_path / "t" / "experiment.yaml").write_text("title: t\nseeds: [0]\ndiagnose: {samples: 10, colour: 1}\n")
+    _experiment(tmp_path, "diagnose: {samples: 10, colour: 1}\n")
     with pytest.raises(ConfigError, match=r"experiment.yaml: diagnose must be a mapping with fields from"):
         load_spec("t", tmp_path)
-    (tmp_path / "t" / "experiment.yaml").write_text("title: t\nseeds: [0]\n")
-    (tmp_path / "t" / "r.yaml").write_text("row: {policy: discrete, budget: 70, method: fine}\ndiagnose: [pairs]\n")
+    _experiment(tmp_path, "diagnose: {samples: 0}\n")
+    with pytest.raises(ConfigError, match=r"experiment.yaml: diagnose: samples must be an integer >= 1, got 0"):
+        load_spec("t", tmp_path)
+    _experiment(tmp_path, "", "diagnose: [pairs]\n")
     with pytest.raises(ConfigError, match=r"r.yaml: diagnose must be a mapping"):
         load_row(load_spec("t", tmp_path).rows[0], [], 0, tmp_path)
 
@@ -84,9 +91,7 @@ def test_claims_name_rows_of_their_experiment():
 
 
 def test_a_malformed_claim_is_refused(tmp_path):
-    (tmp_path / "t").mkdir()
-    (tmp_path / "t" / "experiment.yaml").write_text("title: t\nseeds: [0]\nclaims:\n  - {better: fine}\n")
-    (tmp_path / "t" / "r.yaml").write_text("row: {policy: discrete, budget: 70, method: fine}\n")
+    _experiment(tmp_path, "claims:\n  - {better: fine}\n")
     with pytest.raises(ConfigError, match=r"claims\[0\] must be a mapping with better, worse, paper"):
         load_spec("t", tmp_path)
     (tmp_path / "t" / "experiment.yaml").write_text(

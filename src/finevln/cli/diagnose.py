@@ -31,8 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from finevln.eval.diagnose import DiagnoseOptions, diagnose
 
+    torch.set_num_threads(1)  # one core, as the diagnosis always ran (next to training jobs)
     diagnose(args.run, DiagnoseOptions(samples=args.samples, pairs=args.pairs, probe=args.probe),
              eval_dir=args.eval_dir, floor_split=args.floor_split, emit=lambda line: print(line, flush=True))
     return 0

@@ -1,5 +1,5 @@
 """``finevln reproduce EXPERIMENT``: train and evaluate every row x seed of one of the
-paper's tables (``experiments/<EXPERIMENT>/``, one YAML per row), writing
+paper's tables or a committed pilot (``experiments/<EXPERIMENT>/``, one YAML per row), writing
 ``results/<EXPERIMENT>/summary.json`` and ``report.md`` as runs finish. Interrupt and rerun
 the same command to resume: finished runs are skipped, a half-trained run resumes from its
 last checkpoint, a half-evaluated one from its progress file.

@@ -181,17 +181,22 @@ class DiagnoseOptions:
     pairs: bool = False
     probe: bool = False
 
+    def __post_init__(self) -> None:
+        if self.samples is not None and (isinstance(self.samples, bool) or not isinstance(self.samples, int)
+                                         or self.samples < 1):
+            raise ValueError(f"samples must be an integer >= 1, got {self.samples!r}")
+        for name in ("pairs", "probe"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+
 
 def diagnose(run: str | Path, options: DiagnoseOptions = DiagnoseOptions(), *, eval_dir: str | Path | None = None,
              floor_split: str = "val_unseen", emit: Callable[[str], None] = print) -> dict[str, Any]:
     """Diagnose the trained run (or checkpoint directory) ``run``: ``emit`` gets the Markdown
     line by line, then the JSON line of the returned dict. ``eval_dir`` holds its closed-loop
     results on ``floor_split`` (default ``RUN/eval_val_unseen``)."""
-    import torch
-
     from finevln.eval.agent import load_trained_run
 
-    torch.set_num_threads(1)
     cfg, ckpt, policy, train_set, val_set = load_trained_run(run)
     if cfg.backbone.name != "discrete":
         from finevln.eval.diagnose_stop import diagnose_stop

@@ -138,7 +138,7 @@ def diagnose_options(raw: Any, where: Path) -> dict[str, Any]:
         raise ConfigError(f"{where}: diagnose must be a mapping with fields from {known}, got {raw!r}")
     try:
         DiagnoseOptions(**raw)
-    except TypeError as e:
+    except ValueError as e:
         raise ConfigError(f"{where}: diagnose: {e}") from e
     return dict(raw)
 
