@@ -1,0 +1,344 @@
+"""Why does a trained policy fail? ``finevln diagnose RUN`` (and the experiment runner, for
+experiments with a ``diagnose:`` section) prints Markdown, then one JSON line.
+
+For a discrete policy:
+
+1. the confusion matrix of greedy actions against the expert's on evenly spread frames of the
+   run's training and validation splits (teacher forcing: the expert's own history);
+2. the false-STOP hazard: the share of FORWARD frames on which the policy says STOP, and the
+   chance that an episode of the training set's mean length gets through without one;
+3. from the run's closed-loop evaluation (``finevln eval``): how many episodes called STOP,
+   their step counts, NE next to the NE of stopping at the start (the floor a policy must beat);
+4. the share of the training set's STOP frames in which the goal landmark (the last
+   instruction landmark) has a detector box: a STOP the camera cannot see is hard to learn;
+5. input reliance: the same validation frames with one input taken from another frame (the
+   instruction with its landmark parse, the current view, or the frame history): accuracy, the
+   expert action's NLL, and the share of frames whose greedy action does not change. A policy
+   whose actions survive a swapped instruction does not read it.
+6. with ``pairs`` (a data root made with ``finevln generate ... shared_start=N``): the
+   training episodes that share a start position and heading, at the step where their expert
+   actions first differ. Up to there the members took the same actions from the same pose, so
+   their view and history are the same and only the instruction can tell them apart; reported:
+   how many groups part, at which step on average, the policy's accuracy on those frames, and
+   the share of groups in which its greedy actions there differ at all.
+7. with ``probe``: a linear probe of grounding on the policy's head-query state (the
+   grounding questions of ``finevln.grounding``; fitted on training-house questions, scored on
+   val_unseen-house views), per question type next to the majority answer.
+
+For a continuous-trajectory policy: the stop head (``finevln.eval.diagnose_stop``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from finevln.core.actions import Action
+
+ACTIONS = tuple(a.name.removeprefix("MOVE_").removeprefix("TURN_") for a in Action)  # STOP, FORWARD, LEFT, RIGHT
+STOP, FORWARD = int(Action.STOP), int(Action.MOVE_FORWARD)
+
+
+def spread_batches(dataset, samples: int, batch: int):
+    """Batches of ``min(len(dataset), samples)`` frames evenly spread over the split."""
+    import torch
+
+    from finevln.train.loop import collate_of
+
+    n = min(len(dataset), samples)
+    idx = torch.linspace(0, len(dataset) - 1, n).long().tolist()
+    for k in range(0, n, batch):
+        yield collate_of(dataset)([dataset[i] for i in idx[k : k + batch]])
+
+
+def confusion(policy, dataset, samples: int, batch: int = 64):
+    import torch
+
+    mat = torch.zeros(len(ACTIONS), len(ACTIONS), dtype=torch.long)
+    goal_visible = []
+    with torch.no_grad():
+        for b in spread_batches(dataset, samples, batch):
+            pred = policy.act(b).view(-1)
+            for a, p in zip(b.action.view(-1).tolist(), pred.tolist()):
+                mat[a, p] += 1
+            stop = b.action.view(-1) == STOP
+            if stop.any():
+                last = b.landmark_valid.long().sum(1).clamp(min=1) - 1  # the goal landmark's slot
+                vis = b.current_boxes_valid[torch.arange(len(last)), last]
+                goal_visible += vis[stop].tolist()
+    return mat, goal_visible
+
+
+#: inputs swapped as a group by ``input_reliance``: everything derived from the instruction
+#: (its tokens and FINE's landmark parse with the slots' current-view boxes), the current
+#: view, the frame history
+RELIANCE_GROUPS = {
+    "instruction": ("instruction_ids", "instruction_mask", "landmark_text", "landmark_valid", "current_boxes",
+                    "current_boxes_valid"),
+    "current view": ("current_features",),
+    "history": ("history_features", "history_mask"),
+}
+
+
+def input_reliance(policy, dataset, samples: int, batch: int = 64) -> dict[str, dict[str, float]]:
+    """Accuracy, NLL of the expert action and agreement with the unperturbed greedy action
+    when one input group comes from another frame: frames are evenly spread over the split,
+    and within a batch each frame takes the group from the frame half a batch away (another
+    episode for all but the shortest splits)."""
+    import dataclasses
+
+    import torch
+
+    n = min(len(dataset), samples)
+    names = ["as given", *(f"{g} swapped" for g in RELIANCE_GROUPS)]
+    sums = {k: {"correct": 0.0, "nll": 0.0, "same": 0.0} for k in names}
+    with torch.no_grad():
+        for b in spread_batches(dataset, samples, batch):
+            shift = max(1, b.batch_size // 2)
+            target = b.action.view(-1)
+            base = None  # the greedy actions on the real inputs ("as given" comes first)
+            for name in names:
+                group = RELIANCE_GROUPS.get(name.removesuffix(" swapped"), ())
+                swapped = dataclasses.replace(b, **{f: getattr(b, f).roll(shift, 0) for f in group})
+                logits = policy.backbone.logits(*policy.encode(swapped))[:, 0].float()  # (B, A)
+                pred = logits.argmax(-1)
+                base = pred if base is None else base
+                sums[name]["correct"] += float((pred == target).sum())
+                sums[name]["nll"] += float(torch.nn.functional.cross_entropy(logits, target, reduction="sum"))
+                sums[name]["same"] += float((pred == base).sum())
+    return {name: {"accuracy": v["correct"] / n, "nll": v["nll"] / n, "agreement": v["same"] / n}
+            for name, v in sums.items()}
+
+
+def shared_start_groups(dataset, data_root: Path) -> list[list[int]]:
+    """Dataset indices of the first frames of training episodes that start at the same position
+    and heading (``shared_start`` groups), one list per group of two or more."""
+    import numpy as np
+
+    from finevln.datasets.reader import open_dataset
+
+    starts = {e.episode_id: (e.scene_id, tuple(np.round(e.start_position, 3)), round(float(e.start_yaw), 3))
+              for e in open_dataset(data_root, "train").episodes}
+    prepared = getattr(dataset, "prepared", dataset)  # a StoreDataset wraps the PreparedDataset
+    first = {prepared.entries[int(ep)]["episode_id"]: i
+             for i, (ep, t) in enumerate(zip(prepared._ep, prepared._t)) if t == 0}
+    groups: dict[tuple, list[int]] = {}
+    for eid, i in first.items():
+        groups.setdefault(starts[eid], []).append(i)
+    return [g for g in groups.values() if len(g) > 1]
+
+
+def pair_divergence_frames(policy, dataset, groups: list[list[int]]) -> dict[str, float]:
+    """Where the expert actions of a shared-start group first differ: after the same actions
+    from the same pose the members have the same view and history, so only the instruction can
+    tell them apart. The policy's accuracy on those frames, and the share of groups in which its
+    greedy actions there differ (it tells the instructions apart at all)."""
+    import torch
+
+    from finevln.train.loop import collate_of
+
+    prepared = getattr(dataset, "prepared", dataset)
+    frames = told = correct = diverged = 0
+    steps: list[int] = []
+    with torch.no_grad():
+        for g in groups:
+            n = min(int(prepared.entries[int(prepared._ep[i])]["num_frames"]) for i in g)
+            for t in range(n):
+                b = collate_of(dataset)([dataset[i + t] for i in g])
+                expert = b.action.view(len(g), -1)[:, 0]
+                if len(set(expert.tolist())) > 1:
+                    break
+            else:
+                continue  # one member's route is a prefix of the other's
+            pred = policy.act(b).view(len(g), -1)[:, 0]
+            diverged += 1
+            steps.append(t)
+            frames += len(g)
+            correct += int((pred == expert).sum())
+            told += int(len(set(pred.tolist())) > 1)
+    return {"groups": len(groups), "groups_diverging": diverged,
+            "mean_divergence_step": sum(steps) / len(steps) if steps else float("nan"),
+            "accuracy": correct / frames if frames else float("nan"),
+            "groups_policy_differs": told / diverged if diverged else float("nan")}
+
+
+def stop_at_start_ne(data_root: Path, split: str) -> dict[str, float]:
+    """NE of an agent that calls STOP at once: the start-goal distance of every episode."""
+    from finevln.datasets.reader import open_dataset
+
+    return {e.episode_id: math.dist(e.start_position, e.goal_position) for e in open_dataset(data_root, split).episodes}
+
+
+@dataclass(frozen=True)
+class DiagnoseOptions:
+    """What ``diagnose`` computes: ``samples`` frames per split (None: 1500 for the discrete
+    policy, 3000 for the stop head), the shared-start pairs, the linear grounding probe."""
+
+    samples: int | None = None
+    pairs: bool = False
+    probe: bool = False
+
+    def __post_init__(self) -> None:
+        if self.samples is not None and (isinstance(self.samples, bool) or not isinstance(self.samples, int)
+                                         or self.samples < 1):
+            raise ValueError(f"samples must be an integer >= 1, got {self.samples!r}")
+        for name in ("pairs", "probe"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+
+
+def diagnose(run: str | Path, options: DiagnoseOptions = DiagnoseOptions(), *, eval_dir: str | Path | None = None,
+             floor_split: str = "val_unseen", emit: Callable[[str], None] = print) -> dict[str, Any]:
+    """Diagnose the trained run (or checkpoint directory) ``run``: ``emit`` gets the Markdown
+    line by line, then the JSON line of the returned dict. ``eval_dir`` holds its closed-loop
+    results on ``floor_split`` (default ``RUN/eval_val_unseen``)."""
+    from finevln.eval.agent import load_trained_run
+
+    cfg, ckpt, policy, train_set, val_set = load_trained_run(run)
+    if cfg.backbone.name != "discrete":
+        from finevln.eval.diagnose_stop import diagnose_stop
+
+        out = diagnose_stop(run, cfg, ckpt, policy, train_set, val_set, options.samples or 3000, emit)
+    else:
+        out = {"run": str(run)}
+        samples = options.samples or 1500
+        _confusion_sections(policy, train_set, val_set, samples, out, emit)
+        _reliance_section(policy, val_set if val_set is not None else train_set, val_set is not None, samples, out, emit)
+        if options.pairs:
+            _pairs_section(policy, train_set, Path(cfg.data.root), out, emit)
+        _closed_loop_section(Path(eval_dir) if eval_dir else Path(run) / "eval_val_unseen", Path(cfg.data.root),
+                             floor_split, out, emit)
+        if options.probe:
+            _probe_section(cfg, policy, out, emit)
+    emit(json.dumps(out))
+    return out
+
+
+def _confusion_sections(policy, train_set, val_set, samples: int, out: dict, emit: Callable[[str], None]) -> None:
+    for name, ds in (("train", train_set), ("val", val_set)):
+        if ds is None:
+            continue
+        mat, goal_visible = confusion(policy, ds, samples)
+        recall = {a: float(mat[i, i] / mat[i].sum()) if mat[i].sum() else float("nan") for i, a in enumerate(ACTIONS)}
+        false_stop = float(mat[FORWARD, STOP] / mat[FORWARD].sum()) if mat[FORWARD].sum() else float("nan")
+        emit(f"## {name}: teacher-forced greedy actions ({int(mat.sum())} frames)\n")
+        emit("| expert \\ policy | " + " | ".join(ACTIONS) + " | recall |")
+        emit("|---|" + "---|" * (len(ACTIONS) + 1))
+        for i, a in enumerate(ACTIONS):
+            emit(f"| {a} | " + " | ".join(str(int(v)) for v in mat[i]) + f" | {100 * recall[a]:.0f}% |")
+        emit(f"\naccuracy {100 * float(mat.diag().sum() / mat.sum()):.1f}% (FORWARD share "
+             f"{100 * float(mat[FORWARD].sum() / mat.sum()):.1f}%); STOP said on {100 * false_stop:.1f}% of FORWARD frames\n")
+        out[name] = {"confusion": mat.tolist(), "recall": recall, "false_stop_per_forward": false_stop}
+        if name == "train":
+            # one STOP per demonstration: FORWARD frames per STOP frame = FORWARD steps of a mean episode
+            survive = (1 - false_stop) ** (mat[FORWARD].sum() / mat[STOP].sum()) if mat[STOP].sum() else float("nan")
+            seen = sum(goal_visible) / len(goal_visible) if goal_visible else float("nan")
+            emit(f"chance of no false STOP over the FORWARD steps of a mean episode: {100 * float(survive):.0f}%")
+            emit(f"goal landmark visible (detector box) on {100 * seen:.0f}% of {len(goal_visible)} STOP frames\n")
+            out["no_false_stop_per_episode"] = float(survive)
+            out["goal_visible_at_stop"] = seen
+
+
+def _reliance_section(policy, probe, is_val: bool, samples: int, out: dict, emit: Callable[[str], None]) -> None:
+    rel = input_reliance(policy, probe, samples)
+    emit(f"## input reliance ({'val' if is_val else 'train'}, {min(len(probe), samples)} frames, "
+         "one input from another frame)\n")
+    emit("| inputs | accuracy | NLL of the expert action | same action as with the real inputs |\n|---|---|---|---|")
+    for name, v in rel.items():
+        emit(f"| {name} | {100 * v['accuracy']:.1f}% | {v['nll']:.3f} | {100 * v['agreement']:.1f}% |")
+    emit("")
+    out["input_reliance"] = rel
+
+
+def _pairs_section(policy, train_set, data_root: Path, out: dict, emit: Callable[[str], None]) -> None:
+    groups = shared_start_groups(train_set, data_root)
+    if not groups:
+        raise ValueError(f"{data_root}: no training episodes share a start (was it generated with shared_start=N?)")
+    pf = pair_divergence_frames(policy, train_set, groups)
+    emit(f"## shared-start divergence frames (train, {pf['groups']} groups; the expert's actions part in "
+         f"{pf['groups_diverging']}, at step {pf['mean_divergence_step']:.1f} on average)\n")
+    emit(f"accuracy on the frames where they part {100 * pf['accuracy']:.1f}%; the policy's actions there differ within "
+         f"{100 * pf['groups_policy_differs']:.1f}% of those groups\n")
+    out["shared_start_divergence"] = pf
+
+
+def _closed_loop_section(eval_dir: Path, data_root: Path, floor_split: str, out: dict,
+                         emit: Callable[[str], None]) -> None:
+    from finevln.eval.evaluator import load_results
+
+    rows = load_results(eval_dir) if eval_dir.is_dir() else []
+    if not rows:
+        return
+    floor = stop_at_start_ne(data_root, floor_split)
+    ne = sum(r["NE"] for r in rows) / len(rows)
+    ne0 = sum(floor[r["episode_id"]] for r in rows if r["episode_id"] in floor) / len(rows)
+    stopped = sum(bool(r["called_stop"]) for r in rows)
+    steps = sorted(int(r["steps"]) for r in rows)
+    emit(f"## closed loop ({eval_dir}, {len(rows)} episodes)\n")
+    emit(f"called STOP in {stopped}; steps {steps}")
+    emit(f"NE {ne:.2f} m; stopping at the start would give {ne0:.2f} m; SR {100 * sum(r['SR'] for r in rows) / len(rows):.1f}, "
+         f"OS {100 * sum(r['OS'] for r in rows) / len(rows):.1f}\n")
+    out["closed_loop"] = {"episodes": len(rows), "called_stop": stopped, "NE": ne, "NE_stop_at_start": ne0,
+                          "steps": steps}
+
+
+def _probe_section(cfg, policy, out: dict, emit: Callable[[str], None]) -> None:
+    from finevln.grounding.config import GroundingConfig
+    from finevln.grounding.pretrain import HELD_OUT_SPLIT, _tower, ensure_bank
+    from finevln.grounding.probe import linear_probe
+
+    g = cfg.grounding if cfg.grounding.used else GroundingConfig()
+    tower, tower_hash = _tower(cfg.data.tower_dir())
+    root, tokens = Path(cfg.data.root), cfg.backbone.vlm.max_instruction_tokens
+    banks = [ensure_bank(root, s, g, tower, tower_hash, tokens, progress=False, log=lambda m: None)
+             for s in ("train", HELD_OUT_SPLIT)]
+    probe = linear_probe(policy.backbone.vlm, *banks, cfg.backbone.vlm.history_frames)
+    emit("## linear grounding probe on the head-query state\n")
+    emit("| question | probe accuracy (held-out houses) | majority |\n|---|---|---|")
+    for q, v in probe.items():
+        emit(f"| {q} | {v['probe_accuracy']:.3f} | {v['majority']:.3f} |")
+    emit("")
+    out["grounding_probe"] = probe
+
+
+def headline(out: dict[str, Any]) -> dict[str, float | None]:
+    """The diagnosis numbers an experiment's summary row keeps (the report's diagnosis table):
+    actions changed by an instruction swap, the expert NLL's rise under it, teacher-forced
+    accuracy, the grounding probe per question type, the share of shared-start pairs told apart."""
+    rel = out.get("input_reliance")
+    if not rel:
+        return {}
+    probe = out.get("grounding_probe", {})
+    return {"changed_under_swap": 1 - rel["instruction swapped"]["agreement"],
+            "nll_rise": rel["instruction swapped"]["nll"] - rel["as given"]["nll"],
+            "teacher_forced_accuracy": rel["as given"]["accuracy"],
+            **{f"probe_{q}": probe.get(q, {}).get("probe_accuracy") for q in ("exist", "where", "direction")},
+            "pairs_told_apart": out.get("shared_start_divergence", {}).get("groups_policy_differs")}
+
+
+def diagnosis_table(rows: list[dict[str, Any]]) -> str:
+    """One line per diagnosed run (rows with a ``diagnosis``, ``finevln.eval.diagnose.headline``),
+    in row order: its recipe (the row record's ``recipe``, else its method), budget, updates, the
+    evaluation's SR / NE / OS, the share of actions an instruction swap changes and the expert
+    NLL's rise under it, the grounding probe, the shared-start pairs told apart, training time."""
+    def share(v: float | None, digits: int = 2) -> str:
+        return "-" if v is None else f"{v:.{digits}f}"
+
+    lines = ["| run | recipe | budget | updates | SR | NE | OS | actions changed by an instruction swap | NLL rise | "
+             "probe exist / where / direction | pairs told apart | train min |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    seeds = len({int(r["seed"]) for r in rows}) > 1
+    for r in rows:
+        d = r.get("diagnosis")
+        if not d:
+            continue
+        name = f"{r['row']} (seed {r['seed']})" if seeds else r["row"]
+        probe = " / ".join(share(d.get(f"probe_{q}")) for q in ("exist", "where", "direction"))
+        pairs = "-" if d.get("pairs_told_apart") is None else f"{100 * d['pairs_told_apart']:.1f}%"
+        lines.append(f"| {name} | {r.get('recipe', r['method'])} | D{r['budget']} | {r.get('train_steps', '-')} | "
+                     f"{100 * r['SR']:.1f} | {r['NE']:.2f} | {100 * r['OS']:.1f} | {100 * d['changed_under_swap']:.1f}% | "
+                     f"{d['nll_rise']:+.4f} | {probe} | {pairs} | {r.get('train_seconds', 0) / 60:.0f} |")
+    return "\n".join(lines)
