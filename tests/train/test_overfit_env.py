@@ -63,6 +63,26 @@ def overfit(world, tmp_path, name, steps, fine=False, episodes=None, batch_size=
     return train(cfg, resume=False, datasets=(data, None)), data
 
 
+def each_episode(run_dir, world, episodes=None):
+    """(env, agent, demonstration, first observation) for each demonstration (all, or the
+    ``episodes`` indices): the checkpoint's ``PolicyAgent`` (the evaluator's interface) reset on
+    the episode in the simulator."""
+    from finevln.envs import make_env
+    from finevln.eval.agent import PolicyAgent
+
+    root, _tower, demos = world
+    demos = demos if episodes is None else [demos[i] for i in episodes]
+    agent = PolicyAgent.from_checkpoint(run_dir, tower_dir=root / "vision_tower")
+    env = make_env(root)
+    try:
+        for demo in demos:
+            obs = env.reset(demo.episode)
+            agent.reset(demo.episode)
+            yield env, agent, demo, obs
+    finally:
+        env.close()
+
+
 def replay(run_dir, world, episodes=None, teacher_forced=False):
     """Rollouts of the checkpoint through ``PolicyAgent`` in the simulator. Per episode: the number
     of steps whose command equals the expert's action (continuous: the expert's motion within
@@ -70,75 +90,51 @@ def replay(run_dir, world, episodes=None, teacher_forced=False):
     count, whether the agent stopped, and its final distance to the goal. ``teacher_forced``: the
     env executes the expert's action whatever the agent said (the agent still keeps its own
     history of rendered frames)."""
-    from finevln.envs import make_env
-    from finevln.eval.agent import PolicyAgent
-
-    root, _tower, demos = world
-    demos = demos if episodes is None else [demos[i] for i in episodes]
-    agent = PolicyAgent.from_checkpoint(run_dir, tower_dir=root / "vision_tower")
-    env = make_env(root)
     out = []
-    try:
-        for demo in demos:
-            obs = env.reset(demo.episode)
-            agent.reset(demo.episode)
-            expert = [int(a) for a in demo.actions]
-            matched, diverged, stopped = 0, False, False
-            for t in range(3 * len(expert)):
-                command = agent.act(obs)
-                want = expert[t] if t < len(expert) else None
-                if isinstance(command, tuple):
-                    forward_m, turn_rad, stop = command
-                    same = want is not None and (stop if MOTION[want] is None else not stop and abs(
-                        forward_m - MOTION[want][0]) <= 0.08 and abs(turn_rad - MOTION[want][1]) <= 0.08)
-                else:
-                    stop, same = command == 0, command == want
-                if teacher_forced:
-                    matched += same
-                    stopped = stop
-                    if want == 0 or t + 1 >= len(expert):
-                        break
-                    obs = env.step(want)
-                    continue
-                diverged = diverged or not same
-                matched += not diverged
-                if stop:
-                    stopped = True
+    for env, agent, demo, obs in each_episode(run_dir, world, episodes):
+        expert = [int(a) for a in demo.actions]
+        matched, diverged, stopped = 0, False, False
+        for t in range(3 * len(expert)):
+            command = agent.act(obs)
+            want = expert[t] if t < len(expert) else None
+            if isinstance(command, tuple):
+                forward_m, turn_rad, stop = command
+                same = want is not None and (stop if MOTION[want] is None else not stop and abs(
+                    forward_m - MOTION[want][0]) <= 0.08 and abs(turn_rad - MOTION[want][1]) <= 0.08)
+            else:
+                stop, same = command == 0, command == want
+            if teacher_forced:
+                matched += same
+                stopped = stop
+                if want == 0 or t + 1 >= len(expert):
                     break
-                obs = env.step(command) if not isinstance(command, tuple) else env.move(forward_m, turn_rad)
-            goal = np.asarray(demo.episode.goal_position)
-            out.append((matched, len(expert), stopped, float(np.linalg.norm((obs.position - goal)[[0, 2]]))))
-    finally:
-        env.close()
+                obs = env.step(want)
+                continue
+            diverged = diverged or not same
+            matched += not diverged
+            if stop:
+                stopped = True
+                break
+            obs = env.step(command) if not isinstance(command, tuple) else env.move(forward_m, turn_rad)
+        goal = np.asarray(demo.episode.goal_position)
+        out.append((matched, len(expert), stopped, float(np.linalg.norm((obs.position - goal)[[0, 2]]))))
     return out
 
 
 def expert_probabilities(run_dir, world, episodes=None):
     """Teacher-forced through ``PolicyAgent`` in the simulator: per episode, the policy's
     probability of the expert's action at every step (the env executes the expert's action)."""
-    from finevln.envs import make_env
-    from finevln.eval.agent import PolicyAgent
-
-    root, _tower, demos = world
-    demos = demos if episodes is None else [demos[i] for i in episodes]
-    agent = PolicyAgent.from_checkpoint(run_dir, tower_dir=root / "vision_tower")
-    env = make_env(root)
     out = []
-    try:
-        for demo in demos:
-            obs = env.reset(demo.episode)
-            agent.reset(demo.episode)
-            probs = []
-            for t, want in enumerate(int(a) for a in demo.actions):
-                with torch.no_grad():
-                    logits = agent.policy.backbone.logits(*agent.policy.encode(agent.observe_batch(obs)))[0, 0]
-                probs.append(float(logits.float().softmax(-1)[want]))
-                if want == 0 or t + 1 >= len(demo.actions):
-                    break
-                obs = env.step(want)
-            out.append(probs)
-    finally:
-        env.close()
+    for env, agent, demo, obs in each_episode(run_dir, world, episodes):
+        probs = []
+        for t, want in enumerate(int(a) for a in demo.actions):
+            with torch.no_grad():
+                logits = agent.policy.backbone.logits(*agent.policy.encode(agent.observe_batch(obs)))[0, 0]
+            probs.append(float(logits.float().softmax(-1)[want]))
+            if want == 0 or t + 1 >= len(demo.actions):
+                break
+            obs = env.step(want)
+        out.append(probs)
     return out
 
 
