@@ -56,12 +56,12 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
     ``cotrain_on``: with the config's grounding co-training (needs ``--store``)."""
     import torch
 
-    from finevln.fine.schedule import loss_weights
     from finevln.train.config import load_experiment
     from finevln.core.batch import DataDims
     from finevln.train.datasets.base import random_nav_batch
     from finevln.train.distributed import DistInfo
-    from finevln.train.loop import autocast_for, build_optimizer, make_policy, train_step
+    from finevln.train.loop import StepParts, autocast_for, build_optimizer, make_policy, train_step
+    from finevln.train.objectives import ObjectiveSetup, build_objectives, clip_limit, objective_names, parameter_groups
 
     overrides = [*args.set, *METHODS[method], f"train.batch_size={args.batch_size}", f"train.device={args.device}"]
     if args.store:
@@ -92,23 +92,18 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
             return ready[k % len(ready)]
         source = "random batches with the store's shapes (no --store given)"
     torch.manual_seed(0)
-    model = make_policy(cfg, dims)
+    model = make_policy(cfg, dims).to(device)
     info = DistInfo(0, 1, 0, device)
-    cotrain = None
-    if cotrain_on:
-        import dataclasses
-
-        from finevln.train.loop import setup_grounding
-
-        # timing only: the pretrained weights change no cost, so they are not loaded (or built)
-        no_pretrain = dataclasses.replace(cfg, grounding=dataclasses.replace(cfg.grounding, pretrain=False))
-        cotrain, _ = setup_grounding(model, no_pretrain, info, device, log=lambda *_: None)
-    model = model.to(device)
-    extra = {"qa": (cfg.train.lr_lm, list(cotrain.head.parameters()))} if cotrain is not None else None
-    optimizer = build_optimizer(model, cfg, device, extra)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
-    autocast = autocast_for(cfg, device)
     total = args.warmup + args.steps
+    # the objectives finevln train builds for the config (Eq. (total) with FINE's schedule, the
+    # co-training where on); timing only: the co-training's pretrained answer head changes no
+    # cost, so it is not loaded (or built)
+    names = [n for n in objective_names(cfg) if cotrain_on or n != "grounding_cotrain"]
+    objectives = build_objectives(model, ObjectiveSetup(cfg, info, total, log=lambda *_: None), names)
+    optimizer = build_optimizer(model, cfg, device, parameter_groups(objectives))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
+    parts = StepParts(model=model, optimizer=optimizer, scheduler=scheduler, objectives=objectives, info=info,
+                      autocast=autocast_for(cfg, device), grad_clip=clip_limit(cfg))
 
     clock = time.perf_counter if clock_name(args, device) == "wall" else time.process_time
 
@@ -117,7 +112,7 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
         start = clock()
         batch = batch_at(k).to(device)
         loaded = clock()
-        train_step(model, batch, optimizer, scheduler, loss_weights(k, total, cfg.fine), k, cfg, info, autocast, cotrain)
+        train_step(parts, batch, k)
         if device.type == "cuda":
             torch.cuda.synchronize()
         return loaded - start, clock() - loaded

@@ -157,11 +157,15 @@ def test_train_starts_from_it_and_cotrains(tiny_pipeline, tmp_path):
                "fine.enabled=true", f"output_dir={tmp_path / 'run'}", "train.ckpt_every=3")
     result = train(cfg)
     run = json.loads((tmp_path / "run" / "run.json").read_text())
-    assert run["grounding"]["pretrained_vlm"].startswith(str(tiny_pipeline)) and run["grounding"]["cotrain_questions"] > 0
+    assert run["grounding"]["pretrained_vlm"].startswith(str(tiny_pipeline))
+    assert list(run["objectives"]) == ["fine", "grounding_cotrain"] and run["objectives"]["grounding_cotrain"]["questions"] > 0
     assert "L_qa" in result.last and 0 <= result.last["qa_acc"] <= 1
     # no QA head in the policy's weights (a training-only part), but in the rank state for resume
     weights = load_file(str(result.checkpoint / "model.safetensors")) if (result.checkpoint / "model.safetensors").exists() else {}
     assert not any(k.startswith("qa") or "answer" in k for k in weights)
+    from finevln.train.checkpoint import load_rank_state
+
+    assert load_rank_state(result.checkpoint, 0)["objectives"]["grounding_cotrain"]["head"]
     # resume from the step-3 checkpoint: every logged value (L_qa and qa_acc included) as before
     import csv
     import shutil

@@ -27,6 +27,11 @@ class PolicyOutput:
     h_t: torch.Tensor | None = None  # (B, Q, H)
     fine_tokens: torch.Tensor | None = None  # (B, n, H) processed E~exp, e~imp
 
+    def logs(self) -> dict[str, torch.Tensor]:
+        """The output's terms by the names the trainer logs them under (lerobot's ``(loss, logs)``):
+        L_action, L_exp and L_imp (zeros without FINE), then the backbone's extras."""
+        return {"L_action": self.action_loss, **{f"L_{k}": v for k, v in self.aux.items()}, **self.parts}
+
 
 class FinePolicy(nn.Module):
     def __init__(self, backbone: Backbone, fine: nn.Module | None = None) -> None:

@@ -208,6 +208,17 @@ def save_checkpoint(run_dir: str | Path, step: int, model: torch.nn.Module, cfg:
     return path
 
 
+def code_change(ckpt: Path) -> dict[str, str] | None:
+    """``{checkpoint_git_sha, git_sha}`` when checkpoint ``ckpt`` was written at another commit
+    than the code now running (a ``-dirty`` suffix counts as different); None when they agree or
+    either is unknown. Resuming stays allowed (a fix may be exactly what the resume is for)."""
+    meta = read_json(ckpt / META_FILE) if (ckpt / META_FILE).is_file() else {}
+    then, now = str(meta.get("git_sha", "unknown")), git_sha()
+    if "unknown" in (then, now) or then == now:  # (the same sha, both dirty: cannot tell, not reported)
+        return None
+    return {"checkpoint_git_sha": then, "git_sha": now}
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
     pointer = checkpoint_dir(run_dir) / LATEST
     if not pointer.is_file():
