@@ -82,7 +82,7 @@ def record(args: argparse.Namespace) -> dict:
     logger.RunLogger.log = log
     work = Path(args.work or tempfile.mkdtemp(prefix="record_losses_"))
     view = data_view(Path(args.data).resolve(), work)
-    experiments = Path(__file__).resolve().parents[1] / "experiments"
+    experiments = Path(sys.modules["finevln"].__file__).parent / "resources" / "experiments"  # the code's own configs
     out: dict = {"finevln": str(Path(sys.modules["finevln"].__file__).parent), "steps": args.steps, "runs": {}}
     for name, (config, overrides) in RUNS.items():
         if args.only and name not in args.only:
