@@ -23,7 +23,7 @@ from finevln.datasets.scenes import CATEGORIES
 from finevln.envs.miniworld.views import SEMANTIC_CLASSES
 from finevln.grounding.bank import GroundingBank, load_bank
 from finevln.grounding.model import AnswerHead, evaluate_qa, qa_step
-from finevln.grounding.pretrain import _build_vlm, _tower, ensure_bank
+from finevln.grounding.pretrain import build_vlm, ensure_bank, load_tower_with_hash
 from finevln.grounding.questions import QUESTION_TYPES
 from finevln.train.config import load_experiment
 
@@ -118,8 +118,8 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     cfg = load_experiment(args.config, args.overrides)
-    tower, tower_hash = _tower(cfg.data.tower_dir())
-    vlm = _build_vlm(cfg.backbone, tower)
+    tower, tower_hash = load_tower_with_hash(cfg.data.tower_dir())
+    vlm = build_vlm(cfg.backbone, tower)
 
     def bank(path: str | None, split: str) -> GroundingBank:  # the config's cached bank (built if missing)
         return load_bank(path) if path else ensure_bank(Path(cfg.data.root), split, cfg.grounding, tower, tower_hash,

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from finevln.grounding.bank import GroundingBank
-from finevln.grounding.pretrain import _tower, ensure_bank
+from finevln.grounding.pretrain import ensure_bank, load_tower_with_hash
 from finevln.grounding.questions import QUESTION_TYPES
 from finevln.train.config import load_experiment
 
@@ -63,7 +63,7 @@ def main() -> None:
     torch.set_num_threads(1)
     t = QUESTION_TYPES.index(args.qtype)
     cfg = load_experiment(args.config, [])
-    tower, tower_hash = _tower(cfg.data.tower_dir())
+    tower, tower_hash = load_tower_with_hash(cfg.data.tower_dir())
 
     def bank(split: str) -> GroundingBank:  # the config's cached bank (built if missing)
         return ensure_bank(Path(cfg.data.root), split, cfg.grounding, tower, tower_hash,

@@ -6,13 +6,13 @@ import math, sys
 from pathlib import Path
 import numpy as np, torch
 from finevln.datasets.scenes import load_scene, COLORS
-from finevln.envs.miniworld.views import _env, semantic_from_ids
+from finevln.envs.miniworld.views import semantic_from_ids, shared_renderer
 from finevln.grounding import bank as gb
 from finevln.grounding import pretrain as gp
 torch.manual_seed(0)
 root = Path(sys.argv[1]); n_views = int(sys.argv[2])
-tower, _ = gp._tower(root / "vision_tower")
-env = _env(96, 96)
+tower, _ = gp.load_tower_with_hash(root / "vision_tower")
+env = shared_renderer(96, 96)
 scenes = gb.split_scenes(root, "train")
 rng = np.random.default_rng(0)
 rgbs, labels = [], []  # labels: list of (view, patch, colour, category)

@@ -59,7 +59,7 @@ def test_the_shipped_keys_are_those_of_the_default_configs(default_houses):
     from finevln.encoders.vision.pretrain import PretrainConfig
     from finevln.encoders.vision.tower import TOWER_META, VisionTowerConfig
     from finevln.encoders.vision.views import tower_key
-    from finevln.grounding.pretrain import _build_vlm, _tower, identity, pretrained_dir
+    from finevln.grounding.pretrain import build_vlm, identity, load_tower_with_hash, pretrained_dir
     from finevln.train.config import load_experiment
 
     root, houses = default_houses
@@ -67,10 +67,10 @@ def test_the_shipped_keys_are_those_of_the_default_configs(default_houses):
     assert shipped.shipped_keys("vision_tower") == [key], "rebuild with scripts/ship_default_weights.py --write"
     tower_dir = shipped.shipped_dir("vision_tower", key)
     assert json.loads((tower_dir / TOWER_META).read_text())["data_hash"] == key
-    tower, tower_hash = _tower(tower_dir)
+    tower, tower_hash = load_tower_with_hash(tower_dir)
     cfg = load_experiment(REPO / "experiments" / "base_discrete.yaml", [])
     assert cfg.grounding.pretrain and not cfg.grounding.checkpoint
-    ident = identity(cfg.backbone, _build_vlm(cfg.backbone, tower), tower_hash)
+    ident = identity(cfg.backbone, build_vlm(cfg.backbone, tower), tower_hash)
     vlm_key = pretrained_dir(root, cfg.backbone, cfg.grounding, ident, houses=houses).name
     assert shipped.shipped_keys("pretrained_vlm") == [vlm_key], "rebuild with scripts/ship_default_weights.py --write"
     # a changed config has another key, for which nothing is shipped
@@ -81,12 +81,12 @@ def test_the_shipped_keys_are_those_of_the_default_configs(default_houses):
 
 def test_a_shipped_vlm_loads_into_the_default_policy():
     """The shipped pretrained VLM has every weight the default backbone's VLM has (strict load)."""
-    from finevln.grounding.pretrain import _build_vlm, _tower, identity, load_pretrained
+    from finevln.grounding.pretrain import build_vlm, identity, load_pretrained, load_tower_with_hash
     from finevln.train.config import load_experiment
 
     (tkey,), (vkey,) = shipped.shipped_keys("vision_tower"), shipped.shipped_keys("pretrained_vlm")
-    tower, tower_hash = _tower(shipped.shipped_dir("vision_tower", tkey))
+    tower, tower_hash = load_tower_with_hash(shipped.shipped_dir("vision_tower", tkey))
     cfg = load_experiment(REPO / "experiments" / "base_discrete.yaml", [])
-    vlm = _build_vlm(cfg.backbone, tower)
+    vlm = build_vlm(cfg.backbone, tower)
     meta = load_pretrained(vlm, shipped.shipped_dir("pretrained_vlm", vkey), identity(cfg.backbone, vlm, tower_hash))
     assert meta["held_out_accuracy"]

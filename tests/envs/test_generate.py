@@ -274,11 +274,11 @@ def test_a_failed_frame_write_leaves_no_temporary_file(tmp_path):
     code = textwrap.dedent(f"""
         import resource, signal
         from pathlib import Path
-        from finevln.datasets.lerobot import _replace_into
+        from finevln.datasets.lerobot import write_frame_bytes
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (0, resource.RLIM_INFINITY))
         try:
-            _replace_into(Path({str(tmp_path)!r}) / "frame.png", b"x" * 4096)
+            write_frame_bytes(Path({str(tmp_path)!r}) / "frame.png", b"x" * 4096)
         except OSError as e:
             print("failed", e.errno)
     """)

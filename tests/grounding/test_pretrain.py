@@ -90,12 +90,12 @@ def test_mismatched_checkpoint_is_refused(tiny_pipeline):
     out = gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
                                    progress=False, log=lambda m: None)
     other = _cfg(tiny_pipeline, "backbone.vlm.hidden_size=48", "backbone.vlm.num_heads=2")
-    tower, tower_hash = gp._tower(other.data.tower_dir())
-    vlm = gp._build_vlm(other.backbone, tower)
+    tower, tower_hash = gp.load_tower_with_hash(other.data.tower_dir())
+    vlm = gp.build_vlm(other.backbone, tower)
     with pytest.raises(ConfigError, match=r"another config or tokenizer.*backbone\.vlm\.hidden_size: checkpoint 32, now 48"):
         gp.load_pretrained(vlm, out, gp.identity(other.backbone, vlm, tower_hash))
     with pytest.raises(ConfigError, match="vision_tower"):
-        gp.load_pretrained(gp._build_vlm(cfg.backbone, tower), out, gp.identity(cfg.backbone, vlm, "another-tower"))
+        gp.load_pretrained(gp.build_vlm(cfg.backbone, tower), out, gp.identity(cfg.backbone, vlm, "another-tower"))
     with pytest.raises(FileNotFoundError, match="missing pretrained.json"):
         gp.load_pretrained(vlm, tiny_pipeline, {})
     # through finevln train: an explicit checkpoint of another config is refused before training
@@ -123,8 +123,8 @@ def test_a_tampered_bank_or_checkpoint_is_rebuilt_or_refused(tiny_pipeline, tmp_
     cfg = _cfg(tiny_pipeline)
     out = gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
                                    progress=False, log=lambda m: None)
-    tower, tower_hash = gp._tower(cfg.data.tower_dir())
-    vlm = gp._build_vlm(cfg.backbone, tower)
+    tower, tower_hash = gp.load_tower_with_hash(cfg.data.tower_dir())
+    vlm = gp.build_vlm(cfg.backbone, tower)
     ident = gp.identity(cfg.backbone, vlm, tower_hash)
     copy = tmp_path / "vlm"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns(".lock"))
@@ -196,7 +196,7 @@ def test_no_valid_sample_is_reported(tiny_pipeline, monkeypatch):
     from finevln.grounding import pretrain as gp
 
     cfg = _cfg(tiny_pipeline)
-    tower, tower_hash = gp._tower(cfg.data.tower_dir())
+    tower, tower_hash = gp.load_tower_with_hash(cfg.data.tower_dir())
     monkeypatch.setattr(gb, "questions_for_pair", lambda qtypes, *a, **k: ([], {q: 1 for q in qtypes}))
     with pytest.raises(ValueError, match=r"no valid sample for question type\(s\) closer.*could not be asked: \{'closer': 3\}"):
         gb.build_bank(tiny_pipeline, "train", n_pairs=3, seed=0, qtypes=("closer",), min_pixels=20, history_prob=0.5,

@@ -24,12 +24,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace):
-    from finevln.core.config import _deep_merge, apply_overrides, from_dict, load_yaml, to_dict
+    from finevln.core.config import apply_overrides, deep_merge, from_dict, load_yaml, to_dict
     from finevln.envs.miniworld.generate import PRESETS, GenerateConfig
 
     data = to_dict(PRESETS[args.preset]())
     if args.config:
-        data = _deep_merge(data, load_yaml(args.config))
+        data = deep_merge(data, load_yaml(args.config))
     data = apply_overrides(data, list(args.overrides))
     return from_dict(GenerateConfig, data, "generate")
 

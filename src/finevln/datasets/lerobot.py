@@ -70,7 +70,7 @@ def encode_depth(depth_m: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _replace_into(path: Path, data: bytes) -> None:
+def write_frame_bytes(path: Path, data: bytes) -> None:
     """Write to a temporary name, then rename: atomic against interruption. No fsync per
     frame (it tripled generation time); the episode's parquet and record, written after its
     frames, are fsynced."""
@@ -87,9 +87,9 @@ def _replace_into(path: Path, data: bytes) -> None:
 def write_frames(scene_dir: Path, episode_index: int, rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray] | None,
                  cam: str = camera_key(), rgb_format: str = "jpg", jpeg_quality: int = 95) -> None:
     for t, img in enumerate(rgb):
-        _replace_into(frame_path(scene_dir, episode_index, t, "rgb", cam, rgb_format), encode_rgb(img, rgb_format, jpeg_quality))
+        write_frame_bytes(frame_path(scene_dir, episode_index, t, "rgb", cam, rgb_format), encode_rgb(img, rgb_format, jpeg_quality))
     for t, d in enumerate(depth or ()):
-        _replace_into(frame_path(scene_dir, episode_index, t, "depth", cam, "png"), encode_depth(d))
+        write_frame_bytes(frame_path(scene_dir, episode_index, t, "depth", cam, "png"), encode_depth(d))
 
 
 def write_parquet(scene_dir: Path, episode_index: int, columns: dict[str, Any], cam: str = camera_key()) -> Path:

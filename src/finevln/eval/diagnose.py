@@ -287,11 +287,11 @@ def _closed_loop_section(eval_dir: Path, data_root: Path, floor_split: str, out:
 
 def _probe_section(cfg, policy, out: dict, emit: Callable[[str], None]) -> None:
     from finevln.grounding.config import GroundingConfig
-    from finevln.grounding.pretrain import HELD_OUT_SPLIT, _tower, ensure_bank
+    from finevln.grounding.pretrain import HELD_OUT_SPLIT, ensure_bank, load_tower_with_hash
     from finevln.grounding.probe import linear_probe
 
     g = cfg.grounding if cfg.grounding.used else GroundingConfig()
-    tower, tower_hash = _tower(cfg.data.tower_dir())
+    tower, tower_hash = load_tower_with_hash(cfg.data.tower_dir())
     root, tokens = Path(cfg.data.root), cfg.backbone.vlm.max_instruction_tokens
     banks = [ensure_bank(root, s, g, tower, tower_hash, tokens, progress=False, log=lambda m: None)
              for s in ("train", HELD_OUT_SPLIT)]

@@ -127,10 +127,10 @@ def render_pairs(data_root: Path, scene_ids: list[str], n_pairs: int, seed: int,
     turned back by the pair's turn), so that ``exist`` / ``where`` are not mostly about objects
     out of view. 0 draws exactly the pairs of before the option existed."""
     from finevln.datasets.scenes import load_scene
-    from finevln.envs.miniworld.views import _env, semantic_from_ids
+    from finevln.envs.miniworld.views import semantic_from_ids, shared_renderer
 
     width, height = _render_size(data_root, 96)
-    env = _env(width, height)
+    env = shared_renderer(width, height)
     rgb = np.zeros((2 * n_pairs, height, width, 3), np.uint8)
     questions: list[Question] = []
     missing: dict[str, int] = {}

@@ -51,14 +51,17 @@ def check_backbone(backbone_cfg: "BackboneConfig") -> None:
                           "grounding.pretrain=false and grounding.cotrain_weight=0")
 
 
-def _tower(tower_dir: Path) -> tuple[Any, str]:
+def load_tower_with_hash(tower_dir: Path) -> tuple[Any, str]:
+    """The frozen vision tower in ``tower_dir`` and the data hash it was pretrained on (its
+    metadata's ``data_hash``), which a pretrained VLM's ``identity`` records."""
     from finevln.encoders.vision.tower import TOWER_META, load_vision_tower
 
     tower = load_vision_tower(tower_dir)
     return tower, str(read_json(tower_dir / TOWER_META).get("data_hash", "unknown"))
 
 
-def _build_vlm(backbone_cfg: "BackboneConfig", tower: Any) -> Any:
+def build_vlm(backbone_cfg: "BackboneConfig", tower: Any) -> Any:
+    """The (untrained) VLM of ``backbone_cfg``'s backbone, sized to ``tower``'s features and grid."""
     from finevln.backbones import build_backbone
 
     grid = int(tower.cfg.grid)
@@ -145,9 +148,9 @@ def ensure_pretrained_vlm(data_root: str | Path, tower_dir: str | Path, backbone
 
     check_backbone(backbone_cfg)
     data_root, tower_dir = Path(data_root), Path(tower_dir)
-    tower, tower_hash = _tower(tower_dir)
+    tower, tower_hash = load_tower_with_hash(tower_dir)
     torch.manual_seed(g.seed)
-    vlm = _build_vlm(backbone_cfg, tower)
+    vlm = build_vlm(backbone_cfg, tower)
     ident = identity(backbone_cfg, vlm, tower_hash)
     out = pretrained_dir(data_root, backbone_cfg, g, ident)
     with output_lock(out, "finevln pretrain-vlm", wait=True, log=log):
@@ -327,7 +330,7 @@ def ensure_cotrain_banks(configs: list[Any], *, log: Callable[[str], None] = pri
     try:
         counts = []
         for cfg in todo.values():
-            tower, tower_hash = _tower(Path(cfg.data.tower_dir()))
+            tower, tower_hash = load_tower_with_hash(Path(cfg.data.tower_dir()))
             bank = ensure_bank(Path(cfg.data.root), "train", cfg.grounding, tower, tower_hash,
                                cfg.backbone.vlm.max_instruction_tokens, log=log, progress=progress)
             counts.append(len(bank))

@@ -179,7 +179,7 @@ def _write_export(tmp: Path, ckpt: Path, run_dir: Path | None, agent: Any, root:
     from finevln.core.actions import Action, FORWARD_STEP_M, TURN_STEP_DEG
     from finevln.core.config import to_dict
     from finevln.core.io import atomic_path
-    from finevln.encoders.vision.tower import TOWER_META, TOWER_WEIGHTS, _MEAN, _STD, load_vision_tower
+    from finevln.encoders.vision.tower import PIXEL_MEAN, PIXEL_STD, TOWER_META, TOWER_WEIGHTS, load_vision_tower
     from finevln.train.checkpoint import git_sha
 
     cfg, dims, policy = agent.cfg, agent.dims, agent.policy
@@ -239,7 +239,7 @@ def _write_export(tmp: Path, ckpt: Path, run_dir: Path | None, agent: Any, root:
     atomic_write_json(tmp / fmt.POLICY, served)
     buffers = {name for name, _ in full.named_buffers()}
     fitted = {k: v.tolist() for k, v in state.items() if k in buffers and k.startswith("backbone.") and v.numel() <= 256}
-    pixels = ({"mean": _MEAN, "std": _STD, "note": "uint8 RGB / 255, then (x - mean) / std, resized to the tower's "
+    pixels = ({"mean": PIXEL_MEAN, "std": PIXEL_STD, "note": "uint8 RGB / 255, then (x - mean) / std, resized to the tower's "
                f"{agent.tower.cfg.image_size} px"} if agent.tower is not None else
               {"note": f"resized to {agent.processor.side}x{agent.processor.side} px (backbone.qwen.image_size), then "
                "normalised and patched by the model directory's Qwen2-VL image processor"})

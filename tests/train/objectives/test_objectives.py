@@ -72,7 +72,7 @@ def synthetic_bank(monkeypatch):
     def ensure_bank(data_root, split, g, tower, tower_hash, max_tokens, **_):
         return banks["bank"]
 
-    monkeypatch.setattr(pretrain, "_tower", lambda _dir: (None, "synthetic"))
+    monkeypatch.setattr(pretrain, "load_tower_with_hash", lambda _dir: (None, "synthetic"))
     monkeypatch.setattr(pretrain, "ensure_bank", ensure_bank)
     return banks
 

@@ -26,8 +26,8 @@ from finevln.core.io import file_mismatch
 
 # Fixed input normalisation: frames are rendered, not photographed, so dataset statistics
 # would only tie the tower to one split.
-_MEAN = 0.5
-_STD = 0.25
+PIXEL_MEAN = 0.5
+PIXEL_STD = 0.25
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ class VisionTower(nn.Module):
         s = self.cfg.image_size
         if x.shape[-2:] != (s, s):
             x = nn.functional.interpolate(x, size=(s, s), mode="bilinear", align_corners=False, antialias=True)
-        return (x - _MEAN) / _STD
+        return (x - PIXEL_MEAN) / PIXEL_STD
 
     def forward_features(self, pixels: torch.Tensor) -> torch.Tensor:
         """Normalised pixels ``(N, 3, S, S)`` -> patch features ``(N, Np, Df)``."""

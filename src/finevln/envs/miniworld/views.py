@@ -23,7 +23,7 @@ NUM_SEMANTIC_CLASSES = len(SEMANTIC_CLASSES)
 _ENVS: dict[tuple[int, int], Any] = {}
 
 
-def _env(width: int, height: int) -> Any:
+def shared_renderer(width: int, height: int) -> Any:
     """One renderer per resolution and process (reused across calls)."""
     from finevln.envs.miniworld.env import EnvConfig, MiniWorldNavEnv
 
@@ -57,7 +57,7 @@ def sample_random_views(scene_spec: SceneSpec, n: int, seed: int, width: int = 9
         raise ValueError(f"n must be >= 0, got {n}")
     if width <= 0 or height <= 0:
         raise ValueError(f"resolution must be > 0, got {width} x {height}")
-    env = _env(width, height)
+    env = shared_renderer(width, height)
     env.load_scene(scene_spec)
     cells = env.grid(margin=0.05).free_cells()
     if len(cells) == 0:

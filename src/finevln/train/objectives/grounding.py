@@ -30,9 +30,9 @@ def start_from_pretrained(policy: "FinePolicy", cfg: "ExperimentConfig", info: D
     g = cfg.grounding
     if not g.pretrain:
         return {}
-    from finevln.grounding.pretrain import _tower, ensure_pretrained_vlm, identity, load_pretrained
+    from finevln.grounding.pretrain import ensure_pretrained_vlm, identity, load_pretrained, load_tower_with_hash
 
-    _, tower_hash = _tower(cfg.data.tower_dir())
+    _, tower_hash = load_tower_with_hash(cfg.data.tower_dir())
     path = Path(g.checkpoint) if g.checkpoint else ensure_pretrained_vlm(
         cfg.data.root, cfg.data.tower_dir(), cfg.backbone, g, log=log, progress=cfg.train.progress and info.is_main)
     meta = load_pretrained(policy.backbone.vlm, path, identity(cfg.backbone, policy.backbone.vlm, tower_hash))
@@ -52,11 +52,11 @@ class GroundingCoTraining(ObjectiveBase):
     def __init__(self, policy: "FinePolicy", setup: ObjectiveSetup) -> None:
         super().__init__(policy, setup)
         from finevln.grounding.model import AnswerHead
-        from finevln.grounding.pretrain import _tower, ensure_bank, load_answer_head
+        from finevln.grounding.pretrain import ensure_bank, load_answer_head, load_tower_with_hash
 
         cfg, info = setup.cfg, setup.info
         g = cfg.grounding
-        tower, tower_hash = _tower(cfg.data.tower_dir())
+        tower, tower_hash = load_tower_with_hash(cfg.data.tower_dir())
         self.bank = ensure_bank(Path(cfg.data.root), "train", g, tower, tower_hash, cfg.backbone.vlm.max_instruction_tokens,
                                 log=setup.log, progress=cfg.train.progress and info.is_main)
         hidden = policy.backbone.vlm.hidden_size
