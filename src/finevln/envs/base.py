@@ -44,3 +44,52 @@ class NavEnv(Protocol):
         """True once STOP was called or the step limit was reached."""
 
     def close(self) -> None: ...
+
+
+class EpisodeSteps:
+    """The step bookkeeping every env keeps the same way (a base class of ``MiniWorldNavEnv``
+    and ``HabitatNavEnv``): the step count, STOP, the step limit (``self.config.max_steps``) and
+    the error for an action after the episode ended. An env calls ``_set_steps()`` when an
+    episode starts (``restore``: with the snapshot's values), ``_check_running()`` before an
+    action, sets ``_stopped`` on STOP and returns ``_advance()`` after each action."""
+
+    config: Any
+    episode: Any = None
+    _step: int = 0
+    _done: bool = False
+    _stopped: bool = False
+
+    def _set_steps(self, step: int = 0, done: bool = False, stopped: bool = False) -> None:
+        self._step, self._done, self._stopped = int(step), bool(done), bool(stopped)
+
+    def _where(self) -> str:
+        """What the error for an action after the end names: the episode."""
+        return str(self.episode.episode_id) if self.episode is not None else "(none)"
+
+    def _check_running(self) -> None:
+        if self._done:
+            raise RuntimeError(f"episode {self._where()}: step after the episode ended (STOP or "
+                               f"max_steps={self.config.max_steps}); call reset")
+
+    def _advance(self) -> Observation:
+        """One action taken: count it, end the episode on STOP or at the step limit, observe."""
+        self._step += 1
+        self._done = self._stopped or self._step >= self.config.max_steps
+        return self.observe()
+
+    def observe(self) -> Observation:
+        raise NotImplementedError
+
+    @property
+    def done(self) -> bool:
+        """True once STOP was called or the step limit was reached."""
+        return self._done
+
+    @property
+    def stopped(self) -> bool:
+        """STOP was called (VLN-CE success needs it)."""
+        return self._stopped
+
+    @property
+    def num_steps(self) -> int:
+        return self._step

@@ -22,6 +22,7 @@ import numpy as np
 
 from finevln.core.actions import Action, Observation
 from finevln.core.config import ConfigError
+from finevln.envs.base import EpisodeSteps
 import finevln.envs.habitat.geometry as geometry
 from finevln.envs.habitat.config import (ACTIONS_BY_NAME, HABITAT_ACTIONS, HabitatTaskConfig, require_habitat_sim,
                                          task_config)
@@ -44,7 +45,7 @@ class HabitatState:
     waypoint_index: int = 0
 
 
-class HabitatNavEnv:
+class HabitatNavEnv(EpisodeSteps):
     """``NavEnv`` over Matterport3D scenes under ``scenes_dir`` (habitat's
     ``data/scene_datasets``)."""
 
@@ -66,9 +67,7 @@ class HabitatNavEnv:
         self._cursor: WaypointCursor | None = None
         self._follower: Any = None
         self._obs: dict[str, Any] | None = None
-        self._step = 0
-        self._done = False
-        self._stopped = False
+        self._set_steps()
         self.unreachable_queries = 0  # geodesic queries without a navmesh path (Euclidean used)
 
     @classmethod
@@ -159,16 +158,14 @@ class HabitatNavEnv:
         self._cursor = WaypointCursor(np.asarray(waypoints, dtype=np.float64), self.config.expert_goal_radius_m)
         self._follower = None
         self._set_agent(episode.start_position, geometry.yaw_to_quaternion(episode.start_yaw))
-        self._step, self._done, self._stopped = 0, False, False
+        self._set_steps()
         self._obs = self._sim.get_sensor_observations()
         return self.observe()
 
     def _check_running(self) -> None:
         if self._sim is None or self.episode is None:
             raise RuntimeError("call reset(episode) first")
-        if self._done:
-            raise RuntimeError(f"episode {self.episode.episode_id}: step after the episode ended (STOP or "
-                               f"max_steps={self.config.max_steps}); call reset")
+        super()._check_running()
 
     def step(self, action: int) -> Observation:
         self._check_running()
@@ -191,23 +188,6 @@ class HabitatNavEnv:
         self._set_agent(np.asarray(end, dtype=np.float64), geometry.yaw_to_quaternion(yaw))
         self._obs = self._sim.get_sensor_observations()
         return self._advance()
-
-    def _advance(self) -> Observation:
-        self._step += 1
-        self._done = self._stopped or self._step >= self.config.max_steps
-        return self.observe()
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
-    def stopped(self) -> bool:
-        return self._stopped
-
-    @property
-    def num_steps(self) -> int:
-        return self._step
 
     def entity_names(self) -> dict[int, str]:
         """{entity id: Matterport3D category name} of the current scene."""
@@ -272,7 +252,7 @@ class HabitatNavEnv:
                 raise RuntimeError("restore needs the episode's scene: call reset(episode) first")
             self.load_scene(self.episode.scene_id)
         self._set_agent(state.position, state.rotation)
-        self._step, self._done, self._stopped = state.step, state.done, state.stopped
+        self._set_steps(state.step, state.done, state.stopped)
         if self._cursor is not None:
             self._cursor.index = state.waypoint_index
         self._follower = None

@@ -17,6 +17,7 @@ import numpy as np
 from finevln.core.config import ConfigError
 from finevln.core.episodes import Episode
 from finevln.core.actions import FORWARD_STEP_M, TURN_STEP_DEG, Action, Observation
+from finevln.envs.base import EpisodeSteps
 from finevln.envs.miniworld.grid import DistanceField, OccupancyGrid
 from finevln.envs.miniworld.render_ids import IdRenderer, boxes_from_ids, import_miniworld, quiet
 from finevln.datasets.scenes import CATEGORIES, RoomSpec, SceneSpec, load_scene
@@ -142,7 +143,7 @@ def _build_entity(mw_entity: Any, spec_entity: Any) -> Any:
     return ent
 
 
-class MiniWorldNavEnv:
+class MiniWorldNavEnv(EpisodeSteps):
     """``NavEnv`` over embedded houses. ``reset(episode)`` builds the episode's house from its
     spec (from ``data_root/scenes`` or a spec passed in) when the scene changes."""
 
@@ -175,9 +176,7 @@ class MiniWorldNavEnv:
         self._fields: dict[tuple[float, float], DistanceField] = {}  # goal -> field, current house
         self.episode: Episode | None = None
         self.intrinsics = camera_intrinsics(config.width, config.height, self.world.agent.cam_fov_y)
-        self._step = 0
-        self._done = False
-        self._stopped = False
+        self._set_steps()
 
     # --- scenes ---------------------------------------------------------------------------
 
@@ -252,13 +251,11 @@ class MiniWorldNavEnv:
         """Put the agent anywhere (no collision check) and start counting steps from ``step``."""
         self.world.agent.pos = np.array([position[0], 0.0, position[2]], dtype=np.float64)
         self.world.agent.dir = wrap_angle(float(yaw))
-        self._step, self._done, self._stopped = step, False, False
+        self._set_steps(step)
         return self.observe()
 
-    def _check_running(self) -> None:
-        if self._done:
-            where = self.episode.episode_id if self.episode else self._spec.scene_id
-            raise RuntimeError(f"episode {where}: step after the episode ended (STOP or max_steps); call reset")
+    def _where(self) -> str:
+        return str(self.episode.episode_id) if self.episode is not None else self._spec.scene_id
 
     def step(self, action: int) -> Observation:
         self._check_running()
@@ -290,11 +287,6 @@ class MiniWorldNavEnv:
 
     def stop(self) -> Observation:
         return self.step(Action.STOP)
-
-    def _advance(self) -> Observation:
-        self._step += 1
-        self._done = self._stopped or self._step >= self.config.max_steps
-        return self.observe()
 
     def _free(self, pos: np.ndarray) -> bool:
         agent = self.world.agent
@@ -337,19 +329,6 @@ class MiniWorldNavEnv:
         return False
 
     @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
-    def stopped(self) -> bool:
-        """STOP was called (VLN-CE success needs it)."""
-        return self._stopped
-
-    @property
-    def num_steps(self) -> int:
-        return self._step
-
-    @property
     def position(self) -> np.ndarray:
         return self.world.agent.pos.copy()
 
@@ -379,7 +358,7 @@ class MiniWorldNavEnv:
             self.load_scene(self.scene(state.scene_id))
         self.world.agent.pos = np.array(state.position, dtype=np.float64)
         self.world.agent.dir = state.yaw
-        self._step, self._done, self._stopped = state.step, state.done, state.stopped
+        self._set_steps(state.step, state.done, state.stopped)
         return self.observe()
 
     # --- rendering ------------------------------------------------------------------------
