@@ -95,7 +95,9 @@ def test_concurrent_sessions_do_not_mix(start_server, tiny_export):
         assert replies[i] == expected
         import torch
 
-        assert all(torch.equal(a, b) for a, b in zip(session.agent.history, ref.history))
+        # f_enc may have run over both sessions' frames in one batch (the batching window): equal
+        # to the frame alone within float tolerance, not bit for bit
+        assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(session.agent.history, ref.history))
         assert torch.equal(session.agent.landmark_text, ref.landmark_text)
 
 

@@ -10,7 +10,9 @@ import argparse
 import os
 import sys
 
-from finevln.cli.numbers import PORT, positive_float, positive_int
+from finevln.cli.numbers import PORT, non_negative_float, positive_float, positive_int
+
+DEFAULT_BATCH_WINDOW_MS = 3.0  # finevln.serve.service's default (not imported here: the CLI loads fast)
 
 HELP = __doc__
 
@@ -23,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-sessions", type=positive_int, default=16, help="sessions open at once, >= 1 (default 16)")
     parser.add_argument("--idle-timeout", type=positive_float, default=300.0,
                         help="seconds before an idle session expires, > 0 (default 300)")
+    parser.add_argument("--batch-window-ms", type=non_negative_float, default=DEFAULT_BATCH_WINDOW_MS,
+                        help="steps of different sessions arriving within this many ms run as one forward, >= 0 "
+                             f"(default {DEFAULT_BATCH_WINDOW_MS:g}; 0 = one step at a time; Qwen2.5-VL policies "
+                             "always run one at a time)")
     parser.add_argument("--max-body-mb", type=positive_float, default=8.0,
                         help="largest request body accepted in MB, > 0 (default 8)")
     parser.add_argument("--detector-at-inference", action="store_true",
@@ -58,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         service = PolicyService(args.export, max_sessions=args.max_sessions, idle_timeout_s=args.idle_timeout,
                                 detector_at_inference=args.detector_at_inference, device=args.device,
-                                model_dir=args.model_dir)
+                                model_dir=args.model_dir, batch_window_ms=args.batch_window_ms)
     except (FileNotFoundError, ValueError) as e:
         print(f"finevln serve: {e}", file=sys.stderr)
         return 2

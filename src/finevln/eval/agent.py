@@ -334,13 +334,18 @@ class PolicyAgent:
         other.entity_names, other.phrases, other._episode = {}, [], None
         return other
 
-    def observe_batch(self, obs: Observation, boxes: tuple[torch.Tensor, torch.Tensor] | None = None) -> NavBatch:
+    def observe_batch(self, obs: Observation, boxes: tuple[torch.Tensor, torch.Tensor] | None = None,
+                      features: torch.Tensor | None = None) -> NavBatch:
         """The inference batch (B = 1) for the current observation; updates the history after.
         ``boxes``: l_t's (boxes (1, S, 4) normalised xyxy, valid (1, S)) when the caller has them
-        (a robot's own detector); otherwise they come from ``_current_boxes``."""
+        (a robot's own detector); otherwise they come from ``_current_boxes``. ``features``: X_t
+        (1, Np, Df) of ``obs.rgb`` when the caller computed it (the server, for several sessions'
+        frames at once)."""
         if self._episode is None:
             raise RuntimeError("call reset(episode) before act(obs)")
-        feats = self.processor.frame_features(np.asarray(obs.rgb)[None]).to(self.device)  # X_t (1, Np, Df), once per frame
+        if features is None:
+            features = self.processor.frame_features(np.asarray(obs.rgb)[None])  # X_t (1, Np, Df), once per frame
+        feats = features.to(self.device)
         th, np_, df = self.dims.history_frames, self.dims.num_patches, self.dims.feature_dim
         hist = torch.zeros(1, th, np_, df, device=self.device)
         hmask = torch.zeros(1, th, dtype=torch.bool, device=self.device)

@@ -4,7 +4,8 @@ the benchmark calls it in-process to measure the HTTP overhead).
 Requests and responses are plain JSON-able dicts; images arrive as base64 PNG or JPEG (never a
 pickle or any format that runs code). Every refusal is a ``ServeError`` naming what is wrong.
 Model compute (the processor's f_enc + policy) runs under one lock: torch uses its own threads inside
-one call, and sessions never share state because each has its own ``PolicyAgent.fork()``.
+one call, and sessions never share state because each has its own ``PolicyAgent.fork()``. Steps of
+different sessions that arrive within the batching window run as one forward (``serve.batching``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,10 @@ from typing import Any, Callable
 
 import numpy as np
 
+from finevln.serve.batching import PendingStep, StepBatcher
 from finevln.serve.sessions import ServeError, Session, SessionStore
+
+DEFAULT_BATCH_WINDOW_MS = 3.0
 
 # below PIL's own DecompressionBombWarning threshold (~89 M pixels), so every image PIL warns
 # about (or refuses, past twice that) is refused here as too large, before decoding
@@ -136,9 +140,12 @@ def _client_box(value: Any, where: str, width: int, height: int) -> np.ndarray:
 class PolicyService:
     def __init__(self, export_dir: str | Path, *, max_sessions: int = 16, idle_timeout_s: float = 300.0,
                  detector_at_inference: bool = False, device: str = "cpu", clock: Any = time.monotonic,
-                 model_dir: str | Path | None = None) -> None:
+                 model_dir: str | Path | None = None, batch_window_ms: float = DEFAULT_BATCH_WINDOW_MS) -> None:
         """``model_dir``: a Qwen2.5-VL policy's model directory on this machine (the export records
-        the one it was trained with and does not copy it; loading refuses a missing one)."""
+        the one it was trained with and does not copy it; loading refuses a missing one).
+        ``batch_window_ms``: concurrent sessions' steps that arrive within this window run as one
+        forward (``finevln.serve.batching``; 0 = one step at a time); a backbone whose rows are not
+        independent (Qwen2.5-VL's generation) is always served one step at a time."""
         from finevln.core.version import __version__ as version  # noqa: F401
         from finevln.eval.agent import PolicyAgent
         from finevln.eval.exported import PARSES, is_export, verify_export
@@ -158,6 +165,11 @@ class PolicyService:
         self.parser = self.served["parser"]
         self.sessions = SessionStore(max_sessions, idle_timeout_s, clock=clock)
         self.model_lock = threading.Lock()
+        if batch_window_ms < 0:
+            raise ValueError(f"batch_window_ms={batch_window_ms}: must be >= 0 (0 = no batching)")
+        self.batcher = None
+        if batch_window_ms > 0 and getattr(self.agent.policy.backbone, "batchable_act", False):
+            self.batcher = StepBatcher(batch_window_ms / 1e3, self.model_lock, lambda: len(self.sessions))
         self.started = time.time()
         self.steps_served = 0
         size = self.served.get("image_size")
@@ -319,12 +331,7 @@ class PolicyService:
                 raise ServeError(409, "episode_stopped", f"session {sid!r} already returned stop; POST "
                                  f"/v1/sessions/{sid}/reset to start a new episode")
             boxes, box_source = self._boxes(body, session, rgb)
-            with self.model_lock:
-                t_lock = time.perf_counter()
-                batch = session.agent.observe_batch(SimpleNamespace(rgb=rgb), boxes=boxes)
-                t_vision = time.perf_counter()
-                command = session.agent.decide(batch)
-                t_policy = time.perf_counter()
+            command, timing = self._compute(session, rgb, boxes)
             session.steps += 1
             self.steps_served += 1
             out: dict[str, Any] = {"session_id": sid, "step": session.steps}
@@ -338,8 +345,26 @@ class PolicyService:
                 a = Action(int(command))
                 out.update(action={"id": int(a), "name": a.name.lower()}, waypoint=None, stop=a == Action.STOP)
             session.stopped = bool(out["stop"])
-        out.update(boxes=box_source, depth=depth_used, latency_ms={
-            "decode": round(1e3 * (t_decode - t0), 3), "queue": round(1e3 * (t_lock - t_decode), 3),
-            "vision": round(1e3 * (t_vision - t_lock), 3), "policy": round(1e3 * (t_policy - t_vision), 3),
-            "server_total": round(1e3 * (time.perf_counter() - t0), 3)})
+        total = time.perf_counter() - t0
+        queue = total - (t_decode - t0) - timing["vision"] - timing["policy"]  # the window and the lock
+        out.update(boxes=box_source, depth=depth_used, batch_size=timing["batch_size"], latency_ms={
+            "decode": round(1e3 * (t_decode - t0), 3), "queue": round(1e3 * max(0.0, queue), 3),
+            "vision": round(1e3 * timing["vision"], 3), "policy": round(1e3 * timing["policy"], 3),
+            "server_total": round(1e3 * total, 3)})
         return out
+
+    def _compute(self, session: Session, rgb: np.ndarray, boxes: Any) -> tuple[Any, dict[str, float]]:
+        """(the session's command, timing): batched with other sessions' steps (``batcher``) or
+        alone under the model lock. ``vision`` and ``policy`` are the whole batch's times."""
+        if self.batcher is not None:
+            step = self.batcher.submit(PendingStep(session.agent, rgb, boxes))
+            if step.error is not None:
+                raise step.error
+            return step.command, step.timing
+        with self.model_lock:
+            t_lock = time.perf_counter()
+            batch = session.agent.observe_batch(SimpleNamespace(rgb=rgb), boxes=boxes)
+            t_vision = time.perf_counter()
+            command = session.agent.decide(batch)
+            t_policy = time.perf_counter()
+        return command, {"vision": t_vision - t_lock, "policy": t_policy - t_vision, "batch_size": 1}

@@ -133,14 +133,17 @@ class ContinuousPolicy(SmallVLMBackbone):
     @torch.no_grad()
     def sample_trajectory(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Euler integration of the learned flow from x0 to a trajectory (B, C, 3); x0 is a normal
-        draw from ``generator`` (default: seeded with ``sample_seed``, so acting is deterministic
-        and never touches the global RNG) or zeros (``sample_start``)."""
+        draw from ``generator`` (default: seeded with ``sample_seed``, the same draw for every row,
+        so acting is deterministic, never touches the global RNG and a sample acts the same
+        alone or batched with others, as the server batches sessions) or zeros (``sample_start``)."""
         b = cond.shape[0]
         shape = (b, self.head_cfg.chunk, 3)
         if self.head_cfg.sample_start == "noise":
             if generator is None:
-                generator = torch.Generator().manual_seed(self.head_cfg.sample_seed)
-            x = torch.randn(shape, generator=generator).to(cond.device)
+                seeded = torch.Generator().manual_seed(self.head_cfg.sample_seed)
+                x = torch.randn((1, *shape[1:]), generator=seeded).expand(shape).to(cond.device)
+            else:
+                x = torch.randn(shape, generator=generator).to(cond.device)
         else:
             x = torch.zeros(shape, device=cond.device)
         steps = self.head_cfg.flow_steps

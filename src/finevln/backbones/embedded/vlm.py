@@ -324,6 +324,9 @@ class SmallVLMBackbone(nn.Module):
     cfg: "BackboneConfig"
     vlm: SmallVLM
     fine_readout: "FineReadout | None"
+    # each row of act() is what that sample computes alone (padding honoured through the masks
+    # and real_positions): the server may batch sessions' steps into one forward
+    batchable_act = True
 
     @property
     def hidden_size(self) -> int:
