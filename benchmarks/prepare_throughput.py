@@ -68,7 +68,7 @@ def scripted_demos(root: Path, episodes: int, seed: int = 0):
     from finevln.envs.miniworld.houses import generate_house
 
     rng = np.random.default_rng(seed)
-    env = make_env(root, 96, 96)
+    env = make_env(root, width=96, height=96)
     demos = []
     for k in range(episodes):
         spec = generate_house(f"bench{k}", 100 + k)
@@ -167,7 +167,7 @@ def per_sample_recompute(demos, store_dir: Path, split: str, semantic, geometry,
     return once, once_frames, per_sample, sample_frames
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="finevln generate directory (default: scripted routes in procedural houses)")
     ap.add_argument("--split", default="train")
@@ -176,7 +176,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--naive-episodes", type=int, default=3,
                     help="episodes for the once-per-frame vs per-sample teacher comparison (the naive way is slow)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     from finevln.prepare.parsing import ParserConfig
     from finevln.prepare.pipeline import PrepareConfig, prepare_split

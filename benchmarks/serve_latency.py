@@ -1,13 +1,23 @@
 """Latency and load of ``finevln serve`` over loopback (127.0.0.1).
 
-Per-step server compute (decode + vision tower + policy, as the server reports it; the wait for
-the model lock under concurrency is in the end-to-end time only) and
-end-to-end round trips through the stdlib client, with 1 and 4 concurrent sessions; the HTTP
-overhead over calling ``PolicyService.step`` in process with the same request body; a bounded
-load test (``--load-sessions`` x ``--load-steps``, stopped at ``--time-limit`` seconds) with its
-error count and p99. Prints a Markdown table, then one JSON line.
+Per-step server compute (decode + vision tower + policy, as the server reports it; with the
+batching window, the vision and policy times of the batch the step ran in; the wait for the
+window and the model lock is in the end-to-end time only) and end-to-end round trips through the
+stdlib client, with 1 and 4 concurrent sessions (4 with the batching window and without it);
+the HTTP overhead over calling ``PolicyService.step`` in process with the same request body; a
+bounded load test (``--load-sessions`` x ``--load-steps``, stopped at ``--time-limit`` seconds)
+with its error count and p99. Prints a Markdown table, then one JSON line.
 
-    python benchmarks/serve_latency.py --export DIR [--steps 100] [--load-sessions 8 --load-steps 200]
+Without ``--export`` it builds what it measures (reused from ``--work`` on a rerun): a few
+generated episodes at the embedded default's 96 x 96 frames, a randomly initialised vision tower
+of the default size and the FINE policy of experiments/base_discrete.yaml trained for one step
+(latency does not depend on what the weights learned), exported. ``--preset tiny`` builds the
+test-size policy instead (the smoke test). Frames are the generated episodes' expert frames;
+where the policy reads detector boxes for l_t (FINE's default, with the simulator's ground-truth
+detector) each step sends the simulator's boxes of the episode's landmarks, as ``finevln drive``
+does.
+
+    python benchmarks/serve_latency.py [--export DIR [--data ROOT]] [--steps 100] [--load-sessions 8]
 """
 
 from __future__ import annotations
@@ -16,36 +26,115 @@ import argparse
 import json
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_TOWER = dict(grid=4, width=32, depth=1, heads=4, stem_channels=(8, 16))
 
 
 def pct(xs, q):
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-def run_sessions(url, n_sessions, steps, frames, deadline, instruction="Walk to the red chair and stop."):
+def build_data(root: Path, size: int, preset: str) -> Path:
+    """A few generated episodes (``size`` x ``size`` frames) and a randomly initialised vision
+    tower saved where training expects it; reused when already there."""
+    from finevln.encoders.vision.pretrain import save_tower
+    from finevln.encoders.vision.tower import VisionTower, VisionTowerConfig
+    from finevln.encoders.vision.views import num_semantic_classes
+    from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
+
+    if not (root / "dataset.json").exists():
+        generate_dataset(root, GenerateConfig.tiny(width=size, height=size, val_unseen_episodes_per_house=2,
+                                                   rgb_format="png"), progress=False)
+    if not (root / "vision_tower").exists():
+        tower_cfg = TINY_TOWER if preset == "tiny" else {}
+        tower = VisionTower(VisionTowerConfig(image_size=size, num_classes=num_semantic_classes(), **tower_cfg))
+        save_tower(tower.eval(), root / "vision_tower", {"data_hash": "benchmark", "data_root": str(root)})
+    return root
+
+
+def build_export(work: Path, preset: str) -> Path:
+    """The exported FINE discrete policy of experiments/base_discrete.yaml (``preset="tiny"``:
+    the demo's tiny overrides), trained one step on ``build_data``'s episodes."""
+    import torch
+
+    from finevln.cli.demo import TINY_OVERRIDES
+    from finevln.datasets.reader import open_dataset
+    from finevln.encoders.vision.tower import load_vision_tower
+    from finevln.serve.export import export_policy
+    from finevln.train.config import load_experiment
+    from finevln.train.datasets.demos import DemonstrationDataset
+    from finevln.train.loop import train
+
+    out = work / "export"
+    if (out / "manifest.json").exists():
+        return out
+    root = build_data(work / "data", 96 if preset == "default" else 64, preset)
+    torch.manual_seed(0)
+    overrides = [f"output_dir={work / 'run'}", f"data.root={root}", "data.val_split=", "data.budget=",
+                 "grounding.pretrain=false", "grounding.cotrain_weight=0", "train.steps=1", "train.batch_size=4",
+                 "train.warmup_steps=0", "train.ckpt_every=1", "train.progress=false", "train.log_every=100",
+                 "backbone.discrete.rebalance=none", *(TINY_OVERRIDES if preset == "tiny" else ())]
+    cfg = load_experiment(REPO / "experiments" / "base_discrete.yaml", overrides)
+    data = open_dataset(root, "train")
+    demos = [data.demonstration(e.episode_id) for e in data.episodes]
+    ds = DemonstrationDataset(demos, load_vision_tower(root / "vision_tower"), num_slots=cfg.fine.num_slots,
+                              history_frames=cfg.backbone.vlm.history_frames, chunk=1)
+    train(cfg, resume=False, datasets=(ds, None))
+    return export_policy(work / "run", out)
+
+
+def episode_streams(root: Path, boxes_used: bool, num_slots: int, limit: int = 8) -> list[dict]:
+    """Per episode: its instruction, its landmarks (the simulator's names, so slot j is landmark
+    j) and its expert frames, each with the simulator's boxes of the landmarks it shows (None
+    for a policy that reads no boxes)."""
+    from finevln.datasets.reader import open_dataset
+
+    data = open_dataset(root, "train")
+    streams = []
+    for ep in data.episodes[:limit]:
+        demo = data.demonstration(ep.episode_id)
+        ids = [int(i) for i in ep.landmark_ids][:num_slots]
+        cols = {int(e): i for i, e in enumerate(demo.entity_ids)}
+        ids = [e for e in ids if e in cols]
+        frames = []
+        for t in range(demo.num_frames):
+            boxes = [{"slot": j, "box": [float(x) for x in demo.boxes[t, cols[e]]]} for j, e in enumerate(ids)
+                     if bool(demo.visible[t, cols[e]])] if boxes_used else None
+            frames.append((np.ascontiguousarray(demo.rgb[t]), boxes))
+        streams.append({"instruction": ep.instruction, "landmarks": [demo.entity_names[cols[e]] for e in ids] or None,
+                        "frames": frames})
+    return streams
+
+
+def run_sessions(url, n_sessions, steps, streams, deadline):
     from finevln.serve.client import PolicyClient, ServerError
 
-    results = [{"rt": [], "server": [], "http": [], "errors": 0, "steps": 0} for _ in range(n_sessions)]
+    results = [{"rt": [], "server": [], "http": [], "errors": 0, "steps": 0, "batch": []} for _ in range(n_sessions)]
 
     def worker(i):
         r = results[i]
+        stream = streams[i % len(streams)]
         with PolicyClient(url) as c:
             try:
-                sid = c.create_session(instruction)["session_id"]
+                sid = c.create_session(stream["instruction"], landmarks=stream["landmarks"])["session_id"]
             except (ServerError, OSError):
                 r["errors"] += 1
                 return
             for k in range(steps):
                 if time.monotonic() > deadline:
                     break
+                rgb, boxes = stream["frames"][k % len(stream["frames"])]
                 try:
-                    reply = c.step(sid, frames[(i + k) % len(frames)])
+                    reply = c.step(sid, rgb, boxes=boxes)
                     r["rt"].append(c.last_roundtrip_ms)
-                    lat = reply["latency_ms"]  # compute: decode + vision tower + policy (not the wait for the model lock)
+                    lat = reply["latency_ms"]  # compute: decode + vision tower + policy (not the window nor the lock)
                     r["server"].append(lat["decode"] + lat["vision"] + lat["policy"])
                     r["http"].append(c.last_roundtrip_ms - lat["server_total"])  # same request: no CPU-load drift
+                    r["batch"].append(reply.get("batch_size", 1))
                     r["steps"] += 1
                     if reply["stop"]:
                         c.reset(sid)
@@ -61,39 +150,57 @@ def run_sessions(url, n_sessions, steps, frames, deadline, instruction="Walk to 
     [t.start() for t in threads]
     [t.join() for t in threads]
     wall = time.perf_counter() - started
-    merged = {k: sum((r[k] for r in results), []) for k in ("rt", "server", "http")}
+    merged = {k: sum((r[k] for r in results), []) for k in ("rt", "server", "http", "batch")}
     return {**merged, "errors": sum(r["errors"] for r in results), "steps": sum(r["steps"] for r in results),
             "wall_s": wall}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--export", required=True)
+    p.add_argument("--export", help="an exported policy (default: build one in --work)")
+    p.add_argument("--data", help="a data root whose train episodes give the frames and boxes (default: the one "
+                   "built in --work)")
+    p.add_argument("--work",
+                   help="where the policy and episodes are built and reused (default runs/bench_serve_latency; "
+                        "runs/bench_serve_latency_tiny with --preset tiny)")
+    p.add_argument("--preset", choices=("default", "tiny"), default="default",
+                   help="the policy built without --export: the embedded default size, or the test size")
     p.add_argument("--steps", type=int, default=100, help="steps per session in the 1- and 4-session runs")
     p.add_argument("--load-sessions", type=int, default=8)
     p.add_argument("--load-steps", type=int, default=200)
+    p.add_argument("--batch-window-ms", type=float, default=None, help="the server's batching window (default: "
+                   "finevln serve's)")
     p.add_argument("--time-limit", type=float, default=300.0, help="seconds for the whole benchmark")
     p.add_argument("--threads", type=int, default=1, help="torch threads in the server")
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
     import torch
 
     torch.set_num_threads(args.threads)
     from finevln.serve.client import encode_png
     from finevln.serve.server import make_server
-    from finevln.serve.service import PolicyService
+    from finevln.serve.service import DEFAULT_BATCH_WINDOW_MS, PolicyService
 
+    work = Path(args.work or REPO / "runs" / ("bench_serve_latency" + ("_tiny" if args.preset == "tiny" else "")))
+    export = Path(args.export) if args.export else build_export(work, args.preset)
+    window = DEFAULT_BATCH_WINDOW_MS if args.batch_window_ms is None else args.batch_window_ms
     deadline = time.monotonic() + args.time_limit
-    service = PolicyService(args.export, max_sessions=max(16, args.load_sessions + 4))
+    service = PolicyService(export, max_sessions=max(16, args.load_sessions + 4), batch_window_ms=window)
     size = service.served.get("image_size") or {"width": 96, "height": 96}
-    rng = np.random.default_rng(0)
-    frames = [rng.integers(0, 255, (size["height"], size["width"], 3), dtype=np.uint8) for _ in range(16)]
+    if args.data:
+        root = Path(args.data)
+    else:
+        root = build_data(work / "data", int(size["width"]), "tiny" if int(size["width"]) <= 64 else "default")
+    streams = episode_streams(root, bool(service.agent.detect_boxes), service.agent.dims.num_slots)
 
     # in process: the same JSON-decoded body (base64 PNG), no HTTP
-    sid = service.create({"instruction": "Walk to the red chair and stop."})["session_id"]
+    first = streams[0]
+    sid = service.create({"instruction": first["instruction"],
+                          "options": {"landmarks": first["landmarks"]} if first["landmarks"] else {}})["session_id"]
     inproc = []
     for k in range(args.steps):
-        body = {"rgb": encode_png(frames[k % len(frames)])}
+        rgb, boxes = first["frames"][k % len(first["frames"])]
+        body = {"rgb": encode_png(rgb), **({"boxes": boxes} if boxes is not None else {})}
         t = time.perf_counter()
         reply = service.step(sid, body)
         inproc.append(1e3 * (time.perf_counter() - t))
@@ -114,9 +221,12 @@ def main() -> int:
     url = f"http://127.0.0.1:{port}"
     try:
         # the client encodes PNG too: time only the request, as in process (encode_png is outside both)
-        one = run_sessions(url, 1, args.steps, frames, deadline)
-        four = run_sessions(url, 4, args.steps, frames, deadline)
-        load = run_sessions(url, args.load_sessions, args.load_steps, frames, deadline)
+        one = run_sessions(url, 1, args.steps, streams, deadline)
+        four = run_sessions(url, 4, args.steps, streams, deadline)
+        batcher, service.batcher = service.batcher, None  # the same 4 sessions one step at a time
+        four_alone = run_sessions(url, 4, args.steps, streams, deadline)
+        service.batcher = batcher
+        load = run_sessions(url, args.load_sessions, args.load_steps, streams, deadline)
     finally:
         server.should_exit = True
         thread.join(10)
@@ -125,31 +235,40 @@ def main() -> int:
     # the difference of two p50s taken at different moments drifts with the load on a shared CPU
     overhead = pct(one["http"], 50)
     overhead_diff = pct(one["rt"], 50) - pct(inproc, 50)
-    rows = [("in process (PolicyService.step)", 1, inproc, None, 0),
-            ("HTTP, 1 session", 1, one["rt"], one["server"], one["errors"]),
-            ("HTTP, 4 concurrent sessions", 4, four["rt"], four["server"], four["errors"]),
+    rows = [("in process (PolicyService.step)", 1, inproc, None, 0, [1]),
+            ("HTTP, 1 session", 1, one["rt"], one["server"], one["errors"], one["batch"]),
+            (f"HTTP, 4 concurrent sessions (batching window {window:g} ms)", 4, four["rt"], four["server"],
+             four["errors"], four["batch"]),
+            ("HTTP, 4 concurrent sessions, one step at a time", 4, four_alone["rt"], four_alone["server"],
+             four_alone["errors"], four_alone["batch"]),
             (f"load: {args.load_sessions} sessions x {args.load_steps} steps", args.load_sessions, load["rt"],
-             load["server"], load["errors"])]
+             load["server"], load["errors"], load["batch"])]
     print(f"finevln serve latency ({service.served['model']['backbone']}, {service.served['model']['parameters']:,} "
-          f"inference parameters, {size['width']}x{size['height']} PNG frames, torch threads {args.threads}, loopback)\n")
-    print("| run | sessions | steps | end-to-end p50 (ms) | p95 | p99 | server compute p50 (ms) | p95 | errors |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name, n, rt, srv, err in rows:
+          f"inference parameters, {size['width']}x{size['height']} PNG frames, boxes sent: "
+          f"{bool(service.agent.detect_boxes)}, torch threads {args.threads}, loopback)\n")
+    print("| run | sessions | steps | end-to-end p50 (ms) | p95 | p99 | server compute p50 (ms) | p95 | mean batch | errors |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, n, rt, srv, err, batch in rows:
         s = srv if srv is not None else rt
         print(f"| {name} | {n} | {len(rt)} | {pct(rt, 50):.2f} | {pct(rt, 95):.2f} | {pct(rt, 99):.2f} | "
-              f"{pct(s, 50):.2f} | {pct(s, 95):.2f} | {err} |")
+              f"{pct(s, 50):.2f} | {pct(s, 95):.2f} | {np.mean(batch):.2f} | {err} |")
+    ratio = pct(four["rt"], 50) / pct(one["rt"], 50)
     print(f"\nHTTP overhead over in process, p50 per request (round trip - server time): {overhead:.2f} ms "
-          f"(difference of the p50s: {overhead_diff:.2f} ms); load throughput "
-          f"{load['steps'] / max(load['wall_s'], 1e-9):.1f} steps/s\n")
+          f"(difference of the p50s: {overhead_diff:.2f} ms); 4 sessions / 1 session p50: {ratio:.2f}; load "
+          f"throughput {load['steps'] / max(load['wall_s'], 1e-9):.1f} steps/s\n")
     print(json.dumps({
         "http_overhead_ms_p50": round(overhead, 3), "http_overhead_ms_p50_diff": round(overhead_diff, 3), "inprocess_ms_p50": round(pct(inproc, 50), 3),
         "e2e_ms_p50_1": round(pct(one["rt"], 50), 3), "e2e_ms_p95_1": round(pct(one["rt"], 95), 3),
         "server_ms_p50_1": round(pct(one["server"], 50), 3), "server_ms_p95_1": round(pct(one["server"], 95), 3),
         "e2e_ms_p50_4": round(pct(four["rt"], 50), 3), "e2e_ms_p95_4": round(pct(four["rt"], 95), 3),
         "server_ms_p50_4": round(pct(four["server"], 50), 3), "server_ms_p95_4": round(pct(four["server"], 95), 3),
+        "e2e_ms_p50_4_unbatched": round(pct(four_alone["rt"], 50), 3), "p50_4_over_1": round(ratio, 3),
+        "batch_window_ms": window, "mean_batch_4": round(float(np.mean(four["batch"])), 3) if four["batch"] else None,
+        "boxes_sent": bool(service.agent.detect_boxes),
         "load_sessions": args.load_sessions, "load_steps": load["steps"], "load_errors": load["errors"],
+        "errors": one["errors"] + four["errors"] + four_alone["errors"],
         "load_ms_p99": round(pct(load["rt"], 99), 3), "load_steps_per_s": round(load["steps"] / max(load["wall_s"], 1e-9), 1),
-        "parameters": service.served["model"]["parameters"]}))
+        "parameters": service.served["model"]["parameters"], "export": str(export)}))
     return 0
 
 

@@ -14,7 +14,11 @@
    the learned negative to the simulator's at the same anchor.
 4. A picture of a few rollouts, simulator above learned (``--png``).
 
-    python benchmarks/world_model.py --data DIR [--budget D70] [--episodes 20] [--png docs/img/world_model_rollouts.png]
+    python benchmarks/world_model.py [--data DIR] [--budget D70] [--episodes 20] [--png docs/img/world_model_rollouts.png]
+
+Without ``--data``: data/embedded where the demo (``finevln demo``) has built it, else the tiny
+preset's data root (data/tiny, built here in about a minute if missing) with a smoke-size run
+(one short epoch, a few episodes; the numbers mean nothing there).
 
 Prints a Markdown table, then one JSON line (``psnr_gain_over_copy_db`` and
 ``feature_cosine_gain_over_copy``: goals > 0).
@@ -74,20 +78,48 @@ def picture(rows: list[tuple[str, np.ndarray, np.ndarray]], path: Path) -> None:
     canvas.save(path)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", required=True, help="finevln generate directory (with DATA/vision_tower)")
-    ap.add_argument("--budget", default="D70")
+# the smoke-size run on the tiny preset (--data absent and no data/embedded)
+TINY_DEFAULTS = dict(budget="D30", epochs=1, samples_per_epoch=64, episodes=2, cf_episodes=1,
+                     png=str(ROOT / "data" / "tiny" / "world_model_rollouts.png"))
+EMBEDDED_DEFAULTS = dict(budget="D70", epochs=3, samples_per_epoch=2048, episodes=20, cf_episodes=8,
+                         png=str(ROOT / "docs/img/world_model_rollouts.png"))
+
+
+def default_data(args: argparse.Namespace) -> Path:
+    """``--data``, else data/embedded when built, else the tiny preset's root (built if missing);
+    the options left unset take that data's defaults."""
+    embedded = ROOT / "data" / "embedded"
+    if args.data:
+        data, defaults = Path(args.data), EMBEDDED_DEFAULTS
+    elif (embedded / "dataset.json").exists() and (embedded / "vision_tower").exists():
+        data, defaults = embedded, EMBEDDED_DEFAULTS
+    else:
+        from finevln.pipeline import ensure_pipeline
+
+        data, defaults = ROOT / "data" / "tiny", TINY_DEFAULTS
+        ensure_pipeline(data, preset="tiny", log=lambda m: print(m, file=sys.stderr))
+    for k, v in defaults.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    return data
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", help="finevln generate directory with DATA/vision_tower (default: data/embedded if "
+                    "built, else the tiny preset's data/tiny)")
+    ap.add_argument("--budget", help="default D70 (tiny: D30)")
     ap.add_argument("--out", help="world-model folder (default DATA/world_model_<BUDGET>)")
-    ap.add_argument("--epochs", type=int, default=3)
-    ap.add_argument("--samples-per-epoch", type=int, default=2048)
+    ap.add_argument("--epochs", type=int, help="default 3 (tiny: 1)")
+    ap.add_argument("--samples-per-epoch", type=int, help="default 2048 (tiny: 64)")
     ap.add_argument("--vision-tower", help="default DATA/vision_tower")
-    ap.add_argument("--episodes", type=int, default=20, help="val_unseen episodes")
-    ap.add_argument("--cf-episodes", type=int, default=8, help="val_unseen episodes prepared for the negatives")
+    ap.add_argument("--episodes", type=int, help="val_unseen episodes (default 20; tiny: 2)")
+    ap.add_argument("--cf-episodes", type=int, help="val_unseen episodes prepared for the negatives (default 8; tiny: 1)")
     ap.add_argument("--stride", type=int, default=4, help="anchor every STRIDE steps")
-    ap.add_argument("--png", default=str(ROOT / "docs/img/world_model_rollouts.png"))
+    ap.add_argument("--png", help="the rollouts picture (default docs/img/world_model_rollouts.png; tiny: "
+                    "data/tiny/world_model_rollouts.png)")
     ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
     from finevln.datasets.reader import open_dataset
@@ -97,7 +129,7 @@ def main() -> None:
     from finevln.worldmodels.learned.train import WorldModelTrainConfig, data_image_hw, train_world_model
     from finevln.worldmodels.learned.model import WorldModelNetConfig
 
-    data = Path(args.data)
+    data = default_data(args)
     hw = data_image_hw(data)
     out = Path(args.out) if args.out else data / f"world_model_{args.budget}"
     cfg = WorldModelTrainConfig(budget=args.budget, epochs=args.epochs, samples_per_epoch=args.samples_per_epoch,

@@ -1,10 +1,11 @@
 """Concurrent sessions' steps in one forward: a short batching window.
 
 The first step to arrive while no batch is being gathered leads: it waits up to ``window_s``
-(less when every live session already has a step waiting: nobody else can join), takes every
-step waiting, and runs them as one batch under the model lock; the others wait for their row.
-While one batch computes, the next gathers, so the window costs at most one window of latency
-and a single session never waits (it is every live session at once).
+(less when every live session already has a step waiting: nobody else can join), then for the
+model lock, takes every step waiting by then and runs them as one batch; the others wait for
+their row. While one batch computes, the next gathers (so under load batches fill without any
+window), a step waits at most one window beyond the lock, and a single session never waits
+(it is every live session at once).
 
 Per-session state stays apart: each step's frame goes through its own session's agent
 (``PolicyAgent.observe_batch``: its frame history, instruction, landmark slots, boxes), the
@@ -141,10 +142,12 @@ class StepBatcher:
                 if left <= 0 or len(self._pending) >= self.live_sessions():
                     break
                 self._cond.wait(left)
-            steps, self._pending = self._pending, []
-            self._gathering = False  # the next step to arrive gathers the next batch
+        steps: list[PendingStep] = []
         try:
-            with self.model_lock:
+            with self.model_lock:  # steps arriving while the previous batch computes join this one
+                with self._cond:
+                    steps, self._pending = self._pending, []
+                    self._gathering = False  # the next step to arrive gathers the next batch
                 self.run(steps)
                 self.batches_run += 1
                 self.largest_batch = max(self.largest_batch, len(steps))
