@@ -66,13 +66,13 @@ def episodes_per_minute(episodes: int, width: int, height: int, workers: int) ->
     return 60.0 * s["episodes"] / wall, s["frames"] / wall
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--width", type=int, default=96)
     parser.add_argument("--height", type=int, default=96)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     one, cpu_rate = steps_per_second(1, args.steps, args.width, args.height)
     two, _ = steps_per_second(2, args.steps, args.width, args.height)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")

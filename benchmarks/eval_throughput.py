@@ -17,13 +17,13 @@ import time
 from pathlib import Path
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", help="data root (default: a tiny benchmark generated in a temporary folder)")
     ap.add_argument("--checkpoint", help="trained run to evaluate (default: the recorded expert)")
     ap.add_argument("--split", default="val_unseen")
     ap.add_argument("--episodes", type=int, default=8)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
     from finevln.eval.evaluator import AgentSpec, evaluate
 

@@ -92,10 +92,28 @@ def _sync(device) -> None:
         torch.cuda.synchronize()
 
 
+def clock_for(device) -> tuple[str, callable]:
+    """(name, clock in seconds): on a CPU the process's CPU time, which other jobs on a busy
+    machine do not inflate by descheduling this one (torch runs its kernels in this process's
+    threads); on a GPU wall time (its kernels run outside the process's CPU time)."""
+    if torch.device(device).type == "cuda":
+        return "wall", time.perf_counter
+    return "process CPU time", time.process_time
+
+
+def pair_spread(ratios: list[float]) -> dict:
+    """The median of per-pair ratios and its spread (quartiles, min, max)."""
+    r = sorted(ratios)
+    q = statistics.quantiles(r, n=4, method="inclusive") if len(r) > 1 else [r[0]] * 3
+    return {"median": statistics.median(r), "p25": q[0], "p75": q[2], "min": r[0], "max": r[-1], "pairs": len(r)}
+
+
 @torch.no_grad()
-def time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype) -> dict:
-    """Median wall time of one LM forward without FINE and of make_tokens + mask + LM forward
-    with FINE, interleaved (alternating order) so drift hits both equally."""
+def time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype, *, make_tokens_in_fine=True) -> dict:
+    """Median time of one LM forward without FINE and of make_tokens + mask + LM forward with
+    FINE (``make_tokens_in_fine=False``: the FINE tokens made once before, so the FINE call is
+    the mask + the forward over Lc + n tokens), interleaved in pairs (alternating order) so
+    drift hits both equally, with the per-pair ratios; on ``clock_for(device)``."""
     hidden = inputs["visual_tokens"].shape[-1]
     batch = inputs["visual_tokens"].shape[0]
     context = torch.randn(batch, context_len, hidden, generator=torch.Generator().manual_seed(2)).to(device, dtype)
@@ -105,18 +123,22 @@ def time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype
         mask = isolation_mask(pad, 0, 0, causal=True, dtype=dtype)  # the same 4-D mask path
         return lm(inputs_embeds=context, attention_mask=mask, use_cache=False).last_hidden_state
 
+    made = None if make_tokens_in_fine else fine.make_tokens(**inputs)
+
     def with_fine():
-        tokens = fine.make_tokens(**inputs)
+        tokens = fine.make_tokens(**inputs) if made is None else made
         mask = fine.extend_attention_mask(pad, causal=True, dtype=dtype)
         return lm(inputs_embeds=torch.cat([context, tokens], 1), attention_mask=mask,
                   use_cache=False).last_hidden_state
 
+    clock_name, clock = clock_for(device)
+
     def once(fn) -> float:
         _sync(device)
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
         _sync(device)
-        return (time.perf_counter() - t0) * 1e3
+        return (clock() - t0) * 1e3
 
     def tokens_only():  # the FINE initialisers alone (OAE + QPool + mask)
         fine.make_tokens(**inputs)
@@ -134,6 +156,7 @@ def time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype
     return {"base_ms": b, "fine_ms": f, "overhead_ms": f - b, "ratio": f / b,
             "make_tokens_ms": statistics.median(tok_t),
             "ratio_p10": ratios[len(ratios) // 10], "ratio_p90": ratios[(9 * len(ratios)) // 10],
+            "pair_ratios": ratios, "base_times_ms": base, "fine_times_ms": fine_t, "clock": clock_name,
             "context_tokens": context_len, "fine_tokens": fine.num_tokens, "reps": reps}
 
 
@@ -269,26 +292,31 @@ QWEN_CONTEXT = 9 * 198 + 110 + 4
 
 @torch.no_grad()
 def make_tokens_ms(fine, inputs, reps: int, warmup: int = 1) -> float:
-    """Median wall time of FINE's token initialisers alone (make_tokens + mask)."""
+    """Median time of FINE's token initialisers alone (make_tokens + mask), on the CPU clock."""
     pad = torch.ones(1, 8, dtype=torch.bool)
+    _, clock = clock_for("cpu")
     times = []
     for r in range(warmup + reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fine.make_tokens(**inputs)
         fine.extend_attention_mask(pad, causal=True, dtype=torch.float32)
         if r >= warmup:
-            times.append((time.perf_counter() - t0) * 1e3)
+            times.append((clock() - t0) * 1e3)
     return statistics.median(times)
 
 
 @torch.no_grad()
-def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, layers: int = 28) -> dict:
+def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, layers: int = 28,
+                      token_reps: int = 5) -> dict:
     """ONE Qwen2.5-VL-7B decoder layer (hidden 3584, 28 heads, 4 KV heads, MLP 18944; random
     float32 weights, CPU) over the context with and without FINE's S + 1 tokens, plus FINE's token
     initialisers (make_tokens + mask) at H = 3584 with V_t = 196 merged tokens and f_enc = the
     28 x 28 grid of 1280-wide vision features, FINE as the 7B experiment configs set it (OAE /
-    QPool at width 512); the initialisers at full width are timed too. The 28-layer estimate:
-    ratio = (L * t_layer(Lc + S + 1) + t_tokens) / (L * t_layer(Lc))."""
+    QPool at width 512); the initialisers at full width are timed too. The 28-layer estimate per
+    pair i of interleaved layer calls (plain, then with the tokens; the order alternates):
+    ratio_i = (L * t_layer_i(Lc + S + 1) + t_tokens) / (L * t_layer_i(Lc)); ``latency_ratio`` is
+    their median (``latency_ratio_spread``: quartiles, min, max). On the process's CPU clock, so
+    a busy machine's other jobs do not enter; t_tokens is the median of ``token_reps`` calls."""
     import transformers
 
     torch.manual_seed(0)
@@ -299,20 +327,25 @@ def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, l
     configured = qwen_fine_config()
     fine, module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32, cfg=configured)
     inputs = fine_inputs(module.cfg, 1, 196, grid, h, fdim, h, "cpu", torch.float32)
-    t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", torch.float32)
-    layer_plain = t["base_ms"]
-    layer_fine = t["fine_ms"] - t["make_tokens_ms"]  # the layer over Lc + n tokens
-    est = (layers * layer_fine + t["make_tokens_ms"]) / (layers * layer_plain)
+    lm(inputs_embeds=torch.randn(1, 64, h), use_cache=False)  # first-call allocations, at a cheap length
+    t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", torch.float32, make_tokens_in_fine=False)
+    tokens = make_tokens_ms(fine, inputs, token_reps)
     full, full_module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32,
                                        cfg=sized_variant(configured, configured.mlp_ratio, 0))
-    full_tokens = make_tokens_ms(full, inputs, reps, warmup)
+    full_tokens = make_tokens_ms(full, inputs, token_reps)
+
+    def per_pair(tok_ms: float) -> dict:
+        return pair_spread([(layers * f + tok_ms) / (layers * b) for b, f in zip(t["base_times_ms"], t["fine_times_ms"])])
+
+    spread, spread_full = per_pair(tokens), per_pair(full_tokens)
     return {"context_tokens": context_len, "fine_tokens": t["fine_tokens"], "layers": layers, "reps": reps,
             "oae_width": configured.oae_width or h, "qpool_width": configured.qpool_width or h,
-            "layer_ms": layer_plain, "layer_with_fine_ms": layer_fine, "make_tokens_ms": t["make_tokens_ms"],
-            "latency_ratio": est,
+            "layer_ms": t["base_ms"], "layer_with_fine_ms": t["fine_ms"], "make_tokens_ms": tokens,
+            "latency_ratio": spread["median"], "latency_ratio_spread": spread,
             "make_tokens_full_width_ms": full_tokens,
-            "latency_ratio_full_width": (layers * layer_fine + full_tokens) / (layers * layer_plain),
-            "formula": "(L * t_layer(Lc + S + 1) + t_make_tokens) / (L * t_layer(Lc)), L = 28",
+            "latency_ratio_full_width": spread_full["median"], "latency_ratio_full_width_spread": spread_full,
+            "clock": t["clock"],
+            "formula": "median over interleaved pairs of (L * t_layer(Lc + S + 1) + t_make_tokens) / (L * t_layer(Lc)), L = 28",
             "fine_inference_params": module.count_parameters()["inference_total"],
             "fine_inference_params_full_width": full_module.count_parameters()["inference_total"]}
 
@@ -340,7 +373,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--qwen-latency", action="store_true")
     ap.add_argument("--qwen-context", type=int, default=1024)
-    ap.add_argument("--layer-reps", type=int, default=3, help="reps of the 7B-width single-layer timing (CPU)")
+    ap.add_argument("--layer-reps", type=int, default=2,
+                    help="interleaved pairs of the 7B-width single-layer timing (CPU; ~20 s of CPU per layer call at "
+                         "the default context: more pairs narrow the spread)")
     ap.add_argument("--layer-context", type=int, default=QWEN_CONTEXT, help="context tokens of that layer timing")
     ap.add_argument("--only", choices=["sized"], help="run one section alone: 'sized' = (b)'s parameter counts")
     args = ap.parse_args(argv)
@@ -365,7 +400,7 @@ def main(argv=None) -> int:
              "share": small_counts["inference_total"] / count(lm), "device": args.device, "threads": args.threads}
     real = [embedded_policy_overhead(max(10, args.reps // 4), args.warmup, name) for name in ("discrete", "continuous")]
     big = qwen_sized_counts()
-    layer = qwen_layer_scaled(args.layer_reps, min(args.warmup, 1), args.layer_context)
+    layer = qwen_layer_scaled(args.layer_reps, 0, args.layer_context)
     if args.qwen_latency:
         big["latency"] = qwen_latency(args.reps, args.warmup, args.qwen_context)
 
@@ -401,8 +436,10 @@ def main(argv=None) -> int:
     print(f"| (c) one Qwen2.5-VL-7B decoder layer on CPU, {layer['context_tokens']} context tokens: plain / "
           f"+ {layer['fine_tokens']} FINE tokens / make_tokens | {layer['layer_ms']:.0f} / {layer['layer_with_fine_ms']:.0f} / "
           f"{layer['make_tokens_ms']:.1f} ms | - |")
-    print(f"| (c) 28-layer estimate {layer['formula']}, OAE / QPool width {layer['oae_width']} | "
-          f"x{layer['latency_ratio']:.4f} | x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
+    sp = layer["latency_ratio_spread"]
+    print(f"| (c) 28-layer estimate {layer['formula']}, OAE / QPool width {layer['oae_width']} "
+          f"({layer['clock']}) | x{layer['latency_ratio']:.4f} (min-max x{sp['min']:.4f}-x{sp['max']:.4f}, "
+          f"{sp['pairs']} pairs) | x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
     print(f"| (c) the same at full width (make_tokens {layer['make_tokens_full_width_ms']:.1f} ms) | "
           f"x{layer['latency_ratio_full_width']:.4f} | - |")
     print()
