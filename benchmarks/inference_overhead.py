@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import sys
 import time
@@ -92,13 +93,32 @@ def _sync(device) -> None:
         torch.cuda.synchronize()
 
 
-def clock_for(device) -> tuple[str, callable]:
+def user_cpu_time() -> float:
+    """The process's user CPU time: without the kernel's page-fault time for freshly mapped
+    tensors, which a loaded machine varies by several per cent from call to call (tick
+    resolution: for calls of seconds)."""
+    return os.times().user
+
+
+def clock_for(device, coarse_ok: bool = False) -> tuple[str, callable]:
     """(name, clock in seconds): on a CPU the process's CPU time, which other jobs on a busy
     machine do not inflate by descheduling this one (torch runs its kernels in this process's
-    threads); on a GPU wall time (its kernels run outside the process's CPU time)."""
+    threads; ``coarse_ok``: user CPU time only, for calls of seconds); on a GPU wall time (its
+    kernels run outside the process's CPU time)."""
     if torch.device(device).type == "cuda":
         return "wall", time.perf_counter
+    if coarse_ok:
+        return "process user CPU time", user_cpu_time
     return "process CPU time", time.process_time
+
+
+def layer_flops(context: int, extra: int, hidden: int, kv_dim: int, ffn: int) -> float:
+    """Multiply-adds x 2 of one decoder layer over ``context + extra`` tokens as the kernels run
+    them: the projections and the SwiGLU MLP per token, and SDPA with an explicit mask, which
+    computes the dense (L x L) scores and the weighted sum over every key."""
+    n = context + extra
+    per_token = 2 * (2 * hidden * hidden + 2 * hidden * kv_dim + 3 * hidden * ffn)
+    return n * per_token + 4 * hidden * n * n
 
 
 def pair_spread(ratios: list[float]) -> dict:
@@ -109,7 +129,8 @@ def pair_spread(ratios: list[float]) -> dict:
 
 
 @torch.no_grad()
-def time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype, *, make_tokens_in_fine=True) -> dict:
+def time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype, *, make_tokens_in_fine=True,
+                      coarse_clock: bool = False) -> dict:
     """Median time of one LM forward without FINE and of make_tokens + mask + LM forward with
     FINE (``make_tokens_in_fine=False``: the FINE tokens made once before, so the FINE call is
     the mask + the forward over Lc + n tokens), interleaved in pairs (alternating order) so
@@ -131,7 +152,7 @@ def time_side_by_side(lm, fine, inputs, context_len, reps, warmup, device, dtype
         return lm(inputs_embeds=torch.cat([context, tokens], 1), attention_mask=mask,
                   use_cache=False).last_hidden_state
 
-    clock_name, clock = clock_for(device)
+    clock_name, clock = clock_for(device, coarse_clock)
 
     def once(fn) -> float:
         _sync(device)
@@ -328,7 +349,8 @@ def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, l
     fine, module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32, cfg=configured)
     inputs = fine_inputs(module.cfg, 1, 196, grid, h, fdim, h, "cpu", torch.float32)
     lm(inputs_embeds=torch.randn(1, 64, h), use_cache=False)  # first-call allocations, at a cheap length
-    t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", torch.float32, make_tokens_in_fine=False)
+    t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", torch.float32, make_tokens_in_fine=False,
+                          coarse_clock=True)
     tokens = make_tokens_ms(fine, inputs, token_reps)
     full, full_module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32,
                                        cfg=sized_variant(configured, configured.mlp_ratio, 0))
@@ -338,13 +360,19 @@ def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, l
         return pair_spread([(layers * f + tok_ms) / (layers * b) for b, f in zip(t["base_times_ms"], t["fine_times_ms"])])
 
     spread, spread_full = per_pair(tokens), per_pair(full_tokens)
+    kv_dim = h // QWEN_TEXT["num_attention_heads"] * QWEN_TEXT["num_key_value_heads"]
+    flops = [layer_flops(context_len, extra, h, kv_dim, QWEN_TEXT["intermediate_size"]) for extra in (0, t["fine_tokens"])]
+    # the FLOP-equivalent: the layer with the tokens costs the plain layer's time scaled by its
+    # FLOPs, so only t_tokens / (L t_layer) is timed (a ~1e-4 term): stable on a busy CPU
+    flop_ratio = flops[1] / flops[0] + tokens / (layers * t["base_ms"])
     return {"context_tokens": context_len, "fine_tokens": t["fine_tokens"], "layers": layers, "reps": reps,
             "oae_width": configured.oae_width or h, "qpool_width": configured.qpool_width or h,
             "layer_ms": t["base_ms"], "layer_with_fine_ms": t["fine_ms"], "make_tokens_ms": tokens,
             "latency_ratio": spread["median"], "latency_ratio_spread": spread,
             "make_tokens_full_width_ms": full_tokens,
             "latency_ratio_full_width": spread_full["median"], "latency_ratio_full_width_spread": spread_full,
-            "clock": t["clock"],
+            "clock": t["clock"], "latency_ratio_flop_equivalent": flop_ratio,
+            "flop_equivalent_formula": "F(Lc + S + 1) / F(Lc) + t_make_tokens / (L * t_layer(Lc)), F = layer_flops",
             "formula": "median over interleaved pairs of (L * t_layer(Lc + S + 1) + t_make_tokens) / (L * t_layer(Lc)), L = 28",
             "fine_inference_params": module.count_parameters()["inference_total"],
             "fine_inference_params_full_width": full_module.count_parameters()["inference_total"]}
@@ -440,6 +468,7 @@ def main(argv=None) -> int:
     print(f"| (c) 28-layer estimate {layer['formula']}, OAE / QPool width {layer['oae_width']} "
           f"({layer['clock']}) | x{layer['latency_ratio']:.4f} (min-max x{sp['min']:.4f}-x{sp['max']:.4f}, "
           f"{sp['pairs']} pairs) | x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
+    print(f"| (c) FLOP-equivalent: {layer['flop_equivalent_formula']} | x{layer['latency_ratio_flop_equivalent']:.4f} | - |")
     print(f"| (c) the same at full width (make_tokens {layer['make_tokens_full_width_ms']:.1f} ms) | "
           f"x{layer['latency_ratio_full_width']:.4f} | - |")
     print()

@@ -22,6 +22,12 @@ def test_benchmark_smoke(capsys):
     layer = result["qwen2_5_vl_7b_layer_scaled"]
     assert layer["context_tokens"] == 32 and layer["fine_tokens"] == 11 and layer["latency_ratio"] > 0
     assert layer["oae_width"] == 512 and layer["latency_ratio_full_width"] > 0  # the 7B configs' FINE
+    # the median of per-pair ratios of interleaved layer calls, with its spread
+    spread = layer["latency_ratio_spread"]
+    assert spread["pairs"] == 1 and spread["min"] <= layer["latency_ratio"] <= spread["max"]
+    assert layer["clock"] == "process user CPU time"
+    # the FLOP-equivalent: 11 tokens over 32 of context through the dense masked layer
+    assert layer["latency_ratio_flop_equivalent"] > 43 / 32
     assert layer["fine_inference_params"] < layer["fine_inference_params_full_width"]
     assert "share" in result["qwen2_5_vl_7b_sized"]["rows"][0]
 
