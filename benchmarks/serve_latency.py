@@ -155,6 +155,48 @@ def run_sessions(url, n_sessions, steps, streams, deadline):
             "wall_s": wall}
 
 
+def report(args, service, export, window, size, inproc, one, four, four_alone, load) -> None:
+    """The Markdown table and the JSON line."""
+    # per request, round trip minus the server's own time for it (JSON + HTTP + client + loopback);
+    # the difference of two p50s taken at different moments drifts with the load on a shared CPU
+    overhead = pct(one["http"], 50)
+    overhead_diff = pct(one["rt"], 50) - pct(inproc, 50)
+    rows = [("in process (PolicyService.step)", 1, inproc, None, 0, [1]),
+            ("HTTP, 1 session", 1, one["rt"], one["server"], one["errors"], one["batch"]),
+            (f"HTTP, 4 concurrent sessions (batching window {window:g} ms)", 4, four["rt"], four["server"],
+             four["errors"], four["batch"]),
+            ("HTTP, 4 concurrent sessions, one step at a time", 4, four_alone["rt"], four_alone["server"],
+             four_alone["errors"], four_alone["batch"]),
+            (f"load: {args.load_sessions} sessions x {args.load_steps} steps", args.load_sessions, load["rt"],
+             load["server"], load["errors"], load["batch"])]
+    print(f"finevln serve latency ({service.served['model']['backbone']}, {service.served['model']['parameters']:,} "
+          f"inference parameters, {size['width']}x{size['height']} PNG frames, boxes sent: "
+          f"{bool(service.agent.detect_boxes)}, torch threads {args.threads}, loopback)\n")
+    print("| run | sessions | steps | end-to-end p50 (ms) | p95 | p99 | server compute p50 (ms) | p95 | mean batch | errors |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, n, rt, srv, err, batch in rows:
+        s = srv if srv is not None else rt
+        print(f"| {name} | {n} | {len(rt)} | {pct(rt, 50):.2f} | {pct(rt, 95):.2f} | {pct(rt, 99):.2f} | "
+              f"{pct(s, 50):.2f} | {pct(s, 95):.2f} | {np.mean(batch):.2f} | {err} |")
+    ratio = pct(four["rt"], 50) / pct(one["rt"], 50)
+    print(f"\nHTTP overhead over in process, p50 per request (round trip - server time): {overhead:.2f} ms "
+          f"(difference of the p50s: {overhead_diff:.2f} ms); 4 sessions / 1 session p50: {ratio:.2f}; load "
+          f"throughput {load['steps'] / max(load['wall_s'], 1e-9):.1f} steps/s\n")
+    print(json.dumps({
+        "http_overhead_ms_p50": round(overhead, 3), "http_overhead_ms_p50_diff": round(overhead_diff, 3), "inprocess_ms_p50": round(pct(inproc, 50), 3),
+        "e2e_ms_p50_1": round(pct(one["rt"], 50), 3), "e2e_ms_p95_1": round(pct(one["rt"], 95), 3),
+        "server_ms_p50_1": round(pct(one["server"], 50), 3), "server_ms_p95_1": round(pct(one["server"], 95), 3),
+        "e2e_ms_p50_4": round(pct(four["rt"], 50), 3), "e2e_ms_p95_4": round(pct(four["rt"], 95), 3),
+        "server_ms_p50_4": round(pct(four["server"], 50), 3), "server_ms_p95_4": round(pct(four["server"], 95), 3),
+        "e2e_ms_p50_4_unbatched": round(pct(four_alone["rt"], 50), 3), "p50_4_over_1": round(ratio, 3),
+        "batch_window_ms": window, "mean_batch_4": round(float(np.mean(four["batch"])), 3) if four["batch"] else None,
+        "boxes_sent": bool(service.agent.detect_boxes),
+        "load_sessions": args.load_sessions, "load_steps": load["steps"], "load_errors": load["errors"],
+        "errors": one["errors"] + four["errors"] + four_alone["errors"],
+        "load_ms_p99": round(pct(load["rt"], 99), 3), "load_steps_per_s": round(load["steps"] / max(load["wall_s"], 1e-9), 1),
+        "parameters": service.served["model"]["parameters"], "export": str(export)}))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--export", help="an exported policy (default: build one in --work)")
@@ -231,44 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         server.should_exit = True
         thread.join(10)
 
-    # per request, round trip minus the server's own time for it (JSON + HTTP + client + loopback);
-    # the difference of two p50s taken at different moments drifts with the load on a shared CPU
-    overhead = pct(one["http"], 50)
-    overhead_diff = pct(one["rt"], 50) - pct(inproc, 50)
-    rows = [("in process (PolicyService.step)", 1, inproc, None, 0, [1]),
-            ("HTTP, 1 session", 1, one["rt"], one["server"], one["errors"], one["batch"]),
-            (f"HTTP, 4 concurrent sessions (batching window {window:g} ms)", 4, four["rt"], four["server"],
-             four["errors"], four["batch"]),
-            ("HTTP, 4 concurrent sessions, one step at a time", 4, four_alone["rt"], four_alone["server"],
-             four_alone["errors"], four_alone["batch"]),
-            (f"load: {args.load_sessions} sessions x {args.load_steps} steps", args.load_sessions, load["rt"],
-             load["server"], load["errors"], load["batch"])]
-    print(f"finevln serve latency ({service.served['model']['backbone']}, {service.served['model']['parameters']:,} "
-          f"inference parameters, {size['width']}x{size['height']} PNG frames, boxes sent: "
-          f"{bool(service.agent.detect_boxes)}, torch threads {args.threads}, loopback)\n")
-    print("| run | sessions | steps | end-to-end p50 (ms) | p95 | p99 | server compute p50 (ms) | p95 | mean batch | errors |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for name, n, rt, srv, err, batch in rows:
-        s = srv if srv is not None else rt
-        print(f"| {name} | {n} | {len(rt)} | {pct(rt, 50):.2f} | {pct(rt, 95):.2f} | {pct(rt, 99):.2f} | "
-              f"{pct(s, 50):.2f} | {pct(s, 95):.2f} | {np.mean(batch):.2f} | {err} |")
-    ratio = pct(four["rt"], 50) / pct(one["rt"], 50)
-    print(f"\nHTTP overhead over in process, p50 per request (round trip - server time): {overhead:.2f} ms "
-          f"(difference of the p50s: {overhead_diff:.2f} ms); 4 sessions / 1 session p50: {ratio:.2f}; load "
-          f"throughput {load['steps'] / max(load['wall_s'], 1e-9):.1f} steps/s\n")
-    print(json.dumps({
-        "http_overhead_ms_p50": round(overhead, 3), "http_overhead_ms_p50_diff": round(overhead_diff, 3), "inprocess_ms_p50": round(pct(inproc, 50), 3),
-        "e2e_ms_p50_1": round(pct(one["rt"], 50), 3), "e2e_ms_p95_1": round(pct(one["rt"], 95), 3),
-        "server_ms_p50_1": round(pct(one["server"], 50), 3), "server_ms_p95_1": round(pct(one["server"], 95), 3),
-        "e2e_ms_p50_4": round(pct(four["rt"], 50), 3), "e2e_ms_p95_4": round(pct(four["rt"], 95), 3),
-        "server_ms_p50_4": round(pct(four["server"], 50), 3), "server_ms_p95_4": round(pct(four["server"], 95), 3),
-        "e2e_ms_p50_4_unbatched": round(pct(four_alone["rt"], 50), 3), "p50_4_over_1": round(ratio, 3),
-        "batch_window_ms": window, "mean_batch_4": round(float(np.mean(four["batch"])), 3) if four["batch"] else None,
-        "boxes_sent": bool(service.agent.detect_boxes),
-        "load_sessions": args.load_sessions, "load_steps": load["steps"], "load_errors": load["errors"],
-        "errors": one["errors"] + four["errors"] + four_alone["errors"],
-        "load_ms_p99": round(pct(load["rt"], 99), 3), "load_steps_per_s": round(load["steps"] / max(load["wall_s"], 1e-9), 1),
-        "parameters": service.served["model"]["parameters"], "export": str(export)}))
+    report(args, service, export, window, size, inproc, one, four, four_alone, load)
     return 0
 
 
