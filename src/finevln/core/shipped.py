@@ -19,11 +19,10 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-from finevln.core.io import atomic_write_json, file_manifest, manifest_mismatches, read_json
+from finevln.core.io import atomic_path, atomic_write_json, file_manifest, manifest_mismatches, read_json
 
 SHIPPED_ROOT = Path(__file__).resolve().parents[1] / "resources" / "weights"
 SHIPPED_META = "shipped.json"
@@ -62,16 +61,8 @@ def install_shipped(kind: str, key: str, dest: str | Path, log: Callable[[str], 
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
     for rel in meta.get("order") or sorted(meta["files"]):
-        target = dest / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=target.parent)
-        os.close(fd)
-        try:
+        with atomic_path(dest / rel) as tmp:
             shutil.copyfile(src / rel, tmp)
-            os.replace(tmp, target)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
     log(f"{kind}: shipped with finevln (key {key}), copied to {dest}; FINEVLN_NO_SHIPPED=1 rebuilds it")
     return True
 

@@ -20,10 +20,11 @@ step; ``finevln.core.state``, nothing unpickled).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import torch
 
@@ -303,14 +304,9 @@ def ensure_pretrained_for(configs: list[Any], *, log: Callable[[str], None] = pr
             todo.setdefault(key, cfg)
     if not todo:
         return []
-    before = torch.get_num_threads()
-    if threads > 0:
-        torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         return [ensure_pretrained_vlm(c.data.root, c.data.tower_dir(), c.backbone, c.grounding, log=log, progress=progress)
                 for c in todo.values()]
-    finally:
-        torch.set_num_threads(before)
 
 
 def ensure_cotrain_banks(configs: list[Any], *, log: Callable[[str], None] = print, progress: bool = True,
@@ -324,16 +320,24 @@ def ensure_cotrain_banks(configs: list[Any], *, log: Callable[[str], None] = pri
             key = config_hash({"root": str(cfg.data.root), "tower": str(cfg.data.tower_dir()),
                                "tokens": cfg.backbone.vlm.max_instruction_tokens, "bank": _bank_fields(cfg.grounding, "train")})
             todo.setdefault(key, cfg)
-    before = torch.get_num_threads()
-    if threads > 0:
-        torch.set_num_threads(threads)
-    try:
-        counts = []
+    counts = []
+    with torch_threads(threads):
         for cfg in todo.values():
             tower, tower_hash = load_tower_with_hash(Path(cfg.data.tower_dir()))
             bank = ensure_bank(Path(cfg.data.root), "train", cfg.grounding, tower, tower_hash,
                                cfg.backbone.vlm.max_instruction_tokens, log=log, progress=progress)
             counts.append(len(bank))
-        return counts
+    return counts
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """This process's torch threads set to ``threads`` (> 0; 0 leaves them) for the block, then
+    restored: the cores parallel jobs will use, lent to work done once before they start."""
+    before = torch.get_num_threads()
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        yield
     finally:
         torch.set_num_threads(before)

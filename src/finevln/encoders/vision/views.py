@@ -68,11 +68,16 @@ def num_semantic_classes() -> int:
     return len(_views_api()[1])
 
 
+def with_semantic_classes(tower_cfg: VisionTowerConfig) -> VisionTowerConfig:
+    """``tower_cfg`` with the embedded benchmark's number of semantic classes (what it is
+    pretrained to predict, and so part of its key)."""
+    n = num_semantic_classes()
+    return tower_cfg if tower_cfg.num_classes == n else replace(tower_cfg, num_classes=n)
+
+
 def tower_key(data_root: str | Path, scenes: list[str], tower_cfg: VisionTowerConfig, cfg: PretrainConfig) -> str:
     """The cache key (data hash) of the tower pretrained on ``scenes`` of ``data_root``."""
-    if tower_cfg.num_classes != num_semantic_classes():
-        tower_cfg = replace(tower_cfg, num_classes=num_semantic_classes())
-    return data_hash(scene_keys(data_root, scenes), tower_cfg, cfg)
+    return data_hash(scene_keys(data_root, scenes), with_semantic_classes(tower_cfg), cfg)
 
 
 def ensure_vision_tower(
@@ -93,10 +98,7 @@ def ensure_vision_tower(
 
     out_dir = Path(out_dir) if out_dir else Path(data_root) / "vision_tower"
     cfg = cfg or PretrainConfig()
-    tower_cfg = tower_cfg or VisionTowerConfig()
-    n_classes = num_semantic_classes()
-    if tower_cfg.num_classes != n_classes:
-        tower_cfg = replace(tower_cfg, num_classes=n_classes)
+    tower_cfg = with_semantic_classes(tower_cfg or VisionTowerConfig())
     scenes = training_scene_ids(data_root)
     key = tower_key(data_root, scenes, tower_cfg, cfg)
     if not force:
