@@ -108,7 +108,7 @@ class ListSource:
 
 
 def components(tower_dir: str | None, env, totals: dict, world_model: bool):
-    from finevln.backbones.embedded.processor import EmbeddedProcessor
+    from finevln.backbones.small_vlm.processor import SmallVLMProcessor
     from finevln.worldmodels import SimulatorWorldModel
     from finevln.prepare.detection import SimulatorDetector
     from finevln.prepare.geometry import DepthGeometryTeacher
@@ -130,7 +130,7 @@ def components(tower_dir: str | None, env, totals: dict, world_model: bool):
         semantic=Timed(VisionTowerTeacher(tower, identity=ident), "encode", "f_enc", totals),
         geometry=Timed(DepthGeometryTeacher(), "patch_features", "f_geo", totals),
         text_encoder=Timed(MiniLMTextEncoder(), "encode", "minilm", totals),
-        processor=EmbeddedProcessor(128, tokenizer=load_tokenizer(), tower=tower),
+        processor=SmallVLMProcessor(128, tokenizer=load_tokenizer(), tower=tower),
         world_model=Timed(SimulatorWorldModel(env), "rollout", "world_model", totals) if world_model else None,
         identities={"parser": "gt"})
     return comps, tower
@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     naive = demos[: args.naive_episodes]
     once, once_frames, per_sample, sample_frames = per_sample_recompute(naive, work / "store_wm", args.split, sem, geo, 18)
     store_bytes = results["with_world_model"]["store_bytes"]
-    from finevln.train.datasets.store import PreparedDataset, collate
+    from finevln.train.sources.store import PreparedDataset, collate
 
     ds = PreparedDataset(work / "store_wm", args.split, num_slots=10, history=8, chunk=8)
     order = np.random.default_rng(0).permutation(len(ds))

@@ -66,7 +66,7 @@ def build_export(work: Path, preset: str) -> Path:
     from finevln.encoders.vision.tower import load_vision_tower
     from finevln.serve.export import export_policy
     from finevln.train.config import load_experiment
-    from finevln.train.datasets.demos import DemonstrationDataset
+    from finevln.train.sources.demos import DemonstrationDataset
     from finevln.train.loop import train
 
     out = work / "export"

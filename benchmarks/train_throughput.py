@@ -58,7 +58,7 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
 
     from finevln.train.config import load_experiment
     from finevln.core.batch import DataDims
-    from finevln.train.datasets.base import random_nav_batch
+    from finevln.train.sources.base import random_nav_batch
     from finevln.train.distributed import DistInfo
     from finevln.train.loop import StepParts, autocast_for, build_optimizer, make_policy, train_step
     from finevln.train.objectives import ObjectiveSetup, build_objectives, clip_limit, objective_names, parameter_groups
@@ -69,7 +69,7 @@ def setup(policy: str, method: str, args: argparse.Namespace, cotrain_on: bool):
     cfg = load_experiment(CONFIGS[policy], overrides)
     device = torch.device("cuda" if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()) else "cpu")
     if args.store:
-        from finevln.train.datasets.store import PreparedDataset, collate
+        from finevln.train.sources.store import PreparedDataset, collate
 
         ds = PreparedDataset(args.store, "train", num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames,
                              chunk=cfg.chunk, with_fine=method == "fine")

@@ -94,7 +94,7 @@ def default_data(args: argparse.Namespace) -> Path:
     elif (embedded / "dataset.json").exists() and (embedded / "vision_tower").exists():
         data, defaults = embedded, EMBEDDED_DEFAULTS
     else:
-        from finevln.pipeline import ensure_pipeline
+        from finevln.build import ensure_pipeline
 
         data, defaults = ROOT / "data" / "tiny", TINY_DEFAULTS
         ensure_pipeline(data, preset="tiny", log=lambda m: print(m, file=sys.stderr))

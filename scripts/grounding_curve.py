@@ -21,10 +21,10 @@ import torch
 
 from finevln.datasets.scenes import CATEGORIES
 from finevln.envs.miniworld.views import SEMANTIC_CLASSES
-from finevln.grounding.bank import GroundingBank, load_bank
-from finevln.grounding.model import AnswerHead, evaluate_qa, qa_step
-from finevln.grounding.pretrain import build_vlm, ensure_bank, load_tower_with_hash
-from finevln.grounding.questions import QUESTION_TYPES
+from finevln.qa_pretraining.bank import GroundingBank, load_bank
+from finevln.qa_pretraining.model import AnswerHead, evaluate_qa, qa_step
+from finevln.qa_pretraining.pretrain import build_vlm, ensure_bank, load_tower_with_hash
+from finevln.qa_pretraining.questions import QUESTION_TYPES
 from finevln.train.config import load_experiment
 
 

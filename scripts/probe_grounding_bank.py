@@ -16,9 +16,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from finevln.grounding.bank import GroundingBank
-from finevln.grounding.pretrain import ensure_bank, load_tower_with_hash
-from finevln.grounding.questions import QUESTION_TYPES
+from finevln.qa_pretraining.bank import GroundingBank
+from finevln.qa_pretraining.pretrain import ensure_bank, load_tower_with_hash
+from finevln.qa_pretraining.questions import QUESTION_TYPES
 from finevln.train.config import load_experiment
 
 

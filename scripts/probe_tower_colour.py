@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np, torch
 from finevln.datasets.scenes import load_scene, COLORS
 from finevln.envs.miniworld.views import semantic_from_ids, shared_renderer
-from finevln.grounding import bank as gb
-from finevln.grounding import pretrain as gp
+from finevln.qa_pretraining import bank as gb
+from finevln.qa_pretraining import pretrain as gp
 torch.manual_seed(0)
 root = Path(sys.argv[1]); n_views = int(sys.argv[2])
 tower, _ = gp.load_tower_with_hash(root / "vision_tower")

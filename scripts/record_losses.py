@@ -62,7 +62,7 @@ def weights_digest(checkpoint: Path) -> str:
 
 
 def record(args: argparse.Namespace) -> dict:
-    import finevln.grounding.pretrain as pretrain
+    import finevln.qa_pretraining.pretrain as pretrain
     import finevln.train.logger as logger
     from finevln.train.config import load_experiment
     from finevln.train.loop import train

@@ -32,7 +32,7 @@ def main() -> int:
     from finevln.core.io import read_json
     from finevln.core.shipped import SHIPPED_META, ship, shipped_dir
     from finevln.encoders.vision.tower import TOWER_META, TOWER_WEIGHTS
-    from finevln.grounding.pretrain import HEAD_WEIGHTS, META, WEIGHTS
+    from finevln.qa_pretraining.pretrain import HEAD_WEIGHTS, META, WEIGHTS
 
     env = {**os.environ, "FINEVLN_NO_SHIPPED": "1"}
     cli = [sys.executable, "-m", "finevln"]

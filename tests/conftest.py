@@ -13,7 +13,7 @@ import pytest
 def tiny_pipeline(tmp_path_factory):
     """The tiny preset's data root (houses, episodes, tower, budgets, prepared store), built
     once per test session and shared by the demo, reproduce and grounding tests."""
-    from finevln.pipeline import ensure_pipeline
+    from finevln.build import ensure_pipeline
 
     root = tmp_path_factory.mktemp("tiny_pipeline") / "data"
     ensure_pipeline(root, workers=2, preset="tiny", log=lambda m: None)  # 2 prepare shards side by side

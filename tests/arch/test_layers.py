@@ -22,9 +22,9 @@ import pytest
 import finevln
 
 PACKAGE = Path(finevln.__file__).parent
-LAYERS = ["core", "fine", "datasets", "envs", "worldmodels", "encoders", "backbones", "grounding", "prepare", "train", "eval",
-          "serve", "pipeline", "cli"]
-TOP = {"__init__", "__main__", "pipeline", "cli"}  # may import anything
+LAYERS = ["core", "fine", "datasets", "envs", "worldmodels", "encoders", "backbones", "qa_pretraining", "prepare", "train", "eval", "runner",
+          "serve", "build", "cli"]
+TOP = {"__init__", "__main__", "build", "cli"}  # may import anything
 RANK = {name: i for i, name in enumerate(LAYERS)}
 
 

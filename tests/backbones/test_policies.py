@@ -9,7 +9,7 @@ from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig, VLMConf
 from finevln.core.motion import relative_waypoints, waypoint_to_motion
 from finevln.backbones.discrete.modeling import rebalance_weights
 from finevln.core.config import ConfigError, from_dict
-from finevln.train.datasets.base import random_nav_batch
+from finevln.train.sources.base import random_nav_batch
 
 from backbone_helpers import tiny_backbone, tiny_fine
 
@@ -254,7 +254,7 @@ def test_contextual_minilm_instruction_states_are_frozen_contextual_and_cached(d
 def test_fit_to_data_sets_class_weights_and_waypoint_statistics(dims):
     from finevln.core.statistics import trajectory_statistics
     from finevln.train.config import SyntheticDataConfig
-    from finevln.train.datasets.base import SyntheticDataset
+    from finevln.train.sources.base import SyntheticDataset
 
     data = SyntheticDataset(SyntheticDataConfig(num_episodes=3, episode_length=10, feature_dim=16, grid=4, text_dim=16),
                             num_slots=3, history_frames=2, chunk=4)
@@ -335,7 +335,7 @@ def test_minilm_language_model_is_the_pretrained_encoder_and_trains_under_the_vl
     context mask and takes gradients; a shape MiniLM does not have is refused."""
     from transformers import BertModel
 
-    from finevln.backbones.embedded.vlm import _minilm_word_embeddings, build_language_model
+    from finevln.backbones.small_vlm.vlm import _minilm_word_embeddings, build_language_model
     from finevln.encoders.text import default_model_path
 
     cfg = VLMConfig(lm="minilm", hidden_size=384, num_heads=12, num_layers=2, max_positions=512)

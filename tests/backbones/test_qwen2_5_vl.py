@@ -16,7 +16,7 @@ from finevln.backbones.qwen2_5_vl.processor import QwenVLProcessor, vision_patch
 from finevln.core.actions import Action
 from finevln.fine import FineConfig
 from finevln.train.config import load_experiment
-from finevln.train.datasets.base import random_nav_batch
+from finevln.train.sources.base import random_nav_batch
 from finevln.train.loop import train
 
 from contract_cases import DIMS, tiny_qwen, tiny_qwen_dir

@@ -11,7 +11,7 @@ import torch
 from finevln.backbones import BACKBONES, Backbone, Processor, build_backbone, build_policy
 from finevln.core.actions import NUM_ACTIONS
 from finevln.fine import FineConfig
-from finevln.train.datasets.base import random_nav_batch
+from finevln.train.sources.base import random_nav_batch
 
 from contract_cases import BACKBONE_CASES, DIMS, ENV_CASES
 

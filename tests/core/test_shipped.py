@@ -59,7 +59,7 @@ def test_the_shipped_keys_are_those_of_the_default_configs(default_houses):
     from finevln.encoders.vision.pretrain import PretrainConfig
     from finevln.encoders.vision.tower import TOWER_META, VisionTowerConfig
     from finevln.encoders.vision.views import tower_key
-    from finevln.grounding.pretrain import build_vlm, identity, load_tower_with_hash, pretrained_dir
+    from finevln.qa_pretraining.pretrain import build_vlm, identity, load_tower_with_hash, pretrained_dir
     from finevln.train.config import load_experiment
 
     root, houses = default_houses
@@ -81,7 +81,7 @@ def test_the_shipped_keys_are_those_of_the_default_configs(default_houses):
 
 def test_a_shipped_vlm_loads_into_the_default_policy():
     """The shipped pretrained VLM has every weight the default backbone's VLM has (strict load)."""
-    from finevln.grounding.pretrain import build_vlm, identity, load_pretrained, load_tower_with_hash
+    from finevln.qa_pretraining.pretrain import build_vlm, identity, load_pretrained, load_tower_with_hash
     from finevln.train.config import load_experiment
 
     (tkey,), (vkey,) = shipped.shipped_keys("vision_tower"), shipped.shipped_keys("pretrained_vlm")

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from finevln.train.config import SyntheticDataConfig
-from finevln.train.datasets.base import SyntheticDataset
+from finevln.train.sources.base import SyntheticDataset
 from finevln.eval import diagnose as diagnose_module
 
 

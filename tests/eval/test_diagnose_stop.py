@@ -47,7 +47,7 @@ class _Frames:
 
     def __init__(self):
         from finevln.train.config import SyntheticDataConfig
-        from finevln.train.datasets.base import SyntheticDataset
+        from finevln.train.sources.base import SyntheticDataset
 
         self.prepared = self
         self.data = SyntheticDataset(SyntheticDataConfig(num_episodes=3, episode_length=7), num_slots=2,

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from finevln.eval import evaluator
-from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate, read_jsonl, shard_episodes
+from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate, read_progress, shard_episodes
 
 pytestmark = pytest.mark.sim
 
@@ -27,7 +27,7 @@ def test_expert_scores_success(tiny_root, tmp_path):
     assert summary["episodes"] == 3 and summary["episodes_failed"] == 0
     assert summary["SR"] == 1.0 and summary["nDTW"] > 0.95
     assert summary["max_steps"] == 150  # the embedded benchmark's limit
-    rows = read_jsonl(tmp_path / "episodes.rank0.jsonl")
+    rows = read_progress(tmp_path / "episodes.rank0.jsonl")
     assert all(len(r["trajectory"]) == r["steps"] for r in rows)  # STOP adds no position
     assert json.loads((tmp_path / "metrics.json").read_text())["episodes"] == 3
 
@@ -35,13 +35,13 @@ def test_expert_scores_success(tiny_root, tmp_path):
 def test_resume_skips_finished_and_ignores_torn_line(tiny_root, tmp_path):
     evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, limit=1, progress=False)
     path = tmp_path / "episodes.rank0.jsonl"
-    first = read_jsonl(path)
+    first = read_progress(path)
     assert len(first) == 1
     with open(path, "a") as f:
         f.write('{"episode_id": "torn')  # a crash in the middle of a write
     summary = evaluate(tiny_root, "val_unseen", tmp_path, AgentSpec("expert"), workers=1, progress=False)
     assert summary["episodes"] == 3
-    ids = [r["episode_id"] for r in read_jsonl(path)]
+    ids = [r["episode_id"] for r in read_progress(path)]
     assert len(ids) == len(set(ids)) == 3 and ids[0] == first[0]["episode_id"]
 
 
@@ -283,7 +283,7 @@ def test_a_refused_checkpoint_leaves_no_identity_and_the_fixed_one_evaluates(syn
     # evaluation itself (identity, rollouts, records) is the real one
     monkeypatch.setattr(AgentSpec, "build", lambda self, root, split: evaluator.ExpertAgent(root, split))
     assert main(argv) == 0, capsys.readouterr().err
-    assert len(read_jsonl(out / "episodes.rank0.jsonl")) == 1
+    assert len(read_progress(out / "episodes.rank0.jsonl")) == 1
 
 
 def test_an_agent_that_cannot_be_built_stops_the_evaluation_once_with_its_error(synthetic_run, tiny_root, tmp_path,

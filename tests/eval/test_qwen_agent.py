@@ -178,7 +178,7 @@ def test_an_export_records_the_model_dir_and_needs_it(qwen_run, tmp_path, no_tow
 
 def test_the_demonstration_source_uses_the_qwen_processor(qwen_run, no_tower):
     from finevln.datasets.reader import open_dataset
-    from finevln.train.datasets import build_datasets
+    from finevln.train.sources import build_datasets
 
     data, run = qwen_run
     train_set, _ = build_datasets(run_config(run.parent / "demos", data, "data.source=demonstrations",
@@ -192,7 +192,7 @@ def test_the_demonstration_source_uses_the_qwen_processor(qwen_run, no_tower):
 
 
 def test_the_demonstration_source_still_reads_the_tower_for_an_embedded_backbone(qwen_run):
-    from finevln.train.datasets import build_datasets
+    from finevln.train.sources import build_datasets
 
     data, run = qwen_run
     train_set, _ = build_datasets(run_config(run.parent / "demos_embedded", data, "data.source=demonstrations",

@@ -181,7 +181,7 @@ def toy_components(world_model: bool = True, semantic=None):
     from finevln.prepare.detection import SimulatorDetector
     from finevln.prepare.geometry import DepthGeometryTeacher
     from finevln.prepare.parsing import GroundTruthParser
-    from finevln.backbones.embedded.processor import EmbeddedProcessor
+    from finevln.backbones.small_vlm.processor import SmallVLMProcessor
     from finevln.prepare.pipeline import Components
 
     encoder, tokenizer = minilm()
@@ -189,7 +189,7 @@ def toy_components(world_model: bool = True, semantic=None):
     return Components(
         parse=lambda ep: gt.parse(ep.instruction, ep), detector=SimulatorDetector(),
         semantic=semantic or tiny_tower(), geometry=DepthGeometryTeacher(), text_encoder=encoder,
-        processor=EmbeddedProcessor(128, tokenizer=tokenizer), world_model=SimulatorWorldModel(ToyEnv()) if world_model else None,
+        processor=SmallVLMProcessor(128, tokenizer=tokenizer), world_model=SimulatorWorldModel(ToyEnv()) if world_model else None,
         identities={"parser": "gt-v1"})
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from finevln.eval.reproduce import EXPERIMENTS_DIR
+from finevln.runner.reproduce import EXPERIMENTS_DIR
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -30,7 +30,7 @@ def _tree(path):
 
 @pytest.mark.sim
 def test_prepare_cli_resumes_checks_and_reads_back(data, tmp_path, capsys):
-    from finevln.train.datasets.store import PreparedDataset, collate
+    from finevln.train.sources.store import PreparedDataset, collate
 
     out = tmp_path / "store"
     base = ["prepare", "--data", str(data), "--out", str(out), "--split", "train", "--no-progress"]

@@ -107,7 +107,7 @@ def test_cli_check_exit_codes(copy, capsys):
 
 
 def test_training_refuses_a_corrupted_chunk_naming_it(copy):
-    from finevln.train.datasets.store import PreparedDataset
+    from finevln.train.sources.store import PreparedDataset
 
     assert len(PreparedDataset(copy, "train", num_slots=2)) > 0
     flip_tensor_byte(copy / "train" / "chunks" / "ep1.safetensors")

@@ -24,7 +24,7 @@ def make_tiny_run(tmp: Path, *, fine: bool = True, steps: int = 4, extra: tuple[
     from finevln.encoders.vision.views import num_semantic_classes
     from finevln.envs.miniworld.generate import GenerateConfig, generate_dataset
     from finevln.train.config import load_experiment
-    from finevln.train.datasets.demos import DemonstrationDataset
+    from finevln.train.sources.demos import DemonstrationDataset
     from finevln.train.loop import train
 
     torch.manual_seed(0)

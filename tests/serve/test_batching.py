@@ -10,7 +10,7 @@ import torch
 from finevln.backbones import BACKBONES, build_policy
 from finevln.core.batch import DataDims
 from finevln.serve.batching import StepBatcher, PendingStep, split_decision, stack_inference_batches
-from finevln.train.datasets.base import random_nav_batch
+from finevln.train.sources.base import random_nav_batch
 
 from backbone_helpers import tiny_backbone, tiny_fine
 

@@ -8,7 +8,7 @@ from finevln.core.config import ConfigError
 from finevln.train.checkpoint import latest_checkpoint
 from finevln.train.config import load_experiment
 from finevln.train.config import SyntheticDataConfig
-from finevln.train.datasets.base import SyntheticDataset, collate_samples
+from finevln.train.sources.base import SyntheticDataset, collate_samples
 from finevln.train.loop import BatchStream, NonFiniteLossError, lr_factor, train
 from finevln.train.distributed import DistInfo
 

@@ -44,7 +44,7 @@ def world(tmp_path_factory):
 
 def overfit(world, tmp_path, name, steps, fine=False, episodes=None, batch_size=32, extra=()):
     from finevln.train.config import load_experiment
-    from finevln.train.datasets.demos import DemonstrationDataset
+    from finevln.train.sources.demos import DemonstrationDataset
     from finevln.train.loop import train
 
     root, tower, demos = world
@@ -221,7 +221,7 @@ def test_online_targets_equal_the_cached_ones_and_train(world, tmp_path):
     from finevln.datasets.reader import open_dataset
     from finevln.prepare.pipeline import PrepareConfig, build_components, prepare_split
     from finevln.train.config import load_experiment
-    from finevln.train.datasets import build_datasets
+    from finevln.train.sources import build_datasets
     from finevln.train.loop import train
 
     root, tower, _demos = world

@@ -7,7 +7,7 @@ import torch
 from finevln.core.motion import relative_waypoints
 from finevln.core.batch import NavBatch
 from finevln.prepare.geometry import DepthGeometryTeacher
-from finevln.train.datasets.store import PreparedDataset, collate, collate_with_frames, derangement
+from finevln.train.sources.store import PreparedDataset, collate, collate_with_frames, derangement
 from finevln.prepare.parsing import ParserConfig
 from finevln.prepare.pipeline import PrepareConfig, prepare_split
 from finevln.prepare.store import SplitStore, read_chunk
@@ -66,7 +66,7 @@ def test_shapes_and_values(store):
     assert last["stop"] == 1.0 and last["action_chunk"].tolist() == [0, -100, -100, -100, -100]
     assert not last["trajectory_mask"].any()
     # The trainer's collate gives the same batch (the dataset satisfies its NavDataset).
-    from finevln.train.datasets.base import collate_samples
+    from finevln.train.sources.base import collate_samples
     theirs = collate_samples([ds[i] for i in (0, 3, 17, 20, len(ds) - 1)])
     assert torch.equal(theirs.instruction_ids, batch.instruction_ids) and torch.equal(theirs.fine.positive, f.positive)
     # Instruction ids padded with 0 and masked.
@@ -154,7 +154,7 @@ def test_online_targets_equal_cached_targets(store):
 
 
 def test_trainer_store_dataset_reads_it(store):
-    from finevln.train.datasets.demos import StoreDataset
+    from finevln.train.sources.demos import StoreDataset
 
     out, _ = store
     ds = StoreDataset(PreparedDataset(out, "train", num_slots=2, history=3, chunk=4))

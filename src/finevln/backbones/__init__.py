@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from finevln.backbones.base import Backbone, Context, Processor
-from finevln.backbones.embedded.processor import EmbeddedProcessor
+from finevln.backbones.small_vlm.processor import SmallVLMProcessor
 from finevln.backbones.continuous.modeling import ContinuousPolicy
 from finevln.backbones.discrete.modeling import DiscretePolicy
 from finevln.backbones.policy import FinePolicy, PolicyOutput
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 # store of another processor than its backbone's. ``finevln prepare`` builds each through its
 # ``from_prepare(config, load_tower=...)``.
 PROCESSORS: dict[str, type] = {
-    "embedded": EmbeddedProcessor,  # MiniLM WordPiece ids + f_enc features (both embedded policies)
+    "embedded": SmallVLMProcessor,  # MiniLM WordPiece ids + f_enc features (both embedded policies)
     # the model directory's tokenizer + its own frozen vision encoder's patch features (prepare.qwen)
     "qwen2_5_vl": QwenVLProcessor,
 }
@@ -58,5 +58,5 @@ def build_policy(cfg: "BackboneConfig", fine_cfg, *, feature_dim: int, grid_hw: 
     return FinePolicy(backbone, fine)
 
 
-__all__ = ["BACKBONES", "PROCESSORS", "Backbone", "Context", "EmbeddedProcessor", "Processor", "ContinuousPolicy", "DiscretePolicy", "FinePolicy",
+__all__ = ["BACKBONES", "PROCESSORS", "Backbone", "Context", "SmallVLMProcessor", "Processor", "ContinuousPolicy", "DiscretePolicy", "FinePolicy",
            "PolicyOutput", "QwenDualVLNPolicy", "QwenTextActionPolicy", "QwenVLProcessor", "build_backbone", "build_policy"]

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 from finevln.backbones.continuous.config import TrajectoryHeadConfig
 from finevln.backbones.discrete.config import DiscreteHeadConfig
-from finevln.backbones.embedded.config import VLMConfig
+from finevln.backbones.small_vlm.config import VLMConfig
 from finevln.backbones.qwen2_5_vl.config import QwenVLConfig
 from finevln.core.config import ConfigError
 

@@ -64,9 +64,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from finevln.cli.eval import metrics_table
     from finevln.eval import plots
-    from finevln.eval.reproduce import EXPERIMENTS_DIR
+    from finevln.runner.reproduce import EXPERIMENTS_DIR
     from finevln.eval.evaluator import load_results
-    from finevln.pipeline import ensure_pipeline
+    from finevln.build import ensure_pipeline
     from finevln.train.config import load_experiment
     from finevln.core.io import atomic_write_json, atomic_write_text
 
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         the tower, not the store, so they are built while the store is prepared."""
         t = time.time()
         if any(c.grounding.used for c in configs.values()):
-            from finevln.grounding.pretrain import ensure_cotrain_banks, ensure_pretrained_for
+            from finevln.qa_pretraining.pretrain import ensure_cotrain_banks, ensure_pretrained_for
 
             say("4/7 the backbone's grounding pretraining and question bank (training houses only; cached, the "
                 "same for both methods), while the store is prepared")
@@ -184,13 +184,13 @@ def stage_table(seconds: dict[str, float]) -> str:
 
 def _train_and_evaluate_all(configs: dict, data_root: str, limit: int | None, parallel: bool,
                             eval_workers: int, log) -> dict[str, dict]:
-    """Train and evaluate every config with the experiment runner (``finevln.eval.runner``):
+    """Train and evaluate every config with the experiment runner (``finevln.runner.jobs``):
     with ``parallel`` in one spawned process each (one thread and one evaluation worker each, so
     the two use two cores without OpenMP oversubscription, and the one that finishes training
     first evaluates while the other still trains), under one progress bar that follows the runs'
     metrics.csv and episode files. A rerun resumes each job where it stopped."""
     from finevln.core.locks import LockedError
-    from finevln.eval.runner import RunJob, run_jobs
+    from finevln.runner.jobs import RunJob, run_jobs
 
     jobs = [RunJob(name, cfg, data_root, eval_split="val_unseen", eval_workers=1 if parallel else eval_workers,
                    eval_limit=limit) for name, cfg in configs.items()]

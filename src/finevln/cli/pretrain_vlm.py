@@ -34,7 +34,7 @@ def accuracy_table(table: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from finevln.core.io import read_json
-    from finevln.grounding.pretrain import META, ensure_pretrained_vlm
+    from finevln.qa_pretraining.pretrain import META, ensure_pretrained_vlm
     from finevln.train.config import load_experiment
 
     cfg = load_experiment(args.config, args.overrides)

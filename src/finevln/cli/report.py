@@ -21,7 +21,7 @@ def run(args: argparse.Namespace) -> int:
     from finevln.core.config import ConfigError
     from finevln.core.io import read_json
     from finevln.eval.report import check_rows, write_report
-    from finevln.eval.reproduce import load_spec
+    from finevln.runner.reproduce import load_spec
 
     for d in args.results:
         path = Path(d) / "summary.json"

@@ -9,7 +9,7 @@ data.root=data/embedded``). The data (generation, vision tower, budgets, prepare
 exist: ``finevln demo`` or ``finevln reproduce --prepare`` makes it.
 
 ``--jobs N`` runs N worker processes (one thread each; the experiment runner,
-``finevln.eval.runner``); several invocations in different terminals share the rows through
+``finevln.runner.jobs``); several invocations in different terminals share the rows through
 run locks. An experiment with a ``diagnose:`` section also diagnoses every run
 (``finevln diagnose``, written next to its evaluation)."""
 
@@ -46,13 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from finevln.core.config import ConfigError
-    from finevln.eval.reproduce import known_experiments, run_experiment
+    from finevln.runner.reproduce import known_experiments, run_experiment
 
     if not args.experiment:
         print("known experiments: " + ", ".join(known_experiments(args.experiments)))
         return 0
     if args.prepare:
-        from finevln.pipeline import ensure_pipeline
+        from finevln.build import ensure_pipeline
 
         ensure_pipeline(args.data, preset=args.preset)
     if args.jobs < 1:
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         experiments_root=args.experiments,
     )
     try:
-        from finevln.eval.reproduce import ensure_pretraining
+        from finevln.runner.reproduce import ensure_pretraining
 
         ensure_pretraining(args.experiment, **kwargs, threads=args.jobs)  # once, before the jobs start
         run_experiment(args.experiment, **kwargs, jobs=args.jobs)

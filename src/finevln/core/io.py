@@ -125,14 +125,14 @@ def read_json(path: str | os.PathLike) -> Any:
 
 def append_jsonl(path: str | os.PathLike, row: Any) -> None:
     """Append ``row`` as one JSON line, flushed and fsynced: a progress file that a crash can
-    tear only in its last line (``read_jsonl`` skips it)."""
+    tear only in its last line (``read_progress`` skips it)."""
     with open(path, "a") as f:
         f.write(json.dumps(row) + "\n")
         f.flush()
         os.fsync(f.fileno())
 
 
-def read_jsonl(path: str | os.PathLike) -> list[Any]:
+def read_progress(path: str | os.PathLike) -> list[Any]:
     """The rows of a JSON-lines progress file (``append_jsonl``), none when it does not exist;
     a torn line (a crash mid-write) is ignored."""
     path = Path(path)

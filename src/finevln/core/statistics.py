@@ -2,7 +2,7 @@
 waypoint normalisation for trajectory heads, teacher-target standardisation for FINE.
 
 A dataset here is anything with ``len()`` and ``[i]`` returning a sample dict of tensors
-(``finevln.train.datasets`` sources, or a plain list of samples).
+(``finevln.train.sources`` sources, or a plain list of samples).
 """
 
 from __future__ import annotations

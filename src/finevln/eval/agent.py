@@ -56,7 +56,7 @@ def load_trained_run(run: str | Path, model_dir: str | Path | None = None) -> tu
     """A finished run for diagnosis: ``(config, checkpoint dir, policy in eval mode with the
     checkpoint's weights, training split, validation split or None)``, from a run directory or
     a checkpoint directory (``load_checkpoint_policy``), with the data the run's config names."""
-    from finevln.train.datasets import build_datasets
+    from finevln.train.sources import build_datasets
 
     ckpt, cfg, _, _, policy = load_checkpoint_policy(run, model_dir)
     policy.eval()
@@ -135,7 +135,7 @@ def recorded_frame_encoder(cfg: ExperimentConfig, meta: dict) -> dict | None:
         manifest = read_json(cfg.data.store_dir() / cfg.data.split / "manifest.json")
     except (OSError, ValueError):
         return None
-    from finevln.train.datasets.demos import frame_encoder_of_manifest
+    from finevln.train.sources.demos import frame_encoder_of_manifest
 
     return frame_encoder_of_manifest(manifest)
 

@@ -22,7 +22,7 @@ For a discrete policy:
    how many groups part, at which step on average, the policy's accuracy on those frames, and
    the share of groups in which its greedy actions there differ at all.
 7. with ``probe``: a linear probe of grounding on the policy's head-query state (the
-   grounding questions of ``finevln.grounding``; fitted on training-house questions, scored on
+   grounding questions of ``finevln.qa_pretraining``; fitted on training-house questions, scored on
    val_unseen-house views), per question type next to the majority answer.
 
 For a continuous-trajectory policy: the stop head (``finevln.eval.diagnose_stop``).
@@ -286,9 +286,9 @@ def _closed_loop_section(eval_dir: Path, data_root: Path, floor_split: str, out:
 
 
 def _probe_section(cfg, policy, out: dict, emit: Callable[[str], None]) -> None:
-    from finevln.grounding.config import GroundingConfig
-    from finevln.grounding.pretrain import HELD_OUT_SPLIT, ensure_bank, load_tower_with_hash
-    from finevln.grounding.probe import linear_probe
+    from finevln.qa_pretraining.config import GroundingConfig
+    from finevln.qa_pretraining.pretrain import HELD_OUT_SPLIT, ensure_bank, load_tower_with_hash
+    from finevln.qa_pretraining.probe import linear_probe
 
     g = cfg.grounding if cfg.grounding.used else GroundingConfig()
     tower, tower_hash = load_tower_with_hash(cfg.data.tower_dir())

@@ -28,7 +28,7 @@ import numpy as np
 
 from finevln.core.actions import Action, Observation
 from finevln.core.errors import FinevlnError, expected_error, one_line
-from finevln.core.io import append_jsonl, atomic_write_json, read_jsonl
+from finevln.core.io import append_jsonl, atomic_write_json, read_progress
 from finevln.eval.identity import (EMBEDDED_MAX_STEPS, VLNCE_MAX_STEPS, EvalSettings, check_resume_settings,
                                    default_max_steps, evaluation_identity, resolve_settings)
 from finevln.eval.pool import count_failed, run_isolated, write_failed
@@ -36,7 +36,7 @@ from finevln.eval.pool import count_failed, run_isolated, write_failed
 # the settings and identity names are imported from here by the CLI, the server and the tests
 __all__ = ["EMBEDDED_MAX_STEPS", "VLNCE_MAX_STEPS", "Agent", "AgentSetupError", "AgentSpec", "EvalSettings",
            "ExpertAgent", "aggregate", "check_resume_settings", "default_max_steps", "evaluate",
-           "evaluation_identity", "load_results", "read_jsonl", "resolve_settings", "rollout", "score",
+           "evaluation_identity", "load_results", "read_progress", "resolve_settings", "rollout", "score",
            "shard_episodes"]
 
 
@@ -279,7 +279,7 @@ def _select_episodes(data_root, split: str, limit: int | None, languages: tuple[
 def _finished_episodes(results_path: Path) -> set[str]:
     """The episode ids ``results_path`` holds; a torn last line is dropped so new records start
     on a fresh line."""
-    previous = read_jsonl(results_path)
+    previous = read_progress(results_path)
     if results_path.exists():
         from finevln.core.io import atomic_write_text
 
@@ -330,7 +330,7 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
     # exactly the episodes this evaluation selects: rows another selection left in the
     # directory (a full run before a --limit run) are not counted
     selected = [e.episode_id for e in (episodes if rank == 0 else mine)]
-    by_id = {r["episode_id"]: r for r in (_gather(out, world_size) if rank == 0 else read_jsonl(results_path))}
+    by_id = {r["episode_id"]: r for r in (_gather(out, world_size) if rank == 0 else read_progress(results_path))}
     summary = aggregate([by_id[eid] for eid in selected if eid in by_id])
     summary.update(
         identity=identity,
@@ -356,7 +356,7 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
 def _gather(out: Path, world_size: int) -> list[dict[str, Any]]:
     rows: dict[str, dict[str, Any]] = {}
     for r in range(world_size):
-        for row in read_jsonl(out / f"episodes.rank{r}.jsonl"):
+        for row in read_progress(out / f"episodes.rank{r}.jsonl"):
             rows[row["episode_id"]] = row
     return list(rows.values())
 
@@ -375,7 +375,7 @@ def load_results(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
     out = Path(out_dir)
     rows: dict[str, dict[str, Any]] = {}
     for path in sorted(out.glob("episodes.rank*.jsonl")):
-        for row in read_jsonl(path):
+        for row in read_progress(path):
             rows[row["episode_id"]] = row
     return list(rows.values())
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from finevln.core.errors import FinevlnError
-from finevln.core.io import atomic_write_json, read_jsonl
+from finevln.core.io import atomic_write_json, read_progress
 
 EMBEDDED_MAX_STEPS = 150  # the embedded default's expert needs 41 steps on average, at most ~90
 VLNCE_MAX_STEPS = 500
@@ -136,7 +136,7 @@ def check_resume_settings(out: Path, rank: int, identity: dict[str, Any]) -> Non
     path = out / f"settings.rank{rank}.json"
     # an identity without a result (left by an evaluation that stopped before its first episode)
     # holds nothing to protect: it is replaced
-    if any(read_jsonl(p) for p in out.glob("episodes.rank*.jsonl")):
+    if any(read_progress(p) for p in out.glob("episodes.rank*.jsonl")):
         try:
             old = json.loads(path.read_text())
         except (OSError, ValueError):

@@ -10,7 +10,7 @@ from torch.utils.data import DistributedSampler
 
 from finevln.core.batch import NavBatch
 from finevln.core.config import ConfigError
-from finevln.train.datasets.base import NavDataset, collate_samples
+from finevln.train.sources.base import NavDataset, collate_samples
 from finevln.train.distributed import DistInfo
 
 

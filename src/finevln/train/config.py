@@ -13,8 +13,8 @@ from finevln.backbones.config import BackboneConfig
 from finevln.core.config import ConfigError, apply_overrides, dict_differences, from_dict, load_yaml, to_dict
 from finevln.envs import EnvSection
 from finevln.fine.config import FineConfig
-from finevln.grounding.config import GroundingConfig
-from finevln.train.datasets import DATA_SOURCES
+from finevln.qa_pretraining.config import GroundingConfig
+from finevln.train.sources import DATA_SOURCES
 
 PRECISIONS = ("auto", "fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
@@ -132,7 +132,7 @@ class SyntheticDataConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    source: str = "demonstrations"  # a key of finevln.train.datasets.DATA_SOURCES
+    source: str = "demonstrations"  # a key of finevln.train.sources.DATA_SOURCES
     root: str = "data/embedded"  # demonstrations directory (VLN-CE episodes + LeRobot trajectories)
     split: str = "train"
     val_split: str = "val_seen"  # "" = no validation loss
@@ -177,7 +177,7 @@ class ExperimentConfig:
     fine: FineConfig = field(default_factory=FineConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     env: EnvSection = field(default_factory=EnvSection)  # where the run is evaluated (finevln eval's default --env)
-    # the embedded backbones' grounding pretraining and co-training (finevln.grounding): no demonstrations
+    # the embedded backbones' grounding pretraining and co-training (finevln.qa_pretraining): no demonstrations
     grounding: GroundingConfig = field(default_factory=GroundingConfig)
 
     def __post_init__(self) -> None:
@@ -187,7 +187,7 @@ class ExperimentConfig:
             raise ConfigError(f"backbone.name={self.backbone.name!r} is unknown; known backbones: "
                               f"{', '.join(sorted(BACKBONES))}")
         if self.grounding.used:
-            from finevln.grounding.pretrain import check_backbone
+            from finevln.qa_pretraining.pretrain import check_backbone
 
             check_backbone(self.backbone)
             if self.grounding.cotrain_weight > 0 and self.train.strategy == "fsdp":

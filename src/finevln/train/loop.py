@@ -42,7 +42,7 @@ from finevln.train.batches import BatchStream, collate_of
 from finevln.train.checkpoint import (code_change, latest_checkpoint, load_model_weights, load_rank_state,
                                      load_sharded_state, rng_state, save_checkpoint, set_rng_state)
 from finevln.train.config import ExperimentConfig, config_differences, with_absolute_paths
-from finevln.train.datasets.base import NavDataset
+from finevln.train.sources.base import NavDataset
 from finevln.train.distributed import DistInfo, any_rank, barrier, cleanup_distributed, mean_across_ranks, setup_distributed
 from finevln.train.fsdp import plain, rng_snapshot, shard_policy
 from finevln.train.logger import RunLogger
@@ -244,7 +244,7 @@ def build_run(cfg: ExperimentConfig, info: DistInfo,
     """The data, the policy (identical on every rank, started where ``grounding.pretrain`` says,
     on its device, sharded under FSDP), its objectives, the optimiser and the schedule."""
     if datasets is None:
-        from finevln.train.datasets import build_datasets
+        from finevln.train.sources import build_datasets
 
         datasets = build_datasets(cfg)
     train_set, val_set = datasets

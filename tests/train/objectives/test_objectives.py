@@ -18,9 +18,9 @@ from finevln.core.config import ConfigError
 from finevln.core.state import load_state, save_state
 from finevln.fine.module import training_only_parameters
 from finevln.fine.schedule import loss_weights
-from finevln.grounding.model import qa_loss
+from finevln.qa_pretraining.model import qa_loss
 from finevln.train.config import load_experiment
-from finevln.train.datasets.base import SyntheticDataset, collate_samples
+from finevln.train.sources.base import SyntheticDataset, collate_samples
 from finevln.train.distributed import DistInfo
 from finevln.train.loop import StepParts, autocast_for, build_optimizer, make_policy, train, train_step
 from finevln.train.objectives import (OBJECTIVES, Objective, ObjectiveBase, ObjectiveSetup, build_objectives, clip_limit,
@@ -46,8 +46,8 @@ def tiny(*overrides):
 
 def fake_bank(dims, questions=24, pairs=6, vocab=2048, seed=0):
     """A question bank with the synthetic data's frame shapes (answers each type may give)."""
-    from finevln.grounding.bank import GroundingBank
-    from finevln.grounding.questions import ANSWERS, QUESTION_TYPES, TYPE_ANSWERS
+    from finevln.qa_pretraining.bank import GroundingBank
+    from finevln.qa_pretraining.questions import ANSWERS, QUESTION_TYPES, TYPE_ANSWERS
 
     g = torch.Generator().manual_seed(seed)
     qtypes = torch.randint(len(QUESTION_TYPES), (questions,), generator=g)
@@ -65,7 +65,7 @@ def fake_bank(dims, questions=24, pairs=6, vocab=2048, seed=0):
 @pytest.fixture
 def synthetic_bank(monkeypatch):
     """``ensure_bank`` hands out a synthetic bank (and no vision tower is loaded)."""
-    import finevln.grounding.pretrain as pretrain
+    import finevln.qa_pretraining.pretrain as pretrain
 
     banks = {}
 

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from finevln.backbones.config import BackboneConfig, TrajectoryHeadConfig
-from finevln.backbones.embedded.vlm import SmallVLM, SmallVLMBackbone, condition_on_fine
+from finevln.backbones.small_vlm.vlm import SmallVLM, SmallVLMBackbone, condition_on_fine
 from finevln.core.batch import NavBatch
 from finevln.core.motion import waypoint_to_motion
 

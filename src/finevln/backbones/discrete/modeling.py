@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from finevln.backbones.config import BackboneConfig
-from finevln.backbones.embedded.vlm import SmallVLM, SmallVLMBackbone, condition_on_fine
+from finevln.backbones.small_vlm.vlm import SmallVLM, SmallVLMBackbone, condition_on_fine
 from finevln.core.batch import NavBatch
 from finevln.core.actions import NUM_ACTIONS
 

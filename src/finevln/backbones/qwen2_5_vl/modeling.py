@@ -28,7 +28,7 @@ from torch import nn
 
 from finevln.backbones.base import Context, causal_context_mask, extend_positions
 from finevln.backbones.continuous.modeling import ContinuousPolicy
-from finevln.backbones.embedded.vlm import FineReadout, condition_on_fine
+from finevln.backbones.small_vlm.vlm import FineReadout, condition_on_fine
 from finevln.core.actions import FORWARD_STEP_M, NUM_ACTIONS, TURN_STEP_DEG, Action
 from finevln.core.batch import NavBatch
 

@@ -30,7 +30,7 @@ def start_from_pretrained(policy: "FinePolicy", cfg: "ExperimentConfig", info: D
     g = cfg.grounding
     if not g.pretrain:
         return {}
-    from finevln.grounding.pretrain import ensure_pretrained_vlm, identity, load_pretrained, load_tower_with_hash
+    from finevln.qa_pretraining.pretrain import ensure_pretrained_vlm, identity, load_pretrained, load_tower_with_hash
 
     _, tower_hash = load_tower_with_hash(cfg.data.tower_dir())
     path = Path(g.checkpoint) if g.checkpoint else ensure_pretrained_vlm(
@@ -51,8 +51,8 @@ class GroundingCoTraining(ObjectiveBase):
 
     def __init__(self, policy: "FinePolicy", setup: ObjectiveSetup) -> None:
         super().__init__(policy, setup)
-        from finevln.grounding.model import AnswerHead
-        from finevln.grounding.pretrain import ensure_bank, load_answer_head, load_tower_with_hash
+        from finevln.qa_pretraining.model import AnswerHead
+        from finevln.qa_pretraining.pretrain import ensure_bank, load_answer_head, load_tower_with_hash
 
         cfg, info = setup.cfg, setup.info
         g = cfg.grounding
@@ -72,7 +72,7 @@ class GroundingCoTraining(ObjectiveBase):
 
     def questions(self, policy: "FinePolicy", step: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(L_qa, answer accuracy) on this step's questions."""
-        from finevln.grounding.model import qa_loss
+        from finevln.qa_pretraining.model import qa_loss
 
         gen = torch.Generator().manual_seed((self.seed * 1_000_003 + step) * 64 + self.info.rank)
         idx = torch.randint(len(self.bank), (self.batch_size,), generator=gen)

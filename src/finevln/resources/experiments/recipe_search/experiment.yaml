@@ -5,7 +5,7 @@
 #   finevln reproduce recipe_search --rows pre_co_ss2_D100,pre_co_ss2_fine_D100   # needs data/shared2
 # The shared-start rows read data/shared2 (the same houses, val_seen and val_unseen as
 # data/embedded, the training episodes in pairs):
-#   python -c "from finevln.pipeline import ensure_pipeline; ensure_pipeline('data/shared2', generate_overrides=['shared_start=2'], workers=1)"
+#   python -c "from finevln.build import ensure_pipeline; ensure_pipeline('data/shared2', generate_overrides=['shared_start=2'], workers=1)"
 #   (after generating, cp -al data/embedded/{vision_tower,grounding_bank,pretrained_vlm} data/shared2/ to reuse them)
 title: "Recipe search: what makes the embedded baseline read its instruction (val_seen, seed 0)"
 seeds: [0]

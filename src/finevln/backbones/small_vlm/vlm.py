@@ -343,10 +343,10 @@ class SmallVLMBackbone(nn.Module):
 
     @classmethod
     def processor(cls, cfg: "BackboneConfig", **kwargs):
-        """Both embedded policies read MiniLM ids and f_enc features (``EmbeddedProcessor``)."""
-        from finevln.backbones.embedded.processor import EmbeddedProcessor
+        """Both embedded policies read MiniLM ids and f_enc features (``SmallVLMProcessor``)."""
+        from finevln.backbones.small_vlm.processor import SmallVLMProcessor
 
-        return EmbeddedProcessor(cfg.vlm.max_instruction_tokens, **kwargs)
+        return SmallVLMProcessor(cfg.vlm.max_instruction_tokens, **kwargs)
 
     def extend_positions(self, position_ids: torch.Tensor, extra: int) -> torch.Tensor:
         return extend_positions(position_ids, extra)  # 1-D rotary positions (Llama / Qwen2)

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from finevln.core.config import ConfigError
-from finevln.grounding.questions import QUESTION_TYPES
+from finevln.qa_pretraining.questions import QUESTION_TYPES
 
 # Fields that define the pretrained checkpoint (its cache key); the others only say how a
 # navigation run uses it.

@@ -10,7 +10,7 @@ Layer: above ``backbones`` (it builds and trains their small VLM), below ``prepa
 ``train`` (the training loop loads the checkpoint and co-trains on the bank).
 """
 
-from finevln.grounding.config import GroundingConfig
-from finevln.grounding.questions import ANSWERS, QUESTION_TYPES, TYPE_ANSWERS
+from finevln.qa_pretraining.config import GroundingConfig
+from finevln.qa_pretraining.questions import ANSWERS, QUESTION_TYPES, TYPE_ANSWERS
 
 __all__ = ["ANSWERS", "GroundingConfig", "QUESTION_TYPES", "TYPE_ANSWERS"]

@@ -18,8 +18,8 @@ semantic target.
   ``t' = round(t * T' / T)``; ``FineTargets.episode_index`` is then the donor's, so that an
   anchor's positive never reappears among its own negatives.
 * Samples are flat dicts keyed by ``NavBatch`` field names, FINE targets under
-  ``fine.<field>`` (``finevln.train.datasets.base.Sample``); ``data_dims`` gives the trainer's ``DataDims`` and
-  ``action_counts()`` the expert-action histogram (``finevln.train.datasets.demos.StoreDataset``).
+  ``fine.<field>`` (``finevln.train.sources.base.Sample``); ``data_dims`` gives the trainer's ``DataDims`` and
+  ``action_counts()`` the expert-action histogram (``finevln.train.sources.demos.StoreDataset``).
 * Every chunk is checked against the manifest's size and SHA-256 when the dataset is built
   and again (a ``stat``, unless the file changed) when it is opened; a mismatch is a
   ``StoreError`` naming the chunk.

@@ -1,6 +1,6 @@
 """The two data sources built from a demonstrations directory:
 
-- ``StoreDataset``: the prepared store (``finevln prepare``) through ``finevln.train.datasets.store``;
+- ``StoreDataset``: the prepared store (``finevln prepare``) through ``finevln.train.sources.store``;
   the source of record for every reported run.
 - ``DemonstrationDataset``: built in memory from the demonstrations and the backbone's own
   processor's frozen f_enc (the embedded policies: the vision tower; Qwen2.5-VL: the model
@@ -27,7 +27,7 @@ from finevln.datasets.budgets import ensure_budgets, load_budget
 from finevln.core.episodes import Demonstration
 from finevln.core.actions import Action
 from finevln.core.batch import DataDims
-from finevln.train.datasets.base import Sample, action_chunk, collate_samples, count_actions, history_window
+from finevln.train.sources.base import Sample, action_chunk, collate_samples, count_actions, history_window
 
 
 
@@ -40,11 +40,11 @@ def budget_episode_ids(cfg: Any, episodes: Sequence[Any]) -> list[str] | None:
 
 
 class StoreDataset:
-    """``NavDataset`` view of ``finevln.train.datasets.store.PreparedDataset`` (its samples, collate,
+    """``NavDataset`` view of ``finevln.train.sources.store.PreparedDataset`` (its samples, collate,
     ``data_dims()`` and ``action_counts()``), plus the parser the store was prepared with."""
 
     def __init__(self, prepared: Any, provider: Any = None) -> None:
-        from finevln.train.datasets.store import collate, collate_with_frames
+        from finevln.train.sources.store import collate, collate_with_frames
 
         self.prepared = prepared
         # what made the frame features (recorded in the checkpoint's meta; the agent checks it)
@@ -86,7 +86,7 @@ class StoreDataset:
 
 
 def build_store_datasets(cfg: Any):
-    from finevln.train.datasets.store import PreparedDataset
+    from finevln.train.sources.store import PreparedDataset
     from finevln.prepare.store import SplitStore
 
     with_fine = cfg.fine.enabled and cfg.fine.trains_aux
@@ -197,9 +197,9 @@ class DemonstrationDataset:
         if not demos:
             raise ValueError("no demonstrations to train on")
         if processor is None:  # the embedded policies' processor (MiniLM ids, f_enc features)
-            from finevln.backbones.embedded.processor import EmbeddedProcessor
+            from finevln.backbones.small_vlm.processor import SmallVLMProcessor
 
-            processor = EmbeddedProcessor(max_instruction_tokens, tower=tower)
+            processor = SmallVLMProcessor(max_instruction_tokens, tower=tower)
         if text_encoder is None:
             from finevln.encoders.text import MiniLMTextEncoder
 

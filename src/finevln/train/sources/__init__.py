@@ -16,11 +16,11 @@ from dataclasses import replace
 from typing import TYPE_CHECKING, Any, Callable
 
 if TYPE_CHECKING:
-    from finevln.train.datasets.base import NavDataset
+    from finevln.train.sources.base import NavDataset
 
 
 def _synthetic(cfg: Any) -> tuple["NavDataset", "NavDataset | None"]:
-    from finevln.train.datasets.base import SyntheticDataset
+    from finevln.train.sources.base import SyntheticDataset
 
     s = cfg.data.synthetic
     kw = dict(num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
@@ -32,13 +32,13 @@ def _synthetic(cfg: Any) -> tuple["NavDataset", "NavDataset | None"]:
 
 
 def _demonstrations(cfg: Any) -> tuple["NavDataset", "NavDataset | None"]:
-    from finevln.train.datasets.demos import build_demonstration_datasets
+    from finevln.train.sources.demos import build_demonstration_datasets
 
     return build_demonstration_datasets(cfg)
 
 
 def _store(cfg: Any) -> tuple["NavDataset", "NavDataset | None"]:
-    from finevln.train.datasets.demos import build_store_datasets
+    from finevln.train.sources.demos import build_store_datasets
 
     return build_store_datasets(cfg)
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from finevln.core.config import ConfigError, load_yaml
-from finevln.eval.reproduce import known_experiments, load_row, load_spec
+from finevln.runner.reproduce import known_experiments, load_row, load_spec
 
 ROOT = Path(__file__).resolve().parents[2] / "experiments"
 # single-seed, val_seen-only experiments (lab notes in results/<name>/README.md); their methods
@@ -121,7 +121,7 @@ def test_summary_rows_from_several_processes_are_merged(tmp_path):
     import multiprocessing as mp
 
     from finevln.core.io import read_json
-    from finevln.eval.runner import add_summary_row
+    from finevln.runner.jobs import add_summary_row
 
     path = tmp_path / "summary.json"
     ctx = mp.get_context("fork")
@@ -138,7 +138,7 @@ def test_summary_rows_from_several_processes_are_merged(tmp_path):
 
 
 def _write_rows(path, worker):
-    from finevln.eval.runner import add_summary_row
+    from finevln.runner.jobs import add_summary_row
 
     for seed in range(5):
         add_summary_row(path, {"row": f"r{worker}", "seed": seed, "SR": 0.0})
@@ -146,7 +146,7 @@ def _write_rows(path, worker):
 
 def test_a_run_locked_by_another_process_is_skipped(tmp_path):
     from finevln.core.locks import flock
-    from finevln.eval.runner import RUN_LOCK
+    from finevln.runner.jobs import RUN_LOCK
 
     with flock(tmp_path / "run" / RUN_LOCK, blocking=False) as first:
         assert first
@@ -183,7 +183,7 @@ def test_run_key_leaves_out_neutral_defaults_and_keeps_committed_keys():
 def _two_tables(tmp_path, eval_split="val_unseen"):
     import json
 
-    from finevln.eval.reproduce import equivalent_keys
+    from finevln.runner.reproduce import equivalent_keys
 
     for name, split in (("first", "val_unseen"), ("second", eval_split)):
         (tmp_path / "exp" / name).mkdir(parents=True)
@@ -209,7 +209,7 @@ def test_a_row_another_table_finished_is_reused_without_its_run_directory(tmp_pa
     import finevln.train.loop as loop
     from finevln.core.io import read_json
     from finevln.eval.report import collect_episodes
-    from finevln.eval.reproduce import equivalent_keys, find_shared, run_experiment
+    from finevln.runner.reproduce import equivalent_keys, find_shared, run_experiment
 
     cfg = _two_tables(tmp_path)
     spec = load_spec("second", tmp_path / "exp")
@@ -232,7 +232,7 @@ def test_a_row_another_table_finished_is_reused_without_its_run_directory(tmp_pa
 
 
 def test_a_row_evaluated_another_way_is_not_reused(tmp_path):
-    from finevln.eval.reproduce import equivalent_keys, find_shared
+    from finevln.runner.reproduce import equivalent_keys, find_shared
 
     cfg = _two_tables(tmp_path, eval_split="val_seen")
     spec = load_spec("second", tmp_path / "exp")

@@ -14,8 +14,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from finevln.grounding.bank import GroundingBank, type_answer_mask
-from finevln.grounding.questions import ANSWERS, QUESTION_TYPES
+from finevln.qa_pretraining.bank import GroundingBank, type_answer_mask
+from finevln.qa_pretraining.questions import ANSWERS, QUESTION_TYPES
 
 
 class AnswerHead(nn.Module):

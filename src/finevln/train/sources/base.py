@@ -5,7 +5,7 @@ in-memory demonstration dataset, the synthetic one): ``len``, ``__getitem__(i) -
 (a dict of tensors for one step t of one demonstration, keyed by ``NavBatch`` field names,
 FINE targets under ``fine.<field>``), ``dims`` and ``action_counts()``. ``collate_samples``
 pads and stacks samples into a ``NavBatch``; data sources are chosen by name through
-``DATA_SOURCES`` (``finevln.train.datasets``).
+``DATA_SOURCES`` (``finevln.train.sources``).
 """
 
 from __future__ import annotations

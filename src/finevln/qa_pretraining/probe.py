@@ -14,9 +14,9 @@ from typing import Any
 
 import torch
 
-from finevln.grounding.bank import GroundingBank
-from finevln.grounding.model import query_state
-from finevln.grounding.questions import ANSWERS, QUESTION_TYPES
+from finevln.qa_pretraining.bank import GroundingBank
+from finevln.qa_pretraining.model import query_state
+from finevln.qa_pretraining.questions import ANSWERS, QUESTION_TYPES
 
 
 @torch.no_grad()

@@ -1,5 +1,5 @@
 """The question bank: view pairs rendered in a split's houses, their f_enc features, and the
-grounding questions about them (``finevln.grounding.questions``), cached on disk.
+grounding questions about them (``finevln.qa_pretraining.questions``), cached on disk.
 
 A pair is (A, B): A at a random free pose (a quarter of them facing a doorway of the room,
 so doorway questions are not nearly always "no"; with ``grounding.object_view_prob`` > 0 that
@@ -31,7 +31,7 @@ import torch
 from finevln.core.config import config_hash
 from finevln.core.errors import IntegrityError
 from finevln.core.io import atomic_path, atomic_write_json, file_mismatch, read_json, sha256_file
-from finevln.grounding.questions import ANSWERS, QUESTION_TYPES, TYPE_ANSWERS, PathOracle, Question, questions_for_pair
+from finevln.qa_pretraining.questions import ANSWERS, QUESTION_TYPES, TYPE_ANSWERS, PathOracle, Question, questions_for_pair
 
 BANK_VERSION = 2
 BANK_FILE, BANK_META = "bank.safetensors", "meta.json"

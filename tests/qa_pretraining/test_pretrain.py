@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from finevln.core.config import ConfigError
-from finevln.grounding.config import GroundingConfig
-from finevln.grounding.questions import QUESTION_TYPES
+from finevln.qa_pretraining.config import GroundingConfig
+from finevln.qa_pretraining.questions import QUESTION_TYPES
 
 pytestmark = pytest.mark.sim
 
@@ -21,7 +21,7 @@ TINY_G = dict(pretrain=True, train_pairs=40, val_pairs=16, steps=8, batch_size=1
 def _cfg(root, *extra):
     from finevln.cli.demo import TINY_OVERRIDES
     from finevln.train.config import load_experiment
-    from finevln.eval.reproduce import EXPERIMENTS_DIR
+    from finevln.runner.reproduce import EXPERIMENTS_DIR
 
     g = [f"grounding.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in TINY_G.items()]
     return load_experiment(EXPERIMENTS_DIR / "base_discrete.yaml", [*TINY_OVERRIDES, f"data.root={root}", *g, *extra])
@@ -34,8 +34,8 @@ def _weights(path):
 
 
 def test_pretrain_caches_resumes_and_reports(tiny_pipeline, monkeypatch):
-    from finevln.grounding import model as gmodel
-    from finevln.grounding import pretrain as gp
+    from finevln.qa_pretraining import model as gmodel
+    from finevln.qa_pretraining import pretrain as gp
 
     cfg = _cfg(tiny_pipeline)
     logs = []
@@ -84,7 +84,7 @@ def test_pretrain_caches_resumes_and_reports(tiny_pipeline, monkeypatch):
 
 
 def test_mismatched_checkpoint_is_refused(tiny_pipeline):
-    from finevln.grounding import pretrain as gp
+    from finevln.qa_pretraining import pretrain as gp
 
     cfg = _cfg(tiny_pipeline)
     out = gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
@@ -117,8 +117,8 @@ def _flip_last_byte(path):
 def test_a_tampered_bank_or_checkpoint_is_rebuilt_or_refused(tiny_pipeline, tmp_path):
     import shutil
 
-    from finevln.grounding import pretrain as gp
-    from finevln.grounding.bank import BANK_FILE, load_bank
+    from finevln.qa_pretraining import pretrain as gp
+    from finevln.qa_pretraining.bank import BANK_FILE, load_bank
 
     cfg = _cfg(tiny_pipeline)
     out = gp.ensure_pretrained_vlm(cfg.data.root, cfg.data.tower_dir(), cfg.backbone, cfg.grounding,
@@ -150,7 +150,7 @@ def test_a_tampered_bank_or_checkpoint_is_rebuilt_or_refused(tiny_pipeline, tmp_
 def test_train_starts_from_it_and_cotrains(tiny_pipeline, tmp_path):
     from safetensors.torch import load_file
 
-    from finevln.grounding import pretrain as gp
+    from finevln.qa_pretraining import pretrain as gp
     from finevln.train.loop import train
 
     cfg = _cfg(tiny_pipeline, "grounding.cotrain_weight=0.5", "grounding.cotrain_batch=8", "train.progress=false",
@@ -192,8 +192,8 @@ def test_config_errors():
 
 
 def test_no_valid_sample_is_reported(tiny_pipeline, monkeypatch):
-    from finevln.grounding import bank as gb
-    from finevln.grounding import pretrain as gp
+    from finevln.qa_pretraining import bank as gb
+    from finevln.qa_pretraining import pretrain as gp
 
     cfg = _cfg(tiny_pipeline)
     tower, tower_hash = gp.load_tower_with_hash(cfg.data.tower_dir())
@@ -211,8 +211,8 @@ def test_object_facing_views_show_named_entities_and_the_default_is_unchanged(ti
     """grounding.object_view_prob turns a share of the view pairs towards a named entity of the
     room, so that exist / where questions are not mostly about objects out of view; 0 (the
     default) draws exactly the pairs of before and leaves every bank and checkpoint key as it was."""
-    from finevln.grounding import bank as gb
-    from finevln.grounding import pretrain as gp
+    from finevln.qa_pretraining import bank as gb
+    from finevln.qa_pretraining import pretrain as gp
 
     scenes = gb.split_scenes(tiny_pipeline, "train")
     args = (tiny_pipeline, scenes, 24, 0, ("exist", "where"), 20)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from finevln.grounding.questions import (QUESTION_TYPES, TYPE_ANSWERS, PathOracle, direction_word, doorway_ahead,
+from finevln.qa_pretraining.questions import (QUESTION_TYPES, TYPE_ANSWERS, PathOracle, direction_word, doorway_ahead,
                                          questions_for_pair, relative_bearing, where_word)
 
 

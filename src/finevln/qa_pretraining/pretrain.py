@@ -5,7 +5,7 @@ budget ("Backbone pretraining is unchanged across budgets. Only the VLN fine-tun
 subsampled", Sec. Experimental Setup). This stage is that pretraining for the embedded
 backbones: the whole small VLM (text projection, frame projector, type embeddings, head
 queries, language model) and a temporary answer head learn the questions of
-``finevln.grounding.questions`` about view pairs of the TRAINING houses. No demonstration is
+``finevln.qa_pretraining.questions`` about view pairs of the TRAINING houses. No demonstration is
 read, so the checkpoint counts against no budget and is the same for every budget, method and
 seed; baseline and FINE both start from it.
 
@@ -32,9 +32,9 @@ from finevln.core.config import ConfigError, config_hash, dict_differences, to_d
 from finevln.core.errors import IntegrityError
 from finevln.core.io import atomic_path, atomic_write_json, file_mismatch, read_json, sha256_file
 from finevln.core.state import load_state, save_state
-from finevln.grounding.bank import GroundingBank, bank_key, build_bank, load_bank, split_scenes
-from finevln.grounding.config import PRETRAIN_FIELDS, GroundingConfig
-from finevln.grounding.model import AnswerHead, evaluate_qa, qa_step
+from finevln.qa_pretraining.bank import GroundingBank, bank_key, build_bank, load_bank, split_scenes
+from finevln.qa_pretraining.config import PRETRAIN_FIELDS, GroundingConfig
+from finevln.qa_pretraining.model import AnswerHead, evaluate_qa, qa_step
 
 if TYPE_CHECKING:
     from finevln.backbones.config import BackboneConfig
@@ -71,11 +71,11 @@ def build_vlm(backbone_cfg: "BackboneConfig", tower: Any) -> Any:
 
 def identity(backbone_cfg: "BackboneConfig", vlm: Any, tower_hash: str) -> dict[str, Any]:
     """What a pretrained checkpoint must match to be loaded into a policy."""
-    from finevln.backbones.embedded.processor import EmbeddedProcessor
+    from finevln.backbones.small_vlm.processor import SmallVLMProcessor
 
     return {"backbone.vlm": without_neutral_defaults(to_dict(backbone_cfg.vlm), ("backbone", "vlm")), "num_queries": int(vlm.num_queries),
             "feature_dim": int(vlm.feature_dim), "grid_hw": list(vlm.grid_hw),
-            "tokenizer": EmbeddedProcessor.tokenizer_identity, "vision_tower": tower_hash}
+            "tokenizer": SmallVLMProcessor.tokenizer_identity, "vision_tower": tower_hash}
 
 
 def _pretrain_fields(g: GroundingConfig) -> dict[str, Any]:
@@ -97,10 +97,10 @@ def _bank_fields(g: GroundingConfig, split: str) -> dict[str, Any]:
 def ensure_bank(data_root: Path, split: str, g: GroundingConfig, tower: Any, tower_hash: str, max_tokens: int,
                 log: Callable[[str], None] = print, progress: bool = True) -> GroundingBank:
     """The cached question bank of ``split`` (built on first use, under a lock)."""
-    from finevln.backbones.embedded.processor import EmbeddedProcessor
+    from finevln.backbones.small_vlm.processor import SmallVLMProcessor
     from finevln.core.locks import output_lock
 
-    processor = EmbeddedProcessor(max_tokens)
+    processor = SmallVLMProcessor(max_tokens)
     fields = {**_bank_fields(g, split), "max_tokens": max_tokens}
     key = bank_key(data_root, split, fields, tower_hash, processor.tokenizer_identity)
     out = data_root / "grounding_bank" / f"{split}-{key}"

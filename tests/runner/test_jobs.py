@@ -13,7 +13,7 @@ import pytest
 
 from finevln.core.io import read_json
 from finevln.core.locks import flock
-from finevln.eval.runner import RUN_LOCK, RunJob, progress_units, run_jobs
+from finevln.runner.jobs import RUN_LOCK, RunJob, progress_units, run_jobs
 from finevln.train.config import ExperimentConfig
 
 METRICS = {"episodes": 2, "NE": 3.0, "OS": 0.5, "SR": 0.5, "SPL": 0.4, "nDTW": 0.6, "sDTW": 0.3, "episodes_failed": 0}
@@ -120,7 +120,7 @@ def test_an_error_in_one_job_is_raised(tmp_path, calls, monkeypatch):
 
 
 def test_progress_units_count_training_steps_then_evaluation_episodes(tmp_path, monkeypatch):
-    import finevln.eval.runner as runner
+    import finevln.runner.jobs as runner
 
     monkeypatch.setattr(runner, "_split_size", lambda root, split, limit: 2)
     job = _job(tmp_path, "a")

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 
-class EmbeddedProcessor:
+class SmallVLMProcessor:
     """Satisfies ``finevln.backbones.base.Processor``."""
 
     name = "embedded"
@@ -26,7 +26,7 @@ class EmbeddedProcessor:
     required_prepare_fields: dict[str, str] = {}  # what ``finevln prepare`` needs set to build it
 
     @classmethod
-    def from_prepare(cls, config: Any, *, load_tower: Any) -> "EmbeddedProcessor":
+    def from_prepare(cls, config: Any, *, load_tower: Any) -> "SmallVLMProcessor":
         """The processor of an embedded store, from ``PrepareConfig``: f_enc is the pretrained
         vision tower (``load_tower()``, ``prepare.vision_tower``)."""
         return cls(config.max_instruction_tokens, tower=load_tower())
@@ -54,7 +54,7 @@ class EmbeddedProcessor:
     def frame_features(self, rgb: np.ndarray) -> torch.Tensor:
         """(N, H, W, 3) uint8 frames -> (N, Np, Df) f_enc patch features (once per frame)."""
         if self.tower is None:
-            raise RuntimeError("EmbeddedProcessor.frame_features needs the vision tower (tower=...)")
+            raise RuntimeError("SmallVLMProcessor.frame_features needs the vision tower (tower=...)")
         return self.tower.encode(np.asarray(rgb))
 
     @property

@@ -3,7 +3,7 @@
 row (``base:`` a policy config, a ``row:`` record naming policy / budget / method, and the
 row's overrides).
 
-``run_experiment`` hands every row x seed to the experiment runner (``finevln.eval.runner``:
+``run_experiment`` hands every row x seed to the experiment runner (``finevln.runner.jobs``:
 skipping finished runs, resuming interrupted ones: training resumes from its last checkpoint,
 evaluation from its progress file; ``jobs`` processes), appends each finished run to
 ``results/<name>/summary.json`` and rewrites the report.
@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from finevln.core.config import ConfigError, apply_overrides, from_dict, load_yaml
-from finevln.eval.runner import add_summary_row, read_summary, summary_has
+from finevln.runner.jobs import add_summary_row, read_summary, summary_has
 
 # The experiment configs ship inside the package (package data), so a wheel install finds them;
 # the repository's top-level ``experiments`` is a link to this folder.
@@ -186,7 +186,7 @@ def ensure_pretraining(name: str, *, overrides: list[str] | None = None, seeds: 
                        log: Callable[[str], None] = print, **_: Any) -> list[Path]:
     """The grounding-pretrained VLMs the experiment's rows start from, built once each before
     any training job starts (they depend on no seed, budget or method)."""
-    from finevln.grounding.pretrain import ensure_pretrained_for
+    from finevln.qa_pretraining.pretrain import ensure_pretrained_for
 
     spec = load_spec(name, experiments_root)
     configs = [load_row(p, overrides or [], int((seeds or spec.seeds)[0]), Path(runs_dir))[1]
@@ -210,7 +210,7 @@ def run_experiment(
     """Every row x seed of experiment ``name`` through the runner (``jobs`` processes, one thread
     each), then its report; the summary rows and the report are kept up to date as runs finish."""
     from finevln.eval.report import write_report
-    from finevln.eval.runner import run_jobs
+    from finevln.runner.jobs import run_jobs
 
     spec = load_spec(name, experiments_root)
     results = Path(results_dir or Path("results") / name)
@@ -257,7 +257,7 @@ def experiment_jobs(spec: ExperimentSpec, row_files: list[Path], seeds: list[int
     recorded from that table's results instead (``find_shared``)."""
     from finevln.eval.diagnose import DiagnoseOptions
     from finevln.eval.report import write_report
-    from finevln.eval.runner import RunJob
+    from finevln.runner.jobs import RunJob
 
     results, total, k, jobs = summary_path.parent, len(row_files) * len(seeds), 0, []
     for seed in seeds:
