@@ -176,6 +176,62 @@ def test_the_unseen_split_grows_without_touching_existing_episodes(tmp_path):
                          progress=False)
 
 
+def _files(root, *parts):
+    """{relative path: bytes} of every file under root/part (a folder) or matching it (a glob)."""
+    out = {}
+    for part in parts:
+        for p in sorted(root.glob(part)):
+            for f in ([p] if p.is_file() else p.rglob("*")):
+                if f.is_file():
+                    out[str(f.relative_to(root))] = f.read_bytes()
+    return out
+
+
+TRAIN_AND_UNSEEN = ("episodes/train*", "episodes/val_unseen*", "trajectories/train", "trajectories/val_unseen", "scenes",
+                    "_generate/train", "_generate/val_unseen")
+
+
+def test_a_larger_val_seen_leaves_train_and_val_unseen_byte_identical(tmp_path):
+    """val_seen N -> M > N: every train / val_unseen file is the same byte for byte, the first N
+    val_seen episodes are the same episodes (and frames), and the train split's identity is kept."""
+    n, m = 2, 5
+    small, large = GenerateConfig.tiny(val_seen_episodes=n), GenerateConfig.tiny(val_seen_episodes=m)
+    a = generate_dataset(tmp_path / "n", small, progress=False)
+    b = generate_dataset(tmp_path / "m", large, progress=False)
+    assert _files(tmp_path / "n", *TRAIN_AND_UNSEEN) == _files(tmp_path / "m", *TRAIN_AND_UNSEEN)
+    assert len(_files(tmp_path / "n", *TRAIN_AND_UNSEEN)) > 20
+    assert a["splits"]["train"] == b["splits"]["train"] and a["splits"]["val_unseen"] == b["splits"]["val_unseen"]
+    assert b["splits"]["val_seen"]["episodes"] + sum(b["splits"]["val_seen"]["failed"].values()) == m
+    seen_n, seen_m = (open_dataset(tmp_path / d, "val_seen") for d in ("n", "m"))
+    assert len(seen_n.episodes) == n
+    assert list(seen_m.episodes[:n]) == list(seen_n.episodes)  # the same episodes first, in the same order
+    for ep in seen_n.episodes:  # and the same demonstrations (parquet, frames)
+        d_n, d_m = seen_n.demonstration(ep.episode_id), seen_m.demonstration(ep.episode_id)
+        assert np.array_equal(d_n.actions, d_m.actions) and np.array_equal(d_n.rgb, d_m.rgb)
+    assert _files(tmp_path / "n", "_generate/val_seen") == {k: v for k, v in _files(tmp_path / "m", "_generate/val_seen").items()
+                                                            if k in _files(tmp_path / "n", "_generate/val_seen")}
+    # the data's identity: one hash per split; only val_seen's (and the whole root's) changed
+    assert a["split_hashes"]["train"] == b["split_hashes"]["train"]
+    assert a["split_hashes"]["val_unseen"] == b["split_hashes"]["val_unseen"]
+    assert a["split_hashes"]["val_seen"] != b["split_hashes"]["val_seen"] and a["config_hash"] != b["config_hash"]
+    assert small.split_hashes()["train"] == GenerateConfig.tiny(val_unseen_houses=3).split_hashes()["train"]
+    assert small.split_hashes()["train"] != GenerateConfig.tiny(train_episodes_per_house=3).split_hashes()["train"]
+    # growing the small root in place gives the large one (a rerun of `finevln generate` with the new count)
+    grown = generate_dataset(tmp_path / "n", large, progress=False)
+    assert grown == b
+    assert _files(tmp_path / "n", "episodes", "trajectories", "scenes") == _files(tmp_path / "m", "episodes", "trajectories", "scenes")
+    record = json.loads((tmp_path / "n" / "generate_config.json").read_text())
+    assert record["grown_from"] == [a["config_hash"]] and record["split_hashes"] == large.split_hashes()
+    with pytest.raises(ConfigError, match="val_seen_episodes"):  # shrinking is refused
+        generate_dataset(tmp_path / "n", small, progress=False)
+
+
+def test_val_seen_is_spread_round_robin_over_the_train_houses():
+    units = [u for u in plan_units(GenerateConfig.tiny(train_houses=3, val_seen_episodes=7)) if u.split == "val_seen"]
+    assert [(u.scene_id[-1], u.index) for u in units] == [("0", 0), ("1", 0), ("2", 0), ("0", 1), ("1", 1), ("2", 1), ("0", 2)]
+    assert GenerateConfig().val_seen_episodes >= 100
+
+
 @pytest.mark.parametrize(
     "data, match",
     [

@@ -239,3 +239,21 @@ def test_malformed_llm_answer_is_a_counted_skip(tmp_path):
     m = report.manifest
     assert m["counts"]["episodes_skipped"] == {"parser_error": 3} and m["counts"]["episodes_kept"] == 0
     assert "invalid_answer" in m["skipped_episodes"][0]["detail"]
+
+
+def test_a_grown_split_keeps_its_prepared_episodes_and_prepares_the_new_ones(tmp_path):
+    """A data root whose val_seen grew (finevln generate's GROWABLE counts): the same episodes
+    first, in the same order, then new ones; any other change of the list is still refused."""
+    from prep_helpers import make_episode
+
+    comps = toy_components(world_model=False)
+    first = toy_episodes(1)
+    prepare_split(ToySource(first), tmp_path, "train", CFG, comps, data_root="toy", progress=False)
+    kept = {p.name: p.read_bytes() for p in (tmp_path / "train" / "chunks").iterdir()}
+    grown = ToySource([*first, make_episode("ep9", start=(0.3, 0.0, 0.1))])
+    report = prepare_split(grown, tmp_path, "train", CFG, comps, data_root="toy", progress=False)
+    assert report.done_before == len(first) and grown.loads == 1  # only the new episode is prepared
+    assert [e["episode_id"] for e in report.manifest["episodes"]][-1] == "ep9"
+    assert all((tmp_path / "train" / "chunks" / name).read_bytes() == b for name, b in kept.items())
+    with pytest.raises(StoreError, match="episode list"):  # not an extension: the first episodes differ
+        prepare_split(ToySource(toy_episodes(2)), tmp_path, "train", CFG, comps, data_root="toy", progress=False)

@@ -155,9 +155,19 @@ class SplitStore:
     # -- preparation ---------------------------------------------------------------------
     def begin(self, record: dict[str, Any]) -> dict[str, Any]:
         """Start or resume: write ``store_config.json``, or check that the existing one was
-        made with the same config hash and episode list (else resuming would mix stores)."""
+        made with the same config hash and episode list (else resuming would mix stores). An
+        episode list that extends the store's (the same episodes first, in the same order: a
+        data root whose val_seen grew, ``finevln generate``'s GROWABLE counts) grows the store:
+        its finished episodes are kept and the new ones prepared."""
         if self.config_path.exists():
             old = read_json(self.config_path)
+            was, now = list(old.get("episodes") or []), list(record.get("episodes") or [])
+            if old.get("config_hash") == record.get("config_hash") and len(now) > len(was) and now[:len(was)] == was:
+                print(f"{self.dir}: the split grew ({len(was)} -> {len(now)} episodes); the {len(was)} prepared "
+                      "ones are kept", flush=True)
+                old = {**old, "episodes": now}
+                atomic_write_json(self.config_path, old)
+                return old
             for key in ("config_hash", "episodes"):
                 if old.get(key) != record.get(key):
                     what = "config" if key == "config_hash" else "episode list"

@@ -42,7 +42,11 @@ class GenerateConfig:
     seed: int = 0
     train_houses: int = 60
     train_episodes_per_house: int = 12
-    val_seen_episodes: int = 20  # spread over the train houses
+    # new episodes in the train houses, spread round-robin (episode j: house j % train_houses,
+    # its index j // train_houses there): 100, so one episode is 1 SR point, not 5 as with the
+    # earlier 20. A root made with 20 grows to 100 in place (GROWABLE): the first 20 and every
+    # train / val_unseen file stay byte-identical.
+    val_seen_episodes: int = 100
     # 10 unseen houses x 10 = 100 val_unseen episodes (results/PROTOCOL.md: a 95% interval of
     # about +-8 SR points on one run's mean SR near 20%, against +-12 with the earlier 5 x 8 = 40)
     val_unseen_houses: int = 10
@@ -122,6 +126,27 @@ class GenerateConfig:
             d.pop("shared_start")
         return d
 
+    def split_identity(self, split: str) -> dict[str, Any]:
+        """What determines one split's episodes, trajectories and houses: the identity without
+        the counts that only the other splits depend on (``SPLIT_COUNTS``). Growing val_seen
+        leaves the train split's identity, and so its hash, as it was."""
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
+        others = {k for s, counts in SPLIT_COUNTS.items() if s != split for k in counts} - set(SPLIT_COUNTS[split])
+        return {k: v for k, v in self.identity().items() if k not in others}
+
+    def split_hashes(self) -> dict[str, str]:
+        """``config_hash`` of each split's identity (``dataset.json``'s ``split_hashes``)."""
+        return {s: config_hash(self.split_identity(s)) for s in SPLITS}
+
+
+# The count fields each split depends on (every other field, e.g. the seed, the houses' and the
+# routes' configs, is shared): each episode is its own unit seeded by (split, house, index) and
+# each house by its index, so a split's episodes do not depend on the other splits' counts.
+SPLIT_COUNTS = {"train": ("train_houses", "train_episodes_per_house", "shared_start"),
+                "val_seen": ("train_houses", "val_seen_episodes"),
+                "val_unseen": ("val_unseen_houses", "val_unseen_episodes_per_house")}
+
 
 # The one presets table behind every ``--preset`` (generate, demo, reproduce) and
 # ``ensure_pipeline(preset=...)``. The default is called "embedded" everywhere: it is the
@@ -168,8 +193,11 @@ def plan_units(cfg: GenerateConfig) -> list[Unit]:
         units += [Unit("train", sid, k, _seed(cfg.seed, 10, h, k)) if n == 1 else
                   Unit("train", sid, k, _seed(cfg.seed, 10, h, k), _seed(cfg.seed, 13, h, k // n), n, k % n)
                   for k in range(cfg.train_episodes_per_house)]
-        n_seen = cfg.val_seen_episodes // cfg.train_houses + (1 if h < cfg.val_seen_episodes % cfg.train_houses else 0)
-        units += [Unit("val_seen", sid, k, _seed(cfg.seed, 11, h, k)) for k in range(n_seen)]
+    # round-robin over the train houses, so the first N of a larger val_seen are the N of a smaller one
+    # (the same units and the same order in the episode file)
+    for j in range(cfg.val_seen_episodes if cfg.train_houses else 0):
+        h, k = j % cfg.train_houses, j // cfg.train_houses
+        units.append(Unit("val_seen", f"house_t{h:03d}", k, _seed(cfg.seed, 11, h, k)))
     for h in range(cfg.val_unseen_houses):
         sid = f"house_u{h:03d}"
         units += [Unit("val_unseen", sid, k, _seed(cfg.seed, 12, h, k)) for k in range(cfg.val_unseen_episodes_per_house)]
@@ -177,10 +205,11 @@ def plan_units(cfg: GenerateConfig) -> list[Unit]:
 
 
 # Fields a data root may grow in without regenerating anything: every episode is its own unit
-# seeded by (split, house, index) and every house by its index, so more unseen houses or more
-# episodes per unseen house add units and leave the existing ones (and train / val_seen, the
-# vision tower, the store and the pretrained VLM built from them) exactly as they were.
-GROWABLE = ("val_unseen_houses", "val_unseen_episodes_per_house")
+# seeded by (split, house, index) and every house by its index, so more unseen houses, more
+# episodes per unseen house or more val_seen episodes (in the train houses, round-robin) add
+# units and leave the existing ones (and the train split, the vision tower, the budgets, the
+# train store and the pretrained VLM built from it) exactly as they were.
+GROWABLE = ("val_unseen_houses", "val_unseen_episodes_per_house", "val_seen_episodes")
 
 
 def _grows_only(old: dict[str, Any], new: dict[str, Any]) -> bool:
@@ -198,9 +227,9 @@ def _check_config(root: Path, cfg: GenerateConfig) -> None:
         if old.get("config_hash") != h and _grows_only(old.get("config", {}), cfg.identity()):
             grown = {k: (old["config"].get(k), getattr(cfg, k)) for k in GROWABLE
                      if old["config"].get(k) != getattr(cfg, k)}
-            print(f"{root}: growing the unseen split ({'; '.join(f'{k} {a} -> {b}' for k, (a, b) in grown.items())}); "
+            print(f"{root}: growing the data ({'; '.join(f'{k} {a} -> {b}' for k, (a, b) in grown.items())}); "
                   "existing episodes are kept", flush=True)
-            atomic_write_json(path, {"config_hash": h, "config": cfg.identity(),
+            atomic_write_json(path, {"config_hash": h, "config": cfg.identity(), "split_hashes": cfg.split_hashes(),
                                      "grown_from": old.get("grown_from", []) + [old.get("config_hash")]})
             return
         if old.get("config_hash") != h:
@@ -212,8 +241,10 @@ def _check_config(root: Path, cfg: GenerateConfig) -> None:
                 "embedded default changed in finevln 0.2: 60 houses x 12 episodes of 2-3 rooms); use another data "
                 "directory (finevln generate --out, finevln demo --data), or delete the folder to start over"
             )
+        if old.get("split_hashes") != cfg.split_hashes():  # a root from before split identities: recorded now
+            atomic_write_json(path, {**old, "split_hashes": cfg.split_hashes()})
         return
-    atomic_write_json(path, {"config_hash": h, "config": cfg.identity()})
+    atomic_write_json(path, {"config_hash": h, "config": cfg.identity(), "split_hashes": cfg.split_hashes()})
 
 
 def generate_dataset(root: str | Path, cfg: GenerateConfig = GenerateConfig(), progress: bool = True) -> dict[str, Any]:
@@ -278,6 +309,9 @@ def merge(root: Path, cfg: GenerateConfig, units: list[Unit]) -> dict[str, Any]:
         "success_distance": cfg.success_distance,
         "resolution": [cfg.width, cfg.height],
         "config_hash": config_hash(cfg.identity()),
+        # one hash per split (GenerateConfig.split_identity): growing one split changes its own
+        # hash and config_hash, never another split's
+        "split_hashes": cfg.split_hashes(),
         "splits": {},
     }
     for split in SPLITS:
