@@ -11,7 +11,7 @@ from finevln.runner.reproduce import known_experiments, load_row, load_spec
 ROOT = Path(__file__).resolve().parents[2] / "experiments"
 # single-seed, val_seen-only experiments (lab notes in results/<name>/README.md); their methods
 # name recipes, not the paper's baseline / fine / control
-PILOTS = {"pilot_faithful_fine", "protocol_pilot", "recipe_search"}
+PILOTS = {"pilot_faithful_fine", "protocol_pilot", "recipe_search", "convergence"}
 
 
 def test_every_committed_row_loads_with_its_method():
@@ -38,6 +38,13 @@ def test_pilots_are_experiments_evaluated_on_val_seen_and_diagnosed():
     assert load_spec("recipe_search", ROOT).diagnose == {"samples": 1000, "probe": True}
     row, cfg = load_row(ROOT / "recipe_search" / "pre_co_ss2_D100.yaml", [], 0, Path("runs"))
     assert row["diagnose"] == {"pairs": True} and cfg.data.root == "data/shared2"
+    # the convergence curve (10x the updates, checkpoints kept) and the goal-code control
+    row, cfg = load_row(ROOT / "convergence" / "baseline_10x_D100.yaml", [], 0, Path("runs"))
+    assert row["diagnose"] == {"convergence": True} and cfg.train.keep_steps[-1] == cfg.train.steps == 9260
+    _, goal = load_row(ROOT / "convergence" / "goal_code_D100.yaml", [], 0, Path("runs"))
+    _, plain = load_row(ROOT / "convergence" / "baseline_D100.yaml", [], 0, Path("runs"))
+    _, pre_co = load_row(ROOT / "recipe_search" / "pre_co_D100.yaml", [], 0, Path("runs"))
+    assert goal.data.instruction == "goal_code" and plain.output_dir == pre_co.output_dir  # one shared run
     assert load_spec("pilot_faithful_fine", ROOT).diagnose is None
     # the protocol pilot's D100 baseline is the recipe search's pre_co_D100: one run
     a = load_row(ROOT / "protocol_pilot" / "base_D100.yaml", [], 0, Path("runs"))[1]

@@ -6,8 +6,12 @@ STOP, input reliance (accuracy, expert NLL and unchanged actions when the instru
 current view or the history comes from another frame), the closed-loop episodes of
 ``RUN/eval_val_unseen`` (or ``--eval-dir``) next to the stop-at-start floor; ``--pairs`` the
 frames where shared-start training pairs part, ``--probe`` a linear grounding probe on the
-head-query state. A continuous-trajectory policy: its stop head (p(stop) at and away from the
-expert's STOP frames against the threshold, AUROC). Nothing is written."""
+head-query state. Always for a discrete policy: the expert action's teacher-forced NLL on train
+and val frames against the action marginal's; ``--convergence`` the same and the closed-loop SR /
+OS on ``--floor-split`` at every checkpoint the run kept (``train.keep_steps``; evaluations go to
+RUN/convergence/, resumable). A continuous-trajectory policy: its stop head (p(stop) at and away
+from the expert's STOP frames against the threshold, AUROC). Nothing else is written
+(docs/diagnosis.md)."""
 
 from __future__ import annotations
 
@@ -28,14 +32,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pairs", action="store_true",
                         help="also score the first frames of shared-start training episodes (shared_start=N data)")
     parser.add_argument("--probe", action="store_true", help="also fit the linear grounding probe on the query state")
+    parser.add_argument("--convergence", action="store_true",
+                        help="also the NLL and closed-loop SR / OS on --floor-split at every kept checkpoint")
+    parser.add_argument("--eval-limit", type=positive_int,
+                        help="--convergence: evaluate each checkpoint on the first N episodes (default: all)")
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from finevln.eval.convergence import evaluator_closed_loop
     from finevln.eval.diagnose import DiagnoseOptions, diagnose
+    from finevln.train.checkpoint import resolve_checkpoint
 
     torch.set_num_threads(1)  # one core, as the diagnosis always ran (next to training jobs)
-    diagnose(args.run, DiagnoseOptions(samples=args.samples, pairs=args.pairs, probe=args.probe),
-             eval_dir=args.eval_dir, floor_split=args.floor_split, emit=lambda line: print(line, flush=True))
+    closed_loop = None
+    if args.convergence:
+        import json
+
+        root = json.loads((resolve_checkpoint(args.run) / "config.json").read_text())["data"]["root"]
+        closed_loop = evaluator_closed_loop(root, args.floor_split, limit=args.eval_limit, progress=True)
+    diagnose(args.run, DiagnoseOptions(samples=args.samples, pairs=args.pairs, probe=args.probe,
+                                       convergence=args.convergence),
+             eval_dir=args.eval_dir, floor_split=args.floor_split, emit=lambda line: print(line, flush=True),
+             closed_loop=closed_loop)
     return 0

@@ -208,6 +208,8 @@ KEY_NEUTRAL_DEFAULTS: dict[tuple[str, ...], Any] = {
     ("grounding", "object_view_prob"): 0.0,
     ("backbone", "vlm", "init_std"): 0.02,
     ("backbone", "vlm", "context_order"): "instruction_first",
+    ("data", "instruction"): "original",
+    ("train", "keep_steps"): [],
 }
 
 

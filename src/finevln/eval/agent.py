@@ -246,8 +246,11 @@ class PolicyAgent:
     def reset(self, episode: Any, landmark_phrases: Sequence[str] | None = None) -> None:
         """Start an episode: tokenise the instruction, parse and encode its landmark phrases
         (the parse is the one FINE keeps at inference), clear the frame history."""
+        from finevln.datasets.instructions import instruction_text
+
         self._episode = episode
-        ids = self.processor.instruction_ids(episode.instruction)
+        # what the run was trained to read: the instruction, or the goal code (data.instruction)
+        ids = self.processor.instruction_ids(instruction_text(self.cfg.data.instruction, episode))
         self.instruction_ids = torch.as_tensor(ids, dtype=torch.long, device=self.device)[None]
         s = self.dims.num_slots
         self.landmark_text = torch.zeros(1, s, self.dims.text_dim, device=self.device)

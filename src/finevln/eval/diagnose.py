@@ -23,7 +23,13 @@ For a discrete policy:
    the share of groups in which its greedy actions there differ at all.
 7. with ``probe``: a linear probe of grounding on the policy's head-query state (the
    grounding questions of ``finevln.qa_pretraining``; fitted on training-house questions, scored on
-   val_unseen-house views), per question type next to the majority answer.
+   val_unseen-house views), per question type next to the majority answer;
+8. the expert action's teacher-forced NLL on training and validation frames next to the action
+   marginal's NLL (``finevln.eval.convergence``), and with ``convergence`` the same with the
+   closed-loop SR / OS at every checkpoint the run kept (``train.keep_steps``).
+
+What the policy read as its instruction (``data.instruction``: the original text, or the
+goal-code control) is recorded with the diagnosis. docs/diagnosis.md says what each part tells.
 
 For a continuous-trajectory policy: the stop head (``finevln.eval.diagnose_stop``).
 """
@@ -37,21 +43,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from finevln.core.actions import Action
+from finevln.eval.frames import ACTIONS, spread_batches  # noqa: F401 (the diagnosis' own names)
 
-ACTIONS = tuple(a.name.removeprefix("MOVE_").removeprefix("TURN_") for a in Action)  # STOP, FORWARD, LEFT, RIGHT
 STOP, FORWARD = int(Action.STOP), int(Action.MOVE_FORWARD)
-
-
-def spread_batches(dataset, samples: int, batch: int):
-    """Batches of ``min(len(dataset), samples)`` frames evenly spread over the split."""
-    import torch
-
-    from finevln.train.loop import collate_of
-
-    n = min(len(dataset), samples)
-    idx = torch.linspace(0, len(dataset) - 1, n).long().tolist()
-    for k in range(0, n, batch):
-        yield collate_of(dataset)([dataset[i] for i in idx[k : k + batch]])
 
 
 def confusion(policy, dataset, samples: int, batch: int = 64):
@@ -175,27 +169,33 @@ def stop_at_start_ne(data_root: Path, split: str) -> dict[str, float]:
 @dataclass(frozen=True)
 class DiagnoseOptions:
     """What ``diagnose`` computes: ``samples`` frames per split (None: 1500 for the discrete
-    policy, 3000 for the stop head), the shared-start pairs, the linear grounding probe."""
+    policy, 3000 for the stop head), the shared-start pairs, the linear grounding probe, the
+    convergence curve over the run's kept checkpoints."""
 
     samples: int | None = None
     pairs: bool = False
     probe: bool = False
+    convergence: bool = False
 
     def __post_init__(self) -> None:
         if self.samples is not None and (isinstance(self.samples, bool) or not isinstance(self.samples, int)
                                          or self.samples < 1):
             raise ValueError(f"samples must be an integer >= 1, got {self.samples!r}")
-        for name in ("pairs", "probe"):
+        for name in ("pairs", "probe", "convergence"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
 
 def diagnose(run: str | Path, options: DiagnoseOptions = DiagnoseOptions(), *, eval_dir: str | Path | None = None,
-             floor_split: str = "val_unseen", emit: Callable[[str], None] = print) -> dict[str, Any]:
+             floor_split: str = "val_unseen", emit: Callable[[str], None] = print,
+             closed_loop: Callable[[Path, Path], list[dict[str, Any]]] | None = None) -> dict[str, Any]:
     """Diagnose the trained run (or checkpoint directory) ``run``: ``emit`` gets the Markdown
     line by line, then the JSON line of the returned dict. ``eval_dir`` holds its closed-loop
-    results on ``floor_split`` (default ``RUN/eval_val_unseen``)."""
+    results on ``floor_split`` (default ``RUN/eval_val_unseen``). ``closed_loop(checkpoint,
+    out_dir)``: how the convergence curve evaluates a kept checkpoint on ``floor_split``
+    (default: every episode, ``finevln.eval.convergence.evaluator_closed_loop``)."""
     from finevln.eval.agent import load_trained_run
+    from finevln.eval.convergence import convergence_section, evaluator_closed_loop, nll_section
 
     cfg, ckpt, policy, train_set, val_set = load_trained_run(run)
     if cfg.backbone.name != "discrete":
@@ -203,16 +203,21 @@ def diagnose(run: str | Path, options: DiagnoseOptions = DiagnoseOptions(), *, e
 
         out = diagnose_stop(run, cfg, ckpt, policy, train_set, val_set, options.samples or 3000, emit)
     else:
-        out = {"run": str(run)}
+        out = {"run": str(run), "instruction": cfg.data.instruction}
         samples = options.samples or 1500
         _confusion_sections(policy, train_set, val_set, samples, out, emit)
+        nll_section(policy, train_set, val_set, samples, out, emit)
         _reliance_section(policy, val_set if val_set is not None else train_set, val_set is not None, samples, out, emit)
         if options.pairs:
             _pairs_section(policy, train_set, Path(cfg.data.root), out, emit)
-        _closed_loop_section(Path(eval_dir) if eval_dir else Path(run) / "eval_val_unseen", Path(cfg.data.root),
-                             floor_split, out, emit)
+        eval_dir = Path(eval_dir) if eval_dir else Path(run) / "eval_val_unseen"
+        _closed_loop_section(eval_dir, Path(cfg.data.root), floor_split, out, emit)
         if options.probe:
             _probe_section(cfg, policy, out, emit)
+        if options.convergence:
+            convergence_section(run, train_set, val_set, samples,
+                                closed_loop or evaluator_closed_loop(cfg.data.root, floor_split), floor_split,
+                                eval_dir, out, emit)
     emit(json.dumps(out))
     return out
 
@@ -304,32 +309,50 @@ def _probe_section(cfg, policy, out: dict, emit: Callable[[str], None]) -> None:
     out["grounding_probe"] = probe
 
 
-def headline(out: dict[str, Any]) -> dict[str, float | None]:
+def headline(out: dict[str, Any]) -> dict[str, Any]:
     """The diagnosis numbers an experiment's summary row keeps (the report's diagnosis table):
-    actions changed by an instruction swap, the expert NLL's rise under it, teacher-forced
-    accuracy, the grounding probe per question type, the share of shared-start pairs told apart."""
+    actions changed by an instruction, a view and a history swap, the expert NLL's rise under
+    the instruction swap, teacher-forced accuracy, the train / val expert NLL and the action
+    marginal's, what the policy read (``instruction``), the grounding probe per question type,
+    the share of shared-start pairs told apart, and the convergence curve where there is one."""
     rel = out.get("input_reliance")
     if not rel:
         return {}
     probe = out.get("grounding_probe", {})
-    return {"changed_under_swap": 1 - rel["instruction swapped"]["agreement"],
-            "nll_rise": rel["instruction swapped"]["nll"] - rel["as given"]["nll"],
-            "teacher_forced_accuracy": rel["as given"]["accuracy"],
-            **{f"probe_{q}": probe.get(q, {}).get("probe_accuracy") for q in ("exist", "where", "direction")},
-            "pairs_told_apart": out.get("shared_start_divergence", {}).get("groups_policy_differs")}
+    nll = out.get("action_nll", {})
+    h: dict[str, Any] = {
+        "changed_under_swap": 1 - rel["instruction swapped"]["agreement"],
+        "nll_rise": rel["instruction swapped"]["nll"] - rel["as given"]["nll"],
+        "teacher_forced_accuracy": rel["as given"]["accuracy"],
+        "changed_under_view_swap": 1 - rel["current view swapped"]["agreement"] if "current view swapped" in rel else None,
+        "changed_under_history_swap": 1 - rel["history swapped"]["agreement"] if "history swapped" in rel else None,
+        "train_nll": nll.get("train", {}).get("nll"), "val_nll": nll.get("val", {}).get("nll"),
+        "marginal_nll": nll.get("val", nll.get("train", {})).get("marginal_nll"),
+        "instruction": out.get("instruction", "original"),
+        **{f"probe_{q}": probe.get(q, {}).get("probe_accuracy") for q in ("exist", "where", "direction")},
+        "pairs_told_apart": out.get("shared_start_divergence", {}).get("groups_policy_differs")}
+    if out.get("convergence"):
+        h["convergence"] = out["convergence"]
+    return h
 
 
 def diagnosis_table(rows: list[dict[str, Any]]) -> str:
     """One line per diagnosed run (rows with a ``diagnosis``, ``finevln.eval.diagnose.headline``),
-    in row order: its recipe (the row record's ``recipe``, else its method), budget, updates, the
-    evaluation's SR / NE / OS, the share of actions an instruction swap changes and the expert
-    NLL's rise under it, the grounding probe, the shared-start pairs told apart, training time."""
+    in row order: its recipe (the row record's ``recipe``, else its method; "goal code" where it
+    read the goal-code control instead of the instruction), budget, updates, the evaluation's
+    SR / NE / OS, the share of actions an instruction swap changes and the expert NLL's rise
+    under it, the shares a view and a history swap change, the train / val expert NLL against the
+    action marginal's, the grounding probe, the shared-start pairs told apart, training time."""
     def share(v: float | None, digits: int = 2) -> str:
         return "-" if v is None else f"{v:.{digits}f}"
 
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{100 * v:.1f}%"
+
     lines = ["| run | recipe | budget | updates | SR | NE | OS | actions changed by an instruction swap | NLL rise | "
-             "probe exist / where / direction | pairs told apart | train min |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "... by a view / history swap | train / val NLL (marginal) | probe exist / where / direction | "
+             "pairs told apart | train min |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     seeds = len({int(r["seed"]) for r in rows}) > 1
     for r in rows:
         d = r.get("diagnosis")
@@ -337,8 +360,12 @@ def diagnosis_table(rows: list[dict[str, Any]]) -> str:
             continue
         name = f"{r['row']} (seed {r['seed']})" if seeds else r["row"]
         probe = " / ".join(share(d.get(f"probe_{q}")) for q in ("exist", "where", "direction"))
-        pairs = "-" if d.get("pairs_told_apart") is None else f"{100 * d['pairs_told_apart']:.1f}%"
-        lines.append(f"| {name} | {r.get('recipe', r['method'])} | D{r['budget']} | {r.get('train_steps', '-')} | "
+        pairs = pct(d.get("pairs_told_apart"))
+        recipe = str(r.get("recipe", r["method"])) + (" (goal code)" if d.get("instruction") == "goal_code" else "")
+        swaps = f"{pct(d.get('changed_under_view_swap'))} / {pct(d.get('changed_under_history_swap'))}"
+        nll = (f"{share(d.get('train_nll'), 3)} / {share(d.get('val_nll'), 3)} ({share(d.get('marginal_nll'), 3)})"
+               if d.get("train_nll") is not None else "-")
+        lines.append(f"| {name} | {recipe} | D{r['budget']} | {r.get('train_steps', '-')} | "
                      f"{100 * r['SR']:.1f} | {r['NE']:.2f} | {100 * r['OS']:.1f} | {100 * d['changed_under_swap']:.1f}% | "
-                     f"{d['nll_rise']:+.4f} | {probe} | {pairs} | {r.get('train_seconds', 0) / 60:.0f} |")
+                     f"{d['nll_rise']:+.4f} | {swaps} | {nll} | {probe} | {pairs} | {r.get('train_seconds', 0) / 60:.0f} |")
     return "\n".join(lines)

@@ -354,9 +354,18 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str,
     if any(r.get("diagnosis") for r in rows):
         from finevln.eval.diagnose import diagnosis_table
 
-        parts += ["## Diagnosis", "", "Per run (`finevln diagnose` against the run's own evaluation): actions changed "
-                  "and the expert action's NLL rise when the instruction comes from another frame, the linear "
-                  "grounding probe on held-out houses, shared-start pairs told apart.", "", diagnosis_table(rows), ""]
+        from finevln.eval.convergence import convergence_table
+
+        parts += ["## Diagnosis", "", "Per run (`finevln diagnose` against the run's own evaluation; docs/diagnosis.md): "
+                  "actions changed and the expert action's NLL rise when the instruction comes from another frame, "
+                  "actions changed by a view and by a history swap, the teacher-forced expert NLL on train / val "
+                  "frames against the action marginal's, the linear grounding probe on held-out houses, shared-start "
+                  "pairs told apart; \"(goal code)\": the run read an explicit code of the goal instead of its "
+                  "instruction (data.instruction=goal_code).", "", diagnosis_table(rows), ""]
+        curves = convergence_table(rows)
+        if curves:
+            parts += ["## Convergence", "", "Per kept checkpoint (train.keep_steps): teacher-forced expert NLL and "
+                      "closed-loop SR / OS on the evaluation split.", "", curves]
     methods = sorted({r["method"] for r in rows} - set(BASELINE_METHODS))
     episodes = collect_episodes(rows, out / "episodes.jsonl")
     if episodes:

@@ -129,12 +129,17 @@ def run_job(job: RunJob, threads: int = 0, progress: bool = True,
 def diagnose_job(job: RunJob) -> dict[str, Any]:
     """The run's diagnosis against its own evaluation (``eval_dir/diagnose.md``: Markdown, then
     the JSON line); a diagnosis already written is read back, not recomputed."""
+    from finevln.eval.convergence import evaluator_closed_loop
     from finevln.eval.diagnose import diagnose
 
     path = job.eval_dir / "diagnose.md"
     if not path.is_file():
         lines: list[str] = []
-        diagnose(job.run_dir, job.diagnose, eval_dir=job.eval_dir, floor_split=job.eval_split, emit=lines.append)
+        # a convergence curve evaluates the kept checkpoints the way the job evaluates the run
+        closed_loop = evaluator_closed_loop(job.data_root, job.eval_split, limit=job.eval_limit, max_steps=job.max_steps,
+                                            workers=job.eval_workers)
+        diagnose(job.run_dir, job.diagnose, eval_dir=job.eval_dir, floor_split=job.eval_split, emit=lines.append,
+                 closed_loop=closed_loop)
         atomic_write_text(path, "".join(f"{line}\n" for line in lines))
     return json.loads(path.read_text().strip().splitlines()[-1])
 

@@ -177,13 +177,15 @@ def save_checkpoint(run_dir: str | Path, step: int, model: torch.nn.Module, cfg:
                     rank_state: dict[str, Any], rank: int = 0, world_size: int = 1,
                     meta: dict[str, Any] | None = None, keep: int = 2,
                     barrier: Callable[[], None] = lambda: None,
-                    sharded_optimizer: torch.optim.Optimizer | None = None, full_weights: bool = True) -> Path:
+                    sharded_optimizer: torch.optim.Optimizer | None = None, full_weights: bool = True,
+                    protect: tuple[int, ...] = ()) -> Path:
     """Call on every rank. Each rank writes its own state (optimizer, scheduler, RNG, data
     position); after a barrier rank 0 writes the model, config, meta and finally the pointer.
 
     ``sharded_optimizer`` (train.strategy=fsdp; ``model`` is sharded): every rank also writes its
     shards of the model and of this optimizer to ``sharded/``; ``full_weights`` then says whether
-    the full model is gathered onto rank 0 and written as model.safetensors too."""
+    the full model is gathered onto rank 0 and written as model.safetensors too. The checkpoints
+    of the steps in ``protect`` (``train.keep_steps``) are never rotated away."""
     root = checkpoint_dir(run_dir)
     path = root / f"step_{step:08d}"
     path.mkdir(parents=True, exist_ok=True)
@@ -201,7 +203,8 @@ def save_checkpoint(run_dir: str | Path, step: int, model: torch.nn.Module, cfg:
                                              "world_size": world_size, "sharded": sharded,
                                              "full_weights": full_weights})
         atomic_write_json(root / LATEST, {"step": step, "path": path.name})
-        finished = sorted(p for p in root.glob("step_*") if p.is_dir() and p != path)
+        kept = {f"step_{k:08d}" for k in protect}
+        finished = sorted(p for p in root.glob("step_*") if p.is_dir() and p != path and p.name not in kept)
         for old in finished[: max(0, len(finished) - (keep - 1))]:
             shutil.rmtree(old, ignore_errors=True)
     barrier()

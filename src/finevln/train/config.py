@@ -60,6 +60,9 @@ class TrainConfig:
     eval_every: int = 0  # 0 = only at the end (when a validation split is configured)
     eval_batches: int = 16
     keep_checkpoints: int = 2
+    # update counts whose checkpoints are written (beside every ckpt_every) and never rotated
+    # away: the points of a convergence curve (finevln diagnose --convergence, docs/diagnosis.md)
+    keep_steps: tuple[int, ...] = ()
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -104,6 +107,8 @@ class TrainConfig:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
         if self.eval_every < 0:
             bad("eval_every", f"must be >= 0, got {self.eval_every}")
+        if any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in self.keep_steps):
+            bad("keep_steps", f"must be update counts >= 1, got {list(self.keep_steps)}")
 
 
 @dataclass(frozen=True)
@@ -146,6 +151,10 @@ class DataConfig:
     # "online" = the frozen teachers run on each batch's future frames inside the data pipeline
     # (OnlineTargetProvider), for data sets too large to cache teacher features (R2R-CE at 518 px)
     targets: str = "cached"
+    # what the policy reads as its instruction, at training and test time: "original" (the
+    # episode's text) or "goal_code" ("Go to the <goal landmark>.", finevln.datasets.instructions):
+    # the control that takes language grounding out (docs/diagnosis.md)
+    instruction: str = "original"
     synthetic: SyntheticDataConfig = field(default_factory=SyntheticDataConfig)
 
     def __post_init__(self) -> None:
@@ -157,6 +166,13 @@ class DataConfig:
             raise ConfigError("data.targets=online reads future frames through a prepared store: set data.source=store")
         if self.future_offset < 1 or self.max_episodes < 0:
             raise ConfigError("data.future_offset must be >= 1 and data.max_episodes >= 0")
+        from finevln.datasets.instructions import INSTRUCTION_MODES
+
+        if self.instruction not in INSTRUCTION_MODES:
+            raise ConfigError(f"data.instruction={self.instruction!r} is not one of {list(INSTRUCTION_MODES)}")
+        if self.instruction != "original" and self.source == "synthetic":
+            raise ConfigError("data.instruction=goal_code names the goal landmark of a benchmark episode; "
+                              "data.source=synthetic has none")
         if self.landmarks != "gt":
             raise ConfigError(f"data.landmarks={self.landmarks!r}: the in-memory source supports 'gt'; parsed "
                               "landmarks come from a prepared store (data.source=store)")
@@ -181,6 +197,9 @@ class ExperimentConfig:
     grounding: GroundingConfig = field(default_factory=GroundingConfig)
 
     def __post_init__(self) -> None:
+        if self.data.instruction == "goal_code" and self.fine.enabled:
+            raise ConfigError("data.instruction=goal_code is a control of the baseline (fine.enabled=false): FINE's "
+                              "landmark slots would still be parsed from the original instruction")
         if not self.name or "/" in self.name:
             raise ConfigError(f"name must be a non-empty string without '/', got {self.name!r}")
         if self.backbone.name not in BACKBONES:
@@ -243,7 +262,7 @@ def with_absolute_paths(cfg: ExperimentConfig) -> ExperimentConfig:
 # Fields that may differ between a checkpoint's config and the resuming run: they change
 # logging, not the optimisation trajectory.
 RESUME_MAY_DIFFER = ("grounding.ckpt_every", "train.log_every", "train.ckpt_every", "train.eval_every", "train.eval_batches",
-                     "train.keep_checkpoints", "train.progress", "output_dir")
+                     "train.keep_checkpoints", "train.keep_steps", "train.progress", "output_dir")
 
 
 def config_differences(saved: dict[str, Any], current: ExperimentConfig) -> list[str]:

@@ -332,7 +332,8 @@ def save_run_checkpoint(run: Run, step: int) -> Path:
     return save_checkpoint(run.run_dir, step, run.policy, run.cfg, rank_state=rank_state, rank=run.info.rank,
                            world_size=run.info.world_size, meta=run.meta, keep=run.cfg.train.keep_checkpoints,
                            barrier=lambda: barrier(run.info), sharded_optimizer=run.optimizer if run.sharded else None,
-                           full_weights=not run.sharded or step == run.total_steps)
+                           full_weights=not run.sharded or step == run.total_steps or step in run.cfg.train.keep_steps,
+                           protect=tuple(run.cfg.train.keep_steps))
 
 
 # ---- loop -----------------------------------------------------------------------------------
@@ -385,7 +386,7 @@ def train_loop(run: Run, start_step: int, ckpt: Path | None) -> TrainResult:
                                     forward_kwargs(run.objectives, step))
             run.logger.log(step + 1, eval_metrics, prefix="eval")
         barrier(info)
-        if (step + 1) % cfg.train.ckpt_every == 0 or done:
+        if (step + 1) % cfg.train.ckpt_every == 0 or done or step + 1 in cfg.train.keep_steps:
             path = save_run_checkpoint(run, step + 1)
     bar.close()
     run.logger.close()

@@ -43,10 +43,13 @@ class StoreDataset:
     """``NavDataset`` view of ``finevln.train.sources.store.PreparedDataset`` (its samples, collate,
     ``data_dims()`` and ``action_counts()``), plus the parser the store was prepared with."""
 
-    def __init__(self, prepared: Any, provider: Any = None) -> None:
+    def __init__(self, prepared: Any, provider: Any = None, instructions: dict[str, torch.Tensor] | None = None) -> None:
+        """``instructions``: episode id -> instruction ids that replace the store's (the
+        goal-code control, ``data.instruction``); None keeps the store's."""
         from finevln.train.sources.store import collate, collate_with_frames
 
         self.prepared = prepared
+        self.instructions = instructions
         # what made the frame features (recorded in the checkpoint's meta; the agent checks it)
         self.frame_encoder = frame_encoder_of_manifest(prepared.manifest)
         self.provider = provider  # an OnlineTargetProvider when the samples carry future frames
@@ -64,7 +67,11 @@ class StoreDataset:
         return len(self.prepared)
 
     def __getitem__(self, index: int) -> dict:
-        return self.prepared[index]
+        sample = self.prepared[index]
+        if self.instructions is not None:
+            ids = self.instructions[self.prepared.entries[int(self.prepared._ep[index])]["episode_id"]]
+            sample = {**sample, "instruction_ids": ids, "instruction_mask": torch.ones(len(ids), dtype=torch.bool)}
+        return sample
 
     def target_sample(self, index: int) -> dict:
         """Sample ``index`` with its FINE targets as ``fine.<field>`` (for the teacher statistics)."""
@@ -83,6 +90,18 @@ class StoreDataset:
 
     def action_counts(self) -> torch.Tensor:
         return self.prepared.action_counts()
+
+
+def instruction_ids_of(cfg: Any, split: str, processor: Any) -> dict[str, torch.Tensor] | None:
+    """Episode id -> the instruction ids a ``data.instruction`` other than ``original`` reads
+    (the goal code, ``finevln.datasets.instructions``) for ``split``; None for ``original``."""
+    if cfg.data.instruction == "original":
+        return None
+    from finevln.datasets.instructions import instruction_text
+    from finevln.datasets.reader import open_dataset
+
+    return {e.episode_id: torch.as_tensor(processor.instruction_ids(instruction_text(cfg.data.instruction, e)),
+                                          dtype=torch.long) for e in open_dataset(cfg.data.root, split).episodes}
 
 
 def build_store_datasets(cfg: Any):
@@ -120,12 +139,14 @@ def build_store_datasets(cfg: Any):
                               "data.targets=cached (the store holds that f_enc for every frame)")
         kw["targets"] = "frames"
         provider = online_provider(cfg, store)
-    train = StoreDataset(PreparedDataset(store, cfg.data.split, episode_ids=ids, **kw), provider)
+    train = StoreDataset(PreparedDataset(store, cfg.data.split, episode_ids=ids, **kw), provider,
+                         instruction_ids_of(cfg, cfg.data.split, processor))
     val = None
     if cfg.data.val_split and (store / cfg.data.val_split / "manifest.json").is_file():
         check_store_processor(SplitStore(store, cfg.data.val_split), cfg.backbone.name, processor)
         kw["shuffled_future"] = False
-        val = StoreDataset(PreparedDataset(store, cfg.data.val_split, **kw), provider)
+        val = StoreDataset(PreparedDataset(store, cfg.data.val_split, **kw), provider,
+                           instruction_ids_of(cfg, cfg.data.val_split, processor))
     return train, val
 
 
@@ -189,9 +210,12 @@ class DemonstrationDataset:
 
     def __init__(self, demos: Sequence[Demonstration], tower: Any, *, num_slots: int, history_frames: int,
                  chunk: int, future_offset: int = 10, max_instruction_tokens: int = 64, with_fine: bool = True,
-                 processor: Any = None, text_encoder: Any = None, geometry: Any = None) -> None:
+                 processor: Any = None, text_encoder: Any = None, geometry: Any = None,
+                 instruction: str = "original") -> None:
         """``tower``: f_enc (``grid_hw``, ``feature_dim``): the embedded vision tower, or the
-        processor's own ``semantic_encoder`` (Qwen2.5-VL); ``processor`` computes the features."""
+        processor's own ``semantic_encoder`` (Qwen2.5-VL); ``processor`` computes the features;
+        ``instruction``: what the policy reads (``data.instruction``)."""
+        from finevln.datasets.instructions import instruction_text
         from finevln.prepare.targets import TargetConfig, episode_targets, pool_patches
 
         if not demos:
@@ -224,7 +248,7 @@ class DemonstrationDataset:
             if len(rgb) != demo.num_frames:
                 raise ValueError(f"episode {ep.episode_id}: {len(rgb)} frames but {demo.num_frames} actions")
             feats = processor.frame_features(rgb).to(torch.float16)  # f_enc once per frame
-            ids = processor.instruction_ids(ep.instruction)
+            ids = processor.instruction_ids(instruction_text(instruction, ep))
             columns = {int(e): i for i, e in enumerate(demo.entity_ids)}
             lm_cols = [columns[i] for i in ep.landmark_ids if i in columns]
             names = [ep.landmark_names[k] for k, i in enumerate(ep.landmark_ids) if i in columns] \
@@ -313,7 +337,7 @@ def build_demonstration_datasets(cfg: Any):
     with_fine = cfg.fine.enabled and cfg.fine.trains_aux
     kw = dict(num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
               future_offset=cfg.data.future_offset, max_instruction_tokens=cfg.backbone.vlm.max_instruction_tokens,
-              with_fine=with_fine)
+              with_fine=with_fine, instruction=cfg.data.instruction)
     kw.update(processor=processor, text_encoder=MiniLMTextEncoder())
 
     def demos_of(split: str, ids: list[str] | None) -> list[Demonstration]:
