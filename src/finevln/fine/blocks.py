@@ -21,6 +21,9 @@ H = 3584. ``width`` 0 (or H) is the block above, unchanged.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+from typing import Iterator
+
 import torch
 from torch import nn
 
@@ -67,3 +70,44 @@ class CrossAttentionBlock(nn.Module):
         g = q + attended
         e = g + self.ffn(self.ffn_norm(g))
         return e if self.up is None else queries + self.up(e)
+
+
+def attention_weights(block: CrossAttentionBlock, queries: torch.Tensor, keys: torch.Tensor,
+                      key_padding: torch.Tensor | None = None) -> torch.Tensor:
+    """The attention weights (B, heads, Q, N) of ``block``'s cross-attention for these inputs,
+    recomputed by a second call of its MHA with ``need_weights=True``: the block's own forward
+    (``need_weights=False``, the fused path) is not touched, so its output stays bit-identical."""
+    kv = block.kv_norm(keys)
+    pad = None if key_padding is None else ~key_padding
+    q = queries if block.down is None else block.down(queries)
+    _, weights = block.attn(q, kv, kv, key_padding_mask=pad, need_weights=True, average_attn_weights=False)
+    return weights
+
+
+@contextmanager
+def capture_attention(module: nn.Module) -> Iterator[dict[str, torch.Tensor]]:
+    """Within the block, every ``CrossAttentionBlock`` inside ``module`` (the OAE's slot queries
+    over [V_t; l_t], QPool's query over X_t) records its attention weights (B, heads, Q, N),
+    detached, under its module name (``oae.block``, ``qpool.block``; the last call wins). A
+    forward hook reads the block's inputs and recomputes the weights aside
+    (``attention_weights``): the computation of the module is the same with and without it."""
+    captured: dict[str, torch.Tensor] = {}
+    handles = []
+
+    def hook_for(name: str):
+        def hook(block: CrossAttentionBlock, args: tuple, kwargs: dict, output: torch.Tensor) -> None:
+            names = ("queries", "keys", "key_padding")
+            given = {**dict(zip(names, args)), **kwargs}
+            with torch.no_grad():
+                captured[name] = attention_weights(block, given["queries"], given["keys"],
+                                                   given.get("key_padding")).detach()
+        return hook
+
+    for name, sub in module.named_modules():
+        if isinstance(sub, CrossAttentionBlock):
+            handles.append(sub.register_forward_hook(hook_for(name), with_kwargs=True))
+    try:
+        yield captured
+    finally:
+        for h in handles:
+            h.remove()
