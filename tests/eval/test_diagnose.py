@@ -113,3 +113,22 @@ def test_headline_keeps_the_reliance_and_probe_numbers_of_a_diagnosis():
     assert h["teacher_forced_accuracy"] == 0.6 and h["probe_exist"] == 0.8
     assert h["probe_where"] is None and h["pairs_told_apart"] is None
     assert diagnose_module.headline({"train": {}}) == {}  # a stop-head diagnosis has no reliance
+
+
+def test_the_instruction_swap_is_kept_frame_by_frame_and_reads_back(tmp_path):
+    mod = _script()
+    data = SyntheticDataset(SyntheticDataConfig(num_episodes=6, episode_length=12), num_slots=2, history_frames=2, chunk=1)
+    swaps: list = []
+    rel = mod.input_reliance(_ReadsOne("instruction_ids"), data, samples=48, batch=16, swaps=swaps)
+    assert len(swaps) == 48
+    same = sum(r["action"] == r["swapped"] for r in swaps) / len(swaps)
+    assert same == rel["instruction swapped"]["agreement"] < 1.0  # the rows are the frames the table counts
+    assert all(abs(sum(r["p"]) - 1) < 1e-3 and r["action"] == max(range(4), key=r["p"].__getitem__) for r in swaps)
+    first = swaps[:16]  # one batch: frame i read the instruction of frame i - 8
+    for i, r in enumerate(first):
+        donor = first[(i - 8) % 16]
+        assert (r["donor_episode_index"], r["donor_step"]) == (donor["episode_index"], donor["step"])
+    path = mod.write_swaps(tmp_path / mod.SWAPS_FILE, swaps, data, "val_seen")
+    back = mod.read_swaps(path)
+    assert sum(len(v) for v in back.values()) == 48 and all(r["split"] == "val_seen" for v in back.values() for r in v)
+    assert all([r["step"] for r in v] == sorted(r["step"] for r in v) for v in back.values())

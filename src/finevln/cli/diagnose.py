@@ -10,12 +10,15 @@ head-query state. Always for a discrete policy: the expert action's teacher-forc
 and val frames against the action marginal's; ``--convergence`` the same and the closed-loop SR /
 OS on ``--floor-split`` at every checkpoint the run kept (``train.keep_steps``; evaluations go to
 RUN/convergence/, resumable). A continuous-trajectory policy: its stop head (p(stop) at and away
-from the expert's STOP frames against the threshold, AUROC). Nothing else is written
+from the expert's STOP frames against the threshold, AUROC). A discrete policy's instruction swap
+is written frame by frame to ``--out`` (default ``RUN/diagnose``) as ``instruction_swap.jsonl``,
+which ``finevln eval RUN --rerun`` shows on the expert's frames; nothing else is written
 (docs/diagnosis.md)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from finevln.cli.numbers import positive_int
 
@@ -36,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also the NLL and closed-loop SR / OS on --floor-split at every kept checkpoint")
     parser.add_argument("--eval-limit", type=positive_int,
                         help="--convergence: evaluate each checkpoint on the first N episodes (default: all)")
+    parser.add_argument("--out", help="where the per-frame instruction swaps go (instruction_swap.jsonl; "
+                        "default: RUN/diagnose)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,5 +60,5 @@ def run(args: argparse.Namespace) -> int:
     diagnose(args.run, DiagnoseOptions(samples=args.samples, pairs=args.pairs, probe=args.probe,
                                        convergence=args.convergence),
              eval_dir=args.eval_dir, floor_split=args.floor_split, emit=lambda line: print(line, flush=True),
-             closed_loop=closed_loop)
+             closed_loop=closed_loop, out_dir=args.out or Path(args.run) / "diagnose")
     return 0

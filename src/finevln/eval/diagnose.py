@@ -77,11 +77,13 @@ RELIANCE_GROUPS = {
 }
 
 
-def input_reliance(policy, dataset, samples: int, batch: int = 64) -> dict[str, dict[str, float]]:
+def input_reliance(policy, dataset, samples: int, batch: int = 64,
+                   swaps: list[dict[str, Any]] | None = None) -> dict[str, dict[str, float]]:
     """Accuracy, NLL of the expert action and agreement with the unperturbed greedy action
     when one input group comes from another frame: frames are evenly spread over the split,
     and within a batch each frame takes the group from the frame half a batch away (another
-    episode for all but the shortest splits)."""
+    episode for all but the shortest splits). ``swaps``: a list that gets one row per frame
+    with the instruction-swap counterfactual (``swap_rows``)."""
     import dataclasses
 
     import torch
@@ -99,12 +101,66 @@ def input_reliance(policy, dataset, samples: int, batch: int = 64) -> dict[str, 
                 swapped = dataclasses.replace(b, **{f: getattr(b, f).roll(shift, 0) for f in group})
                 logits = policy.backbone.logits(*policy.encode(swapped))[:, 0].float()  # (B, A)
                 pred = logits.argmax(-1)
-                base = pred if base is None else base
+                if base is None:
+                    base, base_probs = pred, logits.softmax(-1)
+                elif swaps is not None and name == "instruction swapped":
+                    swaps += swap_rows(b, shift, base_probs, logits.softmax(-1))
                 sums[name]["correct"] += float((pred == target).sum())
                 sums[name]["nll"] += float(torch.nn.functional.cross_entropy(logits, target, reduction="sum"))
                 sums[name]["same"] += float((pred == base).sum())
     return {name: {"accuracy": v["correct"] / n, "nll": v["nll"] / n, "agreement": v["same"] / n}
             for name, v in sums.items()}
+
+
+def swap_rows(batch, shift: int, probs, swapped_probs) -> list[dict[str, Any]]:
+    """One row per frame of ``batch`` for the instruction swap of ``input_reliance``: the frame
+    (``episode_index``, ``step``: the expert's frame, teacher-forced), the expert action, the
+    greedy action and its probabilities as given and with the instruction of the frame ``shift``
+    rows away (``donor_*``)."""
+    episode, step = batch.episode_index.view(-1).tolist(), batch.step_index.view(-1).tolist()
+    donor = [(i - shift) % len(episode) for i in range(len(episode))]  # roll(shift): row i reads row i - shift
+    return [{"episode_index": int(episode[i]), "step": int(step[i]), "expert": int(batch.action.view(-1)[i]),
+             "action": int(probs[i].argmax()), "swapped": int(swapped_probs[i].argmax()),
+             "donor_episode_index": int(episode[donor[i]]), "donor_step": int(step[donor[i]]),
+             "p": [round(float(v), 5) for v in probs[i]], "p_swapped": [round(float(v), 5) for v in swapped_probs[i]]}
+            for i in range(len(episode))]
+
+
+def episode_ids_by_index(dataset) -> dict[int, str]:
+    """{``episode_index`` of its samples: episode id} of a prepared store's dataset (the
+    manifest's order, ``PreparedDataset.global_index``); empty for other datasets."""
+    prepared = getattr(dataset, "prepared", dataset)
+    index = getattr(prepared, "global_index", None)
+    return {int(i): str(e) for e, i in index.items()} if isinstance(index, dict) else {}
+
+
+#: the per-frame instruction-swap file ``diagnose`` writes into its output directory
+SWAPS_FILE = "instruction_swap.jsonl"
+
+
+def write_swaps(path: Path, rows: list[dict[str, Any]], dataset, split: str) -> Path:
+    """``rows`` of ``swap_rows`` as JSON lines (atomic), with the episode ids and the split."""
+    from finevln.core.io import atomic_write_text
+
+    names = episode_ids_by_index(dataset)
+    lines = []
+    for r in rows:
+        out = {"split": split, "episode_id": names.get(r["episode_index"], str(r["episode_index"])),
+               "donor_episode_id": names.get(r["donor_episode_index"], str(r["donor_episode_index"])),
+               "actions": list(ACTIONS), **r}
+        lines.append(json.dumps(out) + "\n")
+    atomic_write_text(path, "".join(lines))
+    return path
+
+
+def read_swaps(path: str | Path) -> dict[str, list[dict[str, Any]]]:
+    """The rows of a ``write_swaps`` file by episode id, each episode's in step order."""
+    from finevln.core.io import read_jsonl
+
+    out: dict[str, list[dict[str, Any]]] = {}
+    for row in read_jsonl(Path(path)):
+        out.setdefault(str(row["episode_id"]), []).append(row)
+    return {k: sorted(v, key=lambda r: int(r["step"])) for k, v in out.items()}
 
 
 def shared_start_groups(dataset, data_root: Path) -> list[list[int]]:
@@ -188,12 +244,16 @@ class DiagnoseOptions:
 
 def diagnose(run: str | Path, options: DiagnoseOptions = DiagnoseOptions(), *, eval_dir: str | Path | None = None,
              floor_split: str = "val_unseen", emit: Callable[[str], None] = print,
-             closed_loop: Callable[[Path, Path], list[dict[str, Any]]] | None = None) -> dict[str, Any]:
+             closed_loop: Callable[[Path, Path], list[dict[str, Any]]] | None = None,
+             out_dir: str | Path | None = None) -> dict[str, Any]:
     """Diagnose the trained run (or checkpoint directory) ``run``: ``emit`` gets the Markdown
     line by line, then the JSON line of the returned dict. ``eval_dir`` holds its closed-loop
     results on ``floor_split`` (default ``RUN/eval_val_unseen``). ``closed_loop(checkpoint,
     out_dir)``: how the convergence curve evaluates a kept checkpoint on ``floor_split``
-    (default: every episode, ``finevln.eval.convergence.evaluator_closed_loop``)."""
+    (default: every episode, ``finevln.eval.convergence.evaluator_closed_loop``). ``out_dir``: where
+    the per-frame instruction swaps of a discrete policy go (``SWAPS_FILE``: the expert's frame,
+    the greedy action as given and with another frame's instruction; ``finevln eval --rerun``
+    shows them); None writes nothing."""
     from finevln.eval.agent import load_trained_run
     from finevln.eval.convergence import convergence_section, evaluator_closed_loop, nll_section
 
@@ -207,7 +267,12 @@ def diagnose(run: str | Path, options: DiagnoseOptions = DiagnoseOptions(), *, e
         samples = options.samples or 1500
         _confusion_sections(policy, train_set, val_set, samples, out, emit)
         nll_section(policy, train_set, val_set, samples, out, emit)
-        _reliance_section(policy, val_set if val_set is not None else train_set, val_set is not None, samples, out, emit)
+        probe = val_set if val_set is not None else train_set
+        swaps: list[dict[str, Any]] | None = [] if out_dir is not None else None
+        _reliance_section(policy, probe, val_set is not None, samples, out, emit, swaps)
+        if swaps is not None:
+            split = cfg.data.val_split if val_set is not None else cfg.data.split
+            out["instruction_swap_file"] = str(write_swaps(Path(out_dir) / SWAPS_FILE, swaps, probe, split))
         if options.pairs:
             _pairs_section(policy, train_set, Path(cfg.data.root), out, emit)
         eval_dir = Path(eval_dir) if eval_dir else Path(run) / "eval_val_unseen"
@@ -247,8 +312,9 @@ def _confusion_sections(policy, train_set, val_set, samples: int, out: dict, emi
             out["goal_visible_at_stop"] = seen
 
 
-def _reliance_section(policy, probe, is_val: bool, samples: int, out: dict, emit: Callable[[str], None]) -> None:
-    rel = input_reliance(policy, probe, samples)
+def _reliance_section(policy, probe, is_val: bool, samples: int, out: dict, emit: Callable[[str], None],
+                      swaps: list[dict[str, Any]] | None = None) -> None:
+    rel = input_reliance(policy, probe, samples, swaps=swaps)
     emit(f"## input reliance ({'val' if is_val else 'train'}, {min(len(probe), samples)} frames, "
          "one input from another frame)\n")
     emit("| inputs | accuracy | NLL of the expert action | same action as with the real inputs |\n|---|---|---|---|")

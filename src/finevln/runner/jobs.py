@@ -139,7 +139,7 @@ def diagnose_job(job: RunJob) -> dict[str, Any]:
         closed_loop = evaluator_closed_loop(job.data_root, job.eval_split, limit=job.eval_limit, max_steps=job.max_steps,
                                             workers=job.eval_workers)
         diagnose(job.run_dir, job.diagnose, eval_dir=job.eval_dir, floor_split=job.eval_split, emit=lines.append,
-                 closed_loop=closed_loop)
+                 closed_loop=closed_loop, out_dir=Path(job.run_dir) / "diagnose")
         atomic_write_text(path, "".join(f"{line}\n" for line in lines))
     return json.loads(path.read_text().strip().splitlines()[-1])
 
