@@ -4,11 +4,12 @@ has no cycle. A new upward import or cycle fails CI with the offending lines nam
 
 Layers, bottom first (a package may import its own layer and those below it):
 
-    core < fine < datasets < envs < worldmodels < encoders < backbones < grounding < prepare < train
-         < eval < serve < pipeline, cli
+    core < fine < datasets < envs < worldmodels < encoders < backbones < qa_pretraining < prepare
+         < train < eval < runner < viz < serve < build, cli
 
 ``fine`` imports only torch and ``core``. ``backbones`` sits below ``prepare`` because
-preparation calls the backbone's processor (tokenizer, frame encoding).
+preparation calls the backbone's processor (tokenizer, frame encoding). ``viz`` records what
+``prepare`` made and ``eval`` rolls out; nothing below it imports it (rerun-sdk is optional).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import finevln
 
 PACKAGE = Path(finevln.__file__).parent
 LAYERS = ["core", "fine", "datasets", "envs", "worldmodels", "encoders", "backbones", "qa_pretraining", "prepare", "train", "eval", "runner",
-          "serve", "build", "cli"]
+          "viz", "serve", "build", "cli"]
 TOP = {"__init__", "__main__", "build", "cli"}  # may import anything
 RANK = {name: i for i, name in enumerate(LAYERS)}
 
@@ -94,7 +95,8 @@ def test_imports_point_down():
 
 
 def test_fine_imports_only_torch_and_core():
-    allowed_third_party = {"torch", "math", "copy", "dataclasses", "typing", "__future__", "functools", "collections"}
+    allowed_third_party = {"torch", "math", "copy", "dataclasses", "typing", "__future__", "functools", "collections",
+                           "contextlib"}
     bad = []
     for path in (PACKAGE / "fine").rglob("*.py"):
         tree = ast.parse(path.read_text())

@@ -54,6 +54,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="habitat: override a HabitatTaskConfig field, e.g. gpu_device_id=1 (repeatable)")
     parser.add_argument("--model-dir", help="Qwen2.5-VL policies: the model directory it was trained with, where it "
                         "is on this machine (default: the one its config records; an export does not copy it)")
+    parser.add_argument("--rerun", metavar="OUT.rrd",
+                        help="also record the first --record episodes for rerun's viewer: the policy's and the "
+                             "expert's paths on the map, per-step action probabilities (discrete) or waypoints and "
+                             "p(stop) (continuous), FINE's slot attention, the instruction swap where finevln "
+                             "diagnose computed it (needs the viz extra: pip install 'finevln[viz]')")
+    parser.add_argument("--record", type=positive_int, metavar="N",
+                        help="with --rerun: how many episodes to record, the first of the evaluation's (default 1)")
+    parser.add_argument("--diagnose", metavar="DIR",
+                        help="with --rerun: finevln diagnose's output (its instruction_swap.jsonl; default: "
+                             "RUN/diagnose when it is there)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -135,6 +145,13 @@ def run(args: argparse.Namespace) -> int:
     from finevln.envs import ENVS
     from finevln.eval.evaluator import AgentSpec, EvalSettings, evaluate
 
+    if (args.record or args.diagnose) and not args.rerun:
+        print("finevln eval: --record and --diagnose go with --rerun OUT.rrd (the recording they fill)", file=sys.stderr)
+        return 2
+    if args.rerun:
+        from finevln.viz.rerun import require_rerun
+
+        require_rerun()  # before the evaluation: one line saying how to install it
     if args.env is None:
         args.env = run_env(args.checkpoint)
     if args.env not in ENVS:
@@ -188,6 +205,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"\nsuccess distance {summary['success_distance']} m, step limit {summary['max_steps']} "
           f"(from {summary['settings_from']})")
     print(f"per-episode results and trajectories: {out}/episodes.rank*.jsonl; aggregate: {out}/metrics.json")
+    if args.rerun:
+        from finevln.viz.rollout import record_evaluation, swaps_file
+
+        run_dir = spec.path and Path(spec.path).parent.parent
+        swaps = swaps_file(args.diagnose) if args.diagnose else swaps_file(
+            args.checkpoint and Path(args.checkpoint) / "diagnose", run_dir and Path(run_dir) / "diagnose")
+        if args.diagnose and swaps is None:
+            print(f"finevln eval: --diagnose {args.diagnose}: no instruction_swap.jsonl there (finevln diagnose RUN "
+                  "--out DIR writes it)", file=sys.stderr)
+            return 2
+        path = record_evaluation(spec, data_root, args.split, args.rerun, count=args.record or 1, summary=summary,
+                                 eval_dir=out, env_kwargs=env_kwargs, limit=args.limit or None, languages=languages,
+                                 swaps=swaps, progress=not args.no_progress)
+        print(f"recording of {min(args.record or 1, summary['episodes_expected'])} episodes for rerun's viewer: {path}"
+              f"{f' (instruction swaps from {swaps})' if swaps else ''}")
     missing = summary.get("episodes_missing") or []
     if missing or summary["episodes"] != summary["episodes_expected"]:
         # never a table over fewer episodes than asked for with exit status 0

@@ -1,4 +1,5 @@
-"""``finevln show --data DIR --split SPLIT --episode ID [--out PNG] [--frames N]``"""
+"""``finevln show --data DIR --split SPLIT --episode ID [--out PNG] [--frames N]``; with
+``--rerun OUT.rrd`` a recording for rerun's viewer instead (``finevln.viz.demonstration``)."""
 
 from __future__ import annotations
 
@@ -22,6 +23,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episode", help="episode id (default: the split's first)")
     parser.add_argument("--out", help="PNG path (default: <data>/show/<episode>.png)")
     parser.add_argument("--frames", type=positive_int, default=6, help="number of frames in the strip, >= 1 (default 6)")
+    parser.add_argument("--rerun", metavar="OUT.rrd",
+                        help="write an interactive recording for rerun's viewer instead of the PNG: every step's RGB "
+                             "and depth, simulator and detected landmark boxes, the map with the agent's pose and, "
+                             "with a prepared store, FINE's targets (needs the viz extra: pip install 'finevln[viz]')")
+    parser.add_argument("--store", help="prepared store whose split holds the episode, for --rerun's FINE targets "
+                                        "(default: DATA/prepared when it holds the split; 'none' for no targets)")
+    parser.add_argument("--no-counterfactual-frames", action="store_true",
+                        help="--rerun: do not re-render the counterfactual negatives' frames with the store's world "
+                             "model (their similarity to the positive is shown either way)")
 
 
 def render_episode(data_root: str | Path, split: str, episode_id: str | None, out: str | Path | None, frames: int = 6) -> Path:
@@ -95,6 +105,16 @@ def _wrap(text: str, width: int = 110) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.rerun:
+        from finevln.viz.rerun import require_rerun
+
+        require_rerun()  # before any work: one line saying how to install it
+        from finevln.viz.demonstration import default_store, record_demonstration
+
+        store = None if args.store == "none" else (args.store or default_store(args.data, args.split))
+        print(record_demonstration(args.data, args.split, args.episode, args.rerun, store=store,
+                                   counterfactuals=not args.no_counterfactual_frames))
+        return 0
     path = render_episode(args.data, args.split, args.episode, args.out, args.frames)
     print(path)
     return 0
