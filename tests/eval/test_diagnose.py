@@ -128,7 +128,9 @@ def test_the_instruction_swap_is_kept_frame_by_frame_and_reads_back(tmp_path):
     for i, r in enumerate(first):
         donor = first[(i - 8) % 16]
         assert (r["donor_episode_index"], r["donor_step"]) == (donor["episode_index"], donor["step"])
-    path = mod.write_swaps(tmp_path / mod.SWAPS_FILE, swaps, data, "val_seen")
-    back = mod.read_swaps(path)
+    from finevln.eval.diagnose_swaps import SWAPS_FILE, read_swaps, write_swaps
+
+    path = write_swaps(tmp_path / SWAPS_FILE, swaps, data, "val_seen")
+    back = read_swaps(path)
     assert sum(len(v) for v in back.values()) == 48 and all(r["split"] == "val_seen" for v in back.values() for r in v)
     assert all([r["step"] for r in v] == sorted(r["step"] for r in v) for v in back.values())

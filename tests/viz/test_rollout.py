@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from finevln.cli import main
-from finevln.eval.diagnose import SWAPS_FILE, read_swaps
+from finevln.eval.diagnose_swaps import SWAPS_FILE, read_swaps
 from finevln.eval.evaluator import load_results
 from finevln.viz.rerun import entity_part, recorded_texts, summarize_recording
 

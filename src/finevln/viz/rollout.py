@@ -101,7 +101,7 @@ class StepRecorder:
     def _log_probabilities(self, probs: Sequence[float]) -> None:
         import rerun as rr
 
-        from finevln.eval.diagnose import ACTIONS
+        from finevln.eval.frames import ACTIONS
 
         for name, p in zip(ACTIONS, probs):
             self.rec.log(f"{self.origin}/policy/action_probs/{name}", rr.Scalars(float(p)))
@@ -156,7 +156,7 @@ def describe_command(command: Any) -> str:
     if isinstance(command, (tuple, list)):
         forward_m, turn_rad, stop = command
         return "STOP" if stop else f"turn {math.degrees(float(turn_rad)):+.0f} deg, forward {float(forward_m):.2f} m"
-    from finevln.eval.diagnose import ACTIONS
+    from finevln.eval.frames import ACTIONS
 
     return ACTIONS[int(command)] if 0 <= int(command) < len(ACTIONS) else str(command)
 
@@ -168,7 +168,7 @@ def record_rollouts(agent: Any, env: Any, episodes: Sequence[Any], out: str | Pa
     """Roll ``agent`` out in ``env`` on ``episodes`` and write the recording (module docstring)
     to ``out``. ``dataset``: the split's ``Dataset`` (houses and expert demonstrations, where it
     has them); ``results``: the evaluation's records by episode id (their metrics are shown);
-    ``swaps``: ``finevln.eval.diagnose.read_swaps`` of a diagnosis."""
+    ``swaps``: ``finevln.eval.diagnose_swaps.read_swaps`` of a diagnosis."""
     viz.require_rerun()
     from finevln.eval.evaluator import rollout
 
@@ -200,7 +200,7 @@ def record_rollouts(agent: Any, env: Any, episodes: Sequence[Any], out: str | Pa
 
 def swaps_file(*candidates: str | Path | None) -> Path | None:
     """The first ``instruction_swap.jsonl`` among ``candidates`` (directories or files)."""
-    from finevln.eval.diagnose import SWAPS_FILE
+    from finevln.eval.diagnose_swaps import SWAPS_FILE
 
     for c in candidates:
         if c is None:
@@ -222,7 +222,7 @@ def record_evaluation(spec: Any, data_root: str | Path, split: str, out: str | P
 
     from finevln.datasets.reader import open_dataset
     from finevln.envs import make_env
-    from finevln.eval.diagnose import read_swaps
+    from finevln.eval.diagnose_swaps import read_swaps
     from finevln.eval.evaluator import _select_episodes, load_results
 
     torch.set_num_threads(1)  # as each evaluation worker runs: the same arithmetic, the same path
