@@ -15,7 +15,7 @@ Per step t (the ``step`` timeline) under ``episodes/<id>/``:
   only its pooled features) with the re-detected box; ``fine/implicit/similarity/
   counterfactual_<k>``: its cosine to the positive, standardised per channel over the split's
   positives (the measure of the manifest's ``negative_similarity``); ``fine/targets``: the
-  step's targets as a table.
+  step's targets as a list.
 """
 
 from __future__ import annotations
@@ -181,6 +181,7 @@ def record_demonstration(data_root: str | Path, split: str, episode_id: str | No
 
         steps = tqdm(steps, desc=f"record {ep.episode_id}", unit="step", dynamic_ncols=True)
     with viz.open_recording(out, f"show-{ep.episode_id}", blueprint) as rec:
+        viz.log_mask_classes(rec, origin)
         viz.log_text(rec, f"{origin}/instruction", _header(ep, split, phrases, store), static=True)
         viz.log_episode_map(rec, f"{origin}/map", ep, scene, success, expert_positions=demo.positions)
         for t in steps:
@@ -230,32 +231,33 @@ def _log_targets(rec: Any, path: str, t: int, demo: Any, arrays: dict, meta: dic
     h, w = demo.rgb.shape[1:3]
     scale = np.array([w, h, w, h], np.float32)
     phrases = list(meta.get("phrases", []))
-    rows = ["| target | frame | patches |", "|---|---|---|"]
+    rows = []
     for j, phrase in enumerate(phrases):
         u = int(arrays["future_frame"][t, j])
         if u < 0:
             viz.clear(rec, f"{path}/slot_{j}")
-            rows.append(f"| slot {j} *{phrase}* | none | 0 |")
+            rows.append(f"- slot {j} *{phrase}*: no future frame")
             continue
         mask = arrays["future_patch_mask"][t, j]
         viz.log_masked_frame(rec, f"{path}/slot_{j}", demo.rgb[u], mask, grid, arrays["future_box"][t, j] * scale,
                              f"t+ = {u}: {phrase}")
-        rows.append(f"| slot {j} *{phrase}* | t+ = {u} | {int(mask.sum())} |")
+        rows.append(f"- slot {j} *{phrase}*: t+ = {u}, {int(mask.sum())} patches in B_(t+,j)")
     p = int(arrays["positive_frame"][t])
     j = int(arrays["implicit_slot"][t])
     if p < 0:
-        viz.clear(rec, f"{path}/implicit")
-        rows.append("| implicit (positive y) | none | 0 |")
+        viz.clear(rec, f"{path}/implicit/positive")
+        for k in range(arrays["counterfactual_valid"].shape[1]):
+            viz.clear(rec, f"{path}/implicit/counterfactual_{k}")
+        rows.append("- implicit: no positive y")
     else:
         mask = arrays["positive_patch_mask"][t]
         label = f"positive: t+ = {p}, slot {j} {phrases[j] if 0 <= j < len(phrases) else ''}"
         viz.log_masked_frame(rec, f"{path}/implicit/positive", demo.rgb[p], mask, dims["grid_hw"], label=label)
-        rows.append(f"| implicit (positive y, slot {j}) | t+ = {p} | {int(mask.sum())} |")
+        rows.append(f"- implicit (slot j(i) = {j}): positive y from t+ = {p}, {int(mask.sum())} patches")
         for k in range(arrays["counterfactual_valid"].shape[1]):
             where = f"{path}/implicit/counterfactual_{k}"
             if not arrays["counterfactual_valid"][t, k]:
-                viz.clear(rec, where)
-                viz.clear(rec, f"{path}/implicit/similarity/counterfactual_{k}")
+                viz.clear(rec, where)  # (the similarity's time series just has no point at t)
                 continue
             step = int(arrays["counterfactual_step"][t, k])
             cos = _cosine(arrays["positive"][t], arrays["counterfactual"][t, k], moments)
@@ -264,8 +266,8 @@ def _log_targets(rec: Any, path: str, t: int, demo: Any, arrays: dict, meta: dic
             if frame is not None:
                 rgb, box = frame
                 viz.log_masked_frame(rec, where, rgb, None, grid, box, f"t~ = {step}, cos {cos:.2f}")
-            rows.append(f"| counterfactual {k} | t~ = {step} | cos to positive {cos:.3f}"
-                        f"{'' if frame is not None else ' (frame not re-rendered)'} |")
+            rows.append(f"- counterfactual {k}: t~ = {step}, cosine to the positive {cos:.3f}"
+                        f"{'' if frame is not None else ' (frame not re-rendered)'}")
     viz.log_text(rec, f"{path}/targets", f"**FINE targets of step {t}**\n\n" + "\n".join(rows))
 
 
@@ -292,7 +294,8 @@ def demonstration_blueprint(origin: str, slots: list[int], negatives: int) -> An
         views.append(rrb.Spatial2DView(origin=f"{origin}/fine/implicit/positive", name="positive y"))
         views += [rrb.Spatial2DView(origin=f"{origin}/fine/implicit/counterfactual_{k}", name=f"counterfactual {k}")
                   for k in range(negatives)]
-        columns.append(rrb.Vertical(rrb.Grid(*views), rrb.TimeSeriesView(
+        columns.append(rrb.Vertical(rrb.Grid(*views, grid_columns=2), rrb.TimeSeriesView(
             origin=f"{origin}/fine/implicit/similarity", name="cosine of the negatives to the positive"),
-            rrb.TextDocumentView(origin=f"{origin}/fine/targets", name="targets of the step"), row_shares=[3, 1, 2]))
-    return rrb.Blueprint(rrb.Horizontal(*columns, column_shares=[2, 3, 3][: len(columns)]), collapse_panels=True)
+            rrb.TextDocumentView(origin=f"{origin}/fine/targets", name="targets of the step"), row_shares=[4, 1, 1.5]))
+    return rrb.Blueprint(rrb.Horizontal(*columns, column_shares=[2, 3, 3][: len(columns)]),
+                         rrb.TimePanel(timeline="step", play_state="paused", state="collapsed"), collapse_panels=True)

@@ -24,7 +24,8 @@ from finevln.core.errors import FinevlnError
 
 INSTALL = "pip install 'finevln[viz]'"
 #: the colours of the paths on the map
-PATH_COLOURS = {"reference": (40, 40, 40), "expert": (31, 119, 180), "policy": (214, 39, 40), "agent": (44, 160, 44)}
+PATH_COLOURS = {"reference": (120, 120, 120), "expert": (31, 119, 180), "policy": (214, 39, 40), "agent": (44, 160, 44)}
+PATH_DRAW_ORDER = {"reference": 10.0, "expert": 11.0, "policy": 12.0}
 MASK_COLOUR = (255, 200, 0, 110)  # B_{t+, j}: the patches a target is pooled over
 
 
@@ -140,6 +141,15 @@ def log_boxes(rec: Any, path: str, boxes: np.ndarray, labels: Sequence[str], col
                              colors=list(colours) or None, show_labels=True))
 
 
+def log_mask_classes(rec: Any, path: str) -> None:
+    """The classes of the patch masks under ``path`` (static): 0 outside (transparent), 1 in B."""
+    import rerun as rr
+
+    rec.log(path, rr.AnnotationContext([rr.AnnotationInfo(id=0, label="outside", color=(0, 0, 0, 0)),
+                                        rr.AnnotationInfo(id=1, label="B (patches pooled)", color=MASK_COLOUR)]),
+            static=True)
+
+
 def patch_mask_image(mask: np.ndarray, grid_hw: Sequence[int], image_hw: Sequence[int]) -> np.ndarray:
     """A patch mask (Np,) on the f_enc grid as a (H, W) uint8 class image (1 = in the mask)."""
     gh, gw = int(grid_hw[0]), int(grid_hw[1])
@@ -158,7 +168,7 @@ def log_masked_frame(rec: Any, path: str, rgb: np.ndarray, mask: np.ndarray | No
     rgb = np.asarray(rgb, np.uint8)
     rec.log(path, rr.Image(rgb))
     if mask is not None:
-        rec.log(f"{path}/mask", rr.SegmentationImage(patch_mask_image(mask, grid_hw, rgb.shape[:2]), opacity=0.45))
+        rec.log(f"{path}/mask", rr.SegmentationImage(patch_mask_image(mask, grid_hw, rgb.shape[:2]), opacity=0.6))
     else:
         clear(rec, f"{path}/mask")
     # a box of its own, or none (never the previous step's)
@@ -236,8 +246,8 @@ def log_path(rec: Any, path: str, points: Any, kind: str, static: bool = False) 
     import rerun as rr
 
     xz = _xz(points)
-    rec.log(path, rr.LineStrips2D([xz], colors=[PATH_COLOURS[kind]], radii=0.04, labels=[kind.replace("_", " ")]),
-            static=static)
+    rec.log(path, rr.LineStrips2D([xz], colors=[PATH_COLOURS[kind]], radii=0.06 if kind == "expert" else 0.04,
+                                  labels=[kind.replace("_", " ")], draw_order=PATH_DRAW_ORDER.get(kind)), static=static)
 
 
 def log_pose(rec: Any, path: str, position: Sequence[float], yaw: float, kind: str = "agent", label: str = "") -> None:
@@ -246,9 +256,9 @@ def log_pose(rec: Any, path: str, position: Sequence[float], yaw: float, kind: s
 
     x, z = _xz([position])[0]
     colour = PATH_COLOURS[kind]
-    rec.log(path, rr.Points2D([(x, z)], radii=0.14, colors=[colour], labels=[label] if label else None))
+    rec.log(path, rr.Points2D([(x, z)], radii=0.16, colors=[colour], labels=[label] if label else None, draw_order=20.0))
     rec.log(f"{path}/heading", rr.Arrows2D(origins=[(x, z)], vectors=[(0.6 * math.cos(yaw), -0.6 * math.sin(yaw))],
-                                           colors=[colour], radii=0.04))
+                                           colors=[colour], radii=0.05, draw_order=20.0))
 
 
 def log_text(rec: Any, path: str, text: str, static: bool = False) -> None:

@@ -119,8 +119,8 @@ class StepRecorder:
         self.rec.log(f"{self.origin}/map/waypoints", rr.LineStrips2D([np.vstack([[x, z], world])], colors=[(255, 127, 0)],
                                                                       radii=0.03, labels=[f"p(stop) {p:.2f}"]))
         self.rec.log(f"{self.origin}/policy/waypoints", rr.TextDocument(
-            "| k | dx (m) | dy (m) | dyaw (rad) |\n|---|---|---|---|\n" +
-            "\n".join(f"| {k + 1} | {a:.3f} | {b:.3f} | {g:.3f} |" for k, (a, b, g) in enumerate(local)),
+            f"p(stop) {p:.3f}; waypoints (dx forward, dy left in m, dyaw in rad):\n\n" +
+            "\n".join(f"- {k + 1}: {a:+.3f}, {b:+.3f}, {g:+.3f}" for k, (a, b, g) in enumerate(local)),
             media_type="text/markdown"))
 
     def _log_attention(self, obs: Any, batch: Any, weights: dict[str, Any]) -> None:
@@ -263,8 +263,8 @@ def _header(ep: Any, result: dict, record: dict | None) -> str:
         same = [[round(p[0], 3), round(p[2], 3)] for p in result["positions"]] == record.get("trajectory")
         text += (", the same path as the evaluation's record" if same else
                  ", **not the path of the evaluation's record** (the evaluation ran with other settings or weights)")
-        text += "\n\n| SR | OS | NE (m) | SPL | nDTW |\n|---|---|---|---|---|\n"
-        text += f"| {record['SR']:.0f} | {record['OS']:.0f} | {record['NE']:.2f} | {record['SPL']:.2f} | {record['nDTW']:.2f} |"
+        text += (f"\n\n**evaluation**: SR {record['SR']:.0f}, OS {record['OS']:.0f}, NE {record['NE']:.2f} m, "
+                 f"SPL {record['SPL']:.2f}, nDTW {record['nDTW']:.2f}")
     return text
 
 
@@ -314,13 +314,15 @@ def rollout_blueprint(origins: Sequence[str], names: Sequence[str], continuous: 
                               rrb.TextDocumentView(origin=f"{origin}/instruction", name="episode"), row_shares=[4, 2, 2])
         right: list[Any] = []
         if fine_slots is not None:
-            right.append(rrb.Grid(*[rrb.Spatial2DView(origin=f"{origin}/fine/attention/slot_{j}", name=f"OAE slot {j}")
-                                    for j in range(fine_slots)],
-                                  rrb.Spatial2DView(origin=f"{origin}/fine/attention/implicit", name="QPool")))
+            views = [rrb.Spatial2DView(origin=f"{origin}/fine/attention/slot_{j}", name=f"OAE slot {j}")
+                     for j in range(fine_slots)]
+            views.append(rrb.Spatial2DView(origin=f"{origin}/fine/attention/implicit", name="QPool"))
+            right.append(rrb.Grid(*views, grid_columns=2))
         right += [rrb.TimeSeriesView(origin=f"{origin}/expert/instruction_swap", name="instruction swap (diagnose)",
                                      contents=[f"{origin}/expert/instruction_swap/action_*"]),
                   rrb.TextDocumentView(origin=f"{origin}/expert/instruction_swap/summary", name="swap on the expert frame")]
         if continuous:
             right.append(rrb.TextDocumentView(origin=f"{origin}/policy/waypoints", name="waypoints"))
         tabs.append(rrb.Horizontal(left, middle, rrb.Vertical(*right), name=name or origin, column_shares=[2, 3, 2]))
-    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=True)
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline="step", play_state="paused", state="collapsed"),
+                         collapse_panels=True)
