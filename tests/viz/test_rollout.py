@@ -18,7 +18,7 @@ pytestmark = pytest.mark.sim
 @pytest.fixture(scope="module")
 def fine_run(tiny_pipeline, tmp_path_factory):
     from finevln.cli.demo import TINY_OVERRIDES
-    from finevln.eval.reproduce import EXPERIMENTS_DIR
+    from finevln.runner.reproduce import EXPERIMENTS_DIR
     from finevln.train.config import load_experiment
     from finevln.train.loop import train
 
