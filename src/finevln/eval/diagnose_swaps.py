@@ -54,9 +54,9 @@ def write_swaps(path: Path, rows: list[dict[str, Any]], dataset, split: str) -> 
 
 def read_swaps(path: str | Path) -> dict[str, list[dict[str, Any]]]:
     """The rows of a ``write_swaps`` file by episode id, each episode's in step order."""
-    from finevln.core.io import read_jsonl
+    from finevln.core.io import read_progress
 
     out: dict[str, list[dict[str, Any]]] = {}
-    for row in read_jsonl(Path(path)):
+    for row in read_progress(Path(path)):
         out.setdefault(str(row["episode_id"]), []).append(row)
     return {k: sorted(v, key=lambda r: int(r["step"])) for k, v in out.items()}
