@@ -155,3 +155,28 @@ def test_a_store_from_before_write_records_is_adopted_from_its_manifest(store, c
     assert check_store(copy) == {"train": []}
     assert sorted(p.name for p in (copy / "train" / "written").iterdir()) == sorted(
         p.name for p in (store / "train" / "written").iterdir())
+
+
+def test_a_shard_finalizing_the_moment_another_writes_its_last_chunk_finds_its_record(tmp_path, monkeypatch):
+    """Two shards share a split: the one that writes the last chunk and the one that finalizes
+    may interleave, so a chunk must never be visible before its write record."""
+    import finevln.prepare.store as store_module
+
+    out = tmp_path / "s"
+    prepare_split(ToySource(toy_episodes(2)), out, "train", CFG, toy_components(), data_root="toy", progress=False)
+    split = SplitStore(out, "train")
+    want = split.manifest()
+    last = want["episodes"][-1]
+    arrays, meta = read_chunk(out / "train" / last["chunk"])
+    split.discard(last["episode_id"])
+    real = store_module.atomic_write_bytes
+    finalized = []
+
+    def write_then_other_shard_finalizes(path, data):
+        real(path, data)
+        finalized.append(SplitStore(out, "train").finalize())  # the other shard, as the chunk appears
+
+    monkeypatch.setattr(store_module, "atomic_write_bytes", write_then_other_shard_finalizes)
+    split.write_episode(last["episode_id"], arrays, {k: v for k, v in meta.items() if k != "episode_id"})
+    assert finalized and finalized[0] is not None
+    assert finalized[0]["episodes"] == want["episodes"]

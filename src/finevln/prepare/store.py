@@ -186,8 +186,11 @@ class SplitStore:
 
     def write_episode(self, episode_id: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> int:
         data = encode_chunk(arrays, {"episode_id": episode_id, **meta})
-        atomic_write_bytes(self.chunk_path(episode_id), data)
+        # The record first: another shard may finalize the split the moment the chunk appears
+        # (``is_done`` looks for the chunk), and must find its record then. A crash between
+        # the two leaves a record without a chunk: the episode is not done and is redone.
         atomic_write_json(self.record_path(episode_id), {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()})
+        atomic_write_bytes(self.chunk_path(episode_id), data)
         return len(data)
 
     def written(self, episode_id: str, listed: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
