@@ -144,8 +144,8 @@ class _Counts:
 @pytest.mark.parametrize("name", NAMES)
 def test_the_agent_acts_in_an_env(name, tmp_path):
     """Through the evaluator's own rollout: the backbone's command reaches the env and moves it. The
-    frames go through the backbone's own processor: the embedded tower, or for Qwen2.5-VL the model's
-    own vision encoder (56 px: the contract's 4 x 4 grid of width 16), with no tower."""
+    frames go through the backbone's own processor: the embedded tower, or for Qwen2.5-VL and NaVILA
+    the model's own vision encoder (56 px: the contract's 4 x 4 grid of width 16), with no tower."""
     from dataclasses import replace
 
     from finevln.encoders.vision.tower import VisionTower, VisionTowerConfig
@@ -159,6 +159,8 @@ def test_the_agent_acts_in_an_env(name, tmp_path):
                                           stem_channels=(8, 8))).eval().requires_grad_(False)
     if name.startswith("qwen2_5_vl"):
         cfg, tower = replace(cfg, qwen=replace(cfg.qwen, image_size=56)), None
+    if not BACKBONES[name].processor(cfg).needs_vision_tower:
+        tower = None
     policy = policy_for(cfg, FINE)
     policy.fine = policy.fine.export_for_inference()
     exp = ExperimentConfig(backbone=cfg, fine=FINE)

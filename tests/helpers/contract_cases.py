@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig, QwenVLConfig, TrajectoryHeadConfig, VLMConfig
+from finevln.backbones.config import (BackboneConfig, DiscreteHeadConfig, NavilaConfig, QwenVLConfig, TrajectoryHeadConfig,
+                                      VLMConfig)
 from finevln.core.batch import DataDims
 from finevln.core.episodes import Episode
 
@@ -45,6 +46,26 @@ def tiny_qwen(name: str, **qwen) -> BackboneConfig:
                           continuous=TrajectoryHeadConfig(chunk=4, width=32, cond_dim=32, layers=1))
 
 
+@functools.lru_cache(maxsize=1)
+def tiny_navila_dir() -> str:
+    """A tiny random NaVILA checkpoint folder (VILA layout: config.json, llm/, vision_tower/,
+    mm_projector/; a 2-layer Llama, a 2-layer SigLIP at 56 px = the contract's 4 x 4 grid of width
+    DIMS.feature_dim), written once per process."""
+    from finevln.backbones.navila.tiny import write_tiny_checkpoint
+
+    path = tempfile.mkdtemp(prefix="finevln_tiny_navila_")
+    atexit.register(shutil.rmtree, path, True)
+    return str(write_tiny_checkpoint(path, vision_width=DIMS.feature_dim))
+
+
+def tiny_navila(**navila) -> BackboneConfig:
+    """The NaVILA backbone on the tiny checkpoint; the top SigLIP layer below the selected one trains
+    (tuned_vision_layers=1), so the "vision" group is not empty."""
+    navila = {"tuned_vision_layers": 1, **navila}
+    return BackboneConfig(name="navila", vlm=VLMConfig(history_frames=DIMS.history_frames, max_instruction_tokens=32),
+                          navila=NavilaConfig(model_dir=tiny_navila_dir(), **navila))
+
+
 # backbone name -> a tiny BackboneConfig
 BACKBONE_CASES = {
     "discrete": lambda: BackboneConfig(name="discrete", vlm=_tiny_vlm(),
@@ -53,6 +74,7 @@ BACKBONE_CASES = {
                                          continuous=TrajectoryHeadConfig(chunk=4, width=32, cond_dim=32, layers=1)),
     "qwen2_5_vl_dualvln": lambda: tiny_qwen("qwen2_5_vl_dualvln"),
     "qwen2_5_vl_text": lambda: tiny_qwen("qwen2_5_vl_text"),
+    "navila": lambda: tiny_navila(),
 }
 
 

@@ -12,6 +12,8 @@ from finevln.backbones.base import Backbone, Context, Processor
 from finevln.backbones.small_vlm.processor import SmallVLMProcessor
 from finevln.backbones.continuous.modeling import ContinuousPolicy
 from finevln.backbones.discrete.modeling import DiscretePolicy
+from finevln.backbones.navila.modeling import NavilaTextActionPolicy
+from finevln.backbones.navila.processor import NavilaProcessor
 from finevln.backbones.policy import FinePolicy, PolicyOutput
 from finevln.backbones.qwen2_5_vl.modeling import QwenDualVLNPolicy, QwenTextActionPolicy
 from finevln.backbones.qwen2_5_vl.processor import QwenVLProcessor
@@ -27,6 +29,8 @@ PROCESSORS: dict[str, type] = {
     "embedded": SmallVLMProcessor,  # MiniLM WordPiece ids + f_enc features (both embedded policies)
     # the model directory's tokenizer + its own frozen vision encoder's patch features (prepare.qwen)
     "qwen2_5_vl": QwenVLProcessor,
+    # the checkpoint's Llama-3 tokenizer + its own frozen SigLIP layers' patch features (prepare.navila)
+    "navila": NavilaProcessor,
 }
 
 BACKBONES: dict[str, type] = {
@@ -35,6 +39,9 @@ BACKBONES: dict[str, type] = {
     # Qwen2.5-VL through transformers (weights from backbone.qwen.model_dir; docs/qwen2_5_vl.md)
     "qwen2_5_vl_dualvln": QwenDualVLNPolicy,  # InternVLA-N1: latent queries -> flow-matching System 1
     "qwen2_5_vl_text": QwenTextActionPolicy,  # NaVILA: "The next action is move forward 75 cm"
+    # NaVILA itself: a VILA checkpoint (SigLIP + mlp_downsample + Llama-3-8B; backbone.navila.model_dir;
+    # docs/backbones_navila.md), its prompt and the same text actions
+    "navila": NavilaTextActionPolicy,
 }
 
 
@@ -58,5 +65,5 @@ def build_policy(cfg: "BackboneConfig", fine_cfg, *, feature_dim: int, grid_hw: 
     return FinePolicy(backbone, fine)
 
 
-__all__ = ["BACKBONES", "PROCESSORS", "Backbone", "Context", "SmallVLMProcessor", "Processor", "ContinuousPolicy", "DiscretePolicy", "FinePolicy",
+__all__ = ["BACKBONES", "PROCESSORS", "Backbone", "Context", "SmallVLMProcessor", "Processor", "ContinuousPolicy", "DiscretePolicy", "FinePolicy", "NavilaProcessor", "NavilaTextActionPolicy",
            "PolicyOutput", "QwenDualVLNPolicy", "QwenTextActionPolicy", "QwenVLProcessor", "build_backbone", "build_policy"]

@@ -140,6 +140,30 @@ class Processor(Protocol):
         names what must be set for it."""
 
 
+class FrameEncoder:
+    """A processor's own frozen f_enc in the shape of an embedded ``VisionTower``, for ``finevln
+    prepare``'s semantic teacher: ``encode(rgb (N, H, W, 3) uint8) -> (N, Np, D)``, ``grid_hw``,
+    ``feature_dim`` and ``identity`` (the processor's ``vision_identity``)."""
+
+    def __init__(self, processor: Any) -> None:
+        self.processor = processor
+
+    @property
+    def grid_hw(self) -> tuple[int, int]:
+        return self.processor.grid_hw
+
+    @property
+    def feature_dim(self) -> int:
+        return self.processor.feature_dim
+
+    @property
+    def identity(self) -> str:
+        return self.processor.vision_identity
+
+    def encode(self, rgb: Any) -> torch.Tensor:
+        return self.processor.frame_features(rgb)
+
+
 def causal_context_mask(valid: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(B, L) bool real-token mask -> (B, 1, L, L) additive causal mask with padding.
 

@@ -9,10 +9,11 @@ from dataclasses import dataclass, field
 from finevln.backbones.continuous.config import TrajectoryHeadConfig
 from finevln.backbones.discrete.config import DiscreteHeadConfig
 from finevln.backbones.small_vlm.config import VLMConfig
+from finevln.backbones.navila.config import NavilaConfig
 from finevln.backbones.qwen2_5_vl.config import QwenVLConfig
 from finevln.core.config import ConfigError
 
-__all__ = ["BackboneConfig", "DiscreteHeadConfig", "QwenVLConfig", "TrajectoryHeadConfig", "VLMConfig"]
+__all__ = ["BackboneConfig", "DiscreteHeadConfig", "NavilaConfig", "QwenVLConfig", "TrajectoryHeadConfig", "VLMConfig"]
 
 
 @dataclass(frozen=True)
@@ -24,10 +25,12 @@ class BackboneConfig:
     # the Qwen2.5-VL backbones (qwen2_5_vl_dualvln reads backbone.continuous for its System 1;
     # both read backbone.vlm.history_frames and max_instruction_tokens)
     qwen: QwenVLConfig = field(default_factory=QwenVLConfig)
+    # NaVILA's VILA checkpoint (reads backbone.vlm.history_frames and max_instruction_tokens)
+    navila: NavilaConfig = field(default_factory=NavilaConfig)
     fine_readout_heads: int = 4  # heads of the head's cross-attention over processed FINE tokens
 
     def __post_init__(self) -> None:
-        if self.name.startswith("qwen2_5_vl"):
+        if self.name.startswith("qwen2_5_vl") or self.name == "navila":
             return  # the hidden size comes from the model directory; checked when the model loads
         if self.vlm.hidden_size % self.fine_readout_heads:
             raise ConfigError(f"backbone.fine_readout_heads={self.fine_readout_heads} must divide "

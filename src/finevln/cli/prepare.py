@@ -40,9 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                    "for --world-model learned")
     parser.add_argument("--vision-tower", help="pretrained vision tower folder (default DATA/vision_tower)")
     parser.add_argument("--processor", help="the backbone processor whose instruction ids and f_enc features the store "
-                                            "holds: embedded | qwen2_5_vl (default embedded)")
+                                            "holds: embedded | qwen2_5_vl | navila (default embedded)")
     parser.add_argument("--model-dir", help="local Qwen2.5-VL directory (Hugging Face layout) for --processor qwen2_5_vl "
-                                            "(prepare.qwen.model_dir)")
+                                            "(prepare.qwen.model_dir), or NaVILA checkpoint folder (VILA layout) for "
+                                            "--processor navila (prepare.navila.model_dir)")
     parser.add_argument("--max-slots", type=positive_int, help="slots stored per step, >= 1 (default 18)")
     parser.add_argument("--shard", help="i/N: prepare the i-th of N blocks of episodes")
     parser.add_argument("--max-episodes", type=LIMIT, default=0, help="stop after N >= 0 episodes (rerun to continue; 0 = all, the default)")
@@ -78,7 +79,8 @@ def build_config(args: argparse.Namespace):
         "geometry.checkpoint": args.vggt_checkpoint, "world_model": args.world_model,
         "world_model_path": args.world_model_path,
         "vision_tower": args.vision_tower, "targets.max_slots": args.max_slots,
-        "processor": args.processor, "qwen.model_dir": args.model_dir,
+        "processor": args.processor,
+        ("navila.model_dir" if args.processor == "navila" else "qwen.model_dir"): args.model_dir,
     }
     overrides = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
     data = apply_overrides(data, overrides + list(args.set))

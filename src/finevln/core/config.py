@@ -210,6 +210,14 @@ KEY_NEUTRAL_DEFAULTS: dict[tuple[str, ...], Any] = {
     ("backbone", "vlm", "context_order"): "instruction_first",
     ("data", "instruction"): "original",
     ("train", "keep_steps"): [],
+    ("train", "lr_projector"): 0.0,
+    # the whole section at its defaults (kept equal to to_dict(NavilaConfig()) by a test: a new field
+    # of NavilaConfig goes in here too, with its default)
+    ("backbone", "navila"): {"model_dir": "", "expect_hidden_size": 0, "attn_implementation": "sdpa", "dtype": "float32",
+                             "gradient_checkpointing": False, "tuned_vision_layers": 0, "lora_rank": 0,
+                             "lora_alpha": 16.0, "lora_dropout": 0.0,
+                             "lora_targets": ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"],
+                             "max_answer_tokens": 16, "unparsable": "forward"},
 }
 
 

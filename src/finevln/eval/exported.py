@@ -63,41 +63,52 @@ def verify_export(path: str | Path) -> dict[str, Any]:
     return manifest
 
 
+def model_dir_section(cfg: Any) -> str | None:
+    """The ``backbone`` section whose ``model_dir`` the run's backbone is built from ("qwen" for the
+    Qwen2.5-VL backbones, "navila" for NaVILA's checkpoint folder), or None (the embedded policies)."""
+    from finevln.backbones import BACKBONES
+    from finevln.backbones.lm_adapter import LMAdapter
+
+    cls = BACKBONES[cfg.backbone.name]
+    return cls.config_field.split(".")[1] if issubclass(cls, LMAdapter) else None
+
+
 def with_model_dir(cfg: Any, model_dir: str | Path | None) -> Any:
-    """``cfg`` with ``backbone.qwen.model_dir`` replaced (``--model-dir``: where the Qwen2.5-VL
+    """``cfg`` with ``backbone.<section>.model_dir`` replaced (``--model-dir``: where the model
     directory a run was trained with lives on this machine); ``None`` keeps the run's own."""
     if not model_dir:
         return cfg
     from dataclasses import replace
 
-    if not uses_model_dir(cfg):
-        raise ValueError(f"--model-dir is for the Qwen2.5-VL backbones; backbone.name={cfg.backbone.name} reads no "
-                         "model directory")
-    qwen = replace(cfg.backbone.qwen, model_dir=str(model_dir))
-    return replace(cfg, backbone=replace(cfg.backbone, qwen=qwen))
+    section = model_dir_section(cfg)
+    if section is None:
+        raise ValueError(f"--model-dir is for the Qwen2.5-VL and NaVILA backbones; backbone.name={cfg.backbone.name} "
+                         "reads no model directory")
+    updated = replace(getattr(cfg.backbone, section), model_dir=str(model_dir))
+    return replace(cfg, backbone=replace(cfg.backbone, **{section: updated}))
 
 
 def uses_model_dir(cfg: Any) -> bool:
-    """Whether the run's backbone is built from a Qwen2.5-VL model directory (``backbone.qwen.model_dir``)."""
-    from finevln.backbones import BACKBONES
-    from finevln.backbones.qwen2_5_vl.modeling import QwenVLBackbone
-
-    return issubclass(BACKBONES[cfg.backbone.name], QwenVLBackbone)
+    """Whether the run's backbone is built from a model directory (``backbone.qwen.model_dir`` or
+    ``backbone.navila.model_dir``)."""
+    return model_dir_section(cfg) is not None
 
 
 def require_model_dir(cfg: Any, where: str | Path, identity: str | None = None, *, exported: bool = False) -> None:
-    """A Qwen2.5-VL policy is built from its model directory (the language model's architecture, the
-    tokenizer, the frozen vision encoder of its frame features): refuse clearly when it is not here."""
-    if not uses_model_dir(cfg):
+    """A Qwen2.5-VL or NaVILA policy is built from its model directory (the language model's
+    architecture, the tokenizer, the frozen vision encoder of its frame features): refuse clearly
+    when it is not here."""
+    section = model_dir_section(cfg)
+    if section is None:
         return
-    model_dir = cfg.backbone.qwen.model_dir
+    model_dir = getattr(cfg.backbone, section).model_dir
     if model_dir and Path(model_dir).is_dir():
         return
     what = f" (vision encoder {identity})" if identity else ""
     copied = ", which an export does not copy" if exported else ""
     raise FileNotFoundError(
         f"{where}: this {cfg.backbone.name} policy computes its frame features with the frozen vision encoder of the "
-        f"Qwen2.5-VL model directory it was trained with{what}{copied}; backbone.qwen.model_dir={model_dir!r} is not "
+        f"model directory it was trained with{what}{copied}; backbone.{section}.model_dir={model_dir!r} is not "
         "a directory on this machine: pass --model-dir DIR (finevln eval / serve / export; model_dir= in Python)")
 
 

@@ -25,6 +25,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from finevln.backbones import PROCESSORS
+from finevln.backbones.navila.config import NavilaPrepareConfig
 from finevln.backbones.qwen2_5_vl.config import QwenPrepareConfig
 from finevln.core.config import ConfigError, config_hash, to_dict
 from finevln.prepare.counterfactuals import CounterfactualConfig, Redetector, episode_counterfactual_frames
@@ -60,8 +61,10 @@ class PrepareConfig:
     # the backbone processor whose instruction ids and frame features (f_enc: policy input and semantic
     # targets) the store holds (finevln.backbones.PROCESSORS): "embedded" (MiniLM ids, the vision tower)
     # or "qwen2_5_vl" (the model directory's tokenizer and its own frozen vision encoder, prepare.qwen)
+    # or "navila" (the VILA checkpoint's tokenizer and its own frozen SigLIP layers, prepare.navila)
     processor: str = "embedded"
     qwen: QwenPrepareConfig = field(default_factory=QwenPrepareConfig)  # prepare.processor=qwen2_5_vl only
+    navila: NavilaPrepareConfig = field(default_factory=NavilaPrepareConfig)  # prepare.processor=navila only
 
     def __post_init__(self) -> None:
         if self.processor not in PROCESSORS:
@@ -388,9 +391,9 @@ def prepare_episode(demo: Demonstration, comps: Components, config: PrepareConfi
 # so that resuming with another batch size, device, timeout or cache path is allowed. (The
 # world model's folder and the rollout detector choice are represented by their identities,
 # which are hashed: the weights' SHA-256 and the detector used on rollout frames.)
-# ``qwen`` too: its model directory is represented by the tokenizer's and vision encoder's identities
+# ``qwen`` and ``navila`` too: the model directory is represented by the tokenizer's and vision encoder's identities
 # (hashed, the resize included) and max_pixels is only a limit; embedded stores hash as before.
-OPERATIONAL = {"teacher_batch_size": None, "world_model_path": None, "rollout_detector": None, "qwen": None, "parser": ("cache", "timeout_s", "retries", "backoff_s", "api_key_env",
+OPERATIONAL = {"teacher_batch_size": None, "world_model_path": None, "rollout_detector": None, "qwen": None, "navila": None, "parser": ("cache", "timeout_s", "retries", "backoff_s", "api_key_env",
                "on_failure"), "detector": ("device", "batch_size"), "geometry": ("device", "batch_size")}
 
 

@@ -31,6 +31,8 @@ class TrainConfig:
     # read f_enc features computed once per frame and have no such group (paper: 5e-6 for Qwen2.5-VL)
     lr_vision: float = 0.0
     lr_fine: float = 5e-4  # FINE's modules and the head's FINE readout
+    # the backbone's "projector" group where it has one (NaVILA's mm_projector); 0 = lr_lm
+    lr_projector: float = 0.0
     # the backbone's "head" group where it has one (the embedded policies' action head, new at
     # fine-tuning while the VLM may come pretrained); 0 = lr_lm
     lr_head: float = 0.0
@@ -78,6 +80,8 @@ class TrainConfig:
         for name in ("lr_lm", "lr_fine"):
             if not getattr(self, name) > 0:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
+        if self.lr_projector < 0:
+            bad("lr_projector", f"must be >= 0 (0 = lr_lm), got {self.lr_projector}")
         if self.lr_head < 0:
             bad("lr_head", f"must be >= 0 (0 = lr_lm), got {self.lr_head}")
         if self.lr_vision < 0:
@@ -239,7 +243,7 @@ def load_experiment(path: str | Path | None = None, overrides: list[str] | None 
 # so its folder's config works from any directory; "" keeps its meaning (derived from another
 # field, or none).
 PATH_FIELDS = ("output_dir", "data.root", "data.store", "data.vision_tower", "grounding.checkpoint",
-               "backbone.qwen.model_dir")
+               "backbone.qwen.model_dir", "backbone.navila.model_dir")
 
 
 def with_absolute_paths(cfg: ExperimentConfig) -> ExperimentConfig:

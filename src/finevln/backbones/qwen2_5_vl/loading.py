@@ -12,6 +12,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from finevln.backbones.lm_adapter import check_attention  # noqa: F401  (re-exported: the Qwen backbones' check)
+
 SUPPORTED_LAYOUT = "model.visual + model.language_model + lm_head (transformers >= 4.52; tested with 5.27.1)"
 WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")
 
@@ -44,12 +46,6 @@ def check_layout(model: nn.Module) -> None:
 
         raise RuntimeError(f"transformers {transformers.__version__}: Qwen2_5_VLForConditionalGeneration does not "
                            f"have the module layout {SUPPORTED_LAYOUT}; install transformers >= 4.52")
-
-
-def check_attention(impl: str, custom_mask: bool) -> None:
-    if impl.startswith("flash") and custom_mask:
-        raise ValueError(f"backbone.qwen.attn_implementation={impl!r} ignores custom attention masks, but FINE's "
-                         "token-isolation mask (and padded history frames) need one: use sdpa or eager")
 
 
 def load_model(model_dir: str | Path, attn_implementation: str = "sdpa", dtype: str = "float32") -> nn.Module:

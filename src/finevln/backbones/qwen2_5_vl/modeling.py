@@ -18,9 +18,6 @@ the 4-D additive float mask under sdpa or eager attention.
 
 from __future__ import annotations
 
-import importlib.util
-import re
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -28,8 +25,8 @@ from torch import nn
 
 from finevln.backbones.base import Context, causal_context_mask, extend_positions
 from finevln.backbones.continuous.modeling import ContinuousPolicy
-from finevln.backbones.small_vlm.vlm import FineReadout, condition_on_fine
-from finevln.core.actions import FORWARD_STEP_M, NUM_ACTIONS, TURN_STEP_DEG, Action
+from finevln.backbones.lm_adapter import LMAdapter
+from finevln.backbones.text_actions import TextActionHead, TextDecision, action_text, parse_action_text
 from finevln.core.batch import NavBatch
 
 if TYPE_CHECKING:
@@ -39,7 +36,7 @@ from finevln.backbones.qwen2_5_vl.loading import (SUPPORTED_LAYOUT, check_attent
                                                   load_model, load_vision_encoder)
 
 __all__ = ["QwenDualVLNPolicy", "QwenTextActionPolicy", "SUPPORTED_LAYOUT", "check_attention", "check_layout",
-           "check_model_dir", "load_model", "load_vision_encoder", "parse_action_text", "action_text"]
+           "check_model_dir", "load_model", "load_vision_encoder", "parse_action_text", "action_text", "TextDecision"]
 
 
 class _RopeIndex:
@@ -60,7 +57,7 @@ class _RopeIndex:
                         attention_mask=attention_mask)[0]
 
 
-class QwenVLBackbone(nn.Module):
+class QwenVLBackbone(LMAdapter):
     """What both Qwen2.5-VL backbones share: loading, the context, the LM, positions, groups."""
 
     cfg: "BackboneConfig"
@@ -101,31 +98,10 @@ class QwenVLBackbone(nn.Module):
         if q.gradient_checkpointing:
             self.lm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
         if q.lora_rank:
-            self._inject_lora(q)
+            self.inject_lora(q)
         self.fine_readout = None
 
     uses_lm_head = False
-
-    def _inject_lora(self, q) -> None:
-        if importlib.util.find_spec("peft") is None:
-            raise ImportError("backbone.qwen.lora_rank > 0 needs peft (pip install peft)")
-        from peft import LoraConfig, inject_adapter_in_model
-
-        config = LoraConfig(r=q.lora_rank, lora_alpha=q.lora_alpha, lora_dropout=q.lora_dropout,
-                            target_modules=list(q.lora_targets))
-        self.lm.requires_grad_(False)
-        inject_adapter_in_model(config, self.lm)
-        for name, p in self.lm.named_parameters():
-            p.requires_grad_("lora_" in name)
-
-    @property
-    def hidden_size(self) -> int:
-        return self._hidden
-
-    @property
-    def lm_dtype(self) -> torch.dtype:
-        return self.lm.norm.weight.dtype
-
     @classmethod
     def processor(cls, cfg: "BackboneConfig", **kwargs):
         from finevln.backbones.qwen2_5_vl.processor import QwenVLProcessor
@@ -144,25 +120,10 @@ class QwenVLBackbone(nn.Module):
         dtype = self.merger.ln_q.weight.dtype
         return self.merger(x.to(dtype)).view(n, np_ // m ** 2, -1).float()
 
-    def embed(self, ids: torch.Tensor) -> torch.Tensor:
-        return self.lm.embed_tokens(ids).float()
-
     def tail(self, batch: NavBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, bool]:
         """The head's tokens after the prompt: (embeddings (B, Q, H), ids (B, Q), valid (B, Q),
         FINE must not read them)."""
         raise NotImplementedError
-
-    def check_batch(self, batch: NavBatch) -> None:
-        b = batch.batch_size
-        np_ = self.grid_hw[0] * self.grid_hw[1]
-        if batch.current_features.shape[1] != np_:
-            raise ValueError(f"batch.current_features has {batch.current_features.shape[1]} patches, expected "
-                             f"{np_} (grid {self.grid_hw})")
-        if self.history_frames and tuple(batch.history_features.shape[:3]) != (b, self.history_frames, np_):
-            raise ValueError(f"batch.history_features has shape {tuple(batch.history_features.shape)}, expected "
-                             f"({b}, {self.history_frames}, {np_}, Df) (backbone.vlm.history_frames)")
-        if int(batch.instruction_ids.max()) >= self.vocab_size or int(batch.instruction_ids.min()) < 0:
-            raise ValueError(f"batch.instruction_ids outside [0, {self.vocab_size}) (the model's vocabulary)")
 
     def encode_context(self, batch: NavBatch) -> Context:
         self.check_batch(batch)
@@ -233,25 +194,6 @@ class QwenVLBackbone(nn.Module):
     def query_index(self, prompt_len: int, q: int, device) -> torch.Tensor:
         return torch.arange(prompt_len, prompt_len + q, device=device)
 
-    def run_lm(self, inputs_embeds: torch.Tensor, mask4d: torch.Tensor,
-               position_ids: torch.Tensor | None = None) -> torch.Tensor:
-        if self.attn_implementation.startswith("flash"):
-            length = mask4d.shape[-1]
-            causal = torch.ones(length, length, dtype=torch.bool, device=mask4d.device).tril()
-            check_attention(self.attn_implementation, not torch.equal(mask4d[:, 0] == 0, causal.expand_as(mask4d[:, 0])))
-        dtype = self.lm_dtype
-        device_type = inputs_embeds.device.type
-        if torch.is_autocast_enabled(device_type):
-            dtype = torch.get_autocast_dtype(device_type)
-        mask4d = mask4d.clamp(min=torch.finfo(dtype).min).to(dtype)
-        out = self.lm(inputs_embeds=inputs_embeds.to(self.lm_dtype), attention_mask=mask4d, position_ids=position_ids,
-                      use_cache=False)
-        return out.last_hidden_state.float()
-
-    @staticmethod
-    def query_states(hidden: torch.Tensor, ctx: Context) -> torch.Tensor:
-        return hidden.index_select(1, ctx.query_index)
-
     def extend_positions(self, position_ids: torch.Tensor, extra: int) -> torch.Tensor:
         return extend_positions(position_ids, extra)  # (3, B, L): FINE's tokens are text positions
 
@@ -262,12 +204,6 @@ class QwenVLBackbone(nn.Module):
         ids = {id(p) for p in vision}
         return {"lm": [p for p in self.parameters() if p.requires_grad and id(p) not in ids], "vision": vision}
 
-    def attach_fine(self, num_tokens: int) -> None:
-        if num_tokens > 0:
-            check_attention(self.attn_implementation, True)
-        if num_tokens > 0 and self.fine_readout is None:
-            device = self.lm.norm.weight.device
-            self.fine_readout = FineReadout(self.hidden_size, self.cfg.fine_readout_heads).to(device)
 
 
 class QwenDualVLNPolicy(QwenVLBackbone, ContinuousPolicy):
@@ -296,170 +232,15 @@ class QwenDualVLNPolicy(QwenVLBackbone, ContinuousPolicy):
                 torch.ones(b, q, dtype=torch.bool, device=device), False)
 
 
-# --- NaVILA-style text actions --------------------------------------------------------------------
-FORWARD_CM = (25, 50, 75)
-TURN_DEG = (15, 30, 45)
-_ACTION_RE = re.compile(r"\b(stop)\b|forward\s+(\d+(?:\.\d+)?)\s*(cm|centimet\w*|m\b|met\w*)?|"
-                        r"turn\s+(left|right)\s+(?:by\s+)?(\d+(?:\.\d+)?)", re.IGNORECASE)
-
-
-def _snap(value: float, allowed: tuple[int, ...]) -> int:
-    return min(allowed, key=lambda a: (abs(a - value), a))
-
-
-def parse_action_text(text: str) -> list[int] | None:
-    """"The next action is move forward 75 cm" -> [FORWARD] * 3; "turn left 30 degrees" ->
-    [LEFT] * 2; "stop" -> [STOP]. Distances snap to 25 / 50 / 75 cm, angles to 15 / 30 / 45
-    degrees; the first action phrase counts. None when no action phrase is found."""
-    m = _ACTION_RE.search(text)
-    if m is None:
-        return None
-    if m.group(1):
-        return [int(Action.STOP)]
-    if m.group(2) is not None:
-        value = float(m.group(2))
-        unit = (m.group(3) or "cm").lower()
-        if unit == "m" or unit.startswith("met"):
-            value *= 100.0
-        return [int(Action.MOVE_FORWARD)] * (_snap(value, FORWARD_CM) // round(FORWARD_STEP_M * 100))
-    turn = Action.TURN_LEFT if m.group(4).lower() == "left" else Action.TURN_RIGHT
-    return [int(turn)] * (_snap(float(m.group(5)), TURN_DEG) // round(TURN_STEP_DEG))
-
-
-def action_text(actions: list[int]) -> str:
-    """The answer for the next primitives (the run of the first action, at most 3): the
-    inverse of ``parse_action_text``."""
-    first = int(actions[0])
-    k = 1
-    while k < min(3, len(actions)) and int(actions[k]) == first:
-        k += 1
-    if first == Action.STOP:
-        return "The next action is stop."
-    if first == Action.MOVE_FORWARD:
-        return f"The next action is move forward {k * round(FORWARD_STEP_M * 100)} cm."
-    side = "left" if first == Action.TURN_LEFT else "right"
-    return f"The next action is turn {side} {k * round(TURN_STEP_DEG)} degrees."
-
-
-@dataclass
-class TextDecision:
-    text: str
-    primitives: list[int]  # the expanded primitive actions (Action ids)
-    parsed: bool  # False: the answer was unparsable and ``primitives`` is the fallback
-
-
-class QwenTextActionPolicy(QwenVLBackbone):
+# --- NaVILA-style text actions (the head and parser: finevln.backbones.text_actions) -------------
+class QwenTextActionPolicy(TextActionHead, QwenVLBackbone):
     """NaVILA's text actions on Qwen2.5-VL: the model writes "The next action is ..."; trained
     with cross-entropy on the answer tokens (teacher forcing; FINE's tokens do not read the
-    answer), decoded greedily at inference and parsed into primitive actions. The head reads
-    FINE through the readout on the answer positions' hidden states before ``lm_head``."""
-
-    kind = "discrete"
-    uses_lm_head = True
-    CHUNK = 3  # the answer covers the run of the first action over the next 3 expert actions
+    answer), decoded greedily at inference and parsed into primitive actions
+    (``TextActionHead``). An answer ends with ``<|im_end|>``."""
 
     def __init__(self, cfg: "BackboneConfig", feature_dim: int, grid_hw: tuple[int, int]) -> None:
         nn.Module.__init__(self)
         self.setup_qwen(cfg, feature_dim, grid_hw)
-        self.max_answer = cfg.qwen.max_answer_tokens
-        self.eos_id = int(self.processor_.tokenizer.convert_tokens_to_ids("<|im_end|>"))
-        # every answer the expert can give, tokenised once: (K, A) ids, -100 padded
-        answers: dict[str, list[int]] = {}
-        for a in range(NUM_ACTIONS):
-            for k in (1, 2, 3):
-                t = action_text([a] * k)
-                answers[t] = self.processor_.text_ids(t) + [self.eos_id]
-        longest = max(len(v) for v in answers.values())
-        if longest > self.max_answer:
-            raise ValueError(f"answers need {longest} tokens, more than backbone.qwen.max_answer_tokens={self.max_answer}")
-        self.answer_len = longest
-        self._answers = {t: ids + [-100] * (longest - len(ids)) for t, ids in answers.items()}
-        self.unparsable_count = 0
-
-    def answer_labels(self, batch: NavBatch) -> torch.Tensor:
-        chunk = batch.action_chunk
-        rows = []
-        for i in range(batch.batch_size):
-            acts = [int(batch.action[i])] + [int(a) for a in chunk[i, 1:self.CHUNK].tolist() if a >= 0]
-            rows.append(self._answers[action_text(acts)])
-        return torch.tensor(rows, dtype=torch.long, device=batch.action.device)
-
-    def tail(self, batch: NavBatch):
-        labels = self.answer_labels(batch)
-        valid = labels >= 0
-        ids = labels.clamp(min=0)
-        return self.embed(ids), ids, valid, True
-
-    def query_index(self, prompt_len: int, q: int, device) -> torch.Tensor:
-        return torch.arange(prompt_len - 1, prompt_len - 1 + q, device=device)  # the states predicting the answer
-
-    def fit_to_data(self, dataset: Any) -> None:
-        return None
-
-    def logits(self, h_t: torch.Tensor, fine_tokens: torch.Tensor | None) -> torch.Tensor:
-        h = condition_on_fine(self.fine_readout, h_t, fine_tokens)
-        return self.lm_head(h.to(self.lm_head.weight.dtype)).float()
-
-    def action_loss(self, h_t, fine_tokens, batch):
-        """Cross-entropy on the answer tokens, per sample over its tokens, then over the batch."""
-        labels = self.answer_labels(batch)
-        logits = self.logits(h_t, fine_tokens)
-        valid = labels >= 0
-        ce = nn.functional.cross_entropy(logits.flatten(0, 1), labels.clamp(min=0).flatten(), reduction="none")
-        ce = ce.view_as(labels) * valid
-        loss = (ce.sum(1) / valid.sum(1).clamp(min=1)).mean()
-        correct = ((logits.argmax(-1) == labels) | ~valid).all(1).float().mean()
-        return loss, {"answer_ce": loss.detach(), "answer_exact": correct.detach()}
-
-    @torch.no_grad()
-    def generate(self, fine_tokens: torch.Tensor | None) -> list[str]:
-        """Greedy decoding after the prompt of the last encoded context; FINE's processed tokens
-        (computed over the prompt) condition every step through the readout."""
-        ctx, p = self._last_context
-        seq = ctx.inputs_embeds[:, :p]
-        valid = ctx.valid[:, :p]
-        pos = ctx.position_ids[..., :p]
-        b = seq.shape[0]
-        out = torch.zeros(b, 0, dtype=torch.long, device=seq.device)
-        done = torch.zeros(b, dtype=torch.bool, device=seq.device)
-        for _ in range(self.max_answer):
-            hidden = self.run_lm(seq, causal_context_mask(valid), pos)
-            token = self.logits(hidden[:, -1:], fine_tokens)[:, 0].argmax(-1)
-            token = torch.where(done, torch.full_like(token, self.eos_id), token)
-            out = torch.cat([out, token[:, None]], 1)
-            done |= token == self.eos_id
-            if bool(done.all()):
-                break
-            seq = torch.cat([seq, self.embed(token[:, None])], 1)
-            valid = torch.cat([valid, torch.ones(b, 1, dtype=torch.bool, device=seq.device)], 1)
-            pos = extend_positions(pos, 1)
-        tok = self.processor_.tokenizer
-        return [tok.decode([t for t in row if t != self.eos_id], skip_special_tokens=True) for row in out.tolist()]
-
-    @torch.no_grad()
-    def act(self, h_t, fine_tokens):
-        """One ``TextDecision`` per sample. An unparsable answer is counted
-        (``unparsable_count``) and falls back to ``backbone.qwen.unparsable``: one forward step
-        (NaVILA's fallback) or stop."""
-        decisions = []
-        for text in self.generate(fine_tokens):
-            prims = parse_action_text(text)
-            if prims is None:
-                self.unparsable_count += 1
-                fallback = Action.MOVE_FORWARD if self.qcfg.unparsable == "forward" else Action.STOP
-                decisions.append(TextDecision(text, [int(fallback)], False))
-            else:
-                decisions.append(TextDecision(text, prims, True))
-        return decisions
-
-    @classmethod
-    def action_chunk(cls, cfg: "BackboneConfig") -> int:
-        return cls.CHUNK
-
-    def to_command(self, decision: list[TextDecision]) -> int:
-        """The first primitive of the first sample's answer, for ``NavEnv.step``; the agent
-        re-plans at every step (receding horizon, like the discrete head's chunks)."""
-        action = int(decision[0].primitives[0])
-        if not 0 <= action < NUM_ACTIONS:
-            raise RuntimeError(f"policy produced action id {action}")
-        return action
+        q = cfg.qwen
+        self.setup_text_actions(q.max_answer_tokens, q.unparsable, ["<|im_end|>"], "backbone.qwen")

@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from finevln.backbones.base import FrameEncoder
+
 MERGE_FACTOR = 28  # patch 14 x spatial merge 2
 
 # The chat prompts (docs/qwen2_5_vl.md). {frames} = the history frames' image blocks.
@@ -197,31 +199,8 @@ class QwenVLProcessor:
     @property
     def semantic_encoder(self) -> Any:
         """f_enc as a frame encoder: the embedded tower given as ``tower=``, else the model's own
-        vision encoder (``QwenFrameEncoder``: ``encode(rgb)``, ``grid_hw``, ``feature_dim``, ``identity``)."""
-        return self.tower if self.tower is not None else QwenFrameEncoder(self)
-
-
-class QwenFrameEncoder:
-    """The model's own frozen vision encoder in the shape of an embedded ``VisionTower``, for
-    ``finevln prepare``'s semantic teacher: ``encode(rgb (N, H, W, 3) uint8) -> (N, Np, D)``."""
-
-    def __init__(self, processor: QwenVLProcessor) -> None:
-        self.processor = processor
-
-    @property
-    def grid_hw(self) -> tuple[int, int]:
-        return self.processor.grid_hw
-
-    @property
-    def feature_dim(self) -> int:
-        return self.processor.feature_dim
-
-    @property
-    def identity(self) -> str:
-        return self.processor.vision_identity
-
-    def encode(self, rgb: np.ndarray) -> torch.Tensor:
-        return self.processor.frame_features(rgb)
+        vision encoder (``FrameEncoder``: ``encode(rgb)``, ``grid_hw``, ``feature_dim``, ``identity``)."""
+        return self.tower if self.tower is not None else FrameEncoder(self)
 
 
 @torch.no_grad()
