@@ -19,6 +19,12 @@ counts alone (seconds, no timing): FINE at H = 3584 for each mlp_ratio and bottl
 (b) and (c) use FINE as ``experiments/qwen2_5_vl_7b/dualvln_fine.yaml`` configures it (the
 configs a GPU user runs: OAE / QPool at a bottleneck width of 512): ``rows[0]`` of
 ``qwen2_5_vl_7b_sized`` is that configuration, the other rows are the alternatives of ``SIZED``.
+
+(d) NaVILA (Llama-3-8B + SigLIP-so400m + mlp_downsample, 8.49B, on the meta device): FINE's
+inference share at H = 4096 as ``experiments/navila_8b/text_fine.yaml`` sets it, and ONE decoder
+layer at Llama-3-8B width timed as (c) over NaVILA's context (8 frames x 196 tokens + text): that
+timing (~45 s of CPU per pair) is not part of the default run, which stays within 3 minutes;
+``--only navila`` runs (d) alone (3 pairs), ``--navila-layer-reps N`` adds it to the whole run.
 """
 
 from __future__ import annotations
@@ -46,19 +52,30 @@ QWEN_VISION = dict(depth=32, hidden_size=1280, intermediate_size=3420, out_hidde
 # (mlp_ratio, OAE / QPool bottleneck width; 0 = H) of the 7B-sized rows after the configured one
 SIZED = [(4.0, 0), (2.0, 0), (1.0, 0), (4.0, 512), (4.0, 256), (1.0, 512), (1.0, 256)]
 QWEN_FINE_CONFIG = Path(__file__).resolve().parents[1] / "experiments" / "qwen2_5_vl_7b" / "dualvln_fine.yaml"
+# NaVILA: Llama-3-8B + SigLIP-so400m/14-384 + mlp_downsample (1152 * 4 -> 4096 -> 4096)
+NAVILA_TEXT = dict(hidden_size=4096, num_hidden_layers=32, intermediate_size=14336, num_attention_heads=32,
+                   num_key_value_heads=8, vocab_size=128256, tie_word_embeddings=False)
+NAVILA_VISION = dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16,
+                     image_size=384, patch_size=14)
+NAVILA_FINE_CONFIG = Path(__file__).resolve().parents[1] / "experiments" / "navila_8b" / "text_fine.yaml"
+# NaVILA's context at inference: 8 frames x 196 tokens (27 x 27 patches padded to 28 x 28, 2 x 2
+# merged) + ~160 text tokens (the llama_3 template, the question, the "\n" after each frame, an R2R
+# instruction of ~35 tokens, the assistant header)
+NAVILA_CONTEXT = 8 * 196 + 160
 
 
-def qwen_fine_config() -> FineConfig:
-    """FINE's settings in the 7B experiment configs (``experiments/qwen2_5_vl_7b/``)."""
+def qwen_fine_config(path: Path = QWEN_FINE_CONFIG) -> FineConfig:
+    """FINE's settings in the 7B experiment configs (``experiments/qwen2_5_vl_7b/``), or in ``path``."""
     from finevln.train.config import load_experiment
 
-    return load_experiment(QWEN_FINE_CONFIG).fine
+    return load_experiment(path).fine
 
 
-def sized_variant(cfg: FineConfig, mlp_ratio: float, width: int) -> FineConfig:
-    """``cfg`` at another mlp_ratio / OAE-QPool width (0 = H): 28 heads at full width, 8 at a
-    bottleneck (28 does not divide 512; the head count does not change the parameter count)."""
-    heads = 8 if width else 28
+def sized_variant(cfg: FineConfig, mlp_ratio: float, width: int, full_heads: int = 28) -> FineConfig:
+    """``cfg`` at another mlp_ratio / OAE-QPool width (0 = H): ``full_heads`` heads at full width
+    (the LM's: 28 for Qwen2.5-VL-7B), 8 at a bottleneck (28 does not divide 512; the head count
+    does not change the parameter count)."""
+    heads = 8 if width else full_heads
     return dataclasses.replace(cfg, mlp_ratio=mlp_ratio, oae_width=width, qpool_width=width,
                                oae_heads=heads, qpool_heads=heads)
 
@@ -289,6 +306,41 @@ def qwen_sized_counts(variants=SIZED) -> dict:
     return {"vlm_params": total, "vision_params": vision, "rows": rows}
 
 
+def navila_sized_counts() -> dict:
+    """Parameter counts on the meta device: NaVILA's model (Llama-3-8B, the whole SigLIP-so400m
+    tower, the mlp_downsample projector) and FINE at H = 4096 as experiments/navila_8b/ sets it
+    (text width = the LM's input embeddings, f_enc = the 27 x 27 grid of 1152-wide SigLIP features)."""
+    import transformers
+
+    from finevln.backbones.navila.projector import MlpDownsampleProjector
+
+    h, v = NAVILA_TEXT["hidden_size"], NAVILA_VISION["hidden_size"]
+    with torch.device("meta"):
+        llm = transformers.LlamaForCausalLM(transformers.LlamaConfig(**NAVILA_TEXT))
+        tower = transformers.SiglipVisionModel(transformers.SiglipVisionConfig(**NAVILA_VISION))
+        projector = MlpDownsampleProjector(v, h)
+        fine = FineModule(qwen_fine_config(NAVILA_FINE_CONFIG), h, h, v, v, 2048, grid_hw=(27, 27))
+    total = count(llm) + count(tower) + count(projector)
+    c = fine.count_parameters()
+    return {"vlm_params": total, "llm_params": count(llm), "vision_params": count(tower), "projector_params": count(projector),
+            "config": str(NAVILA_FINE_CONFIG.relative_to(NAVILA_FINE_CONFIG.parents[2])), **c,
+            "oae_width": fine.cfg.oae_width or h,
+            "share": c["inference_total"] / total}
+
+
+@torch.no_grad()
+def navila_layer_scaled(reps: int, warmup: int, context_len: int = NAVILA_CONTEXT, layers: int = 32,
+                        token_reps: int = 5) -> dict:
+    """ONE Llama-3-8B decoder layer (hidden 4096, 32 heads, 8 KV heads, MLP 14336) over NaVILA's
+    context with and without FINE's tokens, FINE as experiments/navila_8b/ sets it at H = 4096 with
+    V_t = 196 projected tokens and f_enc = 27 x 27 x 1152 (``layer_scaled``, as the Qwen row)."""
+    import transformers
+
+    cfg = transformers.LlamaConfig(**{**NAVILA_TEXT, "num_hidden_layers": 1, "vocab_size": 16}, attn_implementation="sdpa")
+    return layer_scaled(transformers.LlamaModel, cfg, qwen_fine_config(NAVILA_FINE_CONFIG), (27, 27),
+                        NAVILA_VISION["hidden_size"], 196, reps, warmup, context_len, layers, token_reps)
+
+
 @torch.no_grad()
 def qwen_latency(reps, warmup, context_len, text_cfg=QWEN_TEXT, device="cuda", dtype=torch.bfloat16) -> dict:
     """Side-by-side latency on a random-weight Qwen2 language model of ``text_cfg``'s size."""
@@ -333,35 +385,45 @@ def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, l
     float32 weights, CPU) over the context with and without FINE's S + 1 tokens, plus FINE's token
     initialisers (make_tokens + mask) at H = 3584 with V_t = 196 merged tokens and f_enc = the
     28 x 28 grid of 1280-wide vision features, FINE as the 7B experiment configs set it (OAE /
-    QPool at width 512); the initialisers at full width are timed too. The 28-layer estimate per
-    pair i of interleaved layer calls (plain, then with the tokens; the order alternates):
-    ratio_i = (L * t_layer_i(Lc + S + 1) + t_tokens) / (L * t_layer_i(Lc)); ``latency_ratio`` is
-    their median (``latency_ratio_spread``: quartiles, min, max). On the process's CPU clock, so
-    a busy machine's other jobs do not enter; t_tokens is the median of ``token_reps`` calls."""
+    QPool at width 512); the initialisers at full width are timed too (``layer_scaled``)."""
     import transformers
 
+    cfg = transformers.Qwen2Config(**{**QWEN_TEXT, "num_hidden_layers": 1, "vocab_size": 16}, attn_implementation="sdpa")
+    return layer_scaled(transformers.Qwen2Model, cfg, qwen_fine_config(), (28, 28), QWEN_VISION["hidden_size"], 196,
+                        reps, warmup, context_len, layers, token_reps)
+
+
+@torch.no_grad()
+def layer_scaled(model_cls, cfg, configured: FineConfig, grid, fdim: int, num_visual: int, reps: int, warmup: int,
+                 context_len: int, layers: int, token_reps: int = 5) -> dict:
+    """ONE decoder layer of ``model_cls(cfg)`` (random float32 weights, CPU) over the context with
+    and without FINE's S + 1 tokens, plus FINE's token initialisers (make_tokens + mask) at
+    H = cfg.hidden_size with V_t = ``num_visual`` projected tokens and f_enc = the ``grid`` of
+    ``fdim``-wide features, FINE as ``configured``; the initialisers at full width are timed too.
+    The L-layer estimate per pair i of interleaved layer calls (plain, then with the tokens; the
+    order alternates): ratio_i = (L * t_layer_i(Lc + S + 1) + t_tokens) / (L * t_layer_i(Lc));
+    ``latency_ratio`` is their median (``latency_ratio_spread``: quartiles, min, max). On the
+    process's CPU clock, so a busy machine's other jobs do not enter; t_tokens is the median of
+    ``token_reps`` calls."""
     torch.manual_seed(0)
-    cfg = transformers.Qwen2Config(**{**QWEN_TEXT, "num_hidden_layers": 1, "vocab_size": 16},
-                                   attn_implementation="sdpa")
-    lm = transformers.Qwen2Model(cfg).eval()
-    h, grid, fdim = QWEN_TEXT["hidden_size"], (28, 28), QWEN_VISION["hidden_size"]
-    configured = qwen_fine_config()
+    lm = model_cls(cfg).eval()
+    h = cfg.hidden_size
     fine, module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32, cfg=configured)
-    inputs = fine_inputs(module.cfg, 1, 196, grid, h, fdim, h, "cpu", torch.float32)
+    inputs = fine_inputs(module.cfg, 1, num_visual, grid, h, fdim, h, "cpu", torch.float32)
     lm(inputs_embeds=torch.randn(1, 64, h), use_cache=False)  # first-call allocations, at a cheap length
     t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", torch.float32, make_tokens_in_fine=False,
                           coarse_clock=True)
     tokens = make_tokens_ms(fine, inputs, token_reps)
     full, full_module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32,
-                                       cfg=sized_variant(configured, configured.mlp_ratio, 0))
+                                       cfg=sized_variant(configured, configured.mlp_ratio, 0, cfg.num_attention_heads))
     full_tokens = make_tokens_ms(full, inputs, token_reps)
 
     def per_pair(tok_ms: float) -> dict:
         return pair_spread([(layers * f + tok_ms) / (layers * b) for b, f in zip(t["base_times_ms"], t["fine_times_ms"])])
 
     spread, spread_full = per_pair(tokens), per_pair(full_tokens)
-    kv_dim = h // QWEN_TEXT["num_attention_heads"] * QWEN_TEXT["num_key_value_heads"]
-    flops = [layer_flops(context_len, extra, h, kv_dim, QWEN_TEXT["intermediate_size"]) for extra in (0, t["fine_tokens"])]
+    kv_dim = h // cfg.num_attention_heads * cfg.num_key_value_heads
+    flops = [layer_flops(context_len, extra, h, kv_dim, cfg.intermediate_size) for extra in (0, t["fine_tokens"])]
     # the FLOP-equivalent: the layer with the tokens costs the plain layer's time scaled by its
     # FLOPs, so only t_tokens / (L t_layer) is timed (a ~1e-4 term): stable on a busy CPU
     flop_ratio = flops[1] / flops[0] + tokens / (layers * t["base_ms"])
@@ -373,7 +435,8 @@ def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, l
             "latency_ratio_full_width": spread_full["median"], "latency_ratio_full_width_spread": spread_full,
             "clock": t["clock"], "latency_ratio_flop_equivalent": flop_ratio,
             "flop_equivalent_formula": "F(Lc + S + 1) / F(Lc) + t_make_tokens / (L * t_layer(Lc)), F = layer_flops",
-            "formula": "median over interleaved pairs of (L * t_layer(Lc + S + 1) + t_make_tokens) / (L * t_layer(Lc)), L = 28",
+            "formula": f"median over interleaved pairs of (L * t_layer(Lc + S + 1) + t_make_tokens) / (L * t_layer(Lc)), "
+                       f"L = {layers}",
             "fine_inference_params": module.count_parameters()["inference_total"],
             "fine_inference_params_full_width": full_module.count_parameters()["inference_total"]}
 
@@ -392,6 +455,31 @@ def print_sized(big: dict) -> None:
           "that total. The paper gives no OAE / QPool width.\n")
 
 
+def print_navila_rows(navila: dict, layer: dict | None) -> None:
+    if layer is None:
+        print("| (d) NaVILA: one Llama-3-8B decoder layer on CPU | not timed in the default run (to keep it within 3 "
+              "minutes): --only navila, or --navila-layer-reps N | - |")
+    else:
+        print_layer_rows("(d) NaVILA: one Llama-3-8B decoder layer", layer)
+    print(f"| (d) NaVILA: FINE inference params at H = 4096 ({navila['config']}: OAE / QPool width "
+          f"{navila['oae_width']}) | {navila['inference_total'] / 1e6:.1f}M = {100 * navila['share']:.2f}% of "
+          f"{navila['vlm_params'] / 1e9:.2f}B | {PAPER['fine_params'] / 1e6:.0f}M = {100 * PAPER['share_of_8b']:.1f}% of 8B |")
+
+
+def print_layer_rows(what: str, layer: dict) -> None:
+    """The table rows of one ``layer_scaled`` result."""
+    tag = what.split(")")[0] + ")"
+    print(f"| {what} on CPU, {layer['context_tokens']} context tokens: plain / + {layer['fine_tokens']} FINE tokens / "
+          f"make_tokens | {layer['layer_ms']:.0f} / {layer['layer_with_fine_ms']:.0f} / {layer['make_tokens_ms']:.1f} ms | - |")
+    sp = layer["latency_ratio_spread"]
+    print(f"| {tag} {layer['layers']}-layer estimate {layer['formula']}, OAE / QPool width {layer['oae_width']} "
+          f"({layer['clock']}) | x{layer['latency_ratio']:.4f} (min-max x{sp['min']:.4f}-x{sp['max']:.4f}, "
+          f"{sp['pairs']} pairs) | x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
+    print(f"| {tag} FLOP-equivalent: {layer['flop_equivalent_formula']} | x{layer['latency_ratio_flop_equivalent']:.4f} | - |")
+    print(f"| {tag} the same at full width (make_tokens {layer['make_tokens_full_width_ms']:.1f} ms) | "
+          f"x{layer['latency_ratio_full_width']:.4f} | - |")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=100)
@@ -405,7 +493,13 @@ def main(argv=None) -> int:
                     help="interleaved pairs of the 7B-width single-layer timing (CPU; ~20 s of CPU per layer call at "
                          "the default context: more pairs narrow the spread)")
     ap.add_argument("--layer-context", type=int, default=QWEN_CONTEXT, help="context tokens of that layer timing")
-    ap.add_argument("--only", choices=["sized"], help="run one section alone: 'sized' = (b)'s parameter counts")
+    ap.add_argument("--navila-layer-context", type=int, default=NAVILA_CONTEXT,
+                    help="context tokens of the Llama-3-8B-width single-layer timing (NaVILA's 8 frames + text)")
+    ap.add_argument("--navila-layer-reps", type=int, default=None,
+                    help="interleaved pairs of the Llama-3-8B-width single-layer timing (~15 s of CPU per layer call); "
+                         "default 0 in the whole run (kept within 3 minutes), 3 with --only navila")
+    ap.add_argument("--only", choices=["sized", "navila"],
+                    help="run one section alone: 'sized' = (b)'s parameter counts, 'navila' = the NaVILA rows (d)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     dtype = torch.float32
@@ -414,6 +508,18 @@ def main(argv=None) -> int:
         print("## FINE inference parameters at Qwen2.5-VL-7B size\n")
         print_sized(big)
         print(json.dumps({"benchmark": "inference_overhead", "only": "sized", "qwen2_5_vl_7b_sized": big, "paper": PAPER}))
+        return 0
+
+    navila_reps = args.navila_layer_reps if args.navila_layer_reps is not None else (3 if args.only == "navila" else 0)
+    if args.only == "navila":
+        navila = navila_sized_counts()
+        navila_layer = navila_layer_scaled(navila_reps, 0, args.navila_layer_context)
+        print("## FINE inference overhead at NaVILA size\n")
+        print("| measure | this run | paper |")
+        print("| --- | --- | --- |")
+        print_navila_rows(navila, navila_layer)
+        print(json.dumps({"benchmark": "inference_overhead", "only": "navila", "navila_8b_sized": navila,
+                          "navila_8b_layer_scaled": navila_layer, "paper": PAPER}))
         return 0
 
     lm = small_llama(args.device, dtype)
@@ -429,6 +535,8 @@ def main(argv=None) -> int:
     real = [embedded_policy_overhead(max(10, args.reps // 4), args.warmup, name) for name in ("discrete", "continuous")]
     big = qwen_sized_counts()
     layer = qwen_layer_scaled(args.layer_reps, 0, args.layer_context)
+    navila = navila_sized_counts()
+    navila_layer = navila_layer_scaled(navila_reps, 0, args.navila_layer_context) if navila_reps > 0 else None
     if args.qwen_latency:
         big["latency"] = qwen_latency(args.reps, args.warmup, args.qwen_context)
 
@@ -461,22 +569,15 @@ def main(argv=None) -> int:
         q = big["latency"]
         print(f"| (b) 7B-sized LM forward, {q['context_tokens']} tokens, bf16: no FINE / FINE | "
               f"{q['base_ms']:.2f} / {q['fine_ms']:.2f} ms (x{q['ratio']:.3f}) | 90.72 / 95.72 ms |")
-    print(f"| (c) one Qwen2.5-VL-7B decoder layer on CPU, {layer['context_tokens']} context tokens: plain / "
-          f"+ {layer['fine_tokens']} FINE tokens / make_tokens | {layer['layer_ms']:.0f} / {layer['layer_with_fine_ms']:.0f} / "
-          f"{layer['make_tokens_ms']:.1f} ms | - |")
-    sp = layer["latency_ratio_spread"]
-    print(f"| (c) 28-layer estimate {layer['formula']}, OAE / QPool width {layer['oae_width']} "
-          f"({layer['clock']}) | x{layer['latency_ratio']:.4f} (min-max x{sp['min']:.4f}-x{sp['max']:.4f}, "
-          f"{sp['pairs']} pairs) | x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
-    print(f"| (c) FLOP-equivalent: {layer['flop_equivalent_formula']} | x{layer['latency_ratio_flop_equivalent']:.4f} | - |")
-    print(f"| (c) the same at full width (make_tokens {layer['make_tokens_full_width_ms']:.1f} ms) | "
-          f"x{layer['latency_ratio_full_width']:.4f} | - |")
+    print_layer_rows("(c) one Qwen2.5-VL-7B decoder layer", layer)
+    print_navila_rows(navila, navila_layer)
     print()
     print_sized(big)
     print(f"Latency (a) is measured on {args.device} with {args.threads} thread(s), batch 1, median of "
           f"{args.reps} interleaved runs.\n")
     print(json.dumps({"benchmark": "inference_overhead", "embedded": small, "embedded_policies": real, "qwen2_5_vl_7b_sized": big,
-                      "qwen2_5_vl_7b_layer_scaled": layer, "paper": PAPER}))
+                      "qwen2_5_vl_7b_layer_scaled": layer, "navila_8b_sized": navila, "navila_8b_layer_scaled": navila_layer,
+                      "paper": PAPER}))
     return 0
 
 

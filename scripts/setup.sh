@@ -26,6 +26,6 @@ stamp=.venv/.finevln-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ constraints-cpu.txt -nt "$stamp" ]; then
   echo "[setup] installing finevln and its dependencies (CPU torch pinned by constraints-cpu.txt)"
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-  .venv/bin/python -m pip install -q -c constraints-cpu.txt -e ".[dev,fastdtw,viz]"
+  .venv/bin/python -m pip install -q -c constraints-cpu.txt -e ".[dev,fastdtw,viz,lora]"
   touch "$stamp"
 fi

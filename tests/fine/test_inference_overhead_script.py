@@ -12,7 +12,7 @@ def test_benchmark_smoke(capsys):
     pytest.importorskip("transformers")
     module = load_script("benchmarks/inference_overhead.py")
     assert module.main(["--reps", "2", "--warmup", "0", "--context", "16", "--layer-reps", "1",
-                        "--layer-context", "32"]) == 0
+                        "--layer-context", "32", "--navila-layer-reps", "1", "--navila-layer-context", "32"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0].startswith("## FINE inference overhead")
     result = json.loads(lines[-1])
@@ -30,6 +30,15 @@ def test_benchmark_smoke(capsys):
     assert layer["latency_ratio_flop_equivalent"] > 43 / 32
     assert layer["fine_inference_params"] < layer["fine_inference_params_full_width"]
     assert "share" in result["qwen2_5_vl_7b_sized"]["rows"][0]
+    # NaVILA: one Llama-3-8B-width layer the same way, and FINE's share of the 8.49B model
+    navila = result["navila_8b_layer_scaled"]
+    assert navila["layers"] == 32 and navila["context_tokens"] == 32 and navila["fine_tokens"] == 11
+    assert navila["oae_width"] == 512 and navila["latency_ratio"] > 0 and navila["latency_ratio_spread"]["pairs"] == 1
+    sized = result["navila_8b_sized"]
+    assert 8.4e9 < sized["vlm_params"] < 8.6e9 and 8.0e9 < sized["llm_params"] < 8.1e9  # Llama-3-8B is 8.03B
+    assert sized["config"] == "experiments/navila_8b/text_fine.yaml"
+    assert sized["share"] <= result["paper"]["share_of_8b"]
+    assert sized["inference_total"] == navila["fine_inference_params"]
 
 
 def test_only_sized_counts_fine_at_7b_width_with_bottlenecks(capsys):
@@ -51,3 +60,16 @@ def test_only_sized_counts_fine_at_7b_width_with_bottlenecks(capsys):
     narrow = [r for r in rows if r["width"] < 3584]
     assert {r["width"] for r in narrow} == {512, 256}
     assert all(r["share"] < 0.01 and r["sgad"] == rows[0]["sgad"] for r in narrow)
+
+
+def test_only_navila_runs_the_navila_rows_alone(capsys):
+    """``--only navila``: the NaVILA rows (d) alone, here at a 32-token context: the Llama-3-8B-width
+    layer and FINE's share of the 8.49B model (under the paper's 1.7%)."""
+    pytest.importorskip("transformers")
+    module = load_script("benchmarks/inference_overhead.py")
+    assert module.main(["--only", "navila", "--navila-layer-reps", "1", "--navila-layer-context", "32"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    result = json.loads(out[-1])
+    assert result["only"] == "navila" and result["navila_8b_layer_scaled"]["layers"] == 32
+    assert result["navila_8b_sized"]["share"] <= result["paper"]["share_of_8b"]
+    assert any(line.startswith("| (d) NaVILA: FINE inference params") for line in out)

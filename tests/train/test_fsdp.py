@@ -182,3 +182,27 @@ def test_qwen2_5_vl_decoder_layers_are_the_units_and_it_trains(tmp_path):
     from finevln.eval.agent import load_checkpoint_policy
 
     assert load_checkpoint_policy(result.checkpoint)[0] == result.checkpoint
+
+
+def test_navila_decoder_layers_are_the_units_and_it_trains(tmp_path):
+    """The NaVILA backbone: the units are the Llama decoder layers (the tuned SigLIP layer stays in
+    the root); a one-process fsdp run with FINE trains and its final weights load for eval, with
+    --model-dir pointing at the checkpoint folder."""
+    pytest.importorskip("transformers")
+    from finevln.eval.agent import load_checkpoint_policy
+
+    from contract_cases import tiny_navila_dir
+
+    cfg = load_experiment(TINY, [f"output_dir={tmp_path}", "backbone.name=navila",
+                                 f"backbone.navila.model_dir={tiny_navila_dir()}", "backbone.navila.tuned_vision_layers=1",
+                                 "backbone.vlm.max_instruction_tokens=32", "fine.enabled=true", "train.strategy=fsdp",
+                                 "train.steps=2", "train.ckpt_every=2", "data.synthetic.num_episodes=4",
+                                 "data.synthetic.episode_length=6"])
+    result = train(cfg, resume=False)
+    log = rows(tmp_path)
+    assert len(log) == 2 and float(log[0]["gn_action"]) > 0 and float(log[-1]["L_exp"]) > 0
+    ckpt, loaded, _, _, policy = load_checkpoint_policy(result.checkpoint, model_dir=tiny_navila_dir())
+    assert ckpt == result.checkpoint and loaded.backbone.navila.model_dir == tiny_navila_dir()
+    from finevln.train.fsdp import decoder_layers
+
+    assert [type(m).__name__ for m in decoder_layers(policy)] == ["LlamaDecoderLayer"] * 2

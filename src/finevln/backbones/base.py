@@ -140,6 +140,21 @@ class Processor(Protocol):
         names what must be set for it."""
 
 
+class TokenizerText:
+    """``text_ids`` / ``instruction_ids`` of a processor with a Hugging Face ``tokenizer`` and
+    ``max_instruction_tokens``: no special tokens (the backbone builds the prompt around them)."""
+
+    tokenizer: Any
+    max_instruction_tokens: int
+
+    def text_ids(self, text: str) -> list[int]:
+        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+    def instruction_ids(self, instruction: str) -> list[int]:
+        return list(self.tokenizer(instruction, add_special_tokens=False, truncation=True,
+                                   max_length=self.max_instruction_tokens)["input_ids"])
+
+
 class FrameEncoder:
     """A processor's own frozen f_enc in the shape of an embedded ``VisionTower``, for ``finevln
     prepare``'s semantic teacher: ``encode(rgb (N, H, W, 3) uint8) -> (N, Np, D)``, ``grid_hw``,

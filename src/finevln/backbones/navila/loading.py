@@ -18,7 +18,6 @@ Every check names the file and what is wrong: a missing sub-folder or file, anot
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import json
 from pathlib import Path
@@ -28,8 +27,7 @@ import torch
 from torch import nn
 
 from finevln.backbones.navila.projector import MlpDownsampleProjector
-
-WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")
+from finevln.backbones.weights import WEIGHT_FILES, read_tensors, state_identity, weight_files
 TOP_MODEL_TYPES = ("llava_llama",)
 # sub-folder -> (the model_type its config.json must have, what it is)
 SUBFOLDERS = {"llm": ("llama", "the language model (LlamaForCausalLM)"),
@@ -117,32 +115,7 @@ def select_layer_depth(configs: dict[str, Any]) -> int:
 
 def load_state(folder: Path) -> dict[str, torch.Tensor]:
     """Every tensor of a sub-model folder's safetensors weights (one file or an index and its shards)."""
-    from safetensors import safe_open
-
-    if (folder / "model.safetensors").is_file():
-        files = [folder / "model.safetensors"]
-    else:
-        index = _read_json(folder / "model.safetensors.index.json")["weight_map"]
-        files = sorted({folder / f for f in index.values()})
-        missing = [f.name for f in files if not f.is_file()]
-        if missing:
-            raise FileNotFoundError(f"{folder}: missing {missing[0]} (a weight shard named in model.safetensors.index.json)")
-    state = {}
-    for f in files:
-        with safe_open(str(f), framework="pt") as sf:
-            for k in sf.keys():
-                state[k] = sf.get_tensor(k)
-    return state
-
-
-def state_identity(state: dict[str, torch.Tensor], prefix: str = "") -> str:
-    """SHA-256 (16 hex) of the tensors under ``prefix``: name, dtype, shape, bytes."""
-    h = hashlib.sha256()
-    for name in sorted(k for k in state if k.startswith(prefix)):
-        t = state[name].contiguous()
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()))
-    return h.hexdigest()[:16]
+    return read_tensors(weight_files(folder))
 
 
 def _strict_load(module: nn.Module, state: dict[str, torch.Tensor], where: Path) -> None:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from finevln.backbones.base import FrameEncoder
+from finevln.backbones.base import FrameEncoder, TokenizerText
 
 SYSTEM = ("<|begin_of_text|><|start_header_id|>system<|end_header_id|>\n\nYou are a helpful language and vision "
           "assistant. You are able to understand the visual content that the user provides, and assist the user "
@@ -59,7 +59,7 @@ def navila_prompt(instruction: str, history_frames: int) -> str:
     return SYSTEM + USER + question + EOT + ASSISTANT
 
 
-class NavilaProcessor:
+class NavilaProcessor(TokenizerText):
     """Satisfies ``finevln.backbones.base.Processor``."""
 
     name = "navila"
@@ -104,13 +104,6 @@ class NavilaProcessor:
         self._vision_identity: str | None = None
 
     # --- text -----------------------------------------------------------------------------------
-    def text_ids(self, text: str) -> list[int]:
-        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
-
-    def instruction_ids(self, instruction: str) -> list[int]:
-        return list(self.tokenizer(instruction, add_special_tokens=False, truncation=True,
-                                   max_length=self.max_instruction_tokens)["input_ids"])
-
     def piece_ids(self, pieces: list[str]) -> list[list[int]]:
         """VILA's ``tokenizer_image_token`` over the pieces between ``<image>`` placeholders: each
         tokenised with special tokens; the BOS the first one starts with is dropped from the others."""

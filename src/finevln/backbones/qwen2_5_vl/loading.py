@@ -3,7 +3,6 @@ transformers' module layout, attention implementation. Nothing is downloaded."""
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import json
 from pathlib import Path
@@ -13,9 +12,9 @@ import torch
 from torch import nn
 
 from finevln.backbones.lm_adapter import check_attention  # noqa: F401  (re-exported: the Qwen backbones' check)
+from finevln.backbones.weights import WEIGHT_FILES, read_tensors, state_identity, weight_files
 
 SUPPORTED_LAYOUT = "model.visual + model.language_model + lm_head (transformers >= 4.52; tested with 5.27.1)"
-WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")
 
 
 def check_model_dir(model_dir: str | Path) -> Path:
@@ -74,30 +73,16 @@ def read_vision_state(model_dir: str | Path) -> tuple[dict[str, torch.Tensor], s
     and their identity: the SHA-256 of f_enc's own tensors (name, dtype, shape, bytes; the
     merger is left out, it belongs to the backbone and trains), so two directories with the
     same frozen vision blocks give the same identity whatever their language model."""
-    from safetensors import safe_open
-
     path = check_model_dir(model_dir)
-    if (path / "model.safetensors").is_file():
-        files = [path / "model.safetensors"]
-    else:
-        index = json.loads((path / "model.safetensors.index.json").read_text())["weight_map"]
-        files = sorted({path / f for k, f in index.items() if "visual." in k})
-        missing = [f.name for f in files if not f.is_file()]
-        if missing:
-            raise FileNotFoundError(f"{path}: missing {missing[0]} (a weight shard named in model.safetensors.index.json)")
-    state = {}
-    for f in files:
-        with safe_open(str(f), framework="pt") as sf:
-            for k in sf.keys():
-                for prefix in ("model.visual.", "visual."):  # >= 4.52 names, then the 4.51 names
-                    if k.startswith(prefix):
-                        state[k[len(prefix):]] = sf.get_tensor(k)
-    h = hashlib.sha256()
-    for name in sorted(k for k in state if not k.startswith("merger.")):
-        t = state[name].contiguous()
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()))
-    return state, h.hexdigest()[:16]
+
+    def visual(name: str) -> str | None:
+        for prefix in ("model.visual.", "visual."):  # >= 4.52 names, then the 4.51 names
+            if name.startswith(prefix):
+                return name[len(prefix):]
+        return None
+
+    state = read_tensors(weight_files(path, lambda k: "visual." in k), visual)
+    return state, state_identity({k: v for k, v in state.items() if not k.startswith("merger.")})
 
 
 def load_vision_encoder(model_dir: str | Path, *, with_identity: bool = False) -> Any:

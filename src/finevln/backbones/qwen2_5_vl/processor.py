@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from finevln.backbones.base import FrameEncoder
+from finevln.backbones.base import FrameEncoder, TokenizerText
 
 MERGE_FACTOR = 28  # patch 14 x spatial merge 2
 
@@ -79,7 +79,7 @@ def file_identity(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-class QwenVLProcessor:
+class QwenVLProcessor(TokenizerText):
     """Satisfies ``finevln.backbones.base.Processor``."""
 
     name = "qwen2_5_vl"
@@ -121,13 +121,6 @@ class QwenVLProcessor:
         self.device = device  # of the vision encoder (features come back on it)
         self._vision: Any = None
         self._vision_identity: str | None = None
-
-    def text_ids(self, text: str) -> list[int]:
-        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
-
-    def instruction_ids(self, instruction: str) -> list[int]:
-        return list(self.tokenizer(instruction, add_special_tokens=False, truncation=True,
-                                   max_length=self.max_instruction_tokens)["input_ids"])
 
     def prompt_segments(self) -> dict[str, list[int]]:
         """Token ids of the fixed text around the frames and instruction."""
