@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from finevln.backbones.base import Context
+from finevln.backbones.base import Context, causal_context_mask
 from finevln.backbones.small_vlm.vlm import FineReadout
 from finevln.core.batch import NavBatch
 
@@ -67,6 +67,24 @@ class LMAdapter(nn.Module):
                              f"({b}, {self.history_frames}, {np_}, Df) (backbone.vlm.history_frames)")
         if int(batch.instruction_ids.max()) >= self.vocab_size or int(batch.instruction_ids.min()) < 0:
             raise ValueError(f"batch.instruction_ids outside [0, {self.vocab_size}) (the model's vocabulary)")
+
+    def make_context(self, inputs_embeds: torch.Tensor, valid: torch.Tensor, position_ids: torch.Tensor,
+                     visual_tokens: torch.Tensor, batch: NavBatch, prompt_len: int, tail_len: int,
+                     blind: bool) -> Context:
+        """The ``Context`` of an assembled sequence [prompt (``prompt_len`` tokens); the head's tail
+        (``tail_len``)]: the causal mask with padding, the query index, the tail FINE must not read
+        (``blind``); under ``torch.no_grad()`` it is kept for generation (``_last_context``)."""
+        b, lc = valid.shape
+        fine_blind = None
+        if blind:
+            fine_blind = torch.zeros(b, lc, dtype=torch.bool, device=valid.device)
+            fine_blind[:, prompt_len:] = True
+        ctx = Context(inputs_embeds=inputs_embeds, mask4d=causal_context_mask(valid), position_ids=position_ids,
+                      valid=valid, visual_tokens=visual_tokens, patch_features=batch.current_features,
+                      query_index=self.query_index(prompt_len, tail_len, valid.device), fine_blind=fine_blind)
+        if not torch.is_grad_enabled():
+            self._last_context = (ctx, prompt_len)  # for generation in act (inference only)
+        return ctx
 
     def run_lm(self, inputs_embeds: torch.Tensor, mask4d: torch.Tensor,
                position_ids: torch.Tensor | None = None) -> torch.Tensor:

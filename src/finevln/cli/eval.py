@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--languages", help="keep only these instruction languages, comma-separated (RxR-CE)")
     parser.add_argument("--habitat-option", action="append", default=[], metavar="KEY=VALUE",
                         help="habitat: override a HabitatTaskConfig field, e.g. gpu_device_id=1 (repeatable)")
-    parser.add_argument("--model-dir", help="Qwen2.5-VL policies: the model directory it was trained with, where it "
+    parser.add_argument("--model-dir", help="Qwen2.5-VL and NaVILA policies: the model directory it was trained with, where it "
                         "is on this machine (default: the one its config records; an export does not copy it)")
     parser.add_argument("--rerun", metavar="OUT.rrd",
                         help="also record the first --record episodes for rerun's viewer: the policy's and the "

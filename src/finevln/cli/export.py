@@ -20,8 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="folder to write (must be empty or absent, unless --force)")
     parser.add_argument("--data", help="data directory whose instructions to cache parses of (default: the run's)")
     parser.add_argument("--vision-tower", help="vision tower directory (default: the run's; embedded backbones)")
-    parser.add_argument("--model-dir", help="Qwen2.5-VL backbones: the model directory the run was trained with, "
-                        "where it is on this machine (default: the run's backbone.qwen.model_dir); not copied")
+    parser.add_argument("--model-dir", help="Qwen2.5-VL and NaVILA backbones: the model directory the run was trained with, "
+                        "where it is on this machine (default: the run's backbone.qwen.model_dir or "
+                        "backbone.navila.model_dir); not copied")
     parser.add_argument("--force", action="store_true",
                         help="replace an earlier export in --out: every file in that folder is deleted; refused "
                              "for a folder that is not a finevln export (no manifest.json)")

@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "observation")
     parser.add_argument("--ssl-certfile", help="TLS certificate (PEM): serve HTTPS")
     parser.add_argument("--ssl-keyfile", help="TLS private key (PEM)")
-    parser.add_argument("--model-dir", help="Qwen2.5-VL policies: the model directory it was trained with, where it "
+    parser.add_argument("--model-dir", help="Qwen2.5-VL and NaVILA policies: the model directory it was trained with, where it "
                         "is on this machine (the export does not copy it; default: the path it records)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--log-level", default="info")

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from finevln.backbones.base import Context, causal_context_mask, extend_positions, real_positions
+from finevln.backbones.base import Context, extend_positions, real_positions
 from finevln.backbones.lm_adapter import LMAdapter
 from finevln.backbones.text_actions import TextActionHead
 from finevln.core.batch import NavBatch
@@ -144,18 +144,8 @@ class NavilaBackbone(LMAdapter):
         emb_parts.append(tail_emb)
         valid_parts.append(tail_valid)
         valid = torch.cat(valid_parts, 1)
-        lc = valid.shape[1]
-        fine_blind = None
-        if blind:
-            fine_blind = torch.zeros(b, lc, dtype=torch.bool, device=device)
-            fine_blind[:, prompt_len:] = True
-        ctx = Context(inputs_embeds=torch.cat(emb_parts, 1), mask4d=causal_context_mask(valid),
-                      position_ids=real_positions(valid), valid=valid, visual_tokens=v_t,
-                      patch_features=batch.current_features,
-                      query_index=self.query_index(prompt_len, tail_ids.shape[1], device), fine_blind=fine_blind)
-        if not torch.is_grad_enabled():
-            self._last_context = (ctx, prompt_len)  # for generation in act (inference only)
-        return ctx
+        return self.make_context(torch.cat(emb_parts, 1), valid, real_positions(valid), v_t, batch, prompt_len,
+                                 tail_ids.shape[1], blind)
 
     def extend_positions(self, position_ids: torch.Tensor, extra: int) -> torch.Tensor:
         return extend_positions(position_ids, extra)  # (B, L): Llama's 1-D rotary positions

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from finevln.backbones.base import Context, causal_context_mask, extend_positions
+from finevln.backbones.base import Context, extend_positions
 from finevln.backbones.continuous.modeling import ContinuousPolicy
 from finevln.backbones.lm_adapter import LMAdapter
 from finevln.backbones.text_actions import TextActionHead, TextDecision, action_text, parse_action_text
@@ -178,18 +178,8 @@ class QwenVLBackbone(LMAdapter):
         images_per_sample = (frames.squeeze(-1).sum(1) // n).tolist()
         grid = torch.tensor([[1, *self.grid_hw]] * int(sum(images_per_sample)), dtype=torch.long, device=device)
         position_ids = self._rope(ids, mm, grid, valid.long())  # (3, B, Lc), the model's own index
-        lc = ids.shape[1]
-        q = tail_ids.shape[1]
-        fine_blind = None
-        if blind:
-            fine_blind = torch.zeros(b, lc, dtype=torch.bool, device=device)
-            fine_blind[:, prompt_len:] = True
-        ctx = Context(inputs_embeds=torch.cat(emb_parts, 1), mask4d=causal_context_mask(valid), position_ids=position_ids,
-                      valid=valid, visual_tokens=v_t, patch_features=batch.current_features,
-                      query_index=self.query_index(prompt_len, q, device), fine_blind=fine_blind)
-        if not torch.is_grad_enabled():
-            self._last_context = (ctx, prompt_len)  # for generation in act (inference only)
-        return ctx
+        return self.make_context(torch.cat(emb_parts, 1), valid, position_ids, v_t, batch, prompt_len,
+                                 tail_ids.shape[1], blind)
 
     def query_index(self, prompt_len: int, q: int, device) -> torch.Tensor:
         return torch.arange(prompt_len, prompt_len + q, device=device)

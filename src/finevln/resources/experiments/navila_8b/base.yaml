@@ -13,8 +13,9 @@
 # bf16 compute; the 8.13B trainable parameters (LM 8.03B, projector 35.7M, 4 SigLIP layers 61.0M;
 # FINE adds 185M: its training modules and the head's readout) at 16 bytes each (weights,
 # gradients, AdamW's two moments) = 130 GB (133 GB with FINE), 16.3 (16.6) GB per GPU on 8, plus
-# the gathered root and layers and the activations (gradient checkpointing on): ~35 GB per GPU
-# at 20 samples each, computed, not measured (docs/backbones_navila.md, "Memory"). Only tested on CPU with tiny checkpoints. LoRA on DDP
+# the gathered root and layers and the activations (gradient checkpointing on in the LM; the 4
+# tuned SigLIP layers over 8 frames are the largest part): ~54 GB per GPU at 20 samples each,
+# computed, not measured (docs/backbones_navila.md, "Memory"). Only tested on CPU with tiny checkpoints. LoRA on DDP
 # instead: train.strategy=ddp backbone.navila.dtype=bfloat16 backbone.navila.lora_rank=64
 # (pip install 'finevln[lora]').
 #
