@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from finevln.backbones import BACKBONES, Backbone, FinePolicy, build_backbone, build_policy
+from finevln.backbones.lm_adapter import LMAdapter
 from finevln.backbones.base import causal_context_mask, real_positions
 from finevln.backbones.config import BackboneConfig, DiscreteHeadConfig, VLMConfig
 from finevln.core.motion import relative_waypoints, waypoint_to_motion
@@ -16,7 +17,8 @@ from backbone_helpers import tiny_backbone, tiny_fine
 
 # the embedded policies (the small VLM); the Qwen2.5-VL entries have their own tests
 # (tests/backbones/test_qwen2_5_vl.py) and every entry runs the contract (tests/contracts)
-EMBEDDED = sorted(n for n in BACKBONES if not n.startswith("qwen2_5_vl"))
+# the embedded backbones: not built from a model directory (the Qwen2.5-VL and NaVILA backbones are)
+EMBEDDED = sorted(n for n in BACKBONES if not issubclass(BACKBONES[n], LMAdapter))
 
 
 def policy_for(cfg, dims, fine_cfg=None):

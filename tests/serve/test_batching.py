@@ -8,13 +8,15 @@ import pytest
 import torch
 
 from finevln.backbones import BACKBONES, build_policy
+from finevln.backbones.lm_adapter import LMAdapter
 from finevln.core.batch import DataDims
 from finevln.serve.batching import StepBatcher, PendingStep, split_decision, stack_inference_batches
 from finevln.train.sources.base import random_nav_batch
 
 from backbone_helpers import tiny_backbone, tiny_fine
 
-EMBEDDED = sorted(n for n in BACKBONES if not n.startswith("qwen2_5_vl"))
+# the embedded backbones: not built from a model directory (the Qwen2.5-VL and NaVILA backbones are)
+EMBEDDED = sorted(n for n in BACKBONES if not issubclass(BACKBONES[n], LMAdapter))
 DIMS = DataDims(feature_dim=16, grid_hw=(4, 4), text_dim=16, semantic_dim=16, geometric_dim=4, num_slots=3,
                 history_frames=2, chunk=4, has_fine_targets=True)
 

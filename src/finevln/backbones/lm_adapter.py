@@ -68,6 +68,29 @@ class LMAdapter(nn.Module):
         if int(batch.instruction_ids.max()) >= self.vocab_size or int(batch.instruction_ids.min()) < 0:
             raise ValueError(f"batch.instruction_ids outside [0, {self.vocab_size}) (the model's vocabulary)")
 
+    def lay_out_prompt(self, batch: NavBatch, text: Any, image: Any) -> torch.Tensor:
+        """The prompt in order, through the backbone's ``text(ids, valid=None)`` and ``image(tokens
+        (B, n, H), valid (B,))``: ``segments["intro"]``; the T history frames (each followed by
+        ``segments["between"]`` but the last, where the segments have it); ``before_current``; the
+        current frame; ``before_task``; the instruction; ``after_task``. Returns V_t (B, n, H)."""
+        seg = self.segments
+        b = batch.batch_size
+        text(seg["intro"])
+        th = self.history_frames
+        if th:
+            hist = self.visual_tokens(batch.history_features.flatten(0, 1)).view(b, th, self.tokens_per_frame, -1)
+            for k in range(th):
+                image(hist[:, k], batch.history_mask[:, k])
+                if k < th - 1 and "between" in seg:
+                    text(seg["between"])
+        text(seg["before_current"])
+        v_t = self.visual_tokens(batch.current_features)  # V_t (B, n, H)
+        image(v_t, torch.ones(b, dtype=torch.bool, device=batch.current_features.device))
+        text(seg["before_task"])
+        text(batch.instruction_ids, batch.instruction_mask)
+        text(seg["after_task"])
+        return v_t
+
     def make_context(self, inputs_embeds: torch.Tensor, valid: torch.Tensor, position_ids: torch.Tensor,
                      visual_tokens: torch.Tensor, batch: NavBatch, prompt_len: int, tail_len: int,
                      blind: bool) -> Context:

@@ -37,7 +37,8 @@ def group_rates(policy: FinePolicy, cfg: ExperimentConfig) -> dict[str, float]:
     named = policy.parameter_groups()
     if t.lr_vision > 0 and not named.get("vision"):
         raise ConfigError(f"train.lr_vision={t.lr_vision}: the {cfg.backbone.name} backbone has no trainable vision "
-                          "encoder (the embedded policies read f_enc features computed once per frame); set it to 0")
+                          "encoder (the embedded policies read f_enc features computed once per frame; NaVILA's trains with "
+                          "backbone.navila.tuned_vision_layers > 0); set it to 0")
     for name, params in named.items():
         if name not in rates:
             raise ConfigError(f"the backbone reports a parameter group {name!r}; known groups: {', '.join(rates)}")

@@ -111,7 +111,6 @@ class NavilaBackbone(LMAdapter):
         b = batch.batch_size
         device = batch.current_features.device
         n = self.tokens_per_frame
-        seg = self.segments
         emb_parts: list[torch.Tensor] = []
         valid_parts: list[torch.Tensor] = []
 
@@ -125,20 +124,7 @@ class NavilaBackbone(LMAdapter):
             emb_parts.append(tokens)
             valid_parts.append(valid[:, None].expand(b, n))
 
-        text(seg["intro"])
-        th = self.history_frames
-        if th:
-            hist = self.visual_tokens(batch.history_features.flatten(0, 1)).view(b, th, n, -1)
-            for k in range(th):
-                image(hist[:, k], batch.history_mask[:, k])
-                if k < th - 1:
-                    text(seg["between"])
-        text(seg["before_current"])
-        v_t = self.visual_tokens(batch.current_features)  # V_t (B, n, H)
-        image(v_t, torch.ones(b, dtype=torch.bool, device=device))
-        text(seg["before_task"])
-        text(batch.instruction_ids, batch.instruction_mask)
-        text(seg["after_task"])
+        v_t = self.lay_out_prompt(batch, text, image)
         prompt_len = sum(p.shape[1] for p in emb_parts)
         tail_emb, tail_ids, tail_valid, blind = self.tail(batch)
         emb_parts.append(tail_emb)

@@ -130,7 +130,6 @@ class QwenVLBackbone(LMAdapter):
         b = batch.batch_size
         device = batch.current_features.device
         n = self.tokens_per_frame
-        seg = self.segments
         ids_parts: list[torch.Tensor] = []
         emb_parts: list[torch.Tensor] = []
         valid_parts: list[torch.Tensor] = []
@@ -153,18 +152,7 @@ class QwenVLBackbone(LMAdapter):
             valid_parts.append(valid[:, None].expand(b, n + 2))
             type_parts.append(torch.cat([torch.zeros_like(vs), torch.ones_like(img), torch.zeros_like(ve)], 1).int())
 
-        text(seg["intro"])
-        th = self.history_frames
-        if th:
-            hist = self.visual_tokens(batch.history_features.flatten(0, 1)).view(b, th, n, -1)
-            for k in range(th):
-                image(hist[:, k], batch.history_mask[:, k])
-        text(seg["before_current"])
-        v_t = self.visual_tokens(batch.current_features)  # V_t (B, n, H)
-        image(v_t, torch.ones(b, dtype=torch.bool, device=device))
-        text(seg["before_task"])
-        text(batch.instruction_ids, batch.instruction_mask)
-        text(seg["after_task"])
+        v_t = self.lay_out_prompt(batch, text, image)
         prompt_len = sum(p.shape[1] for p in ids_parts)
         tail_emb, tail_ids, tail_valid, blind = self.tail(batch)
         ids_parts.append(tail_ids)
