@@ -65,8 +65,44 @@ def _carrot(path: np.ndarray, p: np.ndarray, lookahead: float) -> tuple[np.ndarr
     return a[k] + frac * ab[k], float(d[j])
 
 
+@dataclass(frozen=True)
+class Decision:
+    """What the expert does at the agent's current pose."""
+
+    action: int
+    waypoint: tuple[float, float, float]  # (x, z, yaw) it is steering to
+    phase: str  # "on leg 0" / "facing landmark 7" / "at the goal": what a step-limit message names
+
+
+@dataclass
+class ExpertState:
+    """Everything the expert remembers along one route: the leg it is on, the path it follows, a
+    contact to back off from, the landmarks seen so far. ``copy.deepcopy`` forks it (a look-ahead
+    from a visited state)."""
+
+    leg: int = 0
+    phase: str = "pursue"  # "pursue" the leg's approach point, "face" its landmark, "done" (STOP)
+    path: np.ndarray | None = None
+    blocked: int = 0
+    escape: np.ndarray | None = None
+    seen: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    index: dict[int, int] = field(default_factory=dict)  # entity id -> column of the observation's boxes
+    face_turns: int = 0  # turns made while facing (the expert's own)
+    face_until_seen: bool = False
+    face_from: np.ndarray | None = None  # where facing began: leaving it means pursuing the leg again
+    last_position: np.ndarray | None = None  # (x, z) when the last decision was made
+    failure: str = ""  # why it gave up ("blocked at ..."); "" while it can go on
+
+
 class Expert:
-    """Drives ``env`` along ``route``; ``grid`` is the planner grid (with a safety margin)."""
+    """Drives ``env`` along ``route``; ``grid`` is the planner grid (with a safety margin).
+
+    ``run`` drives the env itself. ``start`` / ``decide`` / ``observe`` give the same expert one
+    step at a time while someone else may choose what is executed (DAgger): ``decide`` is the
+    action at the agent's current pose, ``observe`` tells the expert what was executed and what
+    was seen. A displacement it did not make (while facing, or after its STOP was not taken)
+    sends it back to pursuing the leg; contacts count only for its own FORWARD steps. Driven by
+    its own decisions it is ``run`` exactly."""
 
     def __init__(self, env: MiniWorldNavEnv, grid: OccupancyGrid, max_steps: int | None = None) -> None:
         self.env = env
@@ -74,93 +110,131 @@ class Expert:
         self.max_steps = max_steps if max_steps is not None else env.config.max_steps
         self.half_turn = math.radians(env.config.turn_step_deg) / 2 + 1e-9
         self.turn_threshold = math.radians(env.config.turn_step_deg) * TURN_HYSTERESIS
+        self.face_limit = int(math.ceil(math.pi / (2 * self.half_turn))) + 1
 
     def run(self, route: Route) -> ExpertTrace:
         """The env must already be reset to the route's start."""
         env, trace = self.env, ExpertTrace()
         obs = env.observe()
-        index = {int(e): i for i, e in enumerate(obs.entity_ids)}
-        seen = np.zeros(len(obs.entity_ids), dtype=bool)
-        seen |= obs.visible
-        pending_obs = obs
+        state = self.start(route, obs)
+        while True:
+            decision = self.decide(route, state)
+            if decision is None:
+                trace.failure = state.failure
+                return trace
+            trace.observations.append(obs)
+            trace.actions.append(int(decision.action))
+            trace.waypoints.append(decision.waypoint)
+            if decision.action == Action.STOP:
+                trace.reached = True
+                return trace
+            if len(trace.actions) >= self.max_steps:
+                trace.failure = f"step limit ({self.max_steps}) {decision.phase}"
+                return trace
+            obs = env.step(decision.action)
+            self.observe(route, state, decision, decision.action, obs)
 
-        def act(action: int, waypoint: tuple[float, float, float]) -> bool:
-            nonlocal pending_obs, seen
-            trace.observations.append(pending_obs)
-            trace.actions.append(int(action))
-            trace.waypoints.append(waypoint)
-            if action == Action.STOP or len(trace.actions) >= self.max_steps:
-                return False
-            pending_obs = env.step(action)
-            seen |= pending_obs.visible
-            return True
+    def start(self, route: Route, obs: Observation) -> ExpertState:
+        """The expert at the start of ``route``, having seen ``obs``."""
+        state = ExpertState(index={int(e): i for i, e in enumerate(obs.entity_ids)},
+                            seen=np.asarray(obs.visible, bool).copy())
+        self._begin_leg(route, state, 0)
+        return state
 
-        for leg_i, (lm_id, target) in enumerate(zip(route.landmark_ids, route.subgoals)):
-            goal = np.asarray(target, dtype=float)
-            path = route.legs[leg_i]
-            blocked = 0
-            escape: np.ndarray | None = None  # after a contact: first back off to this free cell
-            while True:
-                p = env.position[[0, 2]]
+    def _begin_leg(self, route: Route, state: ExpertState, leg: int) -> None:
+        state.leg, state.phase = leg, "pursue" if leg < len(route.landmark_ids) else "done"
+        state.path = route.legs[leg] if leg < len(route.legs) else None
+        state.blocked, state.escape = 0, None
+
+    def _replan(self, goal: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*p))
+
+    def decide(self, route: Route, state: ExpertState) -> Decision | None:
+        """The expert's action at the agent's current pose (None once it gave up: ``state.failure``)."""
+        env = self.env
+        while not state.failure:
+            p = env.position[[0, 2]]
+            state.last_position = p
+            if state.phase == "done":
+                return Decision(int(Action.STOP), (float(p[0]), float(p[1]), float(env.yaw)), "at the goal")
+            lm_id = route.landmark_ids[state.leg]
+            goal = np.asarray(route.subgoals[state.leg], dtype=float)
+            if state.phase == "pursue":
                 if np.linalg.norm(goal - p) <= ARRIVE_M:
-                    break
-                if escape is not None and np.linalg.norm(escape - p) <= 0.1:
-                    escape = None
-                    path = smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*p))
-                if escape is not None:
-                    carrot = escape
+                    self._arrive(route, state, p)
+                    continue
+                if state.escape is not None and np.linalg.norm(state.escape - p) <= 0.1:
+                    state.escape = None
+                    state.path = self._replan(goal, p)
+                if state.escape is not None:
+                    carrot = state.escape
                 else:
-                    carrot, off = _carrot(path, p, LOOKAHEAD_M)
+                    carrot, off = _carrot(state.path, p, LOOKAHEAD_M)
                     if off > REPLAN_M:
-                        path = smooth_path(self.grid, self.grid.distance_field(*goal).path_from(*p))
-                        carrot, off = _carrot(path, p, LOOKAHEAD_M)
+                        state.path = self._replan(goal, p)
+                        carrot, off = _carrot(state.path, p, LOOKAHEAD_M)
                 want = heading_to(p, carrot)
                 err = wrap_angle(want - env.yaw)
-                if abs(err) > (self.half_turn if escape is not None else self.turn_threshold):
+                if abs(err) > (self.half_turn if state.escape is not None else self.turn_threshold):
                     action = Action.TURN_LEFT if err > 0 else Action.TURN_RIGHT
                 else:
                     step = env.config.forward_step_m
                     nxt = p + step * np.array([math.cos(env.yaw), -math.sin(env.yaw)])
                     if np.linalg.norm(goal - p) < step and np.linalg.norm(goal - nxt) >= np.linalg.norm(goal - p):
-                        break  # within one step and stepping would not help
+                        self._arrive(route, state, p)  # within one step and stepping would not help
+                        continue
                     action = Action.MOVE_FORWARD
-                if not act(action, (float(carrot[0]), float(carrot[1]), float(want))):
-                    trace.failure = f"step limit ({self.max_steps}) on leg {leg_i}"
-                    return trace
-                if action == Action.MOVE_FORWARD and np.linalg.norm(env.position[[0, 2]] - p) < 0.05:
-                    blocked += 1  # against a corner: back off to the nearest cell with clearance
-                    if blocked > 3:
-                        trace.failure = f"blocked at {p.round(2).tolist()} on leg {leg_i}"
-                        return trace
-                    here = env.position[[0, 2]]
-                    cell = self.grid.nearest_free_cell(*here, max_radius_m=1.0)
-                    if cell is not None:  # at least 0.3 m away from the contact, towards clearance
-                        away = self.grid.center_of(*cell) - here
-                        escape = here + away / max(np.linalg.norm(away), 1e-9) * max(np.linalg.norm(away), 0.3)
-                elif action == Action.MOVE_FORWARD:
-                    blocked = 0
-            last = leg_i == len(route.landmark_ids) - 1
-            if last or not seen[index[lm_id]]:
-                if not self._face(route, lm_id, index, act, seen, until_seen=not last):
-                    trace.failure = f"step limit ({self.max_steps}) facing landmark {lm_id}"
-                    return trace
-        p = env.position[[0, 2]]
-        act(Action.STOP, (float(p[0]), float(p[1]), float(env.yaw)))
-        trace.reached = True
-        return trace
-
-    def _face(self, route: Route, lm_id: int, index: dict[int, int], act, seen: np.ndarray, until_seen: bool) -> bool:
-        """Turn towards a landmark (until it is seen, or until facing it for the goal)."""
-        env = self.env
-        spec = env.spec.entity(lm_id)
-        centre = np.array([spec.position[0], spec.position[2]])
-        for _ in range(int(math.ceil(math.pi / (2 * self.half_turn))) + 1):
-            p = env.position[[0, 2]]
-            want = heading_to(p, centre)
+                return Decision(int(action), (float(carrot[0]), float(carrot[1]), float(want)), f"on leg {state.leg}")
+            # facing the leg's landmark (until it is seen, or until facing it at the goal)
+            if not np.array_equal(p, state.face_from):
+                state.phase = "pursue"  # moved by someone else: reach the approach point again
+                continue
+            spec = env.spec.entity(lm_id)
+            want = heading_to(p, np.array([spec.position[0], spec.position[2]]))
             err = wrap_angle(want - env.yaw)
-            if (until_seen and seen[index[lm_id]]) or abs(err) <= self.half_turn:
-                return True
+            if state.face_turns >= self.face_limit or (state.face_until_seen and state.seen[state.index[lm_id]]) \
+                    or abs(err) <= self.half_turn:
+                self._begin_leg(route, state, state.leg + 1)
+                continue
             action = Action.TURN_LEFT if err > 0 else Action.TURN_RIGHT
-            if not act(action, (float(p[0]), float(p[1]), float(want))):
-                return False
-        return True
+            return Decision(int(action), (float(p[0]), float(p[1]), float(want)), f"facing landmark {lm_id}")
+        return None
+
+    def _arrive(self, route: Route, state: ExpertState, p: np.ndarray) -> None:
+        """At the leg's approach point: face its landmark if it is the goal or not seen yet, else
+        take the next leg."""
+        lm_id = route.landmark_ids[state.leg]
+        last = state.leg == len(route.landmark_ids) - 1
+        if last or not state.seen[state.index[lm_id]]:
+            state.phase, state.face_turns, state.face_until_seen, state.face_from = "face", 0, not last, p.copy()
+        else:
+            self._begin_leg(route, state, state.leg + 1)
+
+    def observe(self, route: Route, state: ExpertState, decision: Decision, executed: int, obs: Observation) -> None:
+        """After the env stepped from the pose of ``decision`` with ``executed`` (the expert's
+        own action or another one; -1 for a continuous move) and showed ``obs``."""
+        env = self.env
+        state.seen |= np.asarray(obs.visible, bool)
+        own = int(executed) == int(decision.action)
+        if decision.action == Action.STOP:
+            if not own:  # its STOP was not taken: reach the goal and face it again
+                self._begin_leg(route, state, len(route.landmark_ids) - 1)
+            return
+        if state.phase == "face":
+            state.face_turns += int(own)
+            return
+        if not (own and decision.action == Action.MOVE_FORWARD):
+            return
+        p = state.last_position
+        if np.linalg.norm(env.position[[0, 2]] - p) < 0.05:
+            state.blocked += 1  # against a corner: back off to the nearest cell with clearance
+            if state.blocked > 3:
+                state.failure = f"blocked at {p.round(2).tolist()} on leg {state.leg}"
+                return
+            here = env.position[[0, 2]]
+            cell = self.grid.nearest_free_cell(*here, max_radius_m=1.0)
+            if cell is not None:  # at least 0.3 m away from the contact, towards clearance
+                away = self.grid.center_of(*cell) - here
+                state.escape = here + away / max(np.linalg.norm(away), 1e-9) * max(np.linalg.norm(away), 0.3)
+        else:
+            state.blocked = 0
