@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -38,16 +38,66 @@ def init_worker(root: str, cfg: Any) -> None:
     _STATE["env"] = MiniWorldNavEnv(EnvConfig(width=cfg.width, height=cfg.height, max_steps=cfg.max_steps), data_root=root)
 
 
-def _planner(scene_id: str) -> Any:
+PLANNER_MARGIN = 0.1  # metres of clearance the route planner and the expert keep from walls and entities
+
+
+def make_planner(spec: Any, cfg: Any) -> Any:
+    """The route planner of a house (``cfg``: the ``GenerateConfig``), on the expert's grid."""
     from finevln.envs.miniworld.grid import OccupancyGrid
     from finevln.envs.miniworld.routes import RoutePlanner
 
+    return RoutePlanner(spec, OccupancyGrid.build(spec, margin=PLANNER_MARGIN), cfg.route)
+
+
+def _planner(scene_id: str) -> Any:
     planners = _STATE["planners"]
     if scene_id not in planners:
         spec = _STATE["env"].scene(scene_id)
         planners.clear()  # one house at a time is enough: units arrive grouped by scene
-        planners[scene_id] = RoutePlanner(spec, OccupancyGrid.build(spec, margin=0.1), _STATE["cfg"].route)
+        planners[scene_id] = make_planner(spec, _STATE["cfg"])
     return planners[scene_id]
+
+
+def route_draws(unit: Any, planner: Any, cfg: Any, rng: np.random.Generator) -> Iterator[tuple[Any, str]]:
+    """The route draws of ``unit``, in the generator's order: (route, "") or (None, why the
+    draw was rejected); ``rng`` is the unit's, shared with what comes after (the instruction).
+    The number of landmarks is drawn once, so that hard (long) routes are not crowded out by
+    easy ones; after every quarter of the tries without success it drops by one. A shared-start
+    group without a start pose yields (None, "no_shared_start") once."""
+    k = int(rng.integers(cfg.route.min_landmarks, cfg.route.max_landmarks + 1))
+    step_down = max(1, cfg.max_route_tries // 4)
+    start_pose, goal_ids = None, None
+    if unit.start_seed:  # a shared-start group: the same pose for every member, disjoint goals
+        shared = planner.shared_start(np.random.default_rng(unit.start_seed), unit.group_size)
+        if shared is None:
+            yield None, "no_shared_start"
+            return
+        start_pose, goals = (shared[0], shared[1]), shared[2]
+        goal_ids = goals[unit.member::unit.group_size]
+    for attempt in range(cfg.max_route_tries):
+        if attempt and attempt % step_down == 0:
+            k = max(cfg.route.min_landmarks, k - 1)
+        yield planner.sample_with_reason(rng, k, start_pose=start_pose, goal_ids=goal_ids)
+
+
+def sparse_path(route: Any) -> tuple[tuple[float, float, float], ...]:
+    """The episode file's ``reference_path`` of a route: its start and every leg's points, rounded."""
+    start = (round(route.start[0], 4), 0.0, round(route.start[1], 4))
+    return (start,) + tuple((round(float(p[0]), 4), 0.0, round(float(p[1]), 4)) for leg in route.legs for p in leg[1:])
+
+
+def recorded_route(unit: Any, planner: Any, cfg: Any, reference_path: Any, landmark_ids: Any) -> Any:
+    """The exact route the expert of an episode followed, from what its episode file keeps
+    (the rounded ``reference_path`` of ``sparse_path``, ``finevln.datasets.reader.Dataset.route``,
+    and its landmark ids): the unit's draws replayed until one gives both (an identical draw
+    would have been judged identically, so the first match is the accepted one); None when none
+    does (data of another generator version)."""
+    want = tuple(tuple(float(v) for v in p) for p in reference_path)
+    rng = np.random.default_rng(unit.seed)
+    for route, _ in route_draws(unit, planner, cfg, rng):
+        if route is not None and tuple(route.landmark_ids) == tuple(landmark_ids) and sparse_path(route) == want:
+            return route
+    return None
 
 
 def run_unit(unit: Any) -> dict[str, Any]:
@@ -74,22 +124,10 @@ def _run(unit: Any) -> dict[str, Any]:
     spec = planner.spec
     rng = np.random.default_rng(unit.seed)
     rejections: Counter = Counter()
-    # the number of landmarks is drawn once, so that hard (long) routes are not crowded out
-    # by easy ones; after every quarter of the tries without success it drops by one
-    k = int(rng.integers(cfg.route.min_landmarks, cfg.route.max_landmarks + 1))
-    step_down = max(1, cfg.max_route_tries // 4)
-    start_pose, goal_ids = None, None
-    if unit.start_seed:  # a shared-start group: the same pose for every member, disjoint goals
-        shared = planner.shared_start(np.random.default_rng(unit.start_seed), unit.group_size)
-        if shared is None:
+    for route, why in route_draws(unit, planner, cfg, rng):
+        if why == "no_shared_start":
             return _give_up(root, unit, f"no start pose with {unit.group_size} goals in range",
                             {"route_no_shared_start": 1})
-        start_pose, goals = (shared[0], shared[1]), shared[2]
-        goal_ids = goals[unit.member::unit.group_size]
-    for attempt in range(cfg.max_route_tries):
-        if attempt and attempt % step_down == 0:
-            k = max(cfg.route.min_landmarks, k - 1)
-        route, why = planner.sample_with_reason(rng, k, start_pose=start_pose, goal_ids=goal_ids)
         if route is None:
             rejections["route_" + why] += 1
             continue
@@ -168,9 +206,9 @@ def _episode(unit: Any, route: Any, cfg: Any) -> Episode:
     from finevln.envs.miniworld.routes import Route
 
     assert isinstance(route, Route)
-    start = (round(route.start[0], 4), 0.0, round(route.start[1], 4))
+    sparse = sparse_path(route)
+    start = sparse[0]
     goal = (round(route.goal[0], 4), 0.0, round(route.goal[1], 4))
-    sparse = [start] + [(round(float(p[0]), 4), 0.0, round(float(p[1]), 4)) for leg in route.legs for p in leg[1:]]
     spec = _STATE["env"].scene(unit.scene_id)
     return Episode(
         episode_id=unit.episode_id,
