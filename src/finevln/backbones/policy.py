@@ -87,6 +87,15 @@ class FinePolicy(nn.Module):
         h_t, fine_tokens = self.encode(batch)
         return self.backbone.act(h_t, fine_tokens, **kwargs)
 
+    @torch.no_grad()
+    def sample(self, batch: NavBatch, generator: torch.Generator) -> Any:
+        """A decision drawn from the head's distribution (the backbone's ``sample``, where it has
+        one: the embedded heads), in ``act``'s form."""
+        if not callable(getattr(self.backbone, "sample", None)):
+            raise ValueError(f"the {type(self.backbone).__name__} backbone cannot sample its actions; use greedy ones")
+        h_t, fine_tokens = self.encode(batch)
+        return self.backbone.sample(h_t, fine_tokens, generator)
+
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by learning-rate group: the backbone's own groups ("lm", and
         "vision" where it has a trainable vision encoder) and "fine" (FINE's modules and the

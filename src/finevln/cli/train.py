@@ -1,7 +1,9 @@
 """``finevln train CONFIG [section.field=value ...]``: train a policy (baseline or FINE).
 
 Runs in one process, or under ``torchrun --nproc_per_node N -m finevln train CONFIG``. Reruns
-resume from the run's latest checkpoint (exactly: same losses as an uninterrupted run)."""
+resume from the run's latest checkpoint (exactly: same losses as an uninterrupted run). With
+``dagger.rounds`` > 0 it runs DAgger's rounds with the embedded simulator's expert (docs/dagger.md),
+each resumable."""
 
 from __future__ import annotations
 
@@ -30,9 +32,12 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(json.dumps(to_dict(cfg), indent=2))
         return 0
-    from finevln.train.loop import train
+    if cfg.dagger.enabled:
+        result = train_dagger(cfg, args)
+    else:
+        from finevln.train.loop import train
 
-    result = train(cfg, resume=not args.no_resume, wait=args.wait)
+        result = train(cfg, resume=not args.no_resume, wait=args.wait)
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
@@ -40,3 +45,16 @@ def run(args: argparse.Namespace) -> int:
                           "checkpoint": str(result.checkpoint) if result.checkpoint else None,
                           "last": result.last, "eval": result.eval}))
     return 0
+
+
+def train_dagger(cfg, args: argparse.Namespace):
+    """DAgger's rounds; the learner of a round is the previous round's checkpoint acting as it
+    does at evaluation (``PolicyAgent``), on the GPU where training would use one."""
+    import torch
+
+    from finevln.eval.agent import PolicyAgent
+    from finevln.train.dagger.rounds import train_dagger as rounds
+
+    device = "cuda" if cfg.train.device != "cpu" and torch.cuda.is_available() else "cpu"
+    return rounds(cfg, lambda checkpoint: PolicyAgent.from_checkpoint(checkpoint, device=device),
+                  resume=not args.no_resume, wait=args.wait)

@@ -218,6 +218,8 @@ KEY_NEUTRAL_DEFAULTS: dict[tuple[str, ...], Any] = {
                              "lora_alpha": 16.0, "lora_dropout": 0.0,
                              "lora_targets": ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"],
                              "max_answer_tokens": 16, "unparsable": "forward"},
+    # the whole section at its defaults (no DAgger; kept equal to to_dict(DaggerConfig()) by a test)
+    ("dagger",): {"rounds": 0, "beta": 0.75, "updates_per_round": 0, "learner": "sample", "max_steps_factor": 2.0},
 }
 
 

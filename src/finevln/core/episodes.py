@@ -64,6 +64,12 @@ class Demonstration:
     boxes: np.ndarray  # (T+1, E, 4) float32 pixel xyxy
     visible: np.ndarray  # (T+1, E) bool
     waypoints: np.ndarray | None = None  # (T+1, 3) continuous (x, z, yaw) targets, optional
+    # A DAgger rollout (the learner's visited states, ``actions`` = the expert's labels there):
+    # what was executed from each frame, and the expert's own plan from it. None for a demonstration.
+    executed_actions: np.ndarray | None = None  # (T+1,) int64 the discrete action taken; -1 = a continuous move
+    label_chunks: np.ndarray | None = None  # (T+1, L) int64 the expert's next L actions from frame t (-100 past its STOP)
+    label_trajectory: np.ndarray | None = None  # (T+1, C, 3) float32 its waypoints from frame t (relative_waypoints)
+    label_trajectory_mask: np.ndarray | None = None  # (T+1, C) bool
     _rgb: np.ndarray | None = field(default=None, repr=False)  # (T+1, H, W, 3) uint8
     _depth: np.ndarray | None = field(default=None, repr=False)  # (T+1, H, W) float32 metres
     _load_rgb: Callable[[], np.ndarray] | None = field(default=None, repr=False)

@@ -11,8 +11,9 @@ Parquet columns: ``action`` (Habitat ids), ``pose.150cm_0deg`` (16 floats, the r
 camera-to-world, OpenCV camera axes), LeRobot's ``index`` / ``episode_index`` /
 ``frame_index`` / ``timestamp`` / ``task_index``, and the simulator's extras ``position``,
 ``yaw``, ``waypoint`` (x, z, yaw), ``distance_to_goal``, ``intrinsics`` (9 floats),
-``entity_ids``, ``boxes`` (E x 4 pixel xyxy, flattened) and ``visible`` (E). Depth PNGs are
-uint16 millimetres. Every file is written atomically.
+``entity_ids``, ``boxes`` (E x 4 pixel xyxy, flattened) and ``visible`` (E); a DAgger rollout
+adds its own columns (``extra``, docs/dagger.md). Depth PNGs are uint16 millimetres. Every file
+is written atomically.
 """
 
 from __future__ import annotations
@@ -92,8 +93,10 @@ def write_frames(scene_dir: Path, episode_index: int, rgb: Sequence[np.ndarray],
         write_frame_bytes(frame_path(scene_dir, episode_index, t, "depth", cam, "png"), encode_depth(d))
 
 
-def write_parquet(scene_dir: Path, episode_index: int, columns: dict[str, Any], cam: str = camera_key()) -> Path:
-    """One episode's table; ``columns`` holds per-frame arrays (see the module docstring)."""
+def write_parquet(scene_dir: Path, episode_index: int, columns: dict[str, Any], cam: str = camera_key(),
+                  extra: dict[str, np.ndarray] | None = None) -> Path:
+    """One episode's table; ``columns`` holds per-frame arrays (see the module docstring);
+    ``extra``: more per-frame columns by name, (T+1,) a scalar each, (T+1, K) a list of K."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -124,6 +127,12 @@ def write_parquet(scene_dir: Path, episode_index: int, columns: dict[str, Any], 
         table["entity_ids"] = pa.array([ids] * n, type=pa.list_(pa.int64()))
         table["boxes"] = pa.array(list(boxes.reshape(n, -1)), type=pa.list_(pa.float32()))
         table["visible"] = pa.array(list(vis.reshape(n, -1)), type=pa.list_(pa.bool_()))
+    for name, values in (extra or {}).items():
+        values = np.asarray(values)
+        if values.shape[0] != n or values.ndim > 2:
+            raise ValueError(f"column {name}: expected ({n},) or ({n}, K) values, got shape {values.shape}")
+        table[name] = pa.array(values) if values.ndim == 1 else \
+            pa.array(list(values), type=pa.list_(pa.from_numpy_dtype(values.dtype), values.shape[1]))
     path = parquet_path(scene_dir, episode_index)
     with atomic_path(path) as tmp:
         pq.write_table(pa.table(table), tmp)

@@ -219,14 +219,33 @@ def _read_demonstration(episode: Episode, traj: _Trajectory) -> Demonstration:
         ids, boxes, visible = np.zeros(0, np.int64), np.zeros((n, 0, 4), np.float32), np.zeros((n, 0), bool)
     names = _entity_names(traj, ids)
     waypoints = np.stack(table["waypoint"]).astype(np.float64) if "waypoint" in table else None
+    rollout = rollout_columns(table, n)
     rgb_paths = [lr.frame_path(traj.scene_dir, traj.episode_index, t, "rgb", cam, traj.rgb_ext) for t in range(n)]
     depth_paths = [lr.frame_path(traj.scene_dir, traj.episode_index, t, "depth", cam, "png") for t in range(n)]
     load_depth = partial(lr.load_depth_frames, depth_paths, what) if depth_paths and depth_paths[0].exists() else None
     return Demonstration(
         episode=episode, actions=actions, positions=positions, yaws=yaws, poses=poses, intrinsics=intrinsics,
-        entity_ids=ids, entity_names=names, boxes=boxes, visible=visible, waypoints=waypoints,
+        entity_ids=ids, entity_names=names, boxes=boxes, visible=visible, waypoints=waypoints, **rollout,
         _load_rgb=partial(lr.load_rgb_frames, rgb_paths, what), _load_depth=load_depth,
     )
+
+
+# A DAgger rollout's columns (docs/dagger.md) -> the ``Demonstration`` fields they fill.
+ROLLOUT_COLUMNS = {"executed_action": ("executed_actions", np.int64), "expert_plan": ("label_chunks", np.int64),
+                   "expert_trajectory": ("label_trajectory", np.float32),
+                   "expert_trajectory_mask": ("label_trajectory_mask", bool)}
+
+
+def rollout_columns(table: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    """The ``Demonstration`` fields of a DAgger rollout's columns present in ``table``."""
+    out = {}
+    for column, (name, dtype) in ROLLOUT_COLUMNS.items():
+        if column in table:
+            values = np.asarray(table[column])
+            out[name] = np.asarray(np.stack(values) if values.dtype == object else values, dtype=dtype)
+    if "label_trajectory" in out:
+        out["label_trajectory"] = out["label_trajectory"].reshape(n, -1, 3)
+    return out
 
 
 def _entity_names(traj: _Trajectory, ids: np.ndarray) -> tuple[str, ...]:

@@ -145,9 +145,16 @@ def episode_counterfactual_frames(
     patches_of: Callable[[np.ndarray], np.ndarray],
     config: CounterfactualConfig,
     context_len: int = 1,
+    poses: tuple[np.ndarray, np.ndarray] | None = None,
+    plans: np.ndarray | None = None,
 ) -> EpisodeCounterfactuals:
     """Roll out every anchor of one demonstration that has a positive; keep the re-detected
-    post-divergence frames (pooling f_enc over them is the caller's, batched once)."""
+    post-divergence frames (pooling f_enc over them is the caller's, batched once).
+
+    A DAgger rollout: ``demo_actions`` are the actions it executed (the realised future the
+    positives come from) and ``poses`` (positions (T+1, 3), yaws (T+1,)) put the world model at
+    each o_t; ``plans`` (T+1, L), where the executed moves were continuous (no discrete action
+    to flip), are the expert's next actions from each frame, which the rollout follows instead."""
     n_frames, K = len(demo_actions), config.max_negatives
     counts = dict.fromkeys(CF_REASONS, 0)
     slot_index = np.full((n_frames, K), -1, np.int32)
@@ -158,7 +165,12 @@ def episode_counterfactual_frames(
         if j < 0 or positive_frame[t] < 0:
             counts["anchor_without_positive"] += 1
             continue
-        actions, keep_from = counterfactual_actions(demo_actions, t, config)
+        if plans is None:
+            actions, keep_from = counterfactual_actions(demo_actions, t, config)
+        else:  # the plan as a sequence that ends in STOP, as a demonstration does
+            plan = plans[t][plans[t] >= 0]
+            plan = plan if len(plan) and plan[-1] == Action.STOP else np.append(plan, int(Action.STOP))
+            actions, keep_from = counterfactual_actions(plan, 0, config)
         if len(actions) <= keep_from:  # no frame after t_div (the episode ends too soon)
             counts["no_future_actions"] += 1
             continue
@@ -167,6 +179,7 @@ def episode_counterfactual_frames(
             step=t,
             past_actions=np.asarray(demo_actions[:t], np.int64),
             context_frames=demo_rgb[max(0, t - context_len + 1) : t + 1] if demo_rgb is not None else None,
+            pose=None if poses is None else (poses[0][t], float(poses[1][t])),
         )
         try:
             roll = world_model.rollout(context, actions, keep_from)

@@ -355,10 +355,14 @@ def prepare_episode(demo: Demonstration, comps: Components, config: PrepareConfi
     cf_valid, cf_step = np.zeros((n, K), bool), np.full((n, K), -1, np.int32)
     cf_counts: dict[str, int] = {}
     if comps.world_model is not None and phrases:
+        # a DAgger rollout branches off what it executed, from its recorded poses (docs/dagger.md)
+        rollout = demo.executed_actions is not None
+        continuous = rollout and bool((demo.executed_actions < 0).any())
         ecf = episode_counterfactual_frames(
-            demo.actions, rgb, episode, tg.implicit_slot, tg.positive_frame, phrases, entity_ids,
-            comps.world_model, detector_redetect(comps.rollout_detector or comps.detector, demo),
-            lambda b: box_patches(b, image_hw, tc.grid_hw, tc.min_patch_coverage), config.counterfactual)
+            demo.executed_actions if rollout else demo.actions, rgb, episode, tg.implicit_slot, tg.positive_frame,
+            phrases, entity_ids, comps.world_model, detector_redetect(comps.rollout_detector or comps.detector, demo),
+            lambda b: box_patches(b, image_hw, tc.grid_hw, tc.min_patch_coverage), config.counterfactual,
+            poses=(demo.positions, demo.yaws) if rollout else None, plans=demo.label_chunks if continuous else None)
         pooled = pool_patches(encode_frames(comps.semantic, ecf.frames, config.teacher_batch_size), ecf.patch_mask)
         ok = ecf.slot_index >= 0
         counterfactual[ok] = pooled[ecf.slot_index[ok]]
@@ -380,6 +384,9 @@ def prepare_episode(demo: Demonstration, comps: Components, config: PrepareConfi
         "current_box_valid": tg.current_box_valid, "implicit_slot": tg.implicit_slot,
         "positive_frame": tg.positive_frame, "positive_patch_mask": tg.positive_patch_mask, "positive": positive,
         "counterfactual": counterfactual, "counterfactual_valid": cf_valid, "counterfactual_step": cf_step,
+        # a DAgger rollout's labels from each visited frame (store.OPTIONAL_CHUNK_ARRAYS)
+        "action_chunk": demo.label_chunks, "trajectory": demo.label_trajectory,
+        "trajectory_mask": demo.label_trajectory_mask,
     }
     meta = {"num_frames": n, "image_hw": list(image_hw), "phrases": phrases, "phrases_parsed": phrases_all,
             "entity_ids": entity_ids, "target_stats": tg.stats.to_dict(), "counterfactual_counts": cf_counts,

@@ -64,6 +64,14 @@ CHUNK_ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
 }
 
 
+# Arrays only a DAgger rollout's chunk holds: the expert's labels from each visited frame where
+# they are not the next frames of the chunk itself (L = the rollout's look-ahead, C its waypoints).
+OPTIONAL_CHUNK_ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "action_chunk": ("int64", ("T1", "L")),  # the expert's next L actions from frame t, -100 past its STOP
+    "trajectory": ("float32", ("T1", "C", "3")),  # its waypoints (dx, dy, dyaw) from frame t
+    "trajectory_mask": ("bool", ("T1", "C")),
+}
+
 META_KEY = "finevln"
 
 
@@ -101,6 +109,9 @@ def encode_chunk(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> bytes:
     out = {}
     for name, (dtype, _) in CHUNK_ARRAYS.items():
         out[name] = np.ascontiguousarray(arrays[name], dtype=np.dtype(dtype))
+    for name, (dtype, _) in OPTIONAL_CHUNK_ARRAYS.items():
+        if arrays.get(name) is not None:
+            out[name] = np.ascontiguousarray(arrays[name], dtype=np.dtype(dtype))
     # One metadata key: safetensors keeps metadata in a hash map whose order varies between
     # calls, so several keys would make the bytes (and the SHA-256) non-deterministic.
     return save(out, metadata={META_KEY: json.dumps(meta, sort_keys=True)})
@@ -404,12 +415,14 @@ def check_split(root: str | Path, split: str, *, deep: bool = True) -> list[str]
             problems.append(f"{path}: {t1} frames, manifest says {entry['num_frames']}")
         sizes = {"T1": t1, "S": dims["max_slots"], "Np": dims["num_patches"], "Ds": dims["semantic_dim"],
                  "Dg": dims["geometric_dim"], "Dt": dims["text_dim"], "K": dims["max_negatives"]}
-        for name, (dtype, spec) in CHUNK_ARRAYS.items() if deep else ():
+        optional = {k: v for k, v in OPTIONAL_CHUNK_ARRAYS.items() if k in arrays}
+        for name, (dtype, spec) in {**CHUNK_ARRAYS, **optional}.items() if deep else ():
             if name not in arrays:
                 problems.append(f"{path}: array {name!r} missing")
                 continue
             a = arrays[name]
-            sizes_here = dict(sizes, Li=a.shape[0] if name == "instruction_ids" else 0)
+            sizes_here = dict(sizes, Li=a.shape[0] if name == "instruction_ids" else 0,
+                              L=a.shape[-1] if name == "action_chunk" else 0, C=a.shape[1] if a.ndim > 1 else 0)
             if str(a.dtype) != dtype or a.shape != _expected_shape(spec, sizes_here):
                 problems.append(f"{path}: {name} is {a.dtype}{list(a.shape)}, expected {dtype}{list(_expected_shape(spec, sizes_here))}")
         if deep and "future_frame" in arrays:

@@ -14,6 +14,7 @@ from finevln.core.config import ConfigError, apply_overrides, dict_differences, 
 from finevln.envs import EnvSection
 from finevln.fine.config import FineConfig
 from finevln.qa_pretraining.config import GroundingConfig
+from finevln.train.dagger.config import DaggerConfig
 from finevln.train.sources import DATA_SOURCES
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -199,6 +200,8 @@ class ExperimentConfig:
     env: EnvSection = field(default_factory=EnvSection)  # where the run is evaluated (finevln eval's default --env)
     # the embedded backbones' grounding pretraining and co-training (finevln.qa_pretraining): no demonstrations
     grounding: GroundingConfig = field(default_factory=GroundingConfig)
+    # DAgger with the embedded simulator's expert (finevln.train.dagger; rounds = 0: none)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
 
     def __post_init__(self) -> None:
         if self.data.instruction == "goal_code" and self.fine.enabled:
@@ -219,6 +222,14 @@ class ExperimentConfig:
             if self.data.source == "synthetic":
                 raise ConfigError("grounding.pretrain / grounding.cotrain_weight ask questions about the benchmark's "
                                   "houses; data.source=synthetic has none (set data.source=store or demonstrations)")
+        if self.dagger.enabled:
+            if self.data.source != "store":
+                raise ConfigError(f"dagger.rounds={self.dagger.rounds}: DAgger prepares every round's rollouts into a "
+                                  f"store beside the demonstrations' and trains on them together; data.source="
+                                  f"{self.data.source} has no store (set data.source=store)")
+            if self.train.strategy == "fsdp":
+                raise ConfigError("dagger.rounds > 0 continues each round from the last one's optimiser state; use "
+                                  "train.strategy=ddp (the embedded policies fit one device)")
 
     def run_dir(self) -> Path:
         return Path(self.output_dir) if self.output_dir else Path("runs") / self.name

@@ -39,7 +39,7 @@ from finevln.core.config import ConfigError, to_dict
 from finevln.core.errors import FinevlnError
 from finevln.core.io import atomic_write_json, read_json
 from finevln.train.batches import BatchStream, collate_of
-from finevln.train.checkpoint import (code_change, latest_checkpoint, load_model_weights, load_rank_state,
+from finevln.train.checkpoint import (META_FILE, code_change, latest_checkpoint, load_model_weights, load_rank_state,
                                      load_sharded_state, rng_state, save_checkpoint, set_rng_state)
 from finevln.train.config import ExperimentConfig, config_differences, with_absolute_paths
 from finevln.train.sources.base import NavDataset
@@ -273,13 +273,34 @@ def build_run(cfg: ExperimentConfig, info: DistInfo,
 
 # ---- resume ---------------------------------------------------------------------------------
 
-def restore(run: Run, ckpt: Path | None) -> tuple[int, dict[str, str] | None]:
+def continue_from(run: Run, ckpt: Path) -> None:
+    """Start ``run`` where another run's checkpoint ``ckpt`` ended (the previous DAgger round):
+    its weights and buffers, its optimiser state (Adam's moments) and each objective's state; the
+    learning-rate schedule and the step count start afresh (each round is a schedule of its own)."""
+    if run.sharded:
+        raise ConfigError(f"{ckpt}: continuing from another run's checkpoint needs train.strategy=ddp")
+    state = load_rank_state(ckpt, run.info.rank)
+    load_model_weights(run.policy, ckpt)
+    run.optimizer.load_state_dict(state["optimizer"])
+    for group, base in zip(run.optimizer.param_groups, run.scheduler.base_lrs):  # the fresh schedule's step 0
+        group["initial_lr"] = base
+        group["lr"] = base * lr_factor(0, run.total_steps, run.cfg.train.warmup_steps, run.cfg.train.min_lr_ratio)
+    saved = objective_states(state)
+    for objective in run.objectives:
+        objective.load_state_dict(saved.get(objective.name, {}))
+    run.meta["continued_from"] = str(ckpt)
+
+
+def restore(run: Run, ckpt: Path | None, init_from: Path | None = None) -> tuple[int, dict[str, str] | None]:
     """Resume ``run`` from checkpoint ``ckpt`` (model, optimizer, schedule, every RNG, each
     objective's state; the log cut back to its step): (its step, the code change to report, if
-    any). Without a checkpoint: seed this rank's noise and start at step 0."""
+    any). Without a checkpoint: seed this rank's noise and start at step 0, from ``init_from``
+    when given (``continue_from``)."""
     cfg, info = run.cfg, run.info
     if ckpt is None:
         seed_everything(cfg.train.seed + 1000 * info.rank)  # per-rank seeds for noise / dropout
+        if init_from is not None:
+            continue_from(run, init_from)
         return 0, None
     diffs = config_differences(read_json(ckpt / "config.json"), cfg)
     if diffs:
@@ -297,6 +318,9 @@ def restore(run: Run, ckpt: Path | None) -> tuple[int, dict[str, str] | None]:
     run.scheduler.load_state_dict(state["scheduler"])
     set_rng_state(state["rng"])
     start_step = int(state["step"])
+    continued = read_json(ckpt / META_FILE).get("continued_from") if (ckpt / META_FILE).is_file() else None
+    if continued:  # a DAgger round resumed: it still started from the previous round
+        run.meta["continued_from"] = continued
     run.logger.truncate(start_step)
     code = None
     if start_step < run.total_steps:  # the run key has no code version: say so, and record it in run.json
@@ -318,6 +342,7 @@ def record_run(run: Run, start_step: int, code: dict[str, str] | None) -> None:
         "total_steps": run.total_steps, "batches_per_epoch": run.batches_per_epoch,
         "train_samples": len(run.train_set), "resumed_from": start_step, "grounding": run.start,
         "objectives": {o.name: o.record for o in run.objectives},
+        **({"continued_from": run.meta["continued_from"]} if "continued_from" in run.meta else {}),
         **({"resumed_under_other_code": code} if code else {})})
 
 
@@ -394,8 +419,11 @@ def train_loop(run: Run, start_step: int, ckpt: Path | None) -> TrainResult:
 
 
 def train(cfg: ExperimentConfig, *, resume: bool = True,
-          datasets: tuple[NavDataset, NavDataset | None] | None = None, wait: bool = False) -> TrainResult:
-    """Train ``cfg``; ``datasets`` overrides the configured data source (train, val).
+          datasets: tuple[NavDataset, NavDataset | None] | None = None, wait: bool = False,
+          init_from: Path | None = None) -> TrainResult:
+    """Train ``cfg``; ``datasets`` overrides the configured data source (train, val); a run with
+    no checkpoint of its own starts from checkpoint ``init_from`` when given (``continue_from``:
+    a DAgger round after the previous one).
 
     Each rank holds an exclusive lock on the run directory while it trains, so a second
     ``finevln train`` on the same run is refused (``LockedError`` naming the holder's pid) or,
@@ -410,7 +438,7 @@ def train(cfg: ExperimentConfig, *, resume: bool = True,
                                         name=rank_lock_name(info.rank), log=print))
         run = build_run(cfg, info, datasets)
         ckpt = latest_checkpoint(run.run_dir) if resume else None
-        start_step, code = restore(run, ckpt)
+        start_step, code = restore(run, ckpt, init_from)
         record_run(run, start_step, code)
         return train_loop(run, start_step, ckpt)
     finally:

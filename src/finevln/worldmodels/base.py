@@ -26,6 +26,9 @@ class RolloutContext:
     step: int  # t
     past_actions: np.ndarray  # (t,) a_0..a_{t-1}: the simulator replays them to reach o_t
     context_frames: np.ndarray | None = None  # (c, H, W, 3) uint8 o_{t-c+1..t}, learned models
+    # the agent's pose at o_t ((x, y, z), yaw) where the actions before t cannot be replayed (a
+    # DAgger rollout's continuous moves): the simulator puts the agent there instead
+    pose: tuple[np.ndarray, float] | None = None
 
 
 @dataclass

@@ -61,6 +61,18 @@ class SimulatorWorldModel:
             self._states.append(self.env.snapshot())
         return self._states[-1]
 
+    def _place(self, context: RolloutContext, before: np.ndarray) -> None:
+        """The agent at ``context.pose`` in its episode (the episode's scene and goal), then
+        ``before`` stepped: a DAgger rollout's o_t, which replaying actions cannot reach."""
+        if not callable(getattr(self.env, "set_pose", None)):
+            raise ValueError(f"{type(self.env).__name__} cannot put the agent at a recorded pose (set_pose); the "
+                             "simulator world model needs it for a rollout's visited states")
+        self.env.reset(context.episode)
+        position, yaw = context.pose
+        self.env.set_pose(np.asarray(position, np.float64), float(yaw))
+        for a in before:
+            self.env.step(int(a))
+
     def rollout(self, context: RolloutContext, actions: np.ndarray, keep_from: int = 0) -> Rollout:
         actions = np.asarray(actions, dtype=np.int64)
         if self.env is None:
@@ -68,8 +80,11 @@ class SimulatorWorldModel:
                 raise ValueError("SimulatorWorldModel(env_factory=...) needs context frames to pick the resolution")
             self.env = self._factory(tuple(int(v) for v in context.context_frames.shape[1:3]))
             self._check(self.env)
-        prefix = np.concatenate([np.asarray(context.past_actions, np.int64), actions[:keep_from]])
-        self.env.restore(self._state_after(context.episode, prefix))
+        if context.pose is None:
+            prefix = np.concatenate([np.asarray(context.past_actions, np.int64), actions[:keep_from]])
+            self.env.restore(self._state_after(context.episode, prefix))
+        else:
+            self._place(context, actions[:keep_from])
         rgb, boxes, visible, ids = [], [], [], None
         for a in actions[keep_from:]:
             obs = self.env.step(int(a))

@@ -158,6 +158,16 @@ class ContinuousPolicy(SmallVLMBackbone):
         cond = self.condition(h_t, fine_tokens)
         return self.sample_trajectory(cond, generator), torch.sigmoid(self.head.stop_logit(cond).float())
 
+    @torch.no_grad()
+    def sample(self, h_t, fine_tokens, generator: torch.Generator):
+        """A drawn decision (DAgger's learner): the flow integrated from noise of ``generator`` (a
+        CPU one) and stop drawn with its probability; (trajectory (B, C, 3), stop 0. / 1. (B,)),
+        which ``to_command`` reads as it reads ``act``'s."""
+        cond = self.condition(h_t, fine_tokens)
+        stop_prob = torch.sigmoid(self.head.stop_logit(cond).float()).cpu()
+        trajectory = self.sample_trajectory(cond, generator)
+        return trajectory, (torch.rand(stop_prob.shape, generator=generator) < stop_prob).float()
+
     @classmethod
     def action_chunk(cls, cfg: BackboneConfig) -> int:
         return cfg.continuous.chunk

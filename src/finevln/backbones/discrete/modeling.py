@@ -103,6 +103,12 @@ class DiscretePolicy(SmallVLMBackbone):
         """Greedy a_t: (B,) int64 action ids."""
         return self.logits(h_t, fine_tokens)[:, 0].argmax(-1)
 
+    def sample(self, h_t, fine_tokens, generator: torch.Generator):
+        """a_t drawn from the head's distribution with ``generator`` (a CPU one): (B,) int64 ids
+        (DAgger's learner acts so, as VLN-CE's does)."""
+        probs = torch.softmax(self.logits(h_t, fine_tokens)[:, 0].float(), -1).cpu()
+        return torch.multinomial(probs, 1, generator=generator)[:, 0]
+
     @classmethod
     def action_chunk(cls, cfg: BackboneConfig) -> int:
         return cfg.discrete.chunk_size

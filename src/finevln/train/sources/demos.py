@@ -104,6 +104,13 @@ def instruction_ids_of(cfg: Any, split: str, processor: Any) -> dict[str, torch.
                                           dtype=torch.long) for e in open_dataset(cfg.data.root, split).episodes}
 
 
+def store_sample_kwargs(cfg: Any) -> dict[str, Any]:
+    """``PreparedDataset``'s sample settings for the run ``cfg`` (slots, history, chunk, FINE's targets)."""
+    with_fine = cfg.fine.enabled and cfg.fine.trains_aux
+    return dict(num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
+                shuffled_future=cfg.fine.shuffled_future and with_fine, with_fine=with_fine, seed=cfg.train.seed)
+
+
 def build_store_datasets(cfg: Any):
     from finevln.train.sources.store import PreparedDataset
     from finevln.prepare.store import SplitStore
@@ -125,8 +132,7 @@ def build_store_datasets(cfg: Any):
     if cfg.data.max_episodes:
         base = ids if ids is not None else [e["episode_id"] for e in SplitStore(store, cfg.data.split).manifest()["episodes"]]
         ids = list(base)[: cfg.data.max_episodes]
-    kw = dict(num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
-              shuffled_future=cfg.fine.shuffled_future and with_fine, with_fine=with_fine, seed=cfg.train.seed)
+    kw = store_sample_kwargs(cfg)
     from finevln.backbones import BACKBONES
 
     processor = BACKBONES[cfg.backbone.name].processor(cfg.backbone)  # the backbone's own, without a tower

@@ -41,7 +41,7 @@ from torch.utils.data import Dataset
 
 from finevln.core.batch import FineTargets, NavBatch
 from finevln.core.motion import relative_waypoints
-from finevln.prepare.store import SplitStore, StoreError
+from finevln.prepare.store import OPTIONAL_CHUNK_ARRAYS, SplitStore, StoreError
 from finevln.prepare.teachers import FutureFrames
 
 IGNORE_INDEX = -100
@@ -79,7 +79,10 @@ class PreparedDataset(Dataset):
         targets: str = "cached",
         demonstrations: Callable[[str], Any] | None = None,
         cache_episodes: int = 64,
+        global_index: dict[str, int] | None = None,
     ) -> None:
+        """``global_index``: episode id -> the ``episode_index`` its samples carry (default: its
+        place in this store's manifest); a DAgger round's rollouts take their demonstrations'."""
         self.store = SplitStore(store_dir, split)
         self.manifest = self.store.manifest()
         dims = self.manifest["dims"]
@@ -96,6 +99,8 @@ class PreparedDataset(Dataset):
         self.dims = dims
         entries = self.manifest["episodes"]
         self.global_index = {e["episode_id"]: i for i, e in enumerate(entries)}  # stable m(i)
+        if global_index is not None:
+            self.global_index = {e: global_index[e] for e in self.global_index if e in global_index}
         if episode_ids is not None:
             unknown = [e for e in episode_ids if e not in self.global_index]
             if unknown:
@@ -175,7 +180,7 @@ class PreparedDataset(Dataset):
             self._cache.move_to_end(ep)
             return self._cache[ep]
         f = self._handle(ep)
-        arrays = {k: f.get_tensor(k) for k in _SMALL}
+        arrays = {k: f.get_tensor(k) for k in (*_SMALL, *(k for k in OPTIONAL_CHUNK_ARRAYS if k in f.keys()))}
         self._cache[ep] = arrays
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
@@ -212,9 +217,15 @@ class PreparedDataset(Dataset):
         actions = a["actions"]
         last = len(actions) - 1
         chunk = np.full(self.chunk, IGNORE_INDEX, np.int64)
-        upto = actions[t : t + self.chunk]
+        # a DAgger rollout's chunk holds the expert's own plan from frame t (not the next frames)
+        upto = a["action_chunk"][t, : self.chunk] if "action_chunk" in a else actions[t : t + self.chunk]
         chunk[: len(upto)] = upto
-        traj, traj_mask = relative_waypoints(a["positions"], a["yaws"], t, self.chunk)
+        if "trajectory" in a:
+            traj, traj_mask = np.zeros((self.chunk, 3), np.float32), np.zeros(self.chunk, bool)
+            k = min(self.chunk, a["trajectory"].shape[1])
+            traj[:k], traj_mask[:k] = a["trajectory"][t, :k], a["trajectory_mask"][t, :k]
+        else:
+            traj, traj_mask = relative_waypoints(a["positions"], a["yaws"], t, self.chunk)
         ids = torch.from_numpy(a["instruction_ids"].astype(np.int64))
         sample: dict[str, Any] = {
             "instruction_ids": ids,
