@@ -32,12 +32,9 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(json.dumps(to_dict(cfg), indent=2))
         return 0
-    if cfg.dagger.enabled:
-        result = train_dagger(cfg, args)
-    else:
-        from finevln.train.loop import train
+    from finevln.runner.jobs import train_run
 
-        result = train(cfg, resume=not args.no_resume, wait=args.wait)
+    result = train_run(cfg, resume=not args.no_resume, wait=args.wait)
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
@@ -46,15 +43,3 @@ def run(args: argparse.Namespace) -> int:
                           "last": result.last, "eval": result.eval}))
     return 0
 
-
-def train_dagger(cfg, args: argparse.Namespace):
-    """DAgger's rounds; the learner of a round is the previous round's checkpoint acting as it
-    does at evaluation (``PolicyAgent``), on the GPU where training would use one."""
-    import torch
-
-    from finevln.eval.agent import PolicyAgent
-    from finevln.train.dagger.rounds import train_dagger as rounds
-
-    device = "cuda" if cfg.train.device != "cpu" and torch.cuda.is_available() else "cpu"
-    return rounds(cfg, lambda checkpoint: PolicyAgent.from_checkpoint(checkpoint, device=device),
-                  resume=not args.no_resume, wait=args.wait)

@@ -90,6 +90,24 @@ def add_summary_row(summary_path: Path, entry: dict[str, Any],
     return summary
 
 
+def train_run(cfg: Any, *, resume: bool = True, wait: bool = False) -> Any:
+    """Train ``cfg`` (``finevln.train.loop.train``), or its DAgger rounds when ``dagger.rounds`` > 0,
+    each round's learner the previous round's checkpoint acting as at evaluation (``PolicyAgent``,
+    on the GPU where training would use one)."""
+    if not cfg.dagger.enabled:
+        import finevln.train.loop as loop
+
+        return loop.train(cfg, **({} if resume and not wait else {"resume": resume, "wait": wait}))
+    import torch
+
+    from finevln.eval.agent import PolicyAgent
+    from finevln.train.dagger.rounds import train_dagger
+
+    device = "cuda" if cfg.train.device != "cpu" and torch.cuda.is_available() else "cpu"
+    return train_dagger(cfg, lambda checkpoint: PolicyAgent.from_checkpoint(checkpoint, device=device),
+                        resume=resume, wait=wait)
+
+
 def run_job(job: RunJob, threads: int = 0, progress: bool = True,
             log: Callable[[str], None] = print) -> dict[str, Any] | None:
     """Train, evaluate and diagnose ``job`` under its run lock (``threads`` torch threads, 0 =
@@ -99,7 +117,6 @@ def run_job(job: RunJob, threads: int = 0, progress: bool = True,
     import torch
 
     import finevln.eval.evaluator as evaluator
-    import finevln.train.loop as loop
     from finevln.eval.evaluator import AgentSpec, EvalSettings
 
     if threads:
@@ -112,7 +129,7 @@ def run_job(job: RunJob, threads: int = 0, progress: bool = True,
             return None
         log(f"{job.label} -> {job.run_dir}")
         started = time.time()
-        result = loop.train(job.config)  # resumes, or returns at once when the run is already trained
+        result = train_run(job.config)  # resumes, or returns at once when the run is already trained
         trained = time.time()
         metrics = evaluator.evaluate(job.data_root, job.eval_split, job.eval_dir, AgentSpec("checkpoint", str(job.run_dir)),
                                      workers=job.eval_workers, settings=EvalSettings(max_steps=job.max_steps),
