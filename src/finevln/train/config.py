@@ -276,7 +276,10 @@ def with_absolute_paths(cfg: ExperimentConfig) -> ExperimentConfig:
 
 # Fields that may differ between a checkpoint's config and the resuming run: they change
 # logging, not the optimisation trajectory.
-RESUME_MAY_DIFFER = ("grounding.ckpt_every", "train.log_every", "train.ckpt_every", "train.eval_every", "train.eval_batches",
+# The dagger section too: a round's training is fixed by its data, which the round's round.json
+# and its store check (so a run may also be extended by more rounds).
+RESUME_MAY_DIFFER = ("dagger.rounds", "dagger.beta", "dagger.updates_per_round", "dagger.learner",
+                     "dagger.max_steps_factor", "grounding.ckpt_every", "train.log_every", "train.ckpt_every", "train.eval_every", "train.eval_batches",
                      "train.keep_checkpoints", "train.keep_steps", "train.progress", "output_dir")
 
 

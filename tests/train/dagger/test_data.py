@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import Replay, files_of, learner_of
+from dagger_helpers import Replay, files_of, learner_of
 
 pytestmark = pytest.mark.sim
 

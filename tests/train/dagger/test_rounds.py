@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import files_of, learner_of, tiny_cfg
+from dagger_helpers import files_of, learner_of, tiny_cfg
 
 pytestmark = pytest.mark.sim
 

@@ -41,6 +41,20 @@ from finevln.train.dagger.rollout import RolloutSettings
 ROUNDS_FILE = "rounds.json"
 
 
+class Clock:
+    """Wall and CPU seconds (this process) of each stage, as rounds.json records them: the CPU
+    time says what a stage costs on a machine shared with other work, where the wall time does not."""
+
+    def __init__(self) -> None:
+        self.wall, self.cpu = time.time(), time.process_time()
+
+    def lap(self, stage: str) -> dict[str, float]:
+        wall, cpu = time.time(), time.process_time()
+        out = {f"{stage}_s": round(wall - self.wall, 1), f"{stage}_cpu_s": round(cpu - self.cpu, 1)}
+        self.wall, self.cpu = wall, cpu
+        return out
+
+
 def round_dir(run_dir: Path, index: int) -> Path:
     return Path(run_dir) / "dagger" / f"round_{index:02d}"
 
@@ -144,10 +158,10 @@ def train_dagger(cfg: ExperimentConfig, make_learner: Callable[[Path], Any], *, 
     run_dir = cfg.run_dir()
     summary: dict[str, Any] = {"config": to_dict(cfg.dagger), "rounds": []}
     with output_lock(run_dir / "dagger", f"finevln train {cfg.name} (dagger)", wait=wait, log=log):
-        t = time.time()
+        clock = Clock()
         result = train(replace(cfg, output_dir=str(round_dir(run_dir, 0) / "train")), resume=resume)
         summary["rounds"].append({"round": 0, "expert_probability": 1.0, "steps": result.steps,
-                                  "checkpoint": str(result.checkpoint), "train_s": round(time.time() - t, 1)})
+                                  "checkpoint": str(result.checkpoint), **clock.lap("train")})
         updates = cfg.dagger.updates_per_round or result.steps
         demonstrations, val = build_datasets(cfg)
         parts = [demonstrations]
@@ -161,25 +175,22 @@ def train_dagger(cfg: ExperimentConfig, make_learner: Callable[[Path], Any], *, 
                         # the policy that acts (none at beta ** i = 1: the rollouts are the expert's)
                         "learner_checkpoint_sha256": sha256_file(learner_ckpt / "model.safetensors")
                         if setting.expert_probability < 1.0 else None}
-            t = time.time()
+            clock = Clock()
             rolled = collect_round(here / "rollouts", Path(cfg.data.root), cfg.data.split, episode_ids, setting, identity,
                                    train_seed=cfg.train.seed, round_index=index,
                                    max_steps_factor=cfg.dagger.max_steps_factor,
                                    learner=lambda: make_learner(learner_ckpt), progress=cfg.train.progress)
-            rollout_s = time.time() - t
-            t = time.time()
+            times = clock.lap("rollout")
             prepared = prepare_round(cfg, here / "rollouts", here / "prepared",
                                      lambda: cache.setdefault("components", prepare_components(cfg)))
-            prepare_s = time.time() - t
+            times.update(clock.lap("prepare"))
             parts.append(round_store(cfg, here / "prepared", demonstrations))
-            t = time.time()
             round_cfg = replace(cfg, output_dir=str(here / "train"), train=replace(cfg.train, steps=updates))
             result = train(round_cfg, datasets=(AggregateDataset(parts), val), resume=resume, init_from=learner_ckpt)
             summary["rounds"].append({
                 "round": index, "expert_probability": setting.expert_probability, "steps": result.steps,
                 "train_samples": int(sum(len(p) for p in parts)), "rollouts": rolled, "prepared": prepared,
-                "checkpoint": str(result.checkpoint), "rollout_s": round(rollout_s, 1),
-                "prepare_s": round(prepare_s, 1), "train_s": round(time.time() - t, 1)})
+                "checkpoint": str(result.checkpoint), **times, **clock.lap("train")})
         published = publish(run_dir, Path(result.checkpoint), summary)
         log(f"dagger: {cfg.dagger.rounds} rounds done; the policy is {published}")
     return TrainResult(run_dir=run_dir, steps=result.steps, checkpoint=published, last=result.last, eval=result.eval)
