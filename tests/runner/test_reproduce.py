@@ -11,7 +11,7 @@ from finevln.runner.reproduce import known_experiments, load_row, load_spec
 ROOT = Path(__file__).resolve().parents[2] / "experiments"
 # single-seed, val_seen-only experiments (lab notes in results/<name>/README.md); their methods
 # name recipes, not the paper's baseline / fine / control
-PILOTS = {"pilot_faithful_fine", "protocol_pilot", "recipe_search", "convergence"}
+PILOTS = {"pilot_faithful_fine", "protocol_pilot", "recipe_search", "convergence", "dagger_pilot"}
 
 
 def test_every_committed_row_loads_with_its_method():
@@ -46,6 +46,11 @@ def test_pilots_are_experiments_evaluated_on_val_seen_and_diagnosed():
     _, pre_co = load_row(ROOT / "recipe_search" / "pre_co_D100.yaml", [], 0, Path("runs"))
     assert goal.data.instruction == "goal_code" and plain.output_dir == pre_co.output_dir  # one shared run
     assert load_spec("pilot_faithful_fine", ROOT).diagnose is None
+    # the DAgger pilot: baseline and FINE of each policy get the same rounds
+    dagger = [load_row(path, [], 0, Path("runs")) for path in load_spec("dagger_pilot", ROOT).rows]
+    assert {(row["policy"], row["method"]) for row, _ in dagger} == {(p, m) for p in ("discrete", "continuous")
+                                                                     for m in ("baseline", "fine")}
+    assert len({cfg.dagger for _, cfg in dagger}) == 1 and dagger[0][1].dagger.rounds == 3
     # the protocol pilot's D100 baseline is the recipe search's pre_co_D100: one run
     a = load_row(ROOT / "protocol_pilot" / "base_D100.yaml", [], 0, Path("runs"))[1]
     b = load_row(ROOT / "recipe_search" / "pre_co_D100.yaml", [], 0, Path("runs"))[1]
