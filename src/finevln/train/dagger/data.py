@@ -5,6 +5,7 @@ reader, ``finevln show`` and the prepare pipeline take it as they take demonstra
     <round>/rollouts/_rollout/<scene>/<index>.json      one finished episode (written last, atomically)
     <round>/rollouts/trajectories/train/<scene>/...     LeRobot v2.1: frames, parquet, meta/ (docs/dagger.md)
     <round>/rollouts/episodes/train.json.gz (+ _gt)     the rolled-out episodes, as in the data root
+    <round>/rollouts/scenes/<scene>.json                their houses (copied: the root stands alone)
     <round>/rollouts/summary.json                       the round's counts, written once every episode is done
 
 An episode's frames, then its parquet, then its record are written atomically, so a rerun skips
@@ -22,7 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from finevln.core.config import ConfigError
-from finevln.core.io import atomic_write_json, read_json
+from finevln.core.io import atomic_write_bytes, atomic_write_json, read_json
 from finevln.datasets import lerobot as lr
 from finevln.train.dagger.rollout import RolloutSettings, episode_cap, episode_seed, frame_columns, roll_out, rollout_stats
 
@@ -147,8 +148,8 @@ def env_entities(data_root: Path, records: dict[str, Any], episode_ids: list[str
 
 def finish_round(root: Path, data_root: Path, split: str, episode_ids: list[str], records: dict[str, Any],
                  entities: dict[str, dict[str, str]]) -> dict[str, Any]:
-    """The episode files and scene metas of the rolled-out episodes (the source's records and
-    gt, ``num_frames`` the rollout's), then ``summary.json``."""
+    """The episode files, houses and scene metas of the rolled-out episodes (the source's records
+    and gt, ``num_frames`` the rollout's), then ``summary.json``."""
     from finevln.datasets.vlnce import locate_split, write_split
     from finevln.envs.miniworld.generate import FEATURES
 
@@ -162,6 +163,8 @@ def finish_round(root: Path, data_root: Path, split: str, episode_ids: list[str]
     by_scene: dict[str, list[dict[str, Any]]] = {}
     for e in kept:
         by_scene.setdefault(str(records[e].get("trajectory_dir", records[e]["scene_id"])), []).append(done[e]["meta"])
+    for scene in sorted({records[e]["scene_id"] for e in kept}):  # the houses, so the root stands alone
+        atomic_write_bytes(root / "scenes" / f"{scene}.json", (Path(data_root) / "scenes" / f"{scene}.json").read_bytes())
     for scene, metas in by_scene.items():
         lr.write_scene_meta(root / "trajectories" / split / scene, metas, {**FEATURES, **ROLLOUT_FEATURES},
                             extra={"entities": entities.get(scene, {}), "finevln": {"split": split, "scene_id": scene,

@@ -207,12 +207,25 @@ def prepare_components(cfg: ExperimentConfig) -> tuple[Any, Any]:
     return config, build_components(config, cfg.data.root)
 
 
+def with_earlier_times(path: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """``summary`` with each round's stage seconds summed over the invocations that worked on it
+    (a resumed round adds what was left; a finished one adds its few seconds of checking)."""
+    if not path.is_file():
+        return summary
+    earlier = {r["round"]: r for r in read_json(path).get("rounds", [])}
+    rounds = []
+    for entry in summary["rounds"]:
+        before = earlier.get(entry["round"], {})
+        rounds.append({k: round(v + before[k], 1) if k.endswith("_s") and k in before else v for k, v in entry.items()})
+    return {**summary, "rounds": rounds}
+
+
 def publish(run_dir: Path, checkpoint: Path, summary: dict[str, Any]) -> Path:
     """The last round's final checkpoint copied to ``<run>/checkpoints`` (the pointer written
     last), its run.json beside it with the rounds, and ``<run>/dagger/rounds.json``."""
     from finevln.train.checkpoint import LATEST, checkpoint_dir
 
-    atomic_write_json(run_dir / "dagger" / ROUNDS_FILE, summary)
+    atomic_write_json(run_dir / "dagger" / ROUNDS_FILE, with_earlier_times(run_dir / "dagger" / ROUNDS_FILE, summary))
     total = sum(r["steps"] for r in summary["rounds"])
     target = checkpoint_dir(run_dir) / f"step_{total:08d}"
     if not (target / "model.safetensors").is_file() or \
