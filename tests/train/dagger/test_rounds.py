@@ -69,6 +69,10 @@ def test_round_zero_is_the_run_without_dagger_and_the_last_round_is_published(ti
     without = to_dict(plain_cfg)
     without.pop("dagger")
     assert run_key(plain_cfg) == config_hash(without_neutral_defaults(without))  # the key runs had before DAgger
+    from finevln.core.config import KEY_NEUTRAL_DEFAULTS
+    from finevln.train.dagger.config import DaggerConfig
+
+    assert KEY_NEUTRAL_DEFAULTS[("dagger",)] == to_dict(DaggerConfig())  # a new field goes in there too
     published = resolve_checkpoint(cfg.run_dir())
     last = cfg.run_dir() / "dagger" / "round_01" / "train"
     assert published == Path(result.checkpoint)
