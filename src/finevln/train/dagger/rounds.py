@@ -152,6 +152,13 @@ def train_dagger(cfg: ExperimentConfig, make_learner: Callable[[Path], Any], *, 
     from finevln.train.loop import TrainResult, train
     from finevln.train.sources import build_datasets
 
+    import os
+
+    from finevln.core.config import ConfigError
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise ConfigError("dagger.rounds > 0 runs in one process (its rollouts drive one simulator); run finevln train "
+                          "without torchrun")
     cfg = with_absolute_paths(cfg)
     simulator_config(cfg.data.root)  # refuse a data root without the simulator before any training
     settings = [rollout_settings(cfg, i) for i in range(1, cfg.dagger.rounds + 1)]
