@@ -99,9 +99,10 @@ def test_a_diagnosis_is_written_next_to_its_evaluation(tmp_path, calls, monkeypa
     import finevln.eval.diagnose as diagnose
     from finevln.eval.diagnose import DiagnoseOptions
 
-    def fake(run, options, *, eval_dir, floor_split, emit, closed_loop):
+    def fake(run, options, *, eval_dir, floor_split, emit, closed_loop, out_dir):
         assert (Path(eval_dir), floor_split, options.samples) == (Path(run) / "eval_val_seen", "val_seen", 10)
         assert callable(closed_loop)  # how a convergence curve evaluates the kept checkpoints
+        assert Path(out_dir) == Path(run) / "diagnose"  # the per-frame swaps the viewer reads
         emit("## a table\n")
         emit(json.dumps({"run": str(run)}))
         return {"run": str(run)}
