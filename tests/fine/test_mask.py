@@ -7,6 +7,8 @@ from torch import nn
 
 from finevln.fine.mask import for_multihead_attention, isolation_mask
 
+from fine_reference import reference_isolation_mask
+
 torch.set_num_threads(1)
 
 S, LC, H = 3, 6, 32
@@ -157,3 +159,26 @@ def test_isolation_through_hf_model(family, attn):
             return model(inputs_embeds=x, attention_mask=mask, use_cache=False).last_hidden_state
 
     _check_isolation(run, causal=True)
+
+
+
+@pytest.mark.parametrize("kind", ["padding", "padding_causal", "float4d", "bool4d"])
+@pytest.mark.parametrize("isolate", [True, False])
+@pytest.mark.parametrize("dtype", [None, torch.bfloat16])
+def test_the_mask_equals_the_reference_construction(kind, isolate, dtype):
+    g = torch.Generator().manual_seed(0)
+    pad = torch.rand(3, 7, generator=g) > 0.3
+    pad[:, 0] = True
+    if kind.startswith("padding"):
+        ctx, causal = pad, kind.endswith("causal")
+    else:
+        from finevln.backbones.base import causal_context_mask
+
+        causal = False
+        ctx = causal_context_mask(pad)  # the embedded backbones' additive 4-D mask
+        ctx[0, 0, 2, 1] = -0.25  # a soft bias is copied as it is
+        if kind == "bool4d":
+            ctx = ctx == 0
+    got = isolation_mask(ctx, 4, 1, isolate=isolate, causal=causal, dtype=dtype)
+    want = reference_isolation_mask(ctx, 4, 1, isolate=isolate, causal=causal, dtype=dtype)
+    assert got.dtype == want.dtype and torch.equal(got, want)

@@ -24,18 +24,22 @@ import torch
 BLOCKED_AT_OR_BELOW = -1e4
 
 
-def _context_allowed(
-    context_mask: torch.Tensor, causal: bool
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """(B, Lc, Lc) bool allowed pairs of the context, plus its float values when given 4-D."""
+def _context_blocks(
+    context_mask: torch.Tensor, causal: bool, dtype: torch.dtype | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.dtype]:
+    """(the context block of the result (B, Lc, Lc) as an additive ``dtype`` mask, the real
+    columns (B, Lc) bool, dtype). A context column is real when any context row may read it
+    (pads are blocked for all)."""
     if context_mask.ndim == 2:  # (B, Lc) padding mask, True / 1 = real token
         real = context_mask.bool()
-        lc = real.shape[1]
-        allowed = real.unsqueeze(1).expand(-1, lc, -1)
+        dtype = torch.float32 if dtype is None else dtype
+        _check_float(dtype)
+        allowed = real.unsqueeze(1)
         if causal:
-            tril = torch.ones(lc, lc, dtype=torch.bool, device=real.device).tril()
-            allowed = allowed & tril
-        return allowed, None
+            lc = real.shape[1]
+            allowed = allowed & torch.ones(lc, lc, dtype=torch.bool, device=real.device).tril()
+        # a real column c is read at least by row c itself (causal) or by every row
+        return _additive(allowed.expand(-1, real.shape[1], -1), dtype), real, dtype
     if context_mask.ndim == 4:
         if context_mask.shape[1] != 1 or context_mask.shape[2] != context_mask.shape[3]:
             raise ValueError(f"a 4-D context mask must be (B, 1, Lc, Lc), got {tuple(context_mask.shape)}")
@@ -43,10 +47,27 @@ def _context_allowed(
             raise ValueError("causal=True only applies to a (B, Lc) padding mask; a 4-D mask "
                              "already carries its causal structure")
         if context_mask.dtype == torch.bool:  # transformers' boolean convention: True = attend
-            return context_mask[:, 0], None
-        values = context_mask[:, 0]
-        return values > BLOCKED_AT_OR_BELOW, values
+            allowed = context_mask[:, 0]
+            dtype = torch.float32 if dtype is None else dtype
+            _check_float(dtype)
+            return _additive(allowed, dtype), allowed.sum(dim=1) > 0, dtype
+        values = context_mask[:, 0]  # additive float: copied unchanged
+        dtype = values.dtype if dtype is None else dtype
+        _check_float(dtype)
+        # a column is read by some row <=> its largest entry over the rows is not blocked
+        return values.to(dtype), values.amax(dim=1) > BLOCKED_AT_OR_BELOW, dtype
     raise ValueError(f"context mask must be (B, Lc) padding or (B, 1, Lc, Lc), got {tuple(context_mask.shape)}")
+
+
+def _check_float(dtype: torch.dtype) -> None:
+    if not dtype.is_floating_point:
+        raise ValueError(f"the additive mask needs a floating dtype, got {dtype}")
+
+
+def _additive(allowed: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """bool allowed -> 0 / ``torch.finfo(dtype).min``."""
+    return torch.where(allowed, torch.zeros((), dtype=dtype, device=allowed.device),
+                       torch.full((), torch.finfo(dtype).min, dtype=dtype, device=allowed.device))
 
 
 def isolation_mask(
@@ -66,32 +87,21 @@ def isolation_mask(
     """
     if num_explicit < 0 or num_implicit < 0:
         raise ValueError(f"token counts must be >= 0, got {num_explicit}, {num_implicit}")
-    allowed_ctx, ctx_values = _context_allowed(context_mask, causal)
-    if dtype is None:
-        dtype = ctx_values.dtype if ctx_values is not None else torch.float32
-    if not dtype.is_floating_point:
-        raise ValueError(f"the additive mask needs a floating dtype, got {dtype}")
-    batch, lc = allowed_ctx.shape[0], allowed_ctx.shape[1]
+    context, real_columns, dtype = _context_blocks(context_mask, causal, dtype)
+    batch, lc = context.shape[0], context.shape[1]
     n = num_explicit + num_implicit
-    length = lc + n
-    device = allowed_ctx.device
-    allowed = torch.zeros(batch, length, length, dtype=torch.bool, device=device)
-    allowed[:, :lc, :lc] = allowed_ctx  # context rows: unchanged, never see FINE tokens
-    # A context column is real when any context row may read it (pads are blocked for all).
-    real_columns = allowed_ctx.any(dim=1)  # (B, Lc)
-    allowed[:, lc:, :lc] = real_columns.unsqueeze(1)
+    device = context.device
+    out = torch.empty(batch, lc + n, lc + n, dtype=dtype, device=device)
+    out[:, :lc, :lc] = context  # context rows: unchanged ...
+    out[:, :lc, lc:] = torch.finfo(dtype).min  # ... and they never see FINE tokens
+    out[:, lc:, :lc] = _additive(real_columns, dtype).unsqueeze(1)  # FINE rows: every real context token
     fine = torch.eye(n, dtype=torch.bool, device=device)
     if isolate:
         fine[:num_explicit, :num_explicit] = True  # explicit <-> explicit; never exp <-> imp
         fine[num_explicit:, num_explicit:] = True  # (one implicit token: itself)
     else:
         fine[:] = True
-    allowed[:, lc:, lc:] = fine
-    blocked = torch.finfo(dtype).min
-    out = torch.where(allowed, torch.zeros((), dtype=dtype, device=device),
-                      torch.full((), blocked, dtype=dtype, device=device))
-    if ctx_values is not None:
-        out[:, :lc, :lc] = ctx_values.to(dtype)
+    out[:, lc:, lc:] = _additive(fine, dtype)
     return out.unsqueeze(1)
 
 
