@@ -147,7 +147,10 @@ def train_step(parts: StepParts, batch: NavBatch, step: int) -> dict[str, float]
     hooks: dict[str, float] = {}
     for objective in objectives:
         hooks.update(objective.before_backward(ctx, terms))
-    loss.backward()
+    rest = [v for k, v in terms.items() if k not in ctx.backpropagated]  # all, unless a hook did some
+    remaining = loss if len(rest) == len(terms) else functools.reduce(operator.add, rest, loss.new_zeros(()))
+    if remaining.requires_grad:
+        remaining.backward()
     for objective in objectives:
         hooks.update(objective.after_backward(ctx, terms))
     params = [p for g in optimizer.param_groups for p in g["params"]]

@@ -8,6 +8,8 @@ groups to the optimiser, and then, in every step, in this order (objectives in t
 2. the policy's forward (the trainer), then ``loss(ctx, out)``: the objective's weighted terms
    (summed by the trainer into the step's loss) and what it logs;
 3. ``before_backward(ctx, terms)``, the backward (the trainer), ``after_backward(ctx, terms)``;
+   a ``before_backward`` that computes some terms' gradients itself may accumulate them into
+   ``.grad`` and name them in ``ctx.backpropagated``: the trainer's backward skips those terms;
 4. ``before_optimizer_step(ctx, params)``: may clip a group of its own and hand back the
    parameters the trainer still clips as one group; then the clip and the optimiser step.
 
@@ -63,6 +65,9 @@ class StepContext:
     optimizer: torch.optim.Optimizer
     forward_kwargs: dict[str, Any]
     rng: tuple[torch.Tensor, torch.Tensor | None]  # the RNG before the step's forward (fsdp.rng_snapshot)
+    # terms whose gradients a before_backward hook already accumulated into .grad (FINE's gradient
+    # balance, where it measures each term's gradient anyway); the trainer's backward runs on the rest
+    backpropagated: set[str] = field(default_factory=set)
 
     def forward(self) -> "PolicyOutput":
         """The step's forward once more, under the same autocast and arguments (the caller restores

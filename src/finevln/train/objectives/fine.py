@@ -11,6 +11,10 @@ each weighted term's gradient norm into the shared backbone (gn_action, gn_exp, 
 measured and, with ``fine.aux_grad_ratio`` > 0, FINE's ``aux_grad_scale`` is set so that the
 auxiliary gradient into the backbone is at most ratio x the action's. The scale is a buffer of
 the policy's FINE module, so it is saved with the model weights; the objective keeps no state.
+In one process each term's measuring backward also gives its share of the step's gradient
+(accumulated into ``.grad``; the trainer's backward skips the three terms), so a measuring step
+costs three backward passes, not four; under DDP the step's own backward still runs (it reduces
+the gradients across ranks).
 
 Per-group clipping (``train.grad_clip_mode=per_group``, where the policy has FINE's
 training-only heads): the heads (SGAD, P_imp, the target projection) are clipped as their own
@@ -54,6 +58,33 @@ def term_gradient_norms(terms: dict[str, torch.Tensor], params: list[nn.Paramete
             continue
         grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
         out[name] = math.sqrt(sum(float((g.float() ** 2).sum()) for g in grads if g is not None))
+    return out
+
+
+def accumulate_term_gradients(terms: dict[str, torch.Tensor], params: list[nn.Parameter],
+                              shared: list[nn.Parameter]) -> dict[str, float]:
+    """The backward of each loss term on its own (its gradient with respect to ``params``,
+    accumulated into ``.grad``, as the trainer's backward of their sum would), returning each
+    term's gradient norm over ``shared`` (a subset of ``params``). One backward per term instead of
+    one per term to measure plus the step's own (``term_gradient_norms``)."""
+    in_shared = {id(p) for p in shared}
+    out = {}
+    for name, term in terms.items():
+        if not term.requires_grad:
+            out[name] = 0.0
+            continue
+        grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+        sq = 0.0
+        for p, g in zip(params, grads):
+            if g is None:
+                continue
+            if id(p) in in_shared:
+                sq += float((g.float() ** 2).sum())
+            if p.grad is None:
+                p.grad = g
+            else:
+                p.grad += g
+        out[name] = math.sqrt(sq)
     return out
 
 
@@ -114,7 +145,15 @@ class FineObjective(ObjectiveBase):
     def before_backward(self, ctx: StepContext, terms: dict[str, torch.Tensor]) -> dict[str, float]:
         if self.sharded or not self.measures(ctx.step):
             return {}
-        return balance_aux_gradient(ctx.policy, {k: terms[k] for k in TERMS}, self.ratio, ctx.info)
+        weighted = {k: terms[k] for k in TERMS}
+        if ctx.info.enabled:  # DDP reduces the gradients in the trainer's backward: measure, then that backward
+            return balance_aux_gradient(ctx.policy, weighted, self.ratio, ctx.info)
+        # one process: each term's own backward is the measurement and its part of the step's gradient
+        trainable = [p for g in ctx.optimizer.param_groups for p in g["params"] if p.requires_grad]
+        logs = balance_aux_gradient(ctx.policy, weighted, self.ratio, ctx.info,
+                                    measure=lambda shared: accumulate_term_gradients(weighted, trainable, shared))
+        ctx.backpropagated.update(TERMS)
+        return logs
 
     def after_backward(self, ctx: StepContext, terms: dict[str, torch.Tensor]) -> dict[str, float]:
         """FSDP: one more forward and backward per term (``fsdp.term_gradient_norms_by_forward``)."""
