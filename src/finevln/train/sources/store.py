@@ -187,13 +187,17 @@ class PreparedDataset(Dataset):
         return arrays
 
     def _rows(self, ep: int, name: str, frames: np.ndarray) -> np.ndarray:
-        """``name[frames]`` read from the memory-mapped chunk (one contiguous read)."""
+        """``name[frames]`` read from the memory-mapped chunk: one contiguous read where the frames
+        lie close together (the history), else each frame alone (a slot's future frames may lie
+        far apart: reading and converting everything between them would dominate)."""
         sl = self._handle(ep).get_slice(name)
         if len(frames) == 0:
             shape = sl.get_shape()
             return np.zeros((0, *shape[1:]), np.float32)
         lo, hi = int(frames.min()), int(frames.max()) + 1
-        return np.asarray(sl[lo:hi], dtype=np.float32)[frames - lo]
+        if hi - lo <= 2 * len(frames):
+            return np.asarray(sl[lo:hi], dtype=np.float32)[frames - lo]
+        return np.concatenate([np.asarray(sl[f:f + 1], dtype=np.float32) for f in frames.tolist()])
 
     # -- samples ---------------------------------------------------------------------------
     def _history_frames(self, t: int) -> np.ndarray:
