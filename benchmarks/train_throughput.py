@@ -10,17 +10,26 @@ from a fresh process per method (CPU: peak RSS; GPU: ``torch.cuda.max_memory_all
 real targets, the loader's collate included) or, without one, are random batches with the
 store's shapes (labelled so in the output). The FINE / baseline ratio is per policy.
 
-The step is the one ``finevln train`` runs for the config, so where the config co-trains the
-grounding questions (``grounding.cotrain_weight``, on in the embedded default) both methods
-also answer ``cotrain_batch`` questions of the training houses' bank each step (the bank is
-read from the store's data root, built there if missing; the question answering costs the same
-with or without the grounding-pretrained weights, so they are not loaded). ``--cotrain off``
-times FINE's overhead alone; every run prints both ratios (``throughput`` = the config's step,
-``throughput_without_cotrain``). Without ``--store`` there is no bank: co-training is off.
+``fine_over_baseline.<policy>.throughput`` is FINE's own cost: both steps without the grounding
+co-training. Where the config co-trains the grounding questions (``grounding.cotrain_weight``, on
+in the embedded default), the step ``finevln train`` runs also answers ``cotrain_batch`` questions
+of the training houses' bank each step, for both methods alike, which adds the same time to both
+and so raises the ratio without making FINE cheaper: that step is timed too
+(``throughput_with_cotrain``; the bank is read from the store's data root, built there if missing;
+the question answering costs the same with or without the grounding-pretrained weights, so they
+are not loaded). ``--cotrain off`` times FINE's own cost alone. Without ``--store`` (and no
+``data/embedded/prepared`` of ``finevln demo``) there is no bank: co-training is off.
 FINE also measures its terms' gradient norms into the backbone every ``train.grad_norm_every``
 steps (an extra backward per term, the gradient balance); two such steps are timed after the
 others and their extra cost is spread over the period, so ``step_ms`` is the amortised step
 (``plain_step_ms`` the median of the ordinary ones).
+
+Without ``--store`` the benchmark reads ``data/embedded/prepared`` where ``finevln demo`` built it
+(real batches), else random batches. The worker processes keep freed memory in glibc's heap
+(``KEEP_FREED_MEMORY``): by default glibc hands large freed blocks back to the kernel, so the next
+step page-faults them in afresh (kernel time the CPU clock counts), and two models stepping in
+turn in one process, the larger one's buffers never fitting the blocks the smaller one freed, do
+so far more than one model training alone; both methods run under the same setting.
 
 Prints a Markdown table, then one JSON line with the figures.
 """
@@ -40,6 +49,9 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIGS = {"discrete": REPO / "experiments" / "base_discrete.yaml",
            "continuous": REPO / "experiments" / "base_continuous.yaml"}
 METHODS = {"baseline": ["fine.enabled=false"], "fine": ["fine.enabled=true"]}
+DEMO_STORE = REPO / "data" / "embedded" / "prepared"
+# glibc malloc: blocks up to 32 MB from the heap (not mmap), and the heap's free top never trimmed
+KEEP_FREED_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(32 * 2**20), "MALLOC_TRIM_THRESHOLD_": str(2**40)}
 
 
 def clock_name(args: argparse.Namespace, device) -> str:
@@ -128,10 +140,10 @@ def load_cfg(policy: str, args: argparse.Namespace):
 
 
 def cotrain_modes(cfg, args: argparse.Namespace) -> list[bool]:
-    """The co-training settings to time for a policy's config: the config's (first; its ratio is
-    ``throughput``) and, where that is on, also without it."""
+    """The co-training settings to time for a policy's config: without it (first; its ratio is
+    ``throughput``, FINE's own cost) and, where the config co-trains, also with it."""
     on = bool(args.store) and args.cotrain == "config" and cfg.grounding.cotrain_weight > 0
-    return [True, False] if on else [False]
+    return [False, True] if on else [False]
 
 
 def speed_worker(policy: str, args: argparse.Namespace) -> list[dict]:
@@ -177,7 +189,7 @@ def memory_worker(policy: str, method: str, args: argparse.Namespace) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    step, *_ = setup(policy, method, args, cotrain_modes(load_cfg(policy, args), args)[0])
+    step, *_ = setup(policy, method, args, cotrain_modes(load_cfg(policy, args), args)[-1])
     if torch.cuda.is_available() and args.device != "cpu":
         torch.cuda.reset_peak_memory_stats()
     for k in range(2):
@@ -196,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    parser.add_argument("--store", default=None, help="prepared store directory (default: random batches)")
+    parser.add_argument("--store", default=None, help="prepared store directory (default: data/embedded/prepared "
+                        "where finevln demo built it, else random batches)")
     parser.add_argument("--policies", default="discrete,continuous")
     parser.add_argument("--cotrain", default="config", choices=["config", "off"],
                         help="config = the step the config trains (grounding co-training where it sets "
@@ -213,7 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         kind, *rest = args.worker
         print(json.dumps(speed_worker(rest[0], args) if kind == "speed" else memory_worker(rest[0], rest[1], args)))
         return 0
-    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    if args.store is None and (DEMO_STORE / "train" / "manifest.json").exists():
+        args.store = str(DEMO_STORE)
+    env = {**KEEP_FREED_MEMORY, **os.environ, "OMP_NUM_THREADS": str(args.threads)}
     common = ["--steps", str(args.steps), "--warmup", str(args.warmup), "--batch-size", str(args.batch_size),
               "--threads", str(args.threads), "--device", args.device, "--clock", args.clock,
               "--cotrain", args.cotrain] + (["--store", args.store] if args.store else []) \
@@ -244,16 +259,16 @@ def main(argv: list[str] | None = None) -> int:
         base = by[(policy, "baseline", co)]
         ratio = r["samples_per_s"] / base["samples_per_s"]
         if method == "fine":
-            first = policy not in ratios  # the config's own step comes first
             entry = ratios.setdefault(policy, {})
-            if first:
-                entry.update(throughput=ratio, peak_memory=r["peak_mem_mb"] / base["peak_mem_mb"], cotrain=co)
-            if not co:
-                entry["throughput_without_cotrain"] = ratio
+            if co:
+                entry["throughput_with_cotrain"] = ratio
+            else:  # FINE's own cost: the headline
+                entry.update(throughput=ratio, peak_memory=r["peak_mem_mb"] / base["peak_mem_mb"])
         print(f"| {policy} | {method} | {'on' if co else 'off'} | {r['fine_tokens']} | {r['trainable_params']:,} | "
               f"{r['samples_per_s']:.1f} | {r['step_ms']:.0f} | {r['loader_ms']:.0f} | {r['compute_ms']:.0f} | "
               f"{r['peak_mem_mb']:.0f} | {ratio:.3f} |")
-    print("\n(peak memory: with the config's co-training setting; trainable params exclude the co-training answer head)")
+    print("\n(FINE / baseline without co-training = fine_over_baseline.<policy>.throughput, FINE's own cost; peak "
+          "memory: with the config's co-training where it has one; trainable params exclude the co-training answer head)")
     print()
     print(json.dumps({"benchmark": "train_throughput", "batch_size": args.batch_size, "threads": args.threads,
                       "rows": rows, "fine_over_baseline": ratios}))

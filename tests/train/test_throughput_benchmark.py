@@ -28,6 +28,12 @@ def test_cotraining_path_on_a_real_store(tiny_pipeline, capsys):
     assert rows[("baseline", True)]["trainable_params"] < 2e6
     # FINE's gradient-norm steps (every train.grad_norm_every) are timed and amortised
     assert rows[("fine", True)]["gradient_norm_step_ms"] > 0
+    # the headline is FINE's own cost (both steps without the co-training they share), the
+    # config's step with the co-training a second figure
     ratio = result["fine_over_baseline"]["discrete"]
-    assert ratio["cotrain"] is True and ratio["throughput"] > 0 and ratio["throughput_without_cotrain"] > 0
+    assert set(ratio) == {"throughput", "throughput_with_cotrain", "peak_memory"}
+    assert ratio["throughput"] == pytest.approx(rows[("fine", False)]["samples_per_s"]
+                                                / rows[("baseline", False)]["samples_per_s"])
+    assert ratio["throughput_with_cotrain"] == pytest.approx(rows[("fine", True)]["samples_per_s"]
+                                                             / rows[("baseline", True)]["samples_per_s"])
     assert (tiny_pipeline / "grounding_bank").is_dir()  # co-training read (or built) the data root's bank
