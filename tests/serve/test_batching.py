@@ -106,6 +106,38 @@ def test_batcher_closes_the_window_when_every_session_waits_and_keeps_errors_apa
     assert alone.command == 12  # one live session: no waiting for others
 
 
+def test_robots_that_took_turns_at_the_model_merge_into_one_batch():
+    """Four robots, each sending its next step as soon as its answer comes: the first steps split
+    (two lead while the rest are still on their way), and then the group waiting for the model
+    gathers the other group's next steps after it has the lock, so the batches hold all four
+    instead of two groups taking turns for good."""
+    import time
+
+    sizes = []
+
+    def run(steps):  # a forward that takes a while
+        sizes.append(len(steps))
+        time.sleep(0.04)
+        for s in steps:
+            s.command = 0
+
+    batcher = StepBatcher(0.01, threading.Lock(), lambda: 4, run=run)  # a window well below the forward
+
+    def robot(i):
+        time.sleep(0.025 * (i % 2))  # two robots start while the first two compute: two groups
+        for _ in range(8):
+            batcher.submit(PendingStep(None, np.zeros((2, 2, 3), np.uint8), None))
+            time.sleep(0.002)  # the answer goes back, the next frame is sent and decoded
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert sum(sizes) == 32 and sizes[0] < 4
+    assert sizes[1:-1] == [4] * 7, sizes  # the early two robots' last step runs alone at the end
+
+
 def steps_of(service, instructions, frames, concurrent):
     """Each session's commands over ``frames`` (one list per session)."""
     sids = [service.create({"instruction": text})["session_id"] for text in instructions]

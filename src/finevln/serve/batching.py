@@ -1,9 +1,13 @@
 """Concurrent sessions' steps in one forward: a short batching window.
 
-The first step to arrive while no batch is being gathered leads: it waits up to ``window_s``
-(less when every live session already has a step waiting: nobody else can join), then for the
-model lock, takes every step waiting by then and runs them as one batch; the others wait for
-their row. While one batch computes, the next gathers (so under load batches fill without any
+The first step to arrive while no batch is being gathered leads: it waits until no other step
+has arrived for ``window_s`` (each arrival restarts the window, for at most ``max_wait_s`` in all:
+the replies of one batch go out one by one, so the same robots' next steps arrive spread over a
+few ms) or until every live session has a step waiting (nobody else can join), then for the
+model lock, gathers once more the same way (the batch before it has just answered its robots,
+whose next steps arrive now: without this, two groups of robots would take turns at the model
+for good, each waiting out the other's forward), takes every step waiting by then and runs them
+as one batch; the others wait for their row. While one batch computes, the next gathers (so under load batches fill without any
 window), a step waits at most one window beyond the lock, and a single session never waits
 (it is every live session at once).
 
@@ -104,16 +108,21 @@ def run_batch(steps: list[PendingStep]) -> None:
         s.timing = {"vision": t1 - t0, "policy": t2 - t1, "batch_size": len(steps)}
 
 
+MAX_WAIT_WINDOWS = 5  # a leader waits at most this many windows in all
+
+
 class StepBatcher:
-    """Gathers concurrent steps for ``window_s`` and runs them together under ``model_lock``.
+    """Gathers concurrent steps (until none arrived for ``window_s``, at most ``max_wait_s``,
+    default ``MAX_WAIT_WINDOWS`` windows) and runs them together under ``model_lock``.
     ``live_sessions()``: how many sessions could send a step (the window closes early once
     they all have)."""
 
     def __init__(self, window_s: float, model_lock: threading.Lock, live_sessions: Callable[[], int],
-                 run: Callable[[list[PendingStep]], None] = run_batch) -> None:
+                 run: Callable[[list[PendingStep]], None] = run_batch, max_wait_s: float | None = None) -> None:
         if window_s < 0:
             raise ValueError(f"batch window {window_s} s must be >= 0")
         self.window_s, self.model_lock, self.live_sessions, self.run = window_s, model_lock, live_sessions, run
+        self.max_wait_s = MAX_WAIT_WINDOWS * window_s if max_wait_s is None else max(window_s, max_wait_s)
         self._cond = threading.Condition()
         self._pending: list[PendingStep] = []
         self._gathering = False
@@ -134,17 +143,30 @@ class StepBatcher:
         step.done.wait()
         return step
 
-    def _lead(self) -> None:
-        deadline = time.perf_counter() + self.window_s
+    def _gather(self) -> None:
+        """Wait until no step arrived for a window (at most ``max_wait_s``) or every live session
+        has one waiting."""
+        start = time.perf_counter()
         with self._cond:
+            arrived, seen = start, len(self._pending)
             while True:
-                left = deadline - time.perf_counter()
+                now = time.perf_counter()
+                if len(self._pending) > seen:  # a step arrived: the window starts again
+                    arrived, seen = now, len(self._pending)
+                left = min(arrived + self.window_s, start + self.max_wait_s) - now
                 if left <= 0 or len(self._pending) >= self.live_sessions():
-                    break
+                    return
                 self._cond.wait(left)
+
+    def _lead(self) -> None:
+        self._gather()
         steps: list[PendingStep] = []
         try:
             with self.model_lock:  # steps arriving while the previous batch computes join this one
+                # the previous batch's robots have just been answered: their next steps arrive
+                # now, and waiting a window for them merges two groups that would otherwise take
+                # turns at the model for good
+                self._gather()
                 with self._cond:
                     steps, self._pending = self._pending, []
                     self._gathering = False  # the next step to arrive gathers the next batch
