@@ -8,6 +8,11 @@ the HTTP overhead over calling ``PolicyService.step`` in process with the same r
 bounded load test (``--load-sessions`` x ``--load-steps``, stopped at ``--time-limit`` seconds)
 with its error count and p99. Prints a Markdown table, then one JSON line.
 
+Each robot is a client process of its own (``--clients thread``: threads of this process, which
+share the server's GIL with it, so their own JSON and socket work delays the server and spreads
+the arrivals a batch gathers). The 1-session, 4-session batched and 4-session one-at-a-time runs
+take turns ``--rounds`` times, so a change of the shared machine's load enters all three alike.
+
 Without ``--export`` it builds what it measures (reused from ``--work`` on a rerun): a few
 generated episodes at the embedded default's 96 x 96 frames, a randomly initialised vision tower
 of the default size and the FINE policy of experiments/base_discrete.yaml trained for one step
@@ -110,49 +115,109 @@ def episode_streams(root: Path, boxes_used: bool, num_slots: int, limit: int = 8
     return streams
 
 
-def run_sessions(url, n_sessions, steps, streams, deadline):
+def client_loop(url, stream, steps, deadline) -> dict:
+    """One robot: a session on ``stream``'s instruction, ``steps`` steps (reset at a stop), its
+    round trips, the server's compute for each and the batch each ran in."""
     from finevln.serve.client import PolicyClient, ServerError
 
-    results = [{"rt": [], "server": [], "http": [], "errors": 0, "steps": 0, "batch": []} for _ in range(n_sessions)]
-
-    def worker(i):
-        r = results[i]
-        stream = streams[i % len(streams)]
-        with PolicyClient(url) as c:
+    r = {"rt": [], "server": [], "http": [], "errors": 0, "steps": 0, "batch": []}
+    with PolicyClient(url) as c:
+        try:
+            sid = c.create_session(stream["instruction"], landmarks=stream["landmarks"])["session_id"]
+        except (ServerError, OSError):
+            r["errors"] += 1
+            return r
+        for k in range(steps):
+            if time.monotonic() > deadline:
+                break
+            rgb, boxes = stream["frames"][k % len(stream["frames"])]
             try:
-                sid = c.create_session(stream["instruction"], landmarks=stream["landmarks"])["session_id"]
+                reply = c.step(sid, rgb, boxes=boxes)
+                r["rt"].append(c.last_roundtrip_ms)
+                lat = reply["latency_ms"]  # compute: decode + vision tower + policy (not the window nor the lock)
+                r["server"].append(lat["decode"] + lat["vision"] + lat["policy"])
+                r["http"].append(c.last_roundtrip_ms - lat["server_total"])  # same request: no CPU-load drift
+                r["batch"].append(reply.get("batch_size", 1))
+                r["steps"] += 1
+                if reply["stop"]:
+                    c.reset(sid)
             except (ServerError, OSError):
                 r["errors"] += 1
-                return
-            for k in range(steps):
-                if time.monotonic() > deadline:
-                    break
-                rgb, boxes = stream["frames"][k % len(stream["frames"])]
-                try:
-                    reply = c.step(sid, rgb, boxes=boxes)
-                    r["rt"].append(c.last_roundtrip_ms)
-                    lat = reply["latency_ms"]  # compute: decode + vision tower + policy (not the window nor the lock)
-                    r["server"].append(lat["decode"] + lat["vision"] + lat["policy"])
-                    r["http"].append(c.last_roundtrip_ms - lat["server_total"])  # same request: no CPU-load drift
-                    r["batch"].append(reply.get("batch_size", 1))
-                    r["steps"] += 1
-                    if reply["stop"]:
-                        c.reset(sid)
-                except (ServerError, OSError):
-                    r["errors"] += 1
-            try:
-                c.delete(sid)
-            except (ServerError, OSError):
-                r["errors"] += 1
+        try:
+            c.delete(sid)
+        except (ServerError, OSError):
+            r["errors"] += 1
+    return r
 
-    threads = [threading.Thread(target=worker, args=(i,)) for i in range(n_sessions)]
-    started = time.perf_counter()
-    [t.start() for t in threads]
-    [t.join() for t in threads]
+
+def client_process(spec: dict) -> int:
+    """``--client``: one robot in a process of its own (as robots are: the server's process and
+    its GIL are not shared with the load): reads its frames, prints ``ready``, starts on a line
+    of stdin, prints its results as one JSON line."""
+    import sys
+
+    streams = episode_streams(Path(spec["root"]), spec["boxes"], spec["num_slots"])
+    print("ready", flush=True)
+    sys.stdin.readline()
+    deadline = time.monotonic() + spec["seconds_left"]
+    print(json.dumps(client_loop(spec["url"], streams[spec["index"] % len(streams)], spec["steps"], deadline)), flush=True)
+    return 0
+
+
+def run_sessions(url, n_sessions, steps, streams, deadline, clients=None):
+    """``n_sessions`` robots stepping at once. ``clients`` = (data root, boxes sent, slots): each
+    robot is a process of its own, started together; None: threads of this process (the smoke
+    test's quick path; they share the server's GIL, which spreads the arrivals a batch gathers)."""
+    import subprocess
+    import sys
+
+    if clients is None:
+        results = [None] * n_sessions
+
+        def worker(i):
+            results[i] = client_loop(url, streams[i % len(streams)], steps, deadline)
+
+        threads = [threading.Thread(target=worker, args=(i,)) for i in range(n_sessions)]
+        started = time.perf_counter()
+        [t.start() for t in threads]
+        [t.join() for t in threads]
+    else:
+        import os
+
+        import finevln
+
+        root, boxes, num_slots = clients
+        src = str(Path(finevln.__file__).resolve().parents[1])  # the children import this finevln
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (src, os.environ.get("PYTHONPATH")) if p)}
+        procs = []
+        for i in range(n_sessions):
+            spec = {"url": url, "index": i, "steps": steps, "root": str(root), "boxes": boxes, "num_slots": num_slots,
+                    "seconds_left": max(0.0, deadline - time.monotonic())}
+            procs.append(subprocess.Popen([sys.executable, __file__, "--client", json.dumps(spec)], stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE, text=True, env=env))
+        for proc in procs:
+            if proc.stdout.readline().strip() != "ready":
+                raise SystemExit(f"a client process failed to start (exit {proc.wait()})")
+        started = time.perf_counter()
+        for proc in procs:
+            proc.stdin.write("go\n")
+            proc.stdin.flush()
+        results = []
+        for proc in procs:
+            out, _ = proc.communicate()
+            if proc.returncode != 0:
+                raise SystemExit(f"a client process failed (exit {proc.returncode})")
+            results.append(json.loads(out.strip().splitlines()[-1]))
     wall = time.perf_counter() - started
     merged = {k: sum((r[k] for r in results), []) for k in ("rt", "server", "http", "batch")}
     return {**merged, "errors": sum(r["errors"] for r in results), "steps": sum(r["steps"] for r in results),
             "wall_s": wall}
+
+
+def merge_runs(runs: list[dict]) -> dict:
+    """One run's figures from several (the rounds)."""
+    merged = {k: sum((r[k] for r in runs), []) for k in ("rt", "server", "http", "batch")}
+    return {**merged, **{k: sum(r[k] for r in runs) for k in ("errors", "steps", "wall_s")}}
 
 
 def report(args, service, export, window, size, inproc, one, four, four_alone, load) -> None:
@@ -214,7 +279,16 @@ def main(argv: list[str] | None = None) -> int:
                    "finevln serve's)")
     p.add_argument("--time-limit", type=float, default=300.0, help="seconds for the whole benchmark")
     p.add_argument("--threads", type=int, default=1, help="torch threads in the server")
+    p.add_argument("--rounds", type=int, default=4, help="the 1-session, 4-session batched and 4-session one-at-a-time "
+                   "runs take turns this many times (--steps split among them), so a change of the machine's load "
+                   "enters all three alike")
+    p.add_argument("--clients", choices=("process", "thread"), default="process",
+                   help="each robot a process of its own (default, as robots are), or threads of the benchmark's "
+                        "process, which share the server's GIL")
+    p.add_argument("--client", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.client:
+        return client_process(json.loads(args.client))
 
     import torch
 
@@ -263,12 +337,18 @@ def main(argv: list[str] | None = None) -> int:
     url = f"http://127.0.0.1:{port}"
     try:
         # the client encodes PNG too: time only the request, as in process (encode_png is outside both)
-        one = run_sessions(url, 1, args.steps, streams, deadline)
-        four = run_sessions(url, 4, args.steps, streams, deadline)
-        batcher, service.batcher = service.batcher, None  # the same 4 sessions one step at a time
-        four_alone = run_sessions(url, 4, args.steps, streams, deadline)
-        service.batcher = batcher
-        load = run_sessions(url, args.load_sessions, args.load_steps, streams, deadline)
+        clients = (root, bool(service.agent.detect_boxes), service.agent.dims.num_slots) \
+            if args.clients == "process" else None
+        runs = {"one": [], "four": [], "four_alone": []}
+        per_round = max(1, args.steps // max(1, args.rounds))
+        for _ in range(max(1, args.rounds)):  # the three runs take turns: load changes hit all alike
+            runs["one"].append(run_sessions(url, 1, per_round, streams, deadline, clients))
+            runs["four"].append(run_sessions(url, 4, per_round, streams, deadline, clients))
+            batcher, service.batcher = service.batcher, None  # the same 4 sessions one step at a time
+            runs["four_alone"].append(run_sessions(url, 4, per_round, streams, deadline, clients))
+            service.batcher = batcher
+        one, four, four_alone = (merge_runs(runs[k]) for k in ("one", "four", "four_alone"))
+        load = run_sessions(url, args.load_sessions, args.load_steps, streams, deadline, clients)
     finally:
         server.should_exit = True
         thread.join(10)
