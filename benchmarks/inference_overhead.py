@@ -364,7 +364,7 @@ QWEN_CONTEXT = 9 * 198 + 110 + 4
 
 
 @torch.no_grad()
-def make_tokens_ms(fine, inputs, reps: int, warmup: int = 1) -> float:
+def make_tokens_ms(fine, inputs, reps: int, dtype=torch.float32, warmup: int = 1) -> float:
     """Median time of FINE's token initialisers alone (make_tokens + mask), on the CPU clock."""
     pad = torch.ones(1, 8, dtype=torch.bool)
     _, clock = clock_for("cpu")
@@ -372,7 +372,7 @@ def make_tokens_ms(fine, inputs, reps: int, warmup: int = 1) -> float:
     for r in range(warmup + reps):
         t0 = clock()
         fine.make_tokens(**inputs)
-        fine.extend_attention_mask(pad, causal=True, dtype=torch.float32)
+        fine.extend_attention_mask(pad, causal=True, dtype=dtype)
         if r >= warmup:
             times.append((clock() - t0) * 1e3)
     return statistics.median(times)
@@ -393,30 +393,67 @@ def qwen_layer_scaled(reps: int, warmup: int, context_len: int = QWEN_CONTEXT, l
                         reps, warmup, context_len, layers, token_reps)
 
 
+# glibc malloc for the layer timings' worker process: never mmap (a layer's 100+ MB activations would
+# be mapped afresh and page-faulted in on every call, unevenly on a busy machine), never trim the heap
+KEEP_FREED_MEMORY = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(2**40)}
+
+
+def layer_dtype() -> torch.dtype:
+    """bfloat16 where this CPU has native bf16 matrix products (oneDNN; the dtype the 7B / 8B
+    models run in, and 2-3x faster here than float32, so more pairs fit the time), else float32."""
+    try:
+        return torch.bfloat16 if torch.ops.mkldnn._is_mkldnn_bf16_supported() else torch.float32
+    except (AttributeError, RuntimeError):
+        return torch.float32
+
+
+def layer_in_worker(which: str, reps: int, warmup: int, context_len: int, threads: int) -> dict:
+    """``qwen_layer_scaled`` (``which="qwen"``) or ``navila_layer_scaled`` in a fresh process whose
+    allocator keeps freed memory (``KEEP_FREED_MEMORY``), so neither side of a pair pays for page
+    faults the other did not."""
+    import subprocess
+
+    import finevln
+
+    src = str(Path(finevln.__file__).resolve().parents[1])
+    env = {**os.environ, **KEEP_FREED_MEMORY, "OMP_NUM_THREADS": str(threads),
+           "PYTHONPATH": os.pathsep.join(p for p in (src, os.environ.get("PYTHONPATH")) if p)}
+    spec = json.dumps([which, reps, warmup, context_len])
+    out = subprocess.run([sys.executable, __file__, "--threads", str(threads), "--layer-worker", spec], env=env,
+                         capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(out.stderr[-3000:])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 @torch.no_grad()
 def layer_scaled(model_cls, cfg, configured: FineConfig, grid, fdim: int, num_visual: int, reps: int, warmup: int,
                  context_len: int, layers: int, token_reps: int = 5) -> dict:
-    """ONE decoder layer of ``model_cls(cfg)`` (random float32 weights, CPU) over the context with
+    """ONE decoder layer of ``model_cls(cfg)`` (random weights in ``layer_dtype()``, CPU) over the context with
     and without FINE's S + 1 tokens, plus FINE's token initialisers (make_tokens + mask) at
     H = cfg.hidden_size with V_t = ``num_visual`` projected tokens and f_enc = the ``grid`` of
     ``fdim``-wide features, FINE as ``configured``; the initialisers at full width are timed too.
     The L-layer estimate per pair i of interleaved layer calls (plain, then with the tokens; the
     order alternates): ratio_i = (L * t_layer_i(Lc + S + 1) + t_tokens) / (L * t_layer_i(Lc));
-    ``latency_ratio`` is their median (``latency_ratio_spread``: quartiles, min, max). On the
-    process's CPU clock, so a busy machine's other jobs do not enter; t_tokens is the median of
-    ``token_reps`` calls."""
+    ``latency_ratio`` is their median (``latency_ratio_spread``: quartiles, min, max), after
+    ``warmup`` untimed pairs. Both sides build the same explicit additive mask (the plain one with
+    no FINE tokens), so both run the same SDPA kernel (flash attention on CPU). On the process's
+    user CPU clock, so a busy machine's other jobs do not enter by descheduling it (they still share
+    its caches: that is the spread); t_tokens is the median of ``token_reps`` calls. ``main`` runs
+    it in a worker process that keeps freed memory (``layer_in_worker``)."""
     torch.manual_seed(0)
-    lm = model_cls(cfg).eval()
+    dtype = layer_dtype()
+    lm = model_cls(cfg).eval().to(dtype)
     h = cfg.hidden_size
-    fine, module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32, cfg=configured)
-    inputs = fine_inputs(module.cfg, 1, num_visual, grid, h, fdim, h, "cpu", torch.float32)
-    lm(inputs_embeds=torch.randn(1, 64, h), use_cache=False)  # first-call allocations, at a cheap length
-    t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", torch.float32, make_tokens_in_fine=False,
+    fine, module = fine_inference(h, h, fdim, grid, 0, "cpu", dtype, cfg=configured)
+    inputs = fine_inputs(module.cfg, 1, num_visual, grid, h, fdim, h, "cpu", dtype)
+    lm(inputs_embeds=torch.randn(1, 64, h, dtype=dtype), use_cache=False)  # first-call allocations, at a cheap length
+    t = time_side_by_side(lm, fine, inputs, context_len, reps, warmup, "cpu", dtype, make_tokens_in_fine=False,
                           coarse_clock=True)
-    tokens = make_tokens_ms(fine, inputs, token_reps)
-    full, full_module = fine_inference(h, h, fdim, grid, 0, "cpu", torch.float32,
+    tokens = make_tokens_ms(fine, inputs, token_reps, dtype)
+    full, full_module = fine_inference(h, h, fdim, grid, 0, "cpu", dtype,
                                        cfg=sized_variant(configured, configured.mlp_ratio, 0, cfg.num_attention_heads))
-    full_tokens = make_tokens_ms(full, inputs, token_reps)
+    full_tokens = make_tokens_ms(full, inputs, token_reps, dtype)
 
     def per_pair(tok_ms: float) -> dict:
         return pair_spread([(layers * f + tok_ms) / (layers * b) for b, f in zip(t["base_times_ms"], t["fine_times_ms"])])
@@ -428,6 +465,7 @@ def layer_scaled(model_cls, cfg, configured: FineConfig, grid, fdim: int, num_vi
     # FLOPs, so only t_tokens / (L t_layer) is timed (a ~1e-4 term): stable on a busy CPU
     flop_ratio = flops[1] / flops[0] + tokens / (layers * t["base_ms"])
     return {"context_tokens": context_len, "fine_tokens": t["fine_tokens"], "layers": layers, "reps": reps,
+            "warmup_pairs": warmup, "dtype": str(dtype).removeprefix("torch."),
             "oae_width": configured.oae_width or h, "qpool_width": configured.qpool_width or h,
             "layer_ms": t["base_ms"], "layer_with_fine_ms": t["fine_ms"], "make_tokens_ms": tokens,
             "latency_ratio": spread["median"], "latency_ratio_spread": spread,
@@ -469,7 +507,7 @@ def print_navila_rows(navila: dict, layer: dict | None) -> None:
 def print_layer_rows(what: str, layer: dict) -> None:
     """The table rows of one ``layer_scaled`` result."""
     tag = what.split(")")[0] + ")"
-    print(f"| {what} on CPU, {layer['context_tokens']} context tokens: plain / + {layer['fine_tokens']} FINE tokens / "
+    print(f"| {what} on CPU ({layer['dtype']}), {layer['context_tokens']} context tokens: plain / + {layer['fine_tokens']} FINE tokens / "
           f"make_tokens | {layer['layer_ms']:.0f} / {layer['layer_with_fine_ms']:.0f} / {layer['make_tokens_ms']:.1f} ms | - |")
     sp = layer["latency_ratio_spread"]
     print(f"| {tag} {layer['layers']}-layer estimate {layer['formula']}, OAE / QPool width {layer['oae_width']} "
@@ -489,9 +527,12 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--qwen-latency", action="store_true")
     ap.add_argument("--qwen-context", type=int, default=1024)
-    ap.add_argument("--layer-reps", type=int, default=2,
-                    help="interleaved pairs of the 7B-width single-layer timing (CPU; ~20 s of CPU per layer call at "
-                         "the default context: more pairs narrow the spread)")
+    ap.add_argument("--layer-reps", type=int, default=5,
+                    help="interleaved pairs of the 7B-width single-layer timing (CPU; ~5 s per bf16 layer call at the "
+                         "default context, ~12 s in float32: more pairs narrow the spread)")
+    ap.add_argument("--layer-warmup", type=int, default=1, help="untimed pairs before the timed ones (the first calls "
+                    "at the full length grow the heap)")
+    ap.add_argument("--layer-worker", help=argparse.SUPPRESS)
     ap.add_argument("--layer-context", type=int, default=QWEN_CONTEXT, help="context tokens of that layer timing")
     ap.add_argument("--navila-layer-context", type=int, default=NAVILA_CONTEXT,
                     help="context tokens of the Llama-3-8B-width single-layer timing (NaVILA's 8 frames + text)")
@@ -502,6 +543,11 @@ def main(argv=None) -> int:
                     help="run one section alone: 'sized' = (b)'s parameter counts, 'navila' = the NaVILA rows (d)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.layer_worker:  # a layer timing in a process of its own (layer_in_worker)
+        which, reps, warmup, context_len = json.loads(args.layer_worker)
+        fn = qwen_layer_scaled if which == "qwen" else navila_layer_scaled
+        print(json.dumps(fn(reps, warmup, context_len)))
+        return 0
     dtype = torch.float32
     if args.only == "sized":
         big = qwen_sized_counts()
@@ -513,7 +559,7 @@ def main(argv=None) -> int:
     navila_reps = args.navila_layer_reps if args.navila_layer_reps is not None else (3 if args.only == "navila" else 0)
     if args.only == "navila":
         navila = navila_sized_counts()
-        navila_layer = navila_layer_scaled(navila_reps, 0, args.navila_layer_context)
+        navila_layer = layer_in_worker("navila", navila_reps, args.layer_warmup, args.navila_layer_context, args.threads)
         print("## FINE inference overhead at NaVILA size\n")
         print("| measure | this run | paper |")
         print("| --- | --- | --- |")
@@ -534,9 +580,10 @@ def main(argv=None) -> int:
              "share": small_counts["inference_total"] / count(lm), "device": args.device, "threads": args.threads}
     real = [embedded_policy_overhead(max(10, args.reps // 4), args.warmup, name) for name in ("discrete", "continuous")]
     big = qwen_sized_counts()
-    layer = qwen_layer_scaled(args.layer_reps, 0, args.layer_context)
+    layer = layer_in_worker("qwen", args.layer_reps, args.layer_warmup, args.layer_context, args.threads)
     navila = navila_sized_counts()
-    navila_layer = navila_layer_scaled(navila_reps, 0, args.navila_layer_context) if navila_reps > 0 else None
+    navila_layer = layer_in_worker("navila", navila_reps, args.layer_warmup, args.navila_layer_context,
+                                   args.threads) if navila_reps > 0 else None
     if args.qwen_latency:
         big["latency"] = qwen_latency(args.reps, args.warmup, args.qwen_context)
 
