@@ -18,7 +18,7 @@ import torch
 import finevln.fine.blocks as blocks
 import finevln.fine.module as fine_module
 from finevln.train.config import load_experiment
-from finevln.train.datasets.base import SyntheticDataset, collate_samples
+from finevln.train.sources.base import SyntheticDataset, collate_samples
 from finevln.train.loop import make_policy
 from finevln.train.objectives.fine import TERMS, accumulate_term_gradients, term_gradient_norms, weighted_terms
 from finevln.fine.schedule import loss_weights
