@@ -286,8 +286,9 @@ def _block_by_hand(block, queries, keys):
 
 def test_width_zero_is_the_full_width_block_unchanged():
     """fine.oae_width = fine.qpool_width = 0 (the default) builds exactly the blocks of before the
-    option existed: no projections, the same parameter count, the paper's formula bit for bit;
-    a width equal to H is the same module."""
+    option existed: no projections, the same parameter count, the paper's formula (to float
+    rounding: the block's attention folds W_k into the queries, ``blocks.cross_attention``); a
+    width equal to H is the same module."""
     m = make()
     assert not any(".down." in k or ".up." in k for k in m.state_dict())
     block = m.core.oae.block
@@ -296,7 +297,7 @@ def test_width_zero_is_the_full_width_block_unchanged():
     assert sum(p.numel() for p in block.parameters()) == per_block(H)
     assert sum(p.numel() for p in m.core.qpool.block.parameters()) == per_block(DF)
     q, k = torch.randn(B, S, H), torch.randn(B, 7, H)
-    assert torch.equal(block(q, k), _block_by_hand(block, q, k))
+    torch.testing.assert_close(block(q, k), _block_by_hand(block, q, k))
     same = make(oae_width=H, qpool_width=H)
     assert same.state_dict().keys() == m.state_dict().keys()
     assert all(torch.equal(a, b) for a, b in zip(m.state_dict().values(), same.state_dict().values()))
