@@ -459,6 +459,12 @@ def layer_scaled(model_cls, cfg, configured: FineConfig, grid, fdim: int, num_vi
         return pair_spread([(layers * f + tok_ms) / (layers * b) for b, f in zip(t["base_times_ms"], t["fine_times_ms"])])
 
     spread, spread_full = per_pair(tokens), per_pair(full_tokens)
+    # pair r ran the plain layer first when r is even: a position effect (the second call of a
+    # pair slower, say) multiplies one order's ratios and divides the other's, so the geometric
+    # mean of the two orders' medians cancels it
+    ratios = [(layers * f + tokens) / (layers * b) for b, f in zip(t["base_times_ms"], t["fine_times_ms"])]
+    by_order = [ratios[0::2], ratios[1::2]]
+    balanced = (statistics.median(by_order[0]) * statistics.median(by_order[1])) ** 0.5 if by_order[1] else None
     kv_dim = h // cfg.num_attention_heads * cfg.num_key_value_heads
     flops = [layer_flops(context_len, extra, h, kv_dim, cfg.intermediate_size) for extra in (0, t["fine_tokens"])]
     # the FLOP-equivalent: the layer with the tokens costs the plain layer's time scaled by its
@@ -469,6 +475,9 @@ def layer_scaled(model_cls, cfg, configured: FineConfig, grid, fdim: int, num_vi
             "oae_width": configured.oae_width or h, "qpool_width": configured.qpool_width or h,
             "layer_ms": t["base_ms"], "layer_with_fine_ms": t["fine_ms"], "make_tokens_ms": tokens,
             "latency_ratio": spread["median"], "latency_ratio_spread": spread,
+            "latency_ratio_order_balanced": balanced,
+            "pairs": [{"plain_ms": b, "fine_ms": f, "plain_first": r % 2 == 0}
+                      for r, (b, f) in enumerate(zip(t["base_times_ms"], t["fine_times_ms"]))],
             "make_tokens_full_width_ms": full_tokens,
             "latency_ratio_full_width": spread_full["median"], "latency_ratio_full_width_spread": spread_full,
             "clock": t["clock"], "latency_ratio_flop_equivalent": flop_ratio,
@@ -513,6 +522,9 @@ def print_layer_rows(what: str, layer: dict) -> None:
     print(f"| {tag} {layer['layers']}-layer estimate {layer['formula']}, OAE / QPool width {layer['oae_width']} "
           f"({layer['clock']}) | x{layer['latency_ratio']:.4f} (min-max x{sp['min']:.4f}-x{sp['max']:.4f}, "
           f"{sp['pairs']} pairs) | x{PAPER['step_ms'] / (PAPER['step_ms'] - PAPER['overhead_ms']):.3f} |")
+    if layer.get("latency_ratio_order_balanced"):
+        print(f"| {tag} the same, geometric mean of the two call orders' medians | "
+              f"x{layer['latency_ratio_order_balanced']:.4f} | - |")
     print(f"| {tag} FLOP-equivalent: {layer['flop_equivalent_formula']} | x{layer['latency_ratio_flop_equivalent']:.4f} | - |")
     print(f"| {tag} the same at full width (make_tokens {layer['make_tokens_full_width_ms']:.1f} ms) | "
           f"x{layer['latency_ratio_full_width']:.4f} | - |")
@@ -527,7 +539,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--qwen-latency", action="store_true")
     ap.add_argument("--qwen-context", type=int, default=1024)
-    ap.add_argument("--layer-reps", type=int, default=5,
+    ap.add_argument("--layer-reps", type=int, default=6,
                     help="interleaved pairs of the 7B-width single-layer timing (CPU; ~5 s per bf16 layer call at the "
                          "default context, ~12 s in float32: more pairs narrow the spread)")
     ap.add_argument("--layer-warmup", type=int, default=1, help="untimed pairs before the timed ones (the first calls "
