@@ -48,26 +48,14 @@ def weighted_terms(out: "PolicyOutput", weights: LossWeights) -> dict[str, torch
             "imp": weights.w_i * out.aux["imp"]}
 
 
-def term_gradient_norms(terms: dict[str, torch.Tensor], params: list[nn.Parameter]) -> dict[str, float]:
-    """The gradient norm of each loss term with respect to ``params``, without touching
-    ``.grad`` (the step's own backward follows on the same graph)."""
-    out = {}
-    for name, term in terms.items():
-        if not term.requires_grad:
-            out[name] = 0.0
-            continue
-        grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
-        out[name] = math.sqrt(sum(float((g.float() ** 2).sum()) for g in grads if g is not None))
-    return out
-
-
-def accumulate_term_gradients(terms: dict[str, torch.Tensor], params: list[nn.Parameter],
-                              shared: list[nn.Parameter]) -> dict[str, float]:
-    """The backward of each loss term on its own (its gradient with respect to ``params``,
-    accumulated into ``.grad``, as the trainer's backward of their sum would), returning each
-    term's gradient norm over ``shared`` (a subset of ``params``). One backward per term instead of
-    one per term to measure plus the step's own (``term_gradient_norms``)."""
-    in_shared = {id(p) for p in shared}
+def term_gradient_norms(terms: dict[str, torch.Tensor], params: list[nn.Parameter],
+                        norm_over: list[nn.Parameter] | None = None, accumulate: bool = False) -> dict[str, float]:
+    """The gradient norm of each loss term with respect to ``norm_over`` (default: ``params``),
+    each term's gradient taken with respect to ``params``. ``accumulate=False``: ``.grad`` is not
+    touched (the step's own backward follows on the same graph); ``True``: each term's gradient is
+    accumulated into ``.grad``, as the trainer's backward of their sum would, so that backward can
+    be skipped (one backward per term instead of one per term plus the step's own)."""
+    counted = {id(p) for p in (params if norm_over is None else norm_over)}
     out = {}
     for name, term in terms.items():
         if not term.requires_grad:
@@ -78,14 +66,21 @@ def accumulate_term_gradients(terms: dict[str, torch.Tensor], params: list[nn.Pa
         for p, g in zip(params, grads):
             if g is None:
                 continue
-            if id(p) in in_shared:
+            if id(p) in counted:
                 sq += float((g.float() ** 2).sum())
-            if p.grad is None:
-                p.grad = g
-            else:
-                p.grad += g
+            if accumulate:
+                if p.grad is None:
+                    p.grad = g
+                else:
+                    p.grad += g
         out[name] = math.sqrt(sq)
     return out
+
+
+def accumulate_term_gradients(terms: dict[str, torch.Tensor], params: list[nn.Parameter],
+                              shared: list[nn.Parameter]) -> dict[str, float]:
+    """Each term's own backward into ``.grad`` (``params``), returning its gradient norm over ``shared``."""
+    return term_gradient_norms(terms, params, norm_over=shared, accumulate=True)
 
 
 def balance_aux_gradient(policy: "FinePolicy", weighted: dict[str, torch.Tensor], ratio: float,
