@@ -245,7 +245,7 @@ def embedded_policy_overhead(reps: int, warmup: int, policy_name: str = "discret
     out = {}
     policies = {}
     for enabled in (False, True):
-        cfg = load_experiment(base, [f"fine.enabled={str(enabled).lower()}"])
+        cfg = load_experiment(base, [f"fine.method={'fine' if enabled else 'baseline'}"])
         dims = DataDims(feature_dim=128, grid_hw=(8, 8), text_dim=384, semantic_dim=128, geometric_dim=16,
                         num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames,
                         chunk=cfg.chunk, has_fine_targets=enabled)

@@ -48,7 +48,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = {"discrete": REPO / "experiments" / "base_discrete.yaml",
            "continuous": REPO / "experiments" / "base_continuous.yaml"}
-METHODS = {"baseline": ["fine.enabled=false"], "fine": ["fine.enabled=true"]}
+METHODS = {"baseline": ["fine.method=baseline"], "fine": ["fine.method=fine"]}
 DEMO_STORE = REPO / "data" / "embedded" / "prepared"
 # glibc malloc: blocks up to 32 MB from the heap (not mmap), and the heap's free top never trimmed
 KEEP_FREED_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(32 * 2**20), "MALLOC_TRIM_THRESHOLD_": str(2**40)}

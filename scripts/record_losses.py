@@ -3,7 +3,7 @@ to the training loop can be checked to train the same config to the same losses 
 on one machine: the numbers of CPU kernels differ across machines).
 
 Runs ``experiments/base_discrete.yaml`` and ``base_continuous.yaml``, each as the baseline
-(``fine.enabled=false``) and as FINE, for ``--steps`` steps on a prepared store, with the
+(``fine.method=baseline``) and as FINE, for ``--steps`` steps on a prepared store, with the
 grounding co-training as the config sets it (``grounding.pretrain=false``: the pretrained VLM is
 not built) and ``train.grad_norm_every=5`` so that the gradient balance runs within the steps.
 Every logged value (train and eval) is written as ``float.hex`` to a JSON file, with a SHA-256 of
@@ -16,6 +16,9 @@ a missing question bank is an error here, never built.
     OMP_NUM_THREADS=1 PYTHONPATH=src python scripts/record_losses.py --data /work/main/data/embedded \
         --out /tmp/losses_before.json
     python scripts/record_losses.py --compare /tmp/losses_before.json /tmp/losses_after.json
+
+The control and the placebo are FINE's runs with ``--only discrete_fine continuous_fine --set
+fine.method=control`` (or ``placebo``).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-RUNS = {f"{policy}_{method}": (f"base_{policy}.yaml", [f"fine.enabled={str(method == 'fine').lower()}"])
+RUNS = {f"{policy}_{method}": (f"base_{policy}.yaml", [f"fine.method={method}"])
         for policy in ("discrete", "continuous") for method in ("baseline", "fine")}
 
 

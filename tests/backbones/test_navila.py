@@ -346,15 +346,6 @@ def test_bad_settings_are_refused(tmp_path):
         backbone.attach_fine(FINE.num_tokens)
 
 
-def test_the_neutral_run_key_default_is_the_sections_default():
-    """A run of another backbone holds backbone.navila at its defaults; KEY_NEUTRAL_DEFAULTS leaves
-    that section out of the run key, so it must be exactly the default section."""
-    from finevln.backbones.navila.config import NavilaConfig
-    from finevln.core.config import KEY_NEUTRAL_DEFAULTS, to_dict
-
-    assert KEY_NEUTRAL_DEFAULTS[("backbone", "navila")] == to_dict(NavilaConfig())
-
-
 def _rows(path):
     return list(csv.DictReader(open(path)))
 
@@ -365,7 +356,7 @@ def test_trains_with_and_without_fine(tmp_path, fine):
     SigLIP), each group at its own rate, FINE on and off."""
     cfg = load_experiment(TINY, [f"output_dir={tmp_path}", "backbone.name=navila",
                                  f"backbone.navila.model_dir={tiny_navila_dir()}", "backbone.navila.tuned_vision_layers=1",
-                                 "backbone.vlm.max_instruction_tokens=32", f"fine.enabled={str(fine).lower()}",
+                                 "backbone.vlm.max_instruction_tokens=32", f"fine.method={'fine' if fine else 'baseline'}",
                                  "train.steps=3", "train.ckpt_every=3", "train.lr_lm=1e-4", "train.lr_vision=2e-4",
                                  "train.lr_projector=3e-4", "data.synthetic.num_episodes=4",
                                  "data.synthetic.episode_length=6", "backbone.navila.gradient_checkpointing=true"])
@@ -386,11 +377,11 @@ def test_the_8b_configs_resolve():
     base = load_experiment(root / "text_baseline.yaml", [f"backbone.navila.model_dir={tiny_navila_dir()}"])
     fine = load_experiment(root / "text_fine.yaml", [f"backbone.navila.model_dir={tiny_navila_dir()}"])
     assert base.backbone.name == fine.backbone.name == "navila"
-    assert not base.fine.enabled and fine.fine.enabled
+    assert base.fine.method == "baseline" and fine.fine.method == "fine"
     t = fine.train
     assert (t.lr_lm, t.lr_vision, t.epochs, t.precision, t.strategy) == (1e-4, 1e-4, 1.0, "bf16", "fsdp")
     assert fine.backbone.vlm.history_frames == 7 and fine.backbone.navila.expect_hidden_size == 4096
-    assert dataclasses.replace(base.fine, enabled=True) == dataclasses.replace(fine.fine, enabled=True)
+    assert dataclasses.replace(base.fine, method="fine") == fine.fine
     assert load_experiment(root / "d30_fine.yaml", [f"backbone.navila.model_dir={tiny_navila_dir()}"]).data.budget == "D30"
     tiny = load_experiment(root / "text_fine.yaml", [
         f"backbone.navila.model_dir={tiny_navila_dir()}", "backbone.navila.expect_hidden_size=0",

@@ -185,8 +185,8 @@ def test_bad_input_is_named(dims):
         from_dict(ExperimentConfig, {"backbone": {"name": "transformer"}})
     with pytest.raises(ConfigError, match="known fields"):
         from_dict(BackboneConfig, {"vlm": {"hidden": 3}})
-    with pytest.raises(ConfigError, match="rebalance"):
-        DiscreteHeadConfig(rebalance="upsample")
+    with pytest.raises(ConfigError, match="backbone.discrete.rebalance: 'upsample' is not one of"):
+        from_dict(DiscreteHeadConfig, {"rebalance": "upsample"}, "backbone.discrete")
     backbone = build_backbone(tiny_backbone("discrete", chunk=2), dims.feature_dim, dims.grid_hw)
     batch = random_nav_batch(dims, 2, with_fine=False)
     batch.current_features = batch.current_features[:, :5]
@@ -317,17 +317,20 @@ def test_frames_first_puts_the_instruction_after_the_current_frame(name, dims):
     assert torch.isfinite(out.action_loss)
 
 
-def test_default_vlm_fields_leave_run_keys_and_pretrained_identity_as_they_were():
-    from finevln.core.config import run_key, to_dict, without_neutral_defaults
+def test_every_vlm_field_is_part_of_the_run_key_and_the_pretrained_identity():
+    from types import SimpleNamespace
+
+    from finevln.core.config import run_key, to_dict
+    from finevln.qa_pretraining.pretrain import identity
     from finevln.train.config import ExperimentConfig
 
-    vlm = without_neutral_defaults(to_dict(VLMConfig()), ("backbone", "vlm"))
-    assert "init_std" not in vlm and "context_order" not in vlm
-    moved = without_neutral_defaults(to_dict(VLMConfig(context_order="frames_first", init_std=0.1)), ("backbone", "vlm"))
-    assert moved["context_order"] == "frames_first" and moved["init_std"] == 0.1
     cfg = ExperimentConfig()
-    other = from_dict(ExperimentConfig, {"backbone": {"vlm": {"init_std": 0.1}}})
-    assert run_key(cfg) != run_key(other)
+    vlm = SimpleNamespace(num_queries=1, feature_dim=8, grid_hw=(2, 2))
+    assert identity(cfg.backbone, vlm, "tower")["backbone.vlm"] == to_dict(VLMConfig())  # defaults included
+    for field, value in (("init_std", 0.1), ("context_order", "frames_first")):
+        other = from_dict(ExperimentConfig, {"backbone": {"vlm": {field: value}}})
+        assert run_key(cfg) != run_key(other)
+        assert identity(cfg.backbone, vlm, "tower") != identity(other.backbone, vlm, "tower")
 
 
 def test_minilm_language_model_is_the_pretrained_encoder_and_trains_under_the_vlm_mask(dims):
@@ -385,4 +388,4 @@ def test_minilm_language_model_is_the_pretrained_encoder_and_trains_under_the_vl
                        (dict(hidden_size=384, num_heads=12, max_positions=1024), "backbone.vlm.max_positions"),
                        (dict(hidden_size=384, num_heads=12, max_positions=512, init_std=0.1), "backbone.vlm.init_std")):
         with pytest.raises(ConfigError, match=field):
-            VLMConfig(lm="minilm", **bad)
+            from_dict(VLMConfig, {"lm": "minilm", **bad}, "backbone.vlm")

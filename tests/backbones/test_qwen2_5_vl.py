@@ -154,7 +154,7 @@ def _rows(path):
 @pytest.mark.parametrize("fine", [False, True])
 def test_trains_with_and_without_fine(tmp_path, name, fine):
     cfg = load_experiment(TINY, [f"output_dir={tmp_path}", f"backbone.name={name}", f"backbone.qwen.model_dir={tiny_qwen_dir()}",
-                                 "backbone.vlm.max_instruction_tokens=32", f"fine.enabled={str(fine).lower()}",
+                                 "backbone.vlm.max_instruction_tokens=32", f"fine.method={'fine' if fine else 'baseline'}",
                                  "train.steps=4", "train.ckpt_every=2", "train.lr_vision=1e-3",
                                  "data.synthetic.num_episodes=4", "data.synthetic.episode_length=6",
                                  "backbone.qwen.gradient_checkpointing=true"])

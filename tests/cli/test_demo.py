@@ -80,9 +80,9 @@ def test_reproduce_with_two_jobs_runs_every_row_once(tiny_data, tmp_path, monkey
         data: {{source: store, root: {tiny_data}, split: train, val_split: val_seen, budget: D100}}
         train: {{progress: false}}
         """))
-    for method, enabled in (("baseline", "false"), ("fine", "true")):
+    for method in ("baseline", "fine"):
         (exp / f"r_{method}.yaml").write_text(
-            f"base: ../base.yaml\nrow: {{policy: discrete, budget: 100, method: {method}}}\nfine: {{enabled: {enabled}}}\n")
+            f"base: ../base.yaml\nrow: {{policy: discrete, budget: 100, method: {method}}}\nfine: {{method: {method}}}\n")
     monkeypatch.chdir(tmp_path)
     argv = ["reproduce", "tiny_table", *TINY_MODEL, "--experiments", str(tmp_path / "experiments"), "--jobs", "2",
             "--runs", str(tmp_path / "runs")]

@@ -65,7 +65,7 @@ def test_protocol_methods(name):
 def test_fine_off_gives_the_plain_backbone_losses_bit_for_bit(name):
     cfg = BACKBONE_CASES[name]()
     torch.manual_seed(3)
-    via_policy = policy_for(cfg, FineConfig(enabled=False))
+    via_policy = policy_for(cfg, FineConfig(method="baseline"))
     assert via_policy.fine is None
     torch.manual_seed(3)
     plain = build_backbone(cfg, DIMS.feature_dim, DIMS.grid_hw)

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.encoders.text import MiniLMTextEncoder, TextEncoder, TextEncoderConfig, build_text_encoder, load_tokenizer, load_word_embeddings
 
 
@@ -62,8 +62,8 @@ def test_tokenizer_and_word_embeddings(encoder):
 
 def test_config_and_table(tmp_path):
     with pytest.raises(ConfigError, match="known text encoders: minilm"):
-        TextEncoderConfig(name="clip")
-    with pytest.raises(ConfigError, match="batch_size"):
-        TextEncoderConfig(batch_size=0)
+        from_dict(TextEncoderConfig, {"name": "clip"}, "text")
+    with pytest.raises(ConfigError, match="text.batch_size: must be >= 1"):
+        from_dict(TextEncoderConfig, {"batch_size": 0}, "text")
     with pytest.raises(FileNotFoundError, match="config.json"):
         build_text_encoder(TextEncoderConfig(model_path=str(tmp_path)))

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.encoders.vision.pretrain import PretrainConfig, cached_tower, data_hash, patch_targets, pretrain_tower, save_tower
 from finevln.encoders.vision.tower import VisionTower, VisionTowerConfig, load_vision_tower
 
@@ -34,8 +34,8 @@ def test_tower_shapes_and_input_checks():
     assert tower.encode(np.zeros((1, 120, 160, 3), np.uint8)).shape == (1, 64, 128)  # resized
     with pytest.raises(ValueError, match="uint8"):
         tower.encode(rgb.astype(np.float32))
-    with pytest.raises(ConfigError, match="multiple of 4"):
-        VisionTowerConfig(image_size=90, grid=8)
+    with pytest.raises(ConfigError, match="vision.image_size: 90 must be a multiple of 4"):
+        from_dict(VisionTowerConfig, {"image_size": 90, "grid": 8}, "vision")
 
 
 def test_patch_targets_majority_class_and_log_mean_depth():

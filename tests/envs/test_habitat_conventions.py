@@ -40,7 +40,7 @@ def test_missing_habitat_sim_says_how_to_install_it(tmp_path):
 def test_habitat_needs_a_scene_directory_and_known_options(tmp_path):
     with pytest.raises(ConfigError, match="scenes_dir"):
         make_env(None, name="habitat")
-    with pytest.raises(ConfigError, match="unknown habitat option.*hfov"):
+    with pytest.raises(ConfigError, match="unknown field.*habitat.hfov"):
         task_config("r2r", hfov=90)
     with pytest.raises(ConfigError, match="task 'cvdn' is unknown; known tasks: r2r, rxr"):
         task_config("cvdn")

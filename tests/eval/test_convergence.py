@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -21,7 +21,7 @@ def _tiny_cfg(root: Path, out: Path, *extra: str):
     from finevln.train.config import load_experiment
 
     return load_experiment(REPO / "experiments" / "base_discrete.yaml", [
-        f"data.root={root}", f"data.store={root / 'prepared'}", "data.budget=D100", "fine.enabled=false",
+        f"data.root={root}", f"data.store={root / 'prepared'}", "data.budget=D100", "fine.method=baseline",
         "grounding.pretrain=false", "grounding.cotrain_weight=0", *TINY_OVERRIDES, f"output_dir={out}", "name=t",
         *extra])
 
@@ -109,12 +109,12 @@ def test_goal_code_and_keep_steps_are_checked():
         load_experiment(REPO / "experiments" / "tiny_discrete.yaml", ["data.instruction=goal_code"])
     with pytest.raises(ValueError, match="landmark_names"):  # R2R-CE episodes name no goal entity
         instruction_text("goal_code", SimpleNamespace(episode_id="r2r-1", instruction="walk", landmark_names=()))
-    with pytest.raises(ConfigError, match="keep_steps"):
-        TrainConfig(keep_steps=(0,))
-    # the options' defaults leave every existing run key as it was
+    with pytest.raises(ConfigError, match=r"train.keep_steps\[0\]: must be >= 1"):
+        from_dict(TrainConfig, {"keep_steps": [0]}, "train")
+    # the options are part of the run key at any value
     from finevln.core.config import run_key
 
-    plain = load_experiment(base, ["fine.enabled=false"])
-    assert run_key(plain) == run_key(load_experiment(base, ["fine.enabled=false", "data.instruction=original",
-                                                            "train.keep_steps=[]"]))
-    assert run_key(plain) != run_key(load_experiment(base, ["fine.enabled=false", "data.instruction=goal_code"]))
+    plain = load_experiment(base, ["fine.method=baseline"])
+    assert run_key(plain) == run_key(load_experiment(base, ["fine.method=baseline", "data.instruction=original",
+                                                            "train.keep_steps=[]"]))  # their defaults
+    assert run_key(plain) != run_key(load_experiment(base, ["fine.method=baseline", "data.instruction=goal_code"]))

@@ -46,7 +46,7 @@ def run_config(root, data, *extra):
     return load_experiment(TINY, [f"output_dir={root / 'run'}", "backbone.name=qwen2_5_vl_dualvln",
                                   f"backbone.qwen.model_dir={tiny_qwen_dir()}", "backbone.qwen.image_size=56",
                                   "backbone.vlm.max_instruction_tokens=32", f"data.root={data}", "data.budget=",
-                                  "data.val_split=", "train.batch_size=4", "fine.enabled=true", *extra])
+                                  "data.val_split=", "train.batch_size=4", "fine.method=fine", *extra])
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +182,7 @@ def test_the_demonstration_source_uses_the_qwen_processor(qwen_run, no_tower):
 
     data, run = qwen_run
     train_set, _ = build_datasets(run_config(run.parent / "demos", data, "data.source=demonstrations",
-                                             "fine.enabled=false"))
+                                             "fine.method=baseline"))
     assert train_set.dims.feature_dim == 16 != TOWER_WIDTH and train_set.dims.grid_hw == (4, 4)
     assert train_set.frame_encoder["processor"] == "qwen2_5_vl"
     source = open_dataset(data, "train")
@@ -196,7 +196,7 @@ def test_the_demonstration_source_still_reads_the_tower_for_an_embedded_backbone
 
     data, run = qwen_run
     train_set, _ = build_datasets(run_config(run.parent / "demos_embedded", data, "data.source=demonstrations",
-                                             "fine.enabled=false", "backbone.name=discrete"))
+                                             "fine.method=baseline", "backbone.name=discrete"))
     assert train_set.dims.feature_dim == TOWER_WIDTH and train_set.dims.grid_hw == (8, 8)
     assert train_set.frame_encoder["processor"] == "embedded"
     assert train_set.frame_encoder["f_enc"].startswith("vision-tower@random-test-tower")

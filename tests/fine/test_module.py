@@ -4,7 +4,7 @@ a tiny random-weight Hugging Face Llama."""
 import pytest
 import torch
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 
 from finevln.core.batch import FineTargets
 from finevln.fine import FineConfig, FineInference, FineModule
@@ -53,7 +53,8 @@ def targets(seed=0, k=2):
 
 
 @pytest.mark.parametrize("kw,n", [({}, S + 1), ({"implicit": False}, S), ({"explicit": False}, 1),
-                                  ({"enabled": False}, 0), ({"aux_weights_zero": True}, S + 1)])
+                                  ({"method": "baseline"}, 0), ({"method": "control"}, S + 1),
+                                  ({"method": "placebo"}, S + 1)])
 def test_num_tokens_and_shapes(kw, n):
     m = make(**kw)
     assert m.num_tokens == n
@@ -69,14 +70,14 @@ def test_num_tokens_and_shapes(kw, n):
 
 def test_branches_off_give_zero_with_graph():
     for kw, zero_keys in [({"implicit": False}, {"imp"}), ({"explicit": False}, {"exp"}),
-                          ({"aux_weights_zero": True}, {"exp", "imp"}), ({"enabled": False}, {"exp", "imp"})]:
+                          ({"method": "control"}, {"exp", "imp"}), ({"method": "baseline"}, {"exp", "imp"})]:
         m = make(**kw)
         tok = m.make_tokens(**inputs())
         losses = m.aux_losses(tok, targets(), phase=2)
         for key in zero_keys:
             assert losses[key].item() == 0.0 and losses[key].requires_grad, (kw, key)
         sum(losses.values()).backward()
-        if kw.get("aux_weights_zero") or kw.get("enabled") is False:
+        if kw.get("method") in ("control", "baseline"):
             assert m.sgad is None and m.p_imp is None  # the control has no aux heads
         if {"exp", "imp"} - zero_keys:
             live = ({"exp", "imp"} - zero_keys).pop()
@@ -172,12 +173,10 @@ def test_location_token_train_vs_inference():
     with torch.no_grad():
         torch.testing.assert_close(exported.make_tokens(**x), m.make_tokens(**x))
         assert not torch.allclose(exported.make_tokens(**x), exported.make_tokens(**no_boxes))
-    with pytest.raises(ValueError, match="location_token_at_inference"):  # a detector must run at test time
+    with pytest.raises(ValueError, match="location_cue=detector"):  # a detector must run at test time
         exported.make_tokens(x["landmark_text"], x["landmark_valid"], x["visual_tokens"], x["frozen_features"])
     # the no-detector variant: trained with the no-box token, tested with it (train = test)
-    with pytest.raises(ConfigError, match="box_dropout=1.0"):
-        FineConfig(**{**SMALL, "location_token_at_inference": False}).check_train_equals_test()
-    none = make(location_token_at_inference=False, box_dropout=1.0)
+    none = make(location_cue="none")
     with torch.no_grad():
         torch.testing.assert_close(none.make_tokens(**x), none.make_tokens(**no_boxes))  # training: no box
         blind = none.export_for_inference()
@@ -338,9 +337,9 @@ def test_bottleneck_width_has_fewer_parameters_and_trains():
 
 def test_bottleneck_width_is_validated():
     with pytest.raises(ConfigError, match="fine.oae_width: must be >= 0"):
-        FineConfig(oae_width=-1)
+        from_dict(FineConfig, {"oae_width": -1}, "fine")
     with pytest.raises(ConfigError, match="fine.qpool_width: 6 is not divisible by qpool_heads=4"):
-        FineConfig(qpool_width=6)
+        from_dict(FineConfig, {"qpool_width": 6}, "fine")
     with pytest.raises(ValueError, match="fine.oae_width=64 is wider than the backbone hidden size 32"):
         make(oae_width=64)
     # with a bottleneck, the heads must divide the width, not H

@@ -21,8 +21,9 @@ def test_two_phase_weights():
 
 
 @pytest.mark.parametrize("kw,w_e,w_i", [
-    ({"enabled": False}, 0.0, 0.0),
-    ({"aux_weights_zero": True}, 0.0, 0.0),
+    ({"method": "baseline"}, 0.0, 0.0),
+    ({"method": "control"}, 0.0, 0.0),
+    ({"method": "placebo"}, 1.0, 1.0),
     ({"explicit": False}, 0.0, 1.0),
     ({"implicit": False}, 1.0, 0.0),
 ])
@@ -44,22 +45,26 @@ def test_token_counts():
     assert FineConfig().num_tokens == 11
     assert FineConfig(num_slots=2, implicit=False).num_tokens == 2
     assert FineConfig(explicit=False).num_tokens == 1
-    assert FineConfig(enabled=False).num_tokens == 0
+    assert FineConfig(method="baseline").num_tokens == 0
+    assert FineConfig(method="control").num_tokens == 11  # the tokens and l_t stay, the aux heads go
+    assert not FineConfig(method="control").trains_aux and FineConfig(method="placebo").trains_aux
 
 
 @pytest.mark.parametrize("kw,field", [
     ({"num_slots": 0}, "num_slots"),
-    ({"explicit": False, "implicit": False}, "enabled=false"),
+    ({"explicit": False, "implicit": False}, "fine.explicit: .*method=baseline"),
     ({"semantic_target": False, "geometric_target": False}, "semantic_target"),
     ({"temperature": 0.0}, "temperature"),
     ({"slot_init": "learned"}, "slot_init"),
     ({"sgad_width": 30, "sgad_heads": 4}, "sgad_heads"),
-    ({"box_dropout": 1.5}, "box_dropout"),
+    ({"location_cue": "off"}, r"fine.location_cue: 'off' is not one of \['detector', 'none'\]"),
+    ({"method": "ablation"}, "fine.method: 'ablation' is not one of"),
+    ({"phase_split": 1.5}, r"fine.phase_split: must be in \[0, 1\]"),
     ({"target_projection": "mlp"}, "target_projection"),
 ])
 def test_validation_says_what_to_fix(kw, field):
     with pytest.raises(ConfigError, match=field):
-        FineConfig(**kw)
+        from_dict(FineConfig, kw, "fine")
 
 
 def test_from_dict_rejects_unknown_fields():
@@ -67,3 +72,8 @@ def test_from_dict_rejects_unknown_fields():
     assert cfg.num_slots == 18 and cfg.slot_init == "random"
     with pytest.raises(ConfigError, match="known fields"):
         from_dict(FineConfig, {"num_slot": 2})
+    # the experiment-named switches of before name what replaced them
+    for old, new in (("enabled", "fine.method"), ("aux_weights_zero", "fine.method=control"),
+                     ("shuffled_future", "fine.method=placebo"), ("box_dropout", "fine.location_cue=none")):
+        with pytest.raises(ConfigError, match=f"fine.{old} is now {new}"):
+            from_dict(FineConfig, {old: True}, "fine")

@@ -64,7 +64,6 @@ def test_location_token():
     other[0, 2] = torch.tensor([0.3, 0.3, 0.4, 0.4])
     torch.testing.assert_close(loc(other, valid), out)
     torch.testing.assert_close(loc(boxes, valid, use_boxes=False), loc.no_box.expand(2, 1, 8))
-    torch.testing.assert_close(loc(boxes, valid, drop_prob=1.0), loc.no_box.expand(2, 1, 8))
 
 
 def test_oae_grounds_slots_in_the_visual_tokens():

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.prepare.counterfactuals import CounterfactualConfig, counterfactual_actions, episode_counterfactual_frames, heading_flip, simulator_redetect
 from finevln.worldmodels import RolloutContext, SimulatorWorldModel, WorldModel, build_world_model
 from finevln.prepare.targets import box_patches
@@ -114,15 +114,15 @@ def test_identical_frames_are_dropped():
 
 
 def test_config_and_table_errors():
-    with pytest.raises(ConfigError, match="num_flipped"):
-        CounterfactualConfig(horizon=1, num_flipped=2)
+    with pytest.raises(ConfigError, match="counterfactual.num_flipped"):
+        from_dict(CounterfactualConfig, {"horizon": 1, "num_flipped": 2}, "counterfactual")
     with pytest.raises(ConfigError, match="known world models"):
         build_world_model("nanowm")
     from finevln.prepare.pipeline import PrepareConfig
 
     assert PrepareConfig(world_model="none").world_model == "none"  # no world model: cross-episode negatives only
-    with pytest.raises(ConfigError, match="known: learned, simulator, none"):
-        PrepareConfig(world_model="nanowm")
+    with pytest.raises(ConfigError, match="prepare.world_model: 'nanowm' is unknown; known world models: learned, none, simulator"):
+        from_dict(PrepareConfig, {"world_model": "nanowm"}, "prepare")
     with pytest.raises(TypeError, match="NavEnv with reset"):
         SimulatorWorldModel(object())
     with pytest.raises(ValueError, match="entity id"):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.prepare.detection import Box, DetectionFrame, Detector, DetectorConfig, GroundingDinoDetector, SimulatorDetector, build_caption, build_detector, match_entities, phrase_token_spans
 from finevln.core.episodes import Demonstration, Episode
 from finevln.core.actions import Observation
@@ -87,11 +87,11 @@ def test_caption_and_spans():
 def test_config_and_table():
     assert isinstance(build_detector(), SimulatorDetector)
     with pytest.raises(ConfigError, match="known detectors: grounding_dino, simulator"):
-        DetectorConfig(name="yolo")
+        from_dict(DetectorConfig, {"name": "yolo"}, "detector")
     with pytest.raises(ConfigError, match="model_path"):
         build_detector(DetectorConfig(name="grounding_dino"))
-    with pytest.raises(ConfigError, match="box_threshold"):
-        DetectorConfig(box_threshold=1.5)
+    with pytest.raises(ConfigError, match="detector.box_threshold"):
+        from_dict(DetectorConfig, {"box_threshold": 1.5}, "detector")
 
 
 # ---------------------------------------------------------------- Grounding DINO, tiny random weights

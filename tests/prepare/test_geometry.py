@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.prepare.geometry import DEPTH_CHANNELS, DepthGeometryTeacher, GeometryTeacher, GeometryTeacherConfig, VGGTGeometryTeacher, build_geometry_teacher, vggt_input_size, vggt_tokens_to_grid
 
 H = W = 48
@@ -97,7 +97,7 @@ def test_bad_inputs_are_clear():
 def test_table_config_and_vggt_messages(tmp_path):
     assert isinstance(build_geometry_teacher(), DepthGeometryTeacher)
     with pytest.raises(ConfigError, match="known geometry teachers: depth, vggt"):
-        GeometryTeacherConfig(name="dust3r")
+        from_dict(GeometryTeacherConfig, {"name": "dust3r"}, "geometry")
     with pytest.raises(FileNotFoundError, match="geometry.checkpoint"):
         build_geometry_teacher(GeometryTeacherConfig(name="vggt", checkpoint=str(tmp_path / "none.pt")))
     ckpt = tmp_path / "vggt.pt"

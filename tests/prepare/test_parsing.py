@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.core.episodes import Episode
 from finevln.prepare.parsing import PARSERS, CachedParser, GroundTruthParser, LandmarkParser, LLMParser, LLMParserError, ParseCache, ParserConfig, RuleBasedParser, build_parser, head_noun, normalize_phrase
 from finevln.prepare.parsing.llm import PROMPT_VERSION, chat_completions_url, parse_answer
@@ -76,9 +76,9 @@ def test_gt_parser_and_table():
         gt.parse("Go to the red box.")
     assert set(PARSERS) == {"rules", "llm", "gt"}
     with pytest.raises(ConfigError, match="known parsers: gt, llm, rules"):
-        ParserConfig(name="spacy")
-    with pytest.raises(ConfigError, match="parser.url"):
-        ParserConfig(name="llm")
+        from_dict(ParserConfig, {"name": "spacy"}, "parser")
+    with pytest.raises(ConfigError, match="parser.name: llm needs parser.url"):
+        from_dict(ParserConfig, {"name": "llm"}, "parser")
     assert isinstance(build_parser(ParserConfig(name="gt")), GroundTruthParser)
 
 

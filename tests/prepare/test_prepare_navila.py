@@ -63,7 +63,7 @@ def test_the_store_holds_the_checkpoints_own_f_enc_and_token_ids(navila_store):
 
 def test_navila_trains_on_it_with_fine_and_refuses_another_f_enc(navila_store, tmp_path):
     data, store = navila_store
-    train(run_config(tmp_path, data, store, "fine.enabled=true", "train.steps=2"), resume=False)
+    train(run_config(tmp_path, data, store, "fine.method=fine", "train.steps=2"), resume=False)
     log = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
     assert len(log) == 2 and all(np.isfinite(float(r["loss"])) for r in log)
     assert float(log[0]["L_exp"]) > 0  # FINE's explicit loss on the SigLIP f_enc targets
@@ -74,4 +74,4 @@ def test_navila_trains_on_it_with_fine_and_refuses_another_f_enc(navila_store, t
 def test_prepare_names_what_is_missing(navila_store, tmp_path, capsys):
     data, _ = navila_store
     assert prepare(data, tmp_path / "store", *NAVILA) == 2  # no checkpoint folder
-    assert "prepare.processor=navila needs prepare.navila.model_dir" in capsys.readouterr().err
+    assert "prepare.processor: navila needs prepare.navila.model_dir" in capsys.readouterr().err

@@ -14,7 +14,7 @@ import pytest
 from finevln.backbones.qwen2_5_vl.config import QwenPrepareConfig
 from finevln.backbones.qwen2_5_vl.processor import QwenVLProcessor
 from finevln.cli import main
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.prepare.parsing import ParserConfig
 from finevln.prepare.pipeline import PrepareConfig, build_components, prepare_split
 from finevln.prepare.store import SplitStore, read_chunk
@@ -91,7 +91,7 @@ def test_counterfactual_negatives_are_pooled_from_the_same_f_enc(tmp_path):
 
 def test_a_qwen_backbone_trains_on_it_with_fine(qwen_store, tmp_path):
     data, store = qwen_store
-    train(run_config(tmp_path, data, store, "qwen2_5_vl_dualvln", "fine.enabled=true", "train.steps=2"), resume=False)
+    train(run_config(tmp_path, data, store, "qwen2_5_vl_dualvln", "fine.method=fine", "train.steps=2"), resume=False)
     log = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
     assert len(log) == 2 and all(np.isfinite(float(r["loss"])) for r in log)
     assert float(log[0]["L_exp"]) > 0  # FINE's explicit loss on the Qwen f_enc targets
@@ -120,7 +120,7 @@ def test_a_store_of_another_processor_is_refused_at_train_start(qwen_store, tmp_
     with pytest.raises(ConfigError, match=r"f_enc is qwen2_5_vl-vision@\w+:56px.*gives qwen2_5_vl-vision@\w+:112px"):
         train(run_config(tmp_path, data, store, "qwen2_5_vl_text", "backbone.qwen.image_size=112"), resume=False)
     with pytest.raises(ConfigError, match="data.targets=cached"):
-        train(run_config(tmp_path, data, store, "qwen2_5_vl_text", "fine.enabled=true", "data.targets=online"),
+        train(run_config(tmp_path, data, store, "qwen2_5_vl_text", "fine.method=fine", "data.targets=online"),
               resume=False)
 
 
@@ -128,7 +128,7 @@ def test_prepare_names_what_is_missing(qwen_store, tmp_path, capsys):
     data, _ = qwen_store
     out = tmp_path / "store"
     assert prepare(data, out, *QWEN) == 2  # no model directory
-    assert "prepare.processor=qwen2_5_vl needs prepare.qwen.model_dir" in capsys.readouterr().err
+    assert "prepare.processor: qwen2_5_vl needs prepare.qwen.model_dir" in capsys.readouterr().err
     broken = tmp_path / "broken"
     shutil.copytree(tiny_qwen_dir(), broken)
     (broken / "tokenizer.json").unlink()
@@ -138,5 +138,5 @@ def test_prepare_names_what_is_missing(qwen_store, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "has a (4, 4) patch grid" in err and "set targets.grid_hw=[4, 4]" in err
     assert not (out / "train").exists()  # refused before anything was written
-    with pytest.raises(ConfigError, match="prepare.qwen.device='gpu'"):
-        QwenPrepareConfig(device="gpu")
+    with pytest.raises(ConfigError, match="prepare.qwen.device: 'gpu': use cpu, cuda or cuda:N"):
+        from_dict(QwenPrepareConfig, {"device": "gpu"}, "prepare.qwen")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.prepare.targets import TargetConfig, box_patches, episode_targets, future_step, implicit_slots, pool_patches, reach_frames, select_future_frames
 
 
@@ -128,7 +128,7 @@ def test_pool_patches_is_a_masked_mean():
 
 
 def test_config_validation_names_the_field():
-    with pytest.raises(ConfigError, match="min_patch_coverage"):
-        TargetConfig(min_patch_coverage=0)
-    with pytest.raises(ConfigError, match="reach_rule"):
-        TargetConfig(reach_rule="nearest")
+    with pytest.raises(ConfigError, match="targets.min_patch_coverage"):
+        from_dict(TargetConfig, {"min_patch_coverage": 0}, "targets")
+    with pytest.raises(ConfigError, match="targets.reach_rule"):
+        from_dict(TargetConfig, {"reach_rule": "nearest"}, "targets")

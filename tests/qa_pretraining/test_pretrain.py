@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.qa_pretraining.config import GroundingConfig
 from finevln.qa_pretraining.questions import QUESTION_TYPES
 
@@ -154,7 +154,7 @@ def test_train_starts_from_it_and_cotrains(tiny_pipeline, tmp_path):
     from finevln.train.loop import train
 
     cfg = _cfg(tiny_pipeline, "grounding.cotrain_weight=0.5", "grounding.cotrain_batch=8", "train.progress=false",
-               "fine.enabled=true", f"output_dir={tmp_path / 'run'}", "train.ckpt_every=3")
+               "fine.method=fine", f"output_dir={tmp_path / 'run'}", "train.ckpt_every=3")
     result = train(cfg)
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["grounding"]["pretrained_vlm"].startswith(str(tiny_pipeline))
@@ -182,9 +182,11 @@ def test_train_starts_from_it_and_cotrains(tiny_pipeline, tmp_path):
 def test_config_errors():
     from finevln.train.config import load_experiment
 
-    with pytest.raises(ConfigError, match="grounding.question_types"):
-        GroundingConfig(question_types=("exist", "colour"))
-    with pytest.raises(ConfigError, match="data.source=synthetic has none"):
+    with pytest.raises(ConfigError, match=r"grounding.question_types\[1\]: 'colour' is not one of"):
+        from_dict(GroundingConfig, {"question_types": ["exist", "colour"]}, "grounding")
+    with pytest.raises(ConfigError, match="grounding.question_types: must not be empty"):
+        from_dict(GroundingConfig, {"question_types": []}, "grounding")
+    with pytest.raises(ConfigError, match="data.source: synthetic has none"):
         load_experiment(None, ["grounding.pretrain=true"], data={"data": {"source": "synthetic"}})
     with pytest.raises(ConfigError, match="not an embedded one"):
         load_experiment(None, ["grounding.cotrain_weight=0.5", "backbone.name=qwen2_5_vl_text"],
@@ -210,7 +212,8 @@ def test_no_valid_sample_is_reported(tiny_pipeline, monkeypatch):
 def test_object_facing_views_show_named_entities_and_the_default_is_unchanged(tiny_pipeline):
     """grounding.object_view_prob turns a share of the view pairs towards a named entity of the
     room, so that exist / where questions are not mostly about objects out of view; 0 (the
-    default) draws exactly the pairs of before and leaves every bank and checkpoint key as it was."""
+    default) draws exactly the pairs of before and leaves every question bank's key as it was
+    (the pretrained checkpoint's key names it, as every pretraining field)."""
     from finevln.qa_pretraining import bank as gb
     from finevln.qa_pretraining import pretrain as gp
 
@@ -226,8 +229,8 @@ def test_object_facing_views_show_named_entities_and_the_default_is_unchanged(ti
 
     assert seen(q1) > seen(q0)  # (at most half: a where question is about an unseen entity half the time)
     g0, g1 = GroundingConfig(), GroundingConfig(object_view_prob=0.5)
-    assert "object_view_prob" not in gp._bank_fields(g0, "train") and "object_view_prob" not in gp._pretrain_fields(g0)
+    assert "object_view_prob" not in gp._bank_fields(g0, "train") and gp._pretrain_fields(g0)["object_view_prob"] == 0
     assert gp._bank_fields(g1, "train")["object_view_prob"] == 0.5 and gp._pretrain_fields(g1)["object_view_prob"] == 0.5
     assert gp._bank_fields(g1, "val_unseen") == gp._bank_fields(g0, "val_unseen")  # held-out views stay random
-    with pytest.raises(ConfigError, match="object_view_prob"):
-        GroundingConfig(object_view_prob=1.5)
+    with pytest.raises(ConfigError, match=r"grounding.object_view_prob: must be in \[0, 1\], got 1.5"):
+        from_dict(GroundingConfig, {"object_view_prob": 1.5}, "grounding")

@@ -23,9 +23,11 @@ def test_every_committed_row_loads_with_its_method():
         for path in spec.rows:
             row, cfg = load_row(path, [], 0, Path("runs"))
             assert cfg.data.budget == f"D{row['budget']}"
-            assert cfg.fine.enabled == (row["method"] != "baseline")
+            # the row's method is the config's, but for rows named after an ablation of FINE
+            assert cfg.fine.method == (row["method"] if row["method"] in ("baseline", "control") else
+                                       "placebo" if row["method"] == "placebo" else "fine"), path
             if row["method"] == "control":
-                assert cfg.fine.aux_weights_zero and not cfg.fine.trains_aux
+                assert cfg.fine.attached and not cfg.fine.trains_aux
 
 
 def test_pilots_are_experiments_evaluated_on_val_seen_and_diagnosed():
@@ -91,7 +93,7 @@ def test_identical_rows_share_a_run_and_seeds_do_not():
     assert load_row(ROOT / "branch_ablation" / "b70_fine.yaml", ["train.epochs=2"], 0, Path("runs"))[1].output_dir != b.output_dir
     assert load_row(ROOT / "design_choices" / "full.yaml", [], 0, Path("runs"))[1].output_dir == a.output_dir
     drop = load_row(ROOT / "design_choices" / "full_no_detector.yaml", [], 0, Path("runs"))[1]
-    assert drop.fine.box_dropout == 1.0 and not drop.fine.location_token_at_inference
+    assert drop.fine.method == "fine" and drop.fine.location_cue == "none"
     assert drop.output_dir != a.output_dir
 
 
@@ -120,7 +122,7 @@ def test_unknown_experiment_lists_known_ones():
 def test_row_without_record_is_refused(tmp_path):
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "experiment.yaml").write_text("title: t\nseeds: [0, 1, 2]\n")
-    (tmp_path / "x" / "r.yaml").write_text("fine: {enabled: false}\n")
+    (tmp_path / "x" / "r.yaml").write_text("fine: {method: baseline}\n")
     spec = load_spec("x", tmp_path)
     with pytest.raises(ConfigError, match="needs a 'row:' mapping"):
         load_row(spec.rows[0], [], 0, tmp_path)
@@ -168,42 +170,35 @@ def test_a_run_locked_by_another_process_is_skipped(tmp_path):
         assert again
 
 
-def test_run_key_leaves_out_neutral_defaults_and_keeps_committed_keys():
+def test_run_key_hashes_the_resolved_config_with_its_schema():
     from dataclasses import replace
 
-    from finevln.core.config import KEY_NEUTRAL_DEFAULTS, config_hash, run_key, to_dict
-    from finevln.train.config import ExperimentConfig
+    from finevln.core.config import config_hash, run_key, to_dict
+    from finevln.train.config import CONFIG_SCHEMA, ExperimentConfig
 
     cfg = ExperimentConfig()
-    data = to_dict(cfg)
-    for path in KEY_NEUTRAL_DEFAULTS:
-        node = data
-        for part in path[:-1]:
-            node = node[part]
-        del node[path[-1]]
-    assert run_key(cfg) == config_hash(data) != config_hash(cfg)  # the neutral value is left out ...
+    assert to_dict(cfg)["schema"] == CONFIG_SCHEMA and run_key(cfg) == config_hash(to_dict(cfg))
     other = replace(cfg, grounding=replace(cfg.grounding, object_view_prob=0.5))
-    assert run_key(other) != run_key(cfg)  # ... any other value is part of the key
-    # The committed table 1 ran this row at seed 0 under this key (results/budget_table/summary.json).
-    # If this fails, a change gave every run a new key: either give the new field a neutral default in
-    # KEY_NEUTRAL_DEFAULTS, or, if runs really compute something else now, update this key and say so
-    # in results/PROTOCOL.md.
+    assert run_key(other) != run_key(cfg)  # every field is part of the key, at any value
+    # The key of table 1's discrete 100% baseline at seed 0 under CONFIG_SCHEMA 2. The committed
+    # summaries name their runs by the keys of schema 1 (d226da1ff490437a for this row): recorded
+    # identifiers of runs made before the re-key. If this fails, a change gave every run a new key
+    # (a field added, renamed or removed): update it here, and raise CONFIG_SCHEMA if a field was
+    # renamed or removed (run directories of the old layout are then refused by name).
     row = load_row(ROOT / "budget_table" / "discrete_100_baseline.yaml", ["train.progress=false"], 0, Path("runs"))[1]
-    assert Path(row.output_dir).name == "d226da1ff490437a"
+    assert Path(row.output_dir).name == "d84c05e459cf4653"
 
 
 def _two_tables(tmp_path, eval_split="val_unseen"):
     import json
 
-    from finevln.runner.reproduce import equivalent_keys
-
     for name, split in (("first", "val_unseen"), ("second", eval_split)):
         (tmp_path / "exp" / name).mkdir(parents=True)
         (tmp_path / "exp" / name / "experiment.yaml").write_text(f"title: {name}\nseeds: [0]\neval_split: {split}\n")
         (tmp_path / "exp" / name / f"{name}_row.yaml").write_text(
-            "row: {policy: discrete, budget: 70, method: baseline}\nfine: {enabled: false}\n")
+            "row: {policy: discrete, budget: 70, method: baseline}\nfine: {method: baseline}\n")
     _, cfg = load_row(tmp_path / "exp" / "second" / "second_row.yaml", [], 0, tmp_path / "runs")
-    key = sorted(equivalent_keys(cfg))[0]
+    key = Path(cfg.output_dir).name
     (tmp_path / "results" / "first").mkdir(parents=True)
     entry = {"policy": "discrete", "budget": 70, "method": "baseline", "row": "first_row", "seed": 0, "episodes": 2,
              "NE": 4.0, "OS": 0.5, "SR": 0.5, "SPL": 0.4, "nDTW": 0.3, "sDTW": 0.2, "episodes_failed": 0,
@@ -221,13 +216,13 @@ def test_a_row_another_table_finished_is_reused_without_its_run_directory(tmp_pa
     import finevln.train.loop as loop
     from finevln.core.io import read_json
     from finevln.eval.report import collect_episodes
-    from finevln.runner.reproduce import equivalent_keys, find_shared, run_experiment
+    from finevln.runner.reproduce import find_shared, run_experiment
 
     cfg = _two_tables(tmp_path)
     spec = load_spec("second", tmp_path / "exp")
-    found = find_shared(tmp_path / "results" / "second", spec, 0, equivalent_keys(cfg), tmp_path / "exp")
+    found = find_shared(tmp_path / "results" / "second", spec, 0, Path(cfg.output_dir).name, tmp_path / "exp")
     assert found is not None and found[0] == "first" and set(found[2]) == {"ep1", "ep2"}
-    assert find_shared(tmp_path / "results" / "second", spec, 0, {"0" * 16}, tmp_path / "exp") is None
+    assert find_shared(tmp_path / "results" / "second", spec, 0, "0" * 16, tmp_path / "exp") is None
 
     def refuse(*a, **k):
         raise AssertionError("a shared row must not be trained or evaluated again")
@@ -244,8 +239,8 @@ def test_a_row_another_table_finished_is_reused_without_its_run_directory(tmp_pa
 
 
 def test_a_row_evaluated_another_way_is_not_reused(tmp_path):
-    from finevln.runner.reproduce import equivalent_keys, find_shared
+    from finevln.runner.reproduce import find_shared
 
     cfg = _two_tables(tmp_path, eval_split="val_seen")
     spec = load_spec("second", tmp_path / "exp")
-    assert find_shared(tmp_path / "results" / "second", spec, 0, equivalent_keys(cfg), tmp_path / "exp") is None
+    assert find_shared(tmp_path / "results" / "second", spec, 0, Path(cfg.output_dir).name, tmp_path / "exp") is None

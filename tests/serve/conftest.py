@@ -14,7 +14,7 @@ def tiny_export(tmp_path_factory):
 
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("serve")
-    root, run = make_tiny_run(tmp, extra=("fine.location_token_at_inference=false", "fine.box_dropout=1.0"))
+    root, run = make_tiny_run(tmp, extra=("fine.location_cue=none",))
     return root, run, export_policy(run, tmp / "export")
 
 

@@ -40,7 +40,7 @@ def make_tiny_run(tmp: Path, *, fine: bool = True, steps: int = 4, extra: tuple[
         f"output_dir={tmp / 'run'}", "backbone.name=discrete", f"data.root={root}", "data.val_split=",
         "backbone.vlm.hidden_size=32", "backbone.vlm.num_layers=1", "backbone.vlm.num_heads=4",
         "backbone.vlm.history_frames=2", "backbone.vlm.history_tokens=1", "backbone.discrete.rebalance=none",
-        "backbone.fine_readout_heads=4", f"fine.enabled={fine}", "fine.num_slots=2", "fine.oae_heads=4",
+        "backbone.fine_readout_heads=4", f"fine.method={'fine' if fine else 'baseline'}", "fine.num_slots=2", "fine.oae_heads=4",
         "fine.qpool_heads=4", "fine.sgad_width=16", "fine.sgad_depth=1", "fine.contrastive_dim=8",
         f"train.steps={steps}", "train.batch_size=8", "train.warmup_steps=1", "train.log_every=100",
         "train.progress=false", f"train.ckpt_every={steps}", *extra], data={"name": "serve-tiny"})

@@ -35,3 +35,34 @@ def test_a_run_that_recorded_relative_paths_resumes_from_where_it_was_started(tm
     (ckpt / "config.json").write_text(json.dumps(older))
     assert config_differences(older, with_absolute_paths(cfg)) == []
     assert train(load_experiment(TINY, RELATIVE)).steps == 4  # the same config: found finished, not refused
+
+
+def test_a_run_made_before_the_config_re_key_is_refused_by_name(tmp_path, capsys):
+    """A run directory of config schema 1 (no ``schema`` field, the fields of before, e.g.
+    ``fine.enabled``) is keyed and laid out by the old scheme: resuming, evaluating or loading it
+    is refused with one line naming its checkpoint and the re-key, never read as today's."""
+    import re
+
+    import pytest
+
+    from finevln.cli import main
+    from finevln.core.config import ConfigError
+    from finevln.eval.agent import load_checkpoint_policy
+    from finevln.train.config import CONFIG_SCHEMA
+
+    cfg = load_experiment(TINY, [f"output_dir={tmp_path / 'run'}", "train.steps=2"])
+    train(cfg)
+    ckpt = latest_checkpoint(tmp_path / "run")
+    saved = json.loads((ckpt / "config.json").read_text())
+    assert saved["schema"] == CONFIG_SCHEMA
+    old = {k: v for k, v in saved.items() if k != "schema"}
+    old["fine"] = {**{k: v for k, v in old["fine"].items() if k not in ("method", "location_cue")}, "enabled": True}
+    (ckpt / "config.json").write_text(json.dumps(old))
+    message = f"{ckpt}: made before the config re-key (schema 1"
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_checkpoint_policy(ckpt)
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        train(load_experiment(TINY, [f"output_dir={tmp_path / 'run'}", "train.steps=3"]))
+    assert main(["eval", str(tmp_path / "run"), "--split", "val_seen"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and message in err[0] and "finevln report" in err[0]

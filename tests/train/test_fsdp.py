@@ -132,7 +132,7 @@ def test_one_process_fsdp_with_fine_follows_the_ddp_path(tmp_path):
     """One rank (a one-process group, no torchrun): FINE on, per-group clipping and the gradient
     balance measured every 2 steps through FSDP's own forward/backward; every logged number
     follows the plain path."""
-    extra = ["fine.enabled=true", "train.grad_norm_every=2", "train.steps=3"]
+    extra = ["fine.method=fine", "train.grad_norm_every=2", "train.steps=3"]
     train(tiny(tmp_path / "ddp", *extra), resume=False)
     train(tiny(tmp_path / "fsdp", "train.strategy=fsdp", *extra), resume=False)
     a, b = rows(tmp_path / "ddp"), rows(tmp_path / "fsdp")
@@ -162,7 +162,7 @@ def test_qwen2_5_vl_decoder_layers_are_the_units_and_it_trains(tmp_path):
 
     from contract_cases import DIMS, tiny_qwen, tiny_qwen_dir
 
-    fine = load_experiment(TINY, ["fine.enabled=true", "fine.num_slots=3"]).fine
+    fine = load_experiment(TINY, ["fine.method=fine", "fine.num_slots=3"]).fine
     policy = build_policy(tiny_qwen("qwen2_5_vl_dualvln"), fine, feature_dim=DIMS.feature_dim, grid_hw=DIMS.grid_hw,
                           text_dim=DIMS.text_dim, semantic_dim=DIMS.semantic_dim, geometric_dim=DIMS.geometric_dim)
     layers = decoder_layers(policy)
@@ -173,7 +173,7 @@ def test_qwen2_5_vl_decoder_layers_are_the_units_and_it_trains(tmp_path):
 
     cfg = load_experiment(TINY, [f"output_dir={tmp_path}", "backbone.name=qwen2_5_vl_dualvln",
                                  f"backbone.qwen.model_dir={tiny_qwen_dir()}", "backbone.vlm.max_instruction_tokens=32",
-                                 "fine.enabled=true", "train.strategy=fsdp", "train.steps=2", "train.ckpt_every=2",
+                                 "fine.method=fine", "train.strategy=fsdp", "train.steps=2", "train.ckpt_every=2",
                                  "data.synthetic.num_episodes=4",
                                  "data.synthetic.episode_length=6", "backbone.qwen.gradient_checkpointing=true"])
     result = train(cfg, resume=False)
@@ -195,7 +195,7 @@ def test_navila_decoder_layers_are_the_units_and_it_trains(tmp_path):
 
     cfg = load_experiment(TINY, [f"output_dir={tmp_path}", "backbone.name=navila",
                                  f"backbone.navila.model_dir={tiny_navila_dir()}", "backbone.navila.tuned_vision_layers=1",
-                                 "backbone.vlm.max_instruction_tokens=32", "fine.enabled=true", "train.strategy=fsdp",
+                                 "backbone.vlm.max_instruction_tokens=32", "fine.method=fine", "train.strategy=fsdp",
                                  "train.steps=2", "train.ckpt_every=2", "data.synthetic.num_episodes=4",
                                  "data.synthetic.episode_length=6"])
     result = train(cfg, resume=False)

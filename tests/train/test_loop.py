@@ -133,13 +133,13 @@ def test_synthetic_samples_collate_into_a_navbatch():
 
 
 def test_capacity_matched_control_attaches_tokens_without_aux_losses(tmp_path):
-    control = train(tiny(tmp_path / "c", "fine.enabled=true", "fine.aux_weights_zero=true"), resume=False)
-    full = train(tiny(tmp_path / "f", "fine.enabled=true"), resume=False)
+    control = train(tiny(tmp_path / "c", "fine.method=control"), resume=False)
+    full = train(tiny(tmp_path / "f", "fine.method=fine"), resume=False)
     log_c, log_f = rows(tmp_path / "c" / "metrics.csv"), rows(tmp_path / "f" / "metrics.csv")
     assert all(float(r["w_e"]) == float(r["w_i"]) == 0.0 == float(r["L_exp"]) == float(r["L_imp"]) for r in log_c)
     assert float(log_f[0]["w_e"]) == 1.0 and float(log_f[0]["L_exp"]) > 0 and float(log_f[0]["L_imp"]) > 0
     meta = json.loads((control.checkpoint / "meta.json").read_text())
-    assert meta["fine_enabled"] is True
+    assert meta["fine_method"] == "control"
     from safetensors.torch import load_file
 
     keys_c = set(load_file(str(control.checkpoint / "model.safetensors")))
@@ -162,7 +162,7 @@ def test_gradient_balance_measures_scales_and_clips_per_group(tmp_path):
     (scale_gradient(x, 0.25) * torch.tensor([1.0, 2.0, 3.0])).sum().backward()
     assert x.grad.tolist() == [0.25, 0.5, 0.75]
 
-    train(tiny(tmp_path / "b", "fine.enabled=true", "train.grad_norm_every=1", "fine.aux_grad_ratio=0.5"), resume=False)
+    train(tiny(tmp_path / "b", "fine.method=fine", "train.grad_norm_every=1", "fine.aux_grad_ratio=0.5"), resume=False)
     log = rows(tmp_path / "b" / "metrics.csv")
     measured = [r for r in log if r.get("gn_action")]
     assert len(measured) == len(log) == 12  # measured (and logged) every step
@@ -172,7 +172,7 @@ def test_gradient_balance_measures_scales_and_clips_per_group(tmp_path):
         assert s == pytest.approx(min(1.0, 0.5 * a / (e + i)), rel=1e-5)
         assert float(r["grad_norm_heads"]) > 0
     # off: no scaling, one global clip, no extra columns
-    train(tiny(tmp_path / "o", "fine.enabled=true", "train.grad_norm_every=0", "train.grad_clip_mode=global"),
+    train(tiny(tmp_path / "o", "fine.method=fine", "train.grad_norm_every=0", "train.grad_clip_mode=global"),
           resume=False)
     assert not any(k.startswith("gn_") or k == "grad_norm_heads" for k in rows(tmp_path / "o" / "metrics.csv")[0])
 

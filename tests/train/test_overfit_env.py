@@ -55,7 +55,7 @@ def overfit(world, tmp_path, name, steps, fine=False, episodes=None, batch_size=
         f"output_dir={tmp_path / name}", f"backbone.name={name}", f"data.root={root}", "data.val_split=",
         "backbone.vlm.hidden_size=64", "backbone.vlm.num_layers=2", "backbone.vlm.history_frames=4",
         "backbone.vlm.history_tokens=1", "backbone.discrete.rebalance=none", "backbone.continuous.width=64",
-        "backbone.continuous.cond_dim=64", f"backbone.continuous.chunk={chunk}", f"fine.enabled={fine}",
+        "backbone.continuous.cond_dim=64", f"backbone.continuous.chunk={chunk}", f"fine.method={'fine' if fine else 'baseline'}",
         "fine.num_slots=3", "fine.sgad_width=32", "fine.sgad_depth=1", "fine.contrastive_dim=16",
         f"train.steps={steps}", f"train.batch_size={min(batch_size, len(data))}", "train.lr_lm=2e-3",
         "train.lr_fine=2e-3", "train.warmup_steps=10", "train.min_lr_ratio=0.5", "train.log_every=25", "train.progress=false", f"train.ckpt_every={steps}", *extra],
@@ -266,11 +266,11 @@ def test_the_agent_feeds_the_detectors_location_cue_at_every_observation(world, 
     root, _tower, demos = world
     result, _ = overfit(world, tmp_path, "discrete", steps=2, fine=True)
     blind_run, _ = overfit(world, tmp_path / "blind", "discrete", steps=2, fine=True,
-                           extra=["fine.location_token_at_inference=false", "fine.box_dropout=1.0"])
+                           extra=["fine.location_cue=none"])
     agent = PolicyAgent.from_checkpoint(result.run_dir, tower_dir=root / "vision_tower")
     plain = PolicyAgent.from_checkpoint(blind_run.run_dir, tower_dir=root / "vision_tower")
-    assert agent.detect_boxes and agent.policy.fine.cfg.location_token_at_inference
-    assert not plain.detect_boxes and not plain.policy.fine.cfg.location_token_at_inference
+    assert agent.detect_boxes and agent.policy.fine.cfg.location_cue == "detector"
+    assert not plain.detect_boxes and plain.policy.fine.cfg.location_cue == "none"
     demo = demos[0]
     cols = [list(demo.entity_ids).index(i) for i in demo.episode.landmark_ids]
     env = make_env(root)

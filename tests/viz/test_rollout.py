@@ -25,7 +25,7 @@ def fine_run(tiny_pipeline, tmp_path_factory):
     run = tmp_path_factory.mktemp("fine_run")
     cfg = load_experiment(EXPERIMENTS_DIR / "base_discrete.yaml", [
         f"data.root={tiny_pipeline}", f"data.store={tiny_pipeline / 'prepared'}", "data.budget=D100",
-        "fine.enabled=true", f"output_dir={run}", "name=fine", *TINY_OVERRIDES, "train.steps=2", "train.ckpt_every=2"])
+        "fine.method=fine", f"output_dir={run}", "name=fine", *TINY_OVERRIDES, "train.steps=2", "train.ckpt_every=2"])
     return Path(train(cfg).run_dir)
 
 

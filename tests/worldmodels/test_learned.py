@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from finevln.core.actions import Action
-from finevln.core.config import ConfigError, config_hash
+from finevln.core.config import ConfigError, config_hash, from_dict
 
 pytestmark = pytest.mark.sim
 
@@ -120,8 +120,8 @@ def test_other_resolution_or_action_space_is_refused_naming_the_fields(data, tra
         wm.rollout(ctx, np.ones(4, np.int64))
     from finevln.prepare.pipeline import PrepareConfig, check_world_model_resolution
 
-    with pytest.raises(ConfigError, match="world_model_path"):
-        PrepareConfig(world_model="learned")
+    with pytest.raises(ConfigError, match="prepare.world_model: learned needs prepare.world_model_path"):
+        from_dict(PrepareConfig, {"world_model": "learned"}, "prepare")
     check_world_model_resolution(wm, data)  # the data's own resolution: accepted
     info = json.loads((data / "dataset.json").read_text())
     fake = tmp_path / "data96"

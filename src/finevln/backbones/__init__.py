@@ -57,7 +57,7 @@ def build_policy(cfg: "BackboneConfig", fine_cfg, *, feature_dim: int, grid_hw: 
     at the same seed (FINE only appends parameters)."""
     backbone = build_backbone(cfg, feature_dim, grid_hw)
     fine = None
-    if fine_cfg is not None and fine_cfg.enabled and fine_cfg.num_tokens > 0:
+    if fine_cfg is not None and fine_cfg.num_tokens > 0:
         from finevln.fine import FineModule
 
         fine = FineModule(fine_cfg, hidden_size=backbone.hidden_size, text_dim=text_dim, feature_dim=feature_dim,

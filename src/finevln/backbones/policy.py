@@ -77,8 +77,9 @@ class FinePolicy(nn.Module):
         aux = {"exp": zero, "imp": zero}
         if fine_tokens is not None and self.fine.cfg.trains_aux:
             if batch.fine is None:
-                raise ValueError("FINE is on (fine.enabled) but the batch has no FineTargets: the data source "
-                                 "must provide future supervision (a prepared store), or set fine.enabled=false")
+                raise ValueError(f"fine.method={self.fine.cfg.method} trains L_exp and L_imp but the batch has no "
+                                 "FineTargets: the data source must provide future supervision (a prepared store), "
+                                 "or set fine.method=baseline")
             aux = {**aux, **self.fine.aux_losses(fine_tokens, batch.fine, phase, batch.landmark_valid)}
         return PolicyOutput(action_loss=action_loss, aux=aux, parts=parts, h_t=h_t, fine_tokens=fine_tokens)
 

@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     data_root = Path(args.data)
     store = data_root / "prepared"
     base = EXPERIMENTS_DIR / f"base_{args.policy}.yaml"
-    methods = {"baseline": ["fine.enabled=false"], "FINE": ["fine.enabled=true"]}
+    methods = {"baseline": ["fine.method=baseline"], "FINE": ["fine.method=fine"]}
     preset_overrides = list(TINY_OVERRIDES) if tiny else []
     runs: dict[str, Path] = {}
     configs = {}

@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector-at-inference", action="store_true",
                         help="feed FINE's location token l_t with simulator detections of the parsed landmarks at "
                              "test time even for a run whose config feeds the learned no-box token there "
-                             "(fine.location_token_at_inference=false: the no-detector variant, or an older run). "
+                             "(fine.location_cue=none: the no-detector variant). "
                              "The default already follows the run's config, which by default (as the compiled "
                              "paper) detects at every observation; results go to RUN/eval_<split>_detector")
     parser.add_argument("--wait", action="store_true",
@@ -74,11 +74,12 @@ def checkpoint_data_root(checkpoint: str) -> tuple[Path, str]:
     from finevln.core.io import read_json
     from finevln.eval.exported import is_export, verify_export
     from finevln.train.checkpoint import resolve_checkpoint
+    from finevln.train.config import check_schema
 
     ckpt = resolve_checkpoint(checkpoint)
     if is_export(ckpt):
         verify_export(ckpt)
-    cfg = read_json(ckpt / "config.json")
+    cfg = check_schema(read_json(ckpt / "config.json"), ckpt)
     try:
         return ckpt, cfg["data"]["root"]
     except (KeyError, TypeError):

@@ -15,7 +15,7 @@ HELP = __doc__
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("config", help="experiment YAML (experiments/*.yaml)")
-    parser.add_argument("overrides", nargs="*", help="dotted overrides, e.g. train.steps=200 fine.enabled=false")
+    parser.add_argument("overrides", nargs="*", help="dotted overrides, e.g. train.steps=200 fine.method=baseline")
     parser.add_argument("--no-resume", action="store_true", help="start from scratch even if checkpoints exist")
     parser.add_argument("--wait", action="store_true",
                         help="if another process is training this run, wait for it and then resume (default: refuse)")

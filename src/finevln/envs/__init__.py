@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, OneOf
 from finevln.envs.base import NavEnv
 from finevln.envs.habitat.env import HabitatNavEnv
 from finevln.envs.miniworld.env import MiniWorldNavEnv
@@ -31,11 +31,7 @@ ENVS: dict[str, type] = {
 class EnvSection:
     """The ``env:`` section of an experiment config: which environment evaluates the policy."""
 
-    name: str = "miniworld"  # a key of ENVS
-
-    def __post_init__(self) -> None:
-        if self.name not in ENVS:
-            raise ConfigError(f"env.name={self.name!r} is unknown; known environments: {', '.join(sorted(ENVS))}")
+    name: Annotated[str, OneOf(ENVS, "environments")] = "miniworld"  # a key of ENVS
 
 
 def make_env(data_root: str | Path | None = None, *, name: str = "miniworld", **kwargs: Any) -> NavEnv:

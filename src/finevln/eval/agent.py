@@ -23,7 +23,7 @@ from finevln.core.config import from_dict
 from finevln.core.batch import NavBatch
 from finevln.core.actions import Observation
 from finevln.train.checkpoint import META_FILE, load_model_weights, resolve_checkpoint
-from finevln.train.config import ExperimentConfig
+from finevln.train.config import ExperimentConfig, load_saved_experiment
 from finevln.core.batch import DataDims
 
 
@@ -37,7 +37,7 @@ def load_checkpoint_policy(path: str | Path, model_dir: str | Path | None = None
     from finevln.train.loop import make_policy
 
     ckpt = resolve_checkpoint(path)
-    cfg = with_model_dir(from_dict(ExperimentConfig, json.loads((ckpt / "config.json").read_text())), model_dir)
+    cfg = with_model_dir(load_saved_experiment(ckpt / "config.json"), model_dir)
     require_model_dir(cfg, ckpt)
     meta = json.loads((ckpt / META_FILE).read_text())
     d = dict(meta["dims"])
@@ -184,18 +184,18 @@ class PolicyAgent:
         self.landmark_parser = landmark_parser
         self._parser = None
         # l_t at test time: the detector's boxes at every observation (the compiled paper,
-        # fine.location_token_at_inference, the default), or the learned no-box token for the
-        # no-detector variant; detector_at_inference forces detections for an older run
+        # fine.location_cue=detector, the default), or the learned no-box token for the
+        # no-detector variant (location_cue=none); detector_at_inference forces detections
         has_slots = self.fine is not None and bool(self.fine.num_explicit)
         if detector_at_inference and not has_slots:
             raise ValueError("detector_at_inference: this checkpoint has no FINE landmark slots (a baseline or an "
                              "implicit-only run), so there is no location token to feed")
-        self.detect_boxes = has_slots and (cfg.fine.location_token_at_inference or detector_at_inference)
+        self.detect_boxes = has_slots and (cfg.fine.location_cue == "detector" or detector_at_inference)
         core = getattr(self.fine, "core", self.fine)  # FineInference (exported) or a live FineModule's core
-        if self.detect_boxes and not core.cfg.location_token_at_inference:
+        if self.detect_boxes and core.cfg.location_cue != "detector":
             from dataclasses import replace
 
-            core.cfg = replace(core.cfg, location_token_at_inference=True)
+            core.cfg = replace(core.cfg, location_cue="detector")
         self._detector = None
         self.detector_settings = detector_settings  # an export's recorded detector (else the store's)
         self.entity_names: dict[int, str] = {}
@@ -304,10 +304,10 @@ class PolicyAgent:
 
             if not self.entity_names:
                 raise RuntimeError("this FINE policy reads the detector's location cue l_t at every observation "
-                                   "(fine.location_token_at_inference=true) and the simulator detector needs the "
+                                   "(fine.location_cue=detector) and the simulator detector needs the "
                                    "scene's entity names (set_scene_entities; the evaluator passes them for the "
                                    "embedded env); give it a detector, or evaluate the no-detector variant "
-                                   "(trained with fine.location_token_at_inference=false fine.box_dropout=1.0)")
+                                   "(trained with fine.location_cue=none)")
             self._detector = self._detector or self._store_detector() or SimulatorDetector()
             found = self._detector.detect(DetectionFrame.from_observation(obs, self.entity_names), self.phrases)
             for j, box in enumerate(found):

@@ -4,7 +4,7 @@ probabilities on evenly spread frames of the run's training and validation split
 
 The continuous head (InternVLA-N1 DualVLN class) has a stop logit trained with a BCE whose
 positives are the expert's STOP frames only (one per episode, ~2.4% of frames) and a positive
-weight ``backbone.continuous.stop_pos_weight``; at test time it stops above
+weight ``STOP_POS_WEIGHT`` (``backbones/continuous/modeling.py``); at test time it stops above
 ``stop_threshold``. This prints, per split: p(stop) at the expert's STOP frames and at the other
 frames (mean and quantiles), the share of each above the threshold, the AUROC of p(stop) for
 "the expert stops here", and p(stop) over the last steps before the expert's STOP. A stop head
@@ -83,9 +83,11 @@ def diagnose_stop(run: str | Path, cfg, ckpt: Path, policy, train_set, val_set, 
     if not isinstance(policy.backbone, ContinuousPolicy):
         raise ValueError(f"{ckpt}: backbone {cfg.backbone.name!r}; the diagnosis is for the discrete policy "
                          "or a continuous-trajectory policy")
+    from finevln.backbones.continuous.modeling import STOP_POS_WEIGHT
+
     head = cfg.backbone.continuous
-    out: dict = {"run": str(run), "stop_threshold": head.stop_threshold, "stop_pos_weight": head.stop_pos_weight}
-    emit(f"# stop head of {run} (threshold {head.stop_threshold}, pos_weight {head.stop_pos_weight})\n")
+    out: dict = {"run": str(run), "stop_threshold": head.stop_threshold, "stop_pos_weight": STOP_POS_WEIGHT}
+    emit(f"# stop head of {run} (threshold {head.stop_threshold}, pos_weight {STOP_POS_WEIGHT})\n")
     emit("| split | frames | STOP frames | p(stop) at STOP: mean / median | elsewhere: mean / q90 | "
          "> threshold at STOP | > threshold elsewhere | AUROC |")
     emit("|---|---|---|---|---|---|---|---|")

@@ -119,14 +119,13 @@ def load_export_policy(path: str | Path, model_dir: str | Path | None = None
     from safetensors.torch import load_file
 
     from finevln.core.batch import DataDims
-    from finevln.core.config import from_dict
-    from finevln.train.config import ExperimentConfig
+    from finevln.train.config import load_saved_experiment
     from finevln.train.loop import make_policy
 
     path = Path(path)
     verify_export(path)
     served = json.loads((path / POLICY).read_text())
-    cfg = with_model_dir(from_dict(ExperimentConfig, json.loads((path / CONFIG).read_text())), model_dir)
+    cfg = with_model_dir(load_saved_experiment(path / CONFIG), model_dir)
     require_model_dir(cfg, path, (served.get("frame_encoder") or {}).get("f_enc"), exported=True)
     meta = json.loads((path / META).read_text())
     d = dict(meta["dims"])

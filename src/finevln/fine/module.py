@@ -15,10 +15,10 @@ Backbone usage (one training step)::
     context_h, exp_h, imp_h = fine.split_outputs(hidden)
     losses = fine.aux_losses(hidden[:, -fine.num_tokens:], b.fine, phase, b.landmark_valid)
 
-Location token at inference: the compiled paper keeps Grounding DINO's location cue l_t at every
-observation, so by default (``location_token_at_inference``) an exported module reads
-``current_boxes`` at test time as in training; the no-detector variant
-(``location_token_at_inference=False`` with ``box_dropout=1.0``) feeds the learned "no box" token.
+Location cue: the compiled paper keeps Grounding DINO's location cue l_t at every observation,
+so by default (``fine.location_cue=detector``) an exported module reads ``current_boxes`` at test
+time as in training; the no-detector variant (``location_cue=none``) feeds the learned "no box"
+token in training and at test time.
 
 Gradient balance: ``aux_grad_scale`` (set by the trainer from measured gradient norms,
 ``fine.aux_grad_ratio``) scales the gradient of L_exp and L_imp where it enters the backbone
@@ -40,6 +40,8 @@ from finevln.fine.mask import isolation_mask
 from finevln.fine.schedule import uses_counterfactuals
 from finevln.fine.sgad import SGAD
 from finevln.fine.slots import ObjectAwareEncoder
+
+BOX_ENCODING_FREQS = 8  # sinusoidal frequencies per box coordinate of PE(B) (l_t and SGAD)
 
 
 def _check(t: torch.Tensor | None, name: str, shape: tuple) -> None:
@@ -99,7 +101,7 @@ class FineInference(nn.Module):
                                  f"{hidden_size}; pick a divisor (or a bottleneck fine.{name}_width it divides)")
         if cfg.num_explicit:
             self.oae = ObjectAwareEncoder(cfg.num_slots, text_dim, hidden_size, cfg.oae_heads,
-                                          cfg.mlp_ratio, cfg.box_encoding_freqs, cfg.slot_init, cfg.oae_width)
+                                          cfg.mlp_ratio, BOX_ENCODING_FREQS, cfg.slot_init, cfg.oae_width)
         if cfg.num_implicit:
             self.qpool = QueryPool(feature_dim, hidden_size, cfg.qpool_heads, cfg.mlp_ratio, cfg.qpool_width)
 
@@ -129,18 +131,17 @@ class FineInference(nn.Module):
             _check(landmark_text, "landmark_text", (batch, s, self.text_dim))
             _check(landmark_valid, "landmark_valid", (batch, s))
             _check(visual_tokens, "visual_tokens", (batch, None, h))
-            use_boxes = self.training or self.cfg.location_token_at_inference
+            use_boxes = self.cfg.location_cue == "detector"
             if current_boxes is None or current_boxes_valid is None:
-                if use_boxes and self.cfg.location_token_at_inference:
-                    raise ValueError("fine.location_token_at_inference=true but no current_boxes were given")
+                if use_boxes:
+                    raise ValueError("fine.location_cue=detector but no current_boxes were given")
                 current_boxes = visual_tokens.new_zeros(batch, s, 4)
                 current_boxes_valid = torch.zeros(batch, s, dtype=torch.bool, device=visual_tokens.device)
             _check(current_boxes, "current_boxes", (batch, s, 4))
             _check(current_boxes_valid, "current_boxes_valid", (batch, s))
             parts.append(self.oae(
                 landmark_text.to(visual_tokens.dtype), landmark_valid.bool(), visual_tokens,
-                current_boxes, current_boxes_valid.bool(), use_boxes=use_boxes,
-                box_dropout=self.cfg.box_dropout if self.training else 0.0, visual_mask=visual_mask,
+                current_boxes, current_boxes_valid.bool(), use_boxes=use_boxes, visual_mask=visual_mask,
             ))
         if self.qpool is not None:
             _check(frozen_features, "frozen_features", (batch, None, self.feature_dim))
@@ -202,7 +203,7 @@ class FineModule(nn.Module):
         if cfg.trains_aux and cfg.explicit:
             self.sgad = SGAD(hidden_size, semantic_dim if cfg.semantic_target else None,
                              geometric_dim if cfg.geometric_target else None, self.grid_hw,
-                             cfg.sgad_width, cfg.sgad_depth, cfg.sgad_heads, cfg.box_encoding_freqs)
+                             cfg.sgad_width, cfg.sgad_depth, cfg.sgad_heads, BOX_ENCODING_FREQS)
         if cfg.trains_aux and cfg.implicit:
             # Eq. (implicit_positive): z = P_imp(e~imp) is compared with y itself (identity) or,
             # as an option, both live in a learned d_e space (linear)
@@ -356,7 +357,7 @@ class FineModule(nn.Module):
             self._standardize(at_box(targets.future_semantic), "semantic") if use_sem else None,
             self._standardize(at_box(targets.future_geometric), "geometric") if use_geo else None,
             inside, b_idx, batch, beta=self.cfg.beta,
-            use_semantic=use_sem, use_geometric=use_geo, reduction=self.cfg.explicit_reduction,
+            use_semantic=use_sem, use_geometric=use_geo, reduction="mean",  # the masked MSE of Eq. (lexp)
         )
 
     # --- export and accounting --------------------------------------------------------------

@@ -43,7 +43,7 @@ def loss_weights(step: int, total_steps: int, cfg: FineConfig) -> LossWeights:
     """Weights at optimisation step ``step`` (0-based) of ``total_steps``."""
     phase = phase_at(step, total_steps, cfg)
     w_a, w_e, w_i = PHASE1_WEIGHTS if phase == 1 else PHASE2_WEIGHTS
-    if not cfg.enabled or cfg.aux_weights_zero:  # baseline / capacity-matched control
+    if not cfg.trains_aux:  # baseline / capacity-matched control
         w_e = w_i = 0.0
     if not cfg.explicit:  # implicit only
         w_e = 0.0

@@ -92,7 +92,6 @@ class LocationToken(nn.Module):
         boxes: torch.Tensor,  # (B, S, 4) normalised xyxy
         boxes_valid: torch.Tensor,  # (B, S) bool
         use_boxes: bool = True,
-        drop_prob: float = 0.0,
     ) -> torch.Tensor:  # (B, 1, H)
         batch = boxes.shape[0]
         no_box = self.no_box.to(boxes.dtype).expand(batch, 1, -1)
@@ -104,9 +103,6 @@ class LocationToken(nn.Module):
         pooled = (pe * w).sum(dim=1) / count.clamp(min=1)  # (B, 8F)
         token = self.mlp(pooled).unsqueeze(1)  # (B, 1, H)
         has_box = count > 0  # (B, 1)
-        if drop_prob > 0:
-            keep = torch.rand(batch, 1, device=boxes.device) >= drop_prob
-            has_box = has_box & keep
         return torch.where(has_box.unsqueeze(-1), token, no_box)
 
 
@@ -130,12 +126,11 @@ class ObjectAwareEncoder(nn.Module):
         current_boxes: torch.Tensor,  # (B, S, 4)
         current_boxes_valid: torch.Tensor,  # (B, S) bool
         use_boxes: bool = True,
-        box_dropout: float = 0.0,
         visual_mask: torch.Tensor | None = None,  # (B, Nv) bool, True = real token
     ) -> torch.Tensor:
         queries = self.slots(landmark_text, landmark_valid).to(visual_tokens.dtype)
         loc = self.location(current_boxes.to(visual_tokens.dtype), current_boxes_valid,
-                            use_boxes, box_dropout)
+                            use_boxes)
         keys = torch.cat([visual_tokens, loc], dim=1)  # [V_t; l_t]
         key_mask = None
         if visual_mask is not None:

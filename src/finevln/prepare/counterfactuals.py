@@ -31,11 +31,11 @@ negatives never leak validation scenes; its ``identity`` goes into the store's m
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Callable, ClassVar, Literal
 
 import numpy as np
 
-from finevln.core.config import ConfigError
+from finevln.core.config import PosInt, Rule
 from finevln.core.regions import post_divergence_frames
 from finevln.core.episodes import Episode
 from finevln.core.actions import Action
@@ -54,27 +54,17 @@ CF_REASONS = (
 
 @dataclass(frozen=True)
 class CounterfactualConfig:
-    horizon: int = 10  # H
-    num_flipped: int = 2  # the last 2 actions are heading-flipped
+    horizon: PosInt = 10  # H
+    num_flipped: PosInt = 2  # the last 2 actions are heading-flipped
     forward_flip: Literal["left", "right"] = "left"
     # K: frames kept per anchor (the latest ones when more); with k flipped actions at most
     # k - 1 frames lie after t_div (post_divergence_frames), so 1 at the paper's k = 2
-    max_negatives: int = 1
+    max_negatives: PosInt = 1
     drop_identical: bool = True  # drop rollout frames equal to the demonstrated frame
 
-    def __post_init__(self) -> None:
-        if self.horizon < 1:
-            raise ConfigError(f"counterfactual.horizon (H) must be >= 1, got {self.horizon}")
-        if not 1 <= self.num_flipped <= self.horizon:
-            raise ConfigError(
-                f"counterfactual.num_flipped must be in [1, horizon={self.horizon}], got {self.num_flipped}"
-            )
-        if self.forward_flip not in ("left", "right"):
-            raise ConfigError(
-                f"counterfactual.forward_flip={self.forward_flip!r} is unknown; known: left, right"
-            )
-        if self.max_negatives < 1:
-            raise ConfigError(f"counterfactual.max_negatives (K) must be >= 1, got {self.max_negatives}")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("num_flipped", lambda c: c.num_flipped <= c.horizon, "must be in [1, horizon={horizon}], got {num_flipped}"),
+    )
 
 
 def heading_flip(action: int, forward_flip: str = "left") -> int:

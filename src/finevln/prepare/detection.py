@@ -17,11 +17,11 @@ import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Annotated, Literal, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, Fraction, OneOf, PosInt
 from finevln.core.episodes import Demonstration
 from finevln.prepare.parsing import head_noun, normalize_phrase
 from finevln.core.actions import Observation
@@ -460,28 +460,15 @@ def _largest_component(mask: np.ndarray) -> np.ndarray | None:
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    name: str = "simulator"
+    name: Annotated[str, OneOf(DETECTORS, "detectors")] = "simulator"
     # several boxes for one phrase: simulator union (default) | largest; grounding_dino best (default) | union
-    multiple: str | None = None
+    multiple: Literal["union", "largest", "best"] | None = None
     min_area: float = 1.0  # simulator: boxes below this many square pixels count as not visible
     model_path: str | None = None  # grounding_dino: local folder (save_pretrained layout)
-    box_threshold: float = 0.35  # grounding_dino
-    text_threshold: float = 0.25  # grounding_dino
+    box_threshold: Fraction = 0.35  # grounding_dino
+    text_threshold: Fraction = 0.25  # grounding_dino
     device: str = "cpu"
-    batch_size: int = 4
-
-    def __post_init__(self) -> None:
-        if self.name not in DETECTORS:
-            raise ConfigError(
-                f"detector.name={self.name!r} is unknown; known detectors: {', '.join(sorted(DETECTORS))}"
-            )
-        if self.multiple not in (None, "union", "largest", "best"):
-            raise ConfigError(f"detector.multiple={self.multiple!r}: use union, largest (simulator) or best (dino)")
-        for field in ("box_threshold", "text_threshold"):
-            if not 0.0 <= getattr(self, field) <= 1.0:
-                raise ConfigError(f"detector.{field} must be in [0, 1], got {getattr(self, field)}")
-        if self.batch_size < 1:
-            raise ConfigError(f"detector.batch_size must be >= 1, got {self.batch_size}")
+    batch_size: PosInt = 4
 
 
 # Name -> class: the one table of detectors.

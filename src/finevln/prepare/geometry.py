@@ -17,11 +17,11 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Annotated, Protocol, runtime_checkable
 
 import numpy as np
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, OneOf, PosFloat, PosInt, Range
 
 
 @runtime_checkable
@@ -113,14 +113,8 @@ DEPTH_CHANNELS: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class DepthGeometryConfig:
-    max_depth: float = 100.0  # metres; larger (or non-positive, non-finite) depths are invalid
-    edge_threshold: float = 0.1  # relative depth jump between neighbours that marks an edge
-
-    def __post_init__(self) -> None:
-        if not self.max_depth > 0:
-            raise ConfigError(f"geometry.max_depth must be > 0 metres, got {self.max_depth}")
-        if not self.edge_threshold > 0:
-            raise ConfigError(f"geometry.edge_threshold must be > 0, got {self.edge_threshold}")
+    max_depth: PosFloat = 100.0  # metres; larger (or non-positive, non-finite) depths are invalid
+    edge_threshold: PosFloat = 0.1  # relative depth jump between neighbours that marks an edge
 
 
 class DepthGeometryTeacher:
@@ -375,25 +369,14 @@ class VGGTGeometryTeacher:
 
 @dataclass(frozen=True)
 class GeometryTeacherConfig:
-    name: str = "depth"
-    max_depth: float = 100.0  # depth
-    edge_threshold: float = 0.1  # depth
+    name: Annotated[str, OneOf(GEOMETRY_TEACHERS, "geometry teachers")] = "depth"
+    max_depth: PosFloat = 100.0  # depth
+    edge_threshold: PosFloat = 0.1  # depth
     checkpoint: str | None = None  # vggt: local checkpoint file or folder
-    layer: int = -1  # vggt: aggregator layer (24 layers; -1 = last)
+    # vggt: aggregator layer (24 layers; -1 = last)
+    layer: Annotated[int, Range(ge=-24, lt=24, hint="one of VGGT's 24 layers")] = -1
     device: str = "cpu"  # vggt
-    batch_size: int = 8  # vggt
-
-    def __post_init__(self) -> None:
-        if self.name not in GEOMETRY_TEACHERS:
-            raise ConfigError(
-                f"geometry.name={self.name!r} is unknown; known geometry teachers: "
-                f"{', '.join(sorted(GEOMETRY_TEACHERS))}"
-            )
-        if not -24 <= self.layer < 24:
-            raise ConfigError(f"geometry.layer must index one of VGGT's 24 layers (-24..23), got {self.layer}")
-        if self.batch_size < 1:
-            raise ConfigError(f"geometry.batch_size must be >= 1, got {self.batch_size}")
-        DepthGeometryConfig(self.max_depth, self.edge_threshold)
+    batch_size: PosInt = 8  # vggt
 
 
 # Name -> class: the one table of geometry teachers.

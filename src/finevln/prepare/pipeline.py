@@ -20,14 +20,14 @@ import functools
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Annotated, Any, Callable, ClassVar, Literal, Protocol, Sequence
 
 import numpy as np
 
 from finevln.backbones import PROCESSORS
 from finevln.backbones.navila.config import NavilaPrepareConfig
 from finevln.backbones.qwen2_5_vl.config import QwenPrepareConfig
-from finevln.core.config import ConfigError, config_hash, to_dict
+from finevln.core.config import ConfigError, OneOf, PosInt, Range, Rule, config_hash, to_dict
 from finevln.prepare.counterfactuals import CounterfactualConfig, Redetector, episode_counterfactual_frames
 from finevln.worldmodels import WORLD_MODELS, SimulatorWorldModel, WorldModel, build_world_model
 from finevln.prepare.detection import DetectorConfig
@@ -46,47 +46,39 @@ class PrepareConfig:
     parser: ParserConfig = field(default_factory=ParserConfig)  # rules | llm | gt
     detector: DetectorConfig = field(default_factory=DetectorConfig)  # simulator | grounding_dino
     geometry: GeometryTeacherConfig = field(default_factory=GeometryTeacherConfig)  # depth | vggt
-    world_model: str = "simulator"  # a key of finevln.worldmodels.WORLD_MODELS, or "none"
+    world_model: Annotated[str, OneOf(WORLD_MODELS, "world models", extra=("none",))] = "simulator"  # a key of finevln.worldmodels.WORLD_MODELS, or "none"
     # world_model=learned: the folder `finevln train-world-model` wrote (trained on the budget it serves)
     world_model_path: str | None = None
     # the detector run on rollout frames: "auto" = the episode's detector when the world model gives
     # instance boxes (the simulator) or the detector reads RGB (grounding_dino), else the vision
     # tower's per-patch semantic classes ("tower_semantic"); "same" = always the episode's detector
-    rollout_detector: str = "auto"
+    rollout_detector: Literal["auto", "same", "tower_semantic"] = "auto"
     # f_enc of the embedded processor: pretrained tower folder; None: <data>/vision_tower (also read by
     # the tower_semantic rollout detector)
     vision_tower: str | None = None
-    max_instruction_tokens: int = 128
-    teacher_batch_size: int = 64
+    max_instruction_tokens: Annotated[int, Range(ge=2)] = 128
+    teacher_batch_size: PosInt = 64
     # the backbone processor whose instruction ids and frame features (f_enc: policy input and semantic
     # targets) the store holds (finevln.backbones.PROCESSORS): "embedded" (MiniLM ids, the vision tower)
     # or "qwen2_5_vl" (the model directory's tokenizer and its own frozen vision encoder, prepare.qwen)
     # or "navila" (the VILA checkpoint's tokenizer and its own frozen SigLIP layers, prepare.navila)
-    processor: str = "embedded"
+    processor: Annotated[str, OneOf(PROCESSORS, "processors")] = "embedded"
     qwen: QwenPrepareConfig = field(default_factory=QwenPrepareConfig)  # prepare.processor=qwen2_5_vl only
     navila: NavilaPrepareConfig = field(default_factory=NavilaPrepareConfig)  # prepare.processor=navila only
 
-    def __post_init__(self) -> None:
-        if self.processor not in PROCESSORS:
-            raise ConfigError(f"prepare.processor={self.processor!r} is unknown; known processors: "
-                              f"{', '.join(sorted(PROCESSORS))}")
-        for dotted, hint in PROCESSORS[self.processor].required_prepare_fields.items():
-            if not functools.reduce(getattr, dotted.split("."), self):
-                raise ConfigError(f"prepare.processor={self.processor} needs prepare.{dotted}: {hint}")
-        if self.world_model != "none" and self.world_model not in WORLD_MODELS:
-            raise ConfigError(f"prepare.world_model={self.world_model!r} is unknown; known: "
-                              f"{', '.join(sorted(WORLD_MODELS))}, none")
-        if self.rollout_detector not in ("auto", "same", "tower_semantic"):
-            raise ConfigError(f"prepare.rollout_detector={self.rollout_detector!r} is unknown; known: auto, same, "
-                              "tower_semantic")
-        if self.world_model == "learned" and not self.world_model_path:
-            raise ConfigError("prepare.world_model=learned needs prepare.world_model_path (--world-model-path): the "
-                              "folder `finevln train-world-model --data DATA --budget D70 --out DIR` wrote, trained "
-                              "on the budget the store serves")
-        if self.max_instruction_tokens < 2:
-            raise ConfigError(f"prepare.max_instruction_tokens must be >= 2, got {self.max_instruction_tokens}")
-        if self.teacher_batch_size < 1:
-            raise ConfigError(f"prepare.teacher_batch_size must be >= 1, got {self.teacher_batch_size}")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("processor", lambda c: not missing_processor_fields(c),
+             lambda c: "{} needs prepare.{}: {}".format(c.processor, *missing_processor_fields(c)[0])),
+        Rule("world_model", lambda c: c.world_model != "learned" or bool(c.world_model_path),
+             "learned needs prepare.world_model_path (--world-model-path): the folder `finevln train-world-model "
+             "--data DATA --budget D70 --out DIR` wrote, trained on the budget the store serves"),
+    )
+
+
+def missing_processor_fields(cfg: PrepareConfig) -> list[tuple[str, str]]:
+    """(dotted field, hint) of each field the chosen processor needs that ``cfg`` leaves empty."""
+    return [(dotted, hint) for dotted, hint in PROCESSORS[cfg.processor].required_prepare_fields.items()
+            if not functools.reduce(getattr, dotted.split("."), cfg)]
 
 
 class DemonstrationSource(Protocol):

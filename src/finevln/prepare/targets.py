@@ -39,13 +39,13 @@ so that the figures for any ``S <= max_slots`` can be read off the same store.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
 
 from finevln.core.regions import box_patch_mask, pool_region
-from finevln.core.config import ConfigError
+from finevln.core.config import NonNegInt, PosFloat, PosInt, Range
 
 SLOT_REASONS = ("supervised", "beyond_M", "never_detected", "not_visible_after_t_plus")
 IMPLICIT_REASONS = ("positive", "no_landmark", "not_visible_after_t_plus")
@@ -55,30 +55,12 @@ IMPLICIT_REASONS = ("positive", "no_landmark", "not_visible_after_t_plus")
 class TargetConfig:
     """Future-frame selection (Sec. overview, k = 10) and the patch-coverage rule."""
 
-    future_offset: int = 10  # k of t+ = min(t + k, T)
-    max_slots: int = 18  # the largest S the paper ablates: S = 2/10/18 reuse one store
-    grid_hw: tuple[int, int] = (8, 8)  # the f_enc patch grid (Np = 64)
-    min_patch_coverage: float = 0.25  # share of a patch's area the box must cover
+    future_offset: NonNegInt = 10  # k of t+ = min(t + k, T)
+    max_slots: PosInt = 18  # the largest S the paper ablates: S = 2/10/18 reuse one store
+    grid_hw: tuple[PosInt, PosInt] = (8, 8)  # the f_enc patch grid (Np = 64)
+    min_patch_coverage: Annotated[float, Range(gt=0, le=1)] = 0.25  # share of a patch's area the box must cover
     reach_rule: Literal["last_visible", "radius"] = "last_visible"
-    reach_radius_m: float = 1.0  # only for reach_rule="radius"
-
-    def __post_init__(self) -> None:
-        if self.future_offset < 0:
-            raise ConfigError(f"targets.future_offset (k) must be >= 0, got {self.future_offset}")
-        if self.max_slots < 1:
-            raise ConfigError(f"targets.max_slots must be >= 1, got {self.max_slots}")
-        if len(self.grid_hw) != 2 or min(self.grid_hw) < 1:
-            raise ConfigError(f"targets.grid_hw must be two positive ints, got {self.grid_hw}")
-        if not 0.0 < self.min_patch_coverage <= 1.0:
-            raise ConfigError(
-                f"targets.min_patch_coverage must be in (0, 1], got {self.min_patch_coverage}"
-            )
-        if self.reach_rule not in ("last_visible", "radius"):
-            raise ConfigError(
-                f"targets.reach_rule={self.reach_rule!r} is unknown; known: last_visible, radius"
-            )
-        if self.reach_radius_m <= 0:
-            raise ConfigError(f"targets.reach_radius_m must be > 0, got {self.reach_radius_m}")
+    reach_radius_m: PosFloat = 1.0  # only for reach_rule="radius"
 
     @property
     def num_patches(self) -> int:

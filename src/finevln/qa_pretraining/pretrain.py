@@ -28,12 +28,12 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import torch
 
-from finevln.core.config import ConfigError, config_hash, dict_differences, to_dict, without_neutral_defaults
+from finevln.core.config import ConfigError, config_hash, dict_differences, to_dict
 from finevln.core.errors import IntegrityError
 from finevln.core.io import atomic_path, atomic_write_json, file_mismatch, read_json, sha256_file
 from finevln.core.state import load_state, save_state
 from finevln.qa_pretraining.bank import GroundingBank, bank_key, build_bank, load_bank, split_scenes
-from finevln.qa_pretraining.config import PRETRAIN_FIELDS, GroundingConfig
+from finevln.qa_pretraining.config import EMBEDDED_BACKBONES, PRETRAIN_FIELDS, GroundingConfig
 from finevln.qa_pretraining.model import AnswerHead, evaluate_qa, qa_step
 
 if TYPE_CHECKING:
@@ -41,7 +41,6 @@ if TYPE_CHECKING:
 
 PRETRAIN_VERSION = 1
 WEIGHTS, HEAD_WEIGHTS, META, PARTIAL = "vlm.safetensors", "answer_head.safetensors", "pretrained.json", "partial.safetensors"
-EMBEDDED_BACKBONES = ("discrete", "continuous")
 HELD_OUT_SPLIT = "val_unseen"
 
 
@@ -73,17 +72,14 @@ def identity(backbone_cfg: "BackboneConfig", vlm: Any, tower_hash: str) -> dict[
     """What a pretrained checkpoint must match to be loaded into a policy."""
     from finevln.backbones.small_vlm.processor import SmallVLMProcessor
 
-    return {"backbone.vlm": without_neutral_defaults(to_dict(backbone_cfg.vlm), ("backbone", "vlm")), "num_queries": int(vlm.num_queries),
+    return {"backbone.vlm": to_dict(backbone_cfg.vlm), "num_queries": int(vlm.num_queries),
             "feature_dim": int(vlm.feature_dim), "grid_hw": list(vlm.grid_hw),
             "tokenizer": SmallVLMProcessor.tokenizer_identity, "vision_tower": tower_hash}
 
 
 def _pretrain_fields(g: GroundingConfig) -> dict[str, Any]:
     d = to_dict(g)
-    out = {k: d[k] for k in PRETRAIN_FIELDS}
-    if g.object_view_prob > 0:  # the default leaves every cached checkpoint's key as it was
-        out["object_view_prob"] = g.object_view_prob
-    return out
+    return {k: d[k] for k in PRETRAIN_FIELDS}
 
 
 def _bank_fields(g: GroundingConfig, split: str) -> dict[str, Any]:

@@ -143,21 +143,10 @@ def diagnose_options(raw: Any, where: Path) -> dict[str, Any]:
     return dict(raw)
 
 
-def equivalent_keys(cfg: Any) -> set[str]:
-    """The keys a run of ``cfg`` (a ``load_row`` config) may be stored under: its run key and the
-    keys runs got while the first k ``KEY_NEUTRAL_DEFAULTS`` fields were part of every key."""
-    from dataclasses import replace
-
-    from finevln.core.config import KEY_NEUTRAL_DEFAULTS, run_key
-
-    bare = replace(cfg, name="run", output_dir="")
-    return {run_key(bare, keep=k) for k in range(len(KEY_NEUTRAL_DEFAULTS) + 1)}
-
-
-def find_shared(results: Path, spec: ExperimentSpec, limit: int, keys: set[str],
+def find_shared(results: Path, spec: ExperimentSpec, limit: int, key: str,
                 experiments_root: str | Path | None = None) -> tuple[str, dict[str, Any], dict[str, Any]] | None:
-    """A finished row of another table (``results/<other>/summary.json``) whose run has one of
-    ``keys`` and was evaluated the same way (split, step limit, episode limit): (table, its summary
+    """A finished row of another table (``results/<other>/summary.json``) whose run has the run
+    key ``key`` (a ``load_row`` config's run directory name) and was evaluated the same way (split, step limit, episode limit): (table, its summary
     entry, its episodes), so identical rows of two tables share one run even after the run
     directory is gone (the episodes then come from that table's ``episodes.jsonl``)."""
     from finevln.eval.report import collect_episodes
@@ -173,7 +162,7 @@ def find_shared(results: Path, spec: ExperimentSpec, limit: int, keys: set[str],
         if (ospec.eval_split, ospec.max_steps, ospec.eval_limit) != (spec.eval_split, spec.max_steps, limit):
             continue
         for r in read_summary(other):
-            if Path(str(r.get("run_dir", ""))).name in keys and r.get("eval_split", spec.eval_split) == spec.eval_split:
+            if Path(str(r.get("run_dir", ""))).name == key and r.get("eval_split", spec.eval_split) == spec.eval_split:
                 episodes = collect_episodes([r], other.parent / "episodes.jsonl").get(episodes_key(r))
                 if episodes and len(episodes) == int(r["episodes"]):
                     return other.parent.name, r, episodes
@@ -268,7 +257,7 @@ def experiment_jobs(spec: ExperimentSpec, row_files: list[Path], seeds: list[int
             row = {**row, "seed": seed}
             if summary_has(summary_path, row):
                 continue
-            shared = find_shared(results, spec, limit, equivalent_keys(cfg), experiments_root)
+            shared = find_shared(results, spec, limit, Path(cfg.output_dir).name, experiments_root)
             if shared is not None:
                 table, other, episodes = shared
                 add_summary_row(summary_path, {**other, **row, "shared_with": f"{table}/{other['row']}"}, episodes)

@@ -216,7 +216,7 @@ def _write_export(tmp: Path, ckpt: Path, run_dir: Path | None, agent: Any, root:
         detector = to_dict(DetectorConfig())  # what `finevln prepare` uses by default
     continuous = cfg.backbone.name == "continuous"
     served = {
-        "model": {"name": cfg.name, "backbone": cfg.backbone.name, "fine": bool(cfg.fine.enabled),
+        "model": {"name": cfg.name, "backbone": cfg.backbone.name, "fine": cfg.fine.attached, "method": cfg.fine.method,
                   "parameters": int(sum(v.numel() for v in state.values())), "step": meta.get("step")},
         "action_space": ({"kind": "waypoints", "returns": "forward_m, turn_rad (first waypoint through the "
                           "waypoint controller), stop", "chunk": dims.chunk} if continuous else
@@ -227,7 +227,7 @@ def _write_export(tmp: Path, ckpt: Path, run_dir: Path | None, agent: Any, root:
         "num_slots": dims.num_slots,
         "parser": {"name": parses["name"], "version": parses.get("version"), "cached_instructions": parses["instructions"]},
         # l_t: the paper feeds the learned no-box token at test time unless the run kept the detector
-        "location_token": "detector boxes" if (has_slots and cfg.fine.location_token_at_inference) else
+        "location_token": "detector boxes" if (has_slots and cfg.fine.location_cue == "detector") else
                           ("learned no-box token (boxes optional: option detector_at_inference)" if has_slots else "none"),
         "detector": detector,
         "text_encoder": getattr(agent.text_encoder, "identity", None) if agent.text_encoder is not None else None,

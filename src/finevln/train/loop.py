@@ -41,7 +41,7 @@ from finevln.core.io import atomic_write_json, read_json
 from finevln.train.batches import BatchStream, collate_of
 from finevln.train.checkpoint import (META_FILE, code_change, latest_checkpoint, load_model_weights, load_rank_state,
                                      load_sharded_state, rng_state, save_checkpoint, set_rng_state)
-from finevln.train.config import ExperimentConfig, config_differences, with_absolute_paths
+from finevln.train.config import ExperimentConfig, check_schema, config_differences, with_absolute_paths
 from finevln.train.sources.base import NavDataset
 from finevln.train.distributed import DistInfo, any_rank, barrier, cleanup_distributed, mean_across_ranks, setup_distributed
 from finevln.train.fsdp import plain, rng_snapshot, shard_policy
@@ -78,10 +78,10 @@ def check_dims(cfg: ExperimentConfig, dims: DataDims) -> None:
                           f"{cfg.backbone.vlm.history_frames}")
     if dims.chunk < cfg.chunk:
         raise ConfigError(f"data gives chunks of {dims.chunk}, the {cfg.backbone.name} head needs {cfg.chunk}")
-    if cfg.fine.enabled and dims.num_slots != cfg.fine.num_slots:
+    if cfg.fine.attached and dims.num_slots != cfg.fine.num_slots:
         raise ConfigError(f"data gives {dims.num_slots} landmark slots, fine.num_slots={cfg.fine.num_slots}")
     if cfg.fine.trains_aux and not dims.has_fine_targets:
-        raise ConfigError("fine.enabled=true trains L_exp and L_imp, but the data source has no FINE targets")
+        raise ConfigError(f"fine.method={cfg.fine.method} trains L_exp and L_imp, but the data source has no FINE targets")
 
 
 def make_policy(cfg: ExperimentConfig, dims: DataDims) -> FinePolicy:
@@ -234,7 +234,7 @@ class TrainResult:
 
 def checkpoint_meta(cfg: ExperimentConfig, train_set: NavDataset, total_steps: int) -> dict[str, Any]:
     meta = {"dims": to_dict(train_set.dims), "total_steps": total_steps, "backbone": cfg.backbone.name,
-            "fine_enabled": cfg.fine.enabled, "train_samples": len(train_set), "strategy": cfg.train.strategy,
+            "fine_method": cfg.fine.method, "train_samples": len(train_set), "strategy": cfg.train.strategy,
             # the landmark parse the agent must repeat at inference (FINE keeps the parse)
             "landmark_parser": getattr(train_set, "landmark_parser", "gt")}
     if getattr(train_set, "frame_encoder", None):  # what made the frame features (the agent checks it)
@@ -252,7 +252,6 @@ def build_run(cfg: ExperimentConfig, info: DistInfo,
         datasets = build_datasets(cfg)
     train_set, val_set = datasets
     check_dims(cfg, train_set.dims)
-    cfg.fine.check_train_equals_test()
     device = info.device
     seed_everything(cfg.train.seed)  # identical initial weights on every rank
     policy = make_policy(cfg, train_set.dims)
@@ -305,7 +304,7 @@ def restore(run: Run, ckpt: Path | None, init_from: Path | None = None) -> tuple
         if init_from is not None:
             continue_from(run, init_from)
         return 0, None
-    diffs = config_differences(read_json(ckpt / "config.json"), cfg)
+    diffs = config_differences(check_schema(read_json(ckpt / "config.json"), ckpt), cfg)
     if diffs:
         raise ConfigError(f"{ckpt}: checkpoint was trained with another config; refusing to resume. "
                           "Differences: " + "; ".join(diffs[:10]) + ". Use another output_dir or --no-resume.")

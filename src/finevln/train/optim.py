@@ -32,7 +32,7 @@ def group_rates(policy: FinePolicy, cfg: ExperimentConfig) -> dict[str, float]:
     no optimiser state, no gradients). Called before FSDP shards the policy, so the sharded
     parameters are born frozen."""
     t = cfg.train
-    rates = {"lm": t.lr_lm, "head": t.lr_head or t.lr_lm, "projector": t.lr_projector or t.lr_lm, "vision": t.lr_vision,
+    rates = {"lm": t.lr_lm, "head": t.lr_lm, "projector": t.lr_projector or t.lr_lm, "vision": t.lr_vision,
              "fine": t.lr_fine}
     named = policy.parameter_groups()
     if t.lr_vision > 0 and not named.get("vision"):

@@ -16,4 +16,4 @@ def round0(tiny_pipeline, tmp_path_factory):
     from finevln.train.loop import train
 
     out = tmp_path_factory.mktemp("round0")
-    return Path(train(tiny_cfg(tiny_pipeline, out, "fine.enabled=false")).checkpoint)
+    return Path(train(tiny_cfg(tiny_pipeline, out, "fine.method=baseline")).checkpoint)

@@ -35,7 +35,7 @@ def expert_rounds(tiny_pipeline, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("dagger")
     runs = {}
-    for method, extra in {"baseline": ["fine.enabled=false"], "fine": []}.items():
+    for method, extra in {"baseline": ["fine.method=baseline"], "fine": []}.items():
         cfg = tiny_cfg(tiny_pipeline, out / method, "dagger.rounds=1", "dagger.beta=1.0", *extra)
         runs[method] = (cfg, train_dagger(cfg, learner_of, log=lambda m: None))
     return runs
@@ -57,22 +57,16 @@ def test_baseline_and_fine_get_the_same_rounds_and_at_beta_one_the_same_data(exp
 
 
 def test_round_zero_is_the_run_without_dagger_and_the_last_round_is_published(tiny_pipeline, expert_rounds, tmp_path):
-    from finevln.core.config import run_key, to_dict, config_hash, without_neutral_defaults
+    from finevln.core.config import run_key, to_dict, config_hash
     from finevln.train.checkpoint import resolve_checkpoint
     from finevln.train.loop import train
 
     cfg, result = expert_rounds["baseline"]
-    plain_cfg = tiny_cfg(tiny_pipeline, tmp_path / "plain", "fine.enabled=false")  # dagger off: the default
+    plain_cfg = tiny_cfg(tiny_pipeline, tmp_path / "plain", "fine.method=baseline")  # dagger off: the default
     plain = train(plain_cfg)
     round0 = cfg.run_dir() / "dagger" / "round_00" / "train" / "checkpoints" / Path(plain.checkpoint).name
     assert (round0 / "model.safetensors").read_bytes() == (Path(plain.checkpoint) / "model.safetensors").read_bytes()
-    without = to_dict(plain_cfg)
-    without.pop("dagger")
-    assert run_key(plain_cfg) == config_hash(without_neutral_defaults(without))  # the key runs had before DAgger
-    from finevln.core.config import KEY_NEUTRAL_DEFAULTS
-    from finevln.train.dagger.config import DaggerConfig
-
-    assert KEY_NEUTRAL_DEFAULTS[("dagger",)] == to_dict(DaggerConfig())  # a new field goes in there too
+    assert run_key(plain_cfg) == config_hash(to_dict(plain_cfg)) != run_key(cfg)  # the dagger section is in the key
     published = resolve_checkpoint(cfg.run_dir())
     last = cfg.run_dir() / "dagger" / "round_01" / "train"
     assert published == Path(result.checkpoint)

@@ -41,8 +41,8 @@ def frame_pool(dense):
 
 def reference_explicit(self, tokens, targets, landmark_valid):
     """Eq. (lexp) over dense targets: SGAD's predictions at the patches of B_{t+, j} scattered onto
-    the (Np,) grid, ||s_hat - s||^2 + beta ||g_hat - g||^2 per patch (each / its width under
-    ``explicit_reduction=mean``), the mean over the box's
+    the (Np,) grid, ||s_hat - s||^2 + beta ||g_hat - g||^2 per patch (each / its width: the masked
+    MSE), the mean over the box's
     patches, over the sample's slots in V_t, over the samples with a slot in V_t."""
     mask = targets.future_patch_mask.bool()
     valid = mask.any(-1) & landmark_valid.bool()
@@ -56,7 +56,7 @@ def reference_explicit(self, tokens, targets, landmark_valid):
                                            (g_pred, targets.future_geometric, "geometric", self.cfg.beta)):
             dense = pred.new_zeros(mask.shape[-1], pred.shape[-1]).index_copy(0, index[n][inside[n]], pred[n][inside[n]])
             diff = (dense - self._standardize(target[b, j], kind))[mask[b, j]]
-            per_patch = diff.pow(2).sum(-1) / (diff.shape[-1] if self.cfg.explicit_reduction == "mean" else 1)
+            per_patch = diff.pow(2).sum(-1) / diff.shape[-1]
             err = err + weight * per_patch.mean()
         per_sample.setdefault(b, []).append(err)
     return torch.stack([torch.stack(v).mean() for v in per_sample.values()]).mean()
@@ -68,7 +68,7 @@ def mha(attn, queries, keys, key_padding_mask=None):
 
 @pytest.mark.parametrize("config", [TINY, REPO / "experiments" / "tiny_continuous.yaml"])
 def test_the_training_step_equals_the_dense_reference(config, monkeypatch):
-    cfg = load_experiment(config, ["fine.enabled=true"])
+    cfg = load_experiment(config, ["fine.method=fine"])
     data = SyntheticDataset(cfg.data.synthetic, num_slots=cfg.fine.num_slots,
                             history_frames=cfg.backbone.vlm.history_frames, chunk=cfg.chunk)
     dense = collate_samples([data[i] for i in range(8)])
@@ -100,7 +100,7 @@ def test_the_training_step_equals_the_dense_reference(config, monkeypatch):
 
 
 def test_a_balance_step_accumulates_the_gradient_of_one_backward_of_the_sum():
-    cfg = load_experiment(TINY, ["fine.enabled=true"])
+    cfg = load_experiment(TINY, ["fine.method=fine"])
     data = SyntheticDataset(cfg.data.synthetic, num_slots=cfg.fine.num_slots,
                             history_frames=cfg.backbone.vlm.history_frames, chunk=cfg.chunk)
     batch = collate_samples([data[i] for i in range(0, len(data), len(data) // 8)][:8])  # 8 episodes: negatives

@@ -31,11 +31,11 @@ from train_helpers import TINY
 
 CPU = DistInfo(0, 1, 0, torch.device("cpu"))
 METHODS = {
-    "baseline": ["fine.enabled=false"],
-    "fine": ["fine.enabled=true", "train.grad_norm_every=2", "fine.aux_grad_ratio=0.5"],
+    "baseline": ["fine.method=baseline"],
+    "fine": ["fine.method=fine", "train.grad_norm_every=2", "fine.aux_grad_ratio=0.5"],
     # the co-training asks about the benchmark's houses: the config names a store, the test hands
     # the trainer synthetic batches and a synthetic question bank (``fake_bank``)
-    "fine_cotrain": ["fine.enabled=true", "train.grad_norm_every=2", "fine.aux_grad_ratio=0.5", "data.source=store",
+    "fine_cotrain": ["fine.method=fine", "train.grad_norm_every=2", "fine.aux_grad_ratio=0.5", "data.source=store",
                      "grounding.cotrain_weight=0.5", "grounding.cotrain_batch=4"],
 }
 
@@ -274,7 +274,7 @@ class Progress(ObjectiveBase):
 
 
 def test_a_new_objective_plugs_in_through_the_hooks(monkeypatch):
-    cfg = tiny("fine.enabled=true")
+    cfg = tiny("fine.method=fine")
     data = synthetic_data(cfg)
     monkeypatch.setitem(OBJECTIVES, "progress", Progress)
     torch.manual_seed(0)

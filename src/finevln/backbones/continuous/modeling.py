@@ -21,6 +21,14 @@ from finevln.backbones.small_vlm.vlm import SmallVLM, SmallVLMBackbone, conditio
 from finevln.core.batch import NavBatch
 from finevln.core.motion import waypoint_to_motion
 
+# Rectified flow assumes data of about unit scale (raw first waypoints are ~0.1 while the noise
+# is 1, which would make the velocity mostly noise to cancel): waypoints are standardised with the
+# training set's mean and std per (chunk position, coordinate), the std floored at MIN_STD.
+MIN_STD = 0.05
+NOISE_SAMPLES = 4  # (x0, tau) draws per sample and step for the velocity loss: the head is cheap, the VLM ran once
+STOP_POS_WEIGHT = 4.0  # the stop BCE's positive weight: stops are rare
+SAMPLE_SEED = 0  # the seed of the x0 draw when acting
+
 
 def timestep_embedding(tau: torch.Tensor, dim: int) -> torch.Tensor:
     """Sinusoidal embedding of the flow time tau in [0, 1]: (B,) -> (B, dim)."""
@@ -84,35 +92,32 @@ class ContinuousPolicy(SmallVLMBackbone):
         self.latent_mlp = nn.Sequential(nn.LayerNorm(h), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.continuous.cond_dim))
         self.head = FlowTrajectoryHead(cfg.continuous)
         c = cfg.continuous.chunk
-        scale = torch.tensor(cfg.continuous.trajectory_scale, dtype=torch.float32)
-        # Waypoint standardisation, (C, 3) each; "dataset" statistics come from fit_to_data.
+        # Waypoint standardisation, (C, 3) each; the training set's statistics come from fit_to_data.
         self.register_buffer("trajectory_mean", torch.zeros(c, 3))
-        self.register_buffer("trajectory_std", scale.expand(c, 3).clone())
+        self.register_buffer("trajectory_std", torch.ones(c, 3))
         self.fine_readout = None
 
     def fit_to_data(self, dataset) -> None:
-        """Waypoint statistics of the training set (``normalize="dataset"``); stops are balanced
-        by ``stop_pos_weight``."""
-        if self.head_cfg.normalize != "dataset":
-            return
+        """Waypoint statistics of the training set: mean and std per (chunk position, coordinate),
+        the std floored at ``MIN_STD``; stops are balanced by ``STOP_POS_WEIGHT``."""
         from finevln.core.statistics import trajectory_statistics
 
         mean, std = trajectory_statistics(dataset, self.head_cfg.chunk)
         self.trajectory_mean.copy_(mean)
-        self.trajectory_std.copy_(std.clamp(min=self.head_cfg.min_std))
+        self.trajectory_std.copy_(std.clamp(min=MIN_STD))
 
     def condition(self, h_t: torch.Tensor, fine_tokens: torch.Tensor | None) -> torch.Tensor:
         return self.latent_mlp(condition_on_fine(self.fine_readout, h_t, fine_tokens))  # (B, Q, Dc)
 
     def action_loss(self, h_t, fine_tokens, batch):
         """Masked MSE on the rectified-flow velocity (per sample over its real waypoints) plus
-        ``stop_weight`` * BCE on stop; per-sample means averaged over the batch."""
+        BCE on stop (positive weight ``STOP_POS_WEIGHT``); per-sample means averaged over the batch."""
         c = self.head_cfg.chunk
         if batch.trajectory.shape[1:] != (c, 3) or batch.trajectory_mask.shape[1] != c:
             raise ValueError(f"batch.trajectory has shape {tuple(batch.trajectory.shape)}, expected (B, {c}, 3) "
                              f"(backbone.continuous.chunk={c})")
         cond = self.condition(h_t, fine_tokens)
-        k = self.head_cfg.noise_samples  # several (x0, tau) draws per sample: the head is cheap, the VLM ran once
+        k = NOISE_SAMPLES
         b = cond.shape[0]
         cond_k = cond.repeat_interleave(k, 0)
         x1 = ((batch.trajectory.float() - self.trajectory_mean) / self.trajectory_std).repeat_interleave(k, 0)
@@ -124,28 +129,26 @@ class ContinuousPolicy(SmallVLMBackbone):
         sq = ((v_pred - (x1 - x0)) ** 2).mean(-1) * mask  # (B k, C)
         mse = (sq.sum(1) / mask.sum(1).clamp(min=1)).view(b, k).mean(1).mean()
         logit = self.head.stop_logit(cond).float()
-        pos_weight = torch.tensor(self.head_cfg.stop_pos_weight, device=logit.device)
+        pos_weight = torch.tensor(STOP_POS_WEIGHT, device=logit.device)
         bce = nn.functional.binary_cross_entropy_with_logits(logit, batch.stop.float(), pos_weight=pos_weight)
-        loss = mse + self.head_cfg.stop_weight * bce
+        loss = mse + bce
         stop_acc = ((logit > 0).float() == batch.stop.float()).float().mean()
         return loss, {"flow_mse": mse.detach(), "stop_bce": bce.detach(), "stop_acc": stop_acc.detach()}
 
     @torch.no_grad()
     def sample_trajectory(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Euler integration of the learned flow from x0 to a trajectory (B, C, 3); x0 is a normal
-        draw from ``generator`` (default: seeded with ``sample_seed``, the same draw for every row,
-        so acting is deterministic, never touches the global RNG and a sample acts the same
-        alone or batched with others, as the server batches sessions) or zeros (``sample_start``)."""
+        draw from ``generator`` (default: seeded with ``SAMPLE_SEED``, the same draw for every row,
+        so acting is deterministic, in the training distribution (in 3C dimensions the origin is
+        far from typical noise), never touches the global RNG, and a sample acts the same alone or
+        batched with others, as the server batches sessions)."""
         b = cond.shape[0]
         shape = (b, self.head_cfg.chunk, 3)
-        if self.head_cfg.sample_start == "noise":
-            if generator is None:
-                seeded = torch.Generator().manual_seed(self.head_cfg.sample_seed)
-                x = torch.randn((1, *shape[1:]), generator=seeded).expand(shape).to(cond.device)
-            else:
-                x = torch.randn(shape, generator=generator).to(cond.device)
+        if generator is None:
+            seeded = torch.Generator().manual_seed(SAMPLE_SEED)
+            x = torch.randn((1, *shape[1:]), generator=seeded).expand(shape).to(cond.device)
         else:
-            x = torch.zeros(shape, device=cond.device)
+            x = torch.randn(shape, generator=generator).to(cond.device)
         steps = self.head_cfg.flow_steps
         for k in range(steps):
             tau = torch.full((b,), k / steps, device=cond.device)
@@ -179,5 +182,5 @@ class ContinuousPolicy(SmallVLMBackbone):
         traj, stop_prob = decision
         if float(stop_prob[0]) > self.head_cfg.stop_threshold:
             return 0.0, 0.0, True
-        forward_m, turn_rad = waypoint_to_motion(traj[0].cpu(), self.head_cfg.min_forward_m)
+        forward_m, turn_rad = waypoint_to_motion(traj[0].cpu())
         return forward_m, turn_rad, False

@@ -90,8 +90,7 @@ class DiscretePolicy(SmallVLMBackbone):
         target = self.targets(batch)
         valid = target != IGNORE
         safe = target.clamp(min=0)
-        ce = nn.functional.cross_entropy(logits.flatten(0, 1).float(), safe.flatten(), reduction="none",
-                                         label_smoothing=self.head_cfg.label_smoothing).view_as(target)
+        ce = nn.functional.cross_entropy(logits.flatten(0, 1).float(), safe.flatten(), reduction="none").view_as(target)
         weighted = ce * self.class_weights[safe] * valid
         per_sample = weighted.sum(1) / valid.sum(1).clamp(min=1)
         loss = per_sample.mean()

@@ -9,12 +9,9 @@ from the checkpoint's sub-folder configs (``llm/``, ``vision_tower/``, ``mm_proj
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
-from finevln.core.config import ConfigError
-
-NAVILA_ATTN = ("sdpa", "eager", "flash_attention_2")
-NAVILA_DTYPES = ("float32", "bfloat16")
-UNPARSABLE = ("forward", "stop")
+from finevln.core.config import NonNegInt, Pattern, PosInt, Range
 
 
 @dataclass(frozen=True)
@@ -25,40 +22,26 @@ class NavilaConfig:
     # Nothing is downloaded.
     model_dir: str = ""
     # Refuse a checkpoint of another size (0 = accept any): 4096 for NaVILA's Llama-3-8B.
-    expect_hidden_size: int = 0
+    expect_hidden_size: Annotated[int, Range(ge=0, hint="0 = accept any")] = 0
     # sdpa or eager honour FINE's 4-D additive mask; flash_attention_2 ignores custom masks and is
     # refused whenever the mask is not plain causal (always with FINE attached).
-    attn_implementation: str = "sdpa"
-    dtype: str = "float32"  # weights of the LM, projector and tuned vision layers ("bfloat16" on a GPU)
+    attn_implementation: Literal["sdpa", "eager", "flash_attention_2"] = "sdpa"
+    dtype: Literal["float32", "bfloat16"] = "float32"  # weights of the LM, projector and tuned vision layers ("bfloat16" on a GPU)
     gradient_checkpointing: bool = False
     # The last k of the vision tower's layers up to mm_vision_select_layer train with the policy
     # (the "vision" group, train.lr_vision); the layers before them are f_enc, frozen, run once per
     # frame by the processor. NaVILA tunes its whole tower; training here reads stored f_enc
     # features, so only the top k layers can train (0 = the whole tower is f_enc, frozen).
-    tuned_vision_layers: int = 0
+    tuned_vision_layers: NonNegInt = 0
     # LoRA on the language model through peft (0 = off: the whole LM trains at train.lr_lm)
-    lora_rank: int = 0
+    lora_rank: Annotated[int, Range(ge=0, hint="0 = off")] = 0
     lora_alpha: float = 16.0
     lora_dropout: float = 0.0
     lora_targets: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
     # Text-action head: the longest answer in tokens, and what an unparsable generated answer does
     # ("forward", as NaVILA; or "stop"); every unparsable answer is counted.
-    max_answer_tokens: int = 16
-    unparsable: str = "forward"
-
-    def __post_init__(self) -> None:
-        def bad(name: str, msg: str) -> None:
-            raise ConfigError(f"backbone.navila.{name}: {msg}")
-
-        for name, allowed in (("attn_implementation", NAVILA_ATTN), ("dtype", NAVILA_DTYPES),
-                              ("unparsable", UNPARSABLE)):
-            if getattr(self, name) not in allowed:
-                bad(name, f"{getattr(self, name)!r} is not one of {list(allowed)}")
-        for name in ("lora_rank", "expect_hidden_size", "tuned_vision_layers"):
-            if getattr(self, name) < 0:
-                bad(name, f"must be >= 0, got {getattr(self, name)}")
-        if self.max_answer_tokens < 1:
-            bad("max_answer_tokens", f"must be >= 1, got {self.max_answer_tokens}")
+    max_answer_tokens: PosInt = 16
+    unparsable: Literal["forward", "stop"] = "forward"
 
 
 @dataclass(frozen=True)
@@ -69,11 +52,6 @@ class NavilaPrepareConfig:
     tokenizer's and f_enc's identities, and training checks them)."""
 
     model_dir: str = ""  # the local VILA checkpoint folder whose tokenizer and frozen vision tower make the store
-    tuned_vision_layers: int = 0  # f_enc stops this many layers below mm_vision_select_layer
-    device: str = "cpu"  # where the vision tower runs (float32): "cpu", "cuda" or "cuda:N"
-
-    def __post_init__(self) -> None:
-        if self.tuned_vision_layers < 0:
-            raise ConfigError(f"prepare.navila.tuned_vision_layers: must be >= 0, got {self.tuned_vision_layers}")
-        if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):
-            raise ConfigError(f"prepare.navila.device={self.device!r}: use cpu, cuda or cuda:N")
+    tuned_vision_layers: NonNegInt = 0  # f_enc stops this many layers below mm_vision_select_layer
+    # where the vision tower runs (float32): "cpu", "cuda" or "cuda:N"
+    device: Annotated[str, Pattern(r"cpu|cuda(:\d+)?", "cpu, cuda or cuda:N")] = "cpu"

@@ -9,13 +9,9 @@ model's sizes come from the model directory's ``config.json``, not from ``backbo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
-from finevln.core.config import ConfigError
-
-QWEN_ATTN = ("sdpa", "eager", "flash_attention_2")
-QWEN_DTYPES = ("float32", "bfloat16")
-PROMPTS = ("navila", "internvla")
-UNPARSABLE = ("forward", "stop")
+from finevln.core.config import Pattern, PosInt, Range
 
 
 @dataclass(frozen=True)
@@ -25,41 +21,26 @@ class QwenVLConfig:
     # tokenizer.json. Nothing is downloaded.
     model_dir: str = ""
     # Refuse a model directory of another size (0 = accept any): e.g. 3584 for Qwen2.5-VL-7B.
-    expect_hidden_size: int = 0
+    expect_hidden_size: Annotated[int, Range(ge=0, hint="0 = accept any")] = 0
     # sdpa or eager honour FINE's 4-D additive mask; flash_attention_2 ignores custom masks and is
     # refused whenever the mask is not plain causal (always with FINE attached).
-    attn_implementation: str = "sdpa"
-    dtype: str = "float32"  # weights of the language model and merger ("bfloat16" on a GPU)
+    attn_implementation: Literal["sdpa", "eager", "flash_attention_2"] = "sdpa"
+    dtype: Literal["float32", "bfloat16"] = "float32"  # weights of the language model and merger ("bfloat16" on a GPU)
     gradient_checkpointing: bool = False
     # LoRA on the language model through peft (0 = off: the whole LM trains at train.lr_lm)
-    lora_rank: int = 0
+    lora_rank: Annotated[int, Range(ge=0, hint="0 = off")] = 0
     lora_alpha: float = 16.0
     lora_dropout: float = 0.0
     lora_targets: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
-    prompt: str = "navila"  # the chat prompt around the frames and instruction (docs/qwen2_5_vl.md)
+    prompt: Literal["navila", "internvla"] = "navila"  # the chat prompt around the frames and instruction (docs/qwen2_5_vl.md)
     # The processor's resize of a raw frame for the model's own vision encoder (InternNav: 384 px;
     # rounded to a multiple of patch_size * merge_size = 28, so 384 -> 392, a 28 x 28 patch grid).
-    image_size: int = 384
-    max_pixels: int = 313600  # refuse a frame larger than this after resizing (InternNav's max_pixels)
+    image_size: PosInt = 384
+    max_pixels: PosInt = 313600  # refuse a frame larger than this after resizing (InternNav's max_pixels)
     # Text-action head (qwen2_5_vl_text): the longest answer in tokens, and what an unparsable
     # generated answer does ("forward", as NaVILA; or "stop"); every unparsable answer is counted.
-    max_answer_tokens: int = 16
-    unparsable: str = "forward"
-
-    def __post_init__(self) -> None:
-        def bad(name: str, msg: str) -> None:
-            raise ConfigError(f"backbone.qwen.{name}: {msg}")
-
-        for name, allowed in (("attn_implementation", QWEN_ATTN), ("dtype", QWEN_DTYPES), ("prompt", PROMPTS),
-                              ("unparsable", UNPARSABLE)):
-            if getattr(self, name) not in allowed:
-                bad(name, f"{getattr(self, name)!r} is not one of {list(allowed)}")
-        for name in ("lora_rank", "expect_hidden_size"):
-            if getattr(self, name) < 0:
-                bad(name, f"must be >= 0, got {getattr(self, name)}")
-        for name in ("image_size", "max_pixels", "max_answer_tokens"):
-            if getattr(self, name) < 1:
-                bad(name, f"must be >= 1, got {getattr(self, name)}")
+    max_answer_tokens: PosInt = 16
+    unparsable: Literal["forward", "stop"] = "forward"
 
 
 @dataclass(frozen=True)
@@ -70,13 +51,7 @@ class QwenPrepareConfig:
     tokenizer's and the vision encoder's identities, resize included, and training checks them)."""
 
     model_dir: str = ""  # the local Hugging Face directory whose tokenizer and frozen vision encoder make the store
-    image_size: int = 384  # frames resized to this, rounded to a multiple of 28 (384 -> 392 px: a 28 x 28 grid)
-    max_pixels: int = 313600  # refuse a resized frame larger than this
-    device: str = "cpu"  # where the vision encoder runs (float32): "cpu", "cuda" or "cuda:N"
-
-    def __post_init__(self) -> None:
-        for name in ("image_size", "max_pixels"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"prepare.qwen.{name}: must be >= 1, got {getattr(self, name)}")
-        if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):
-            raise ConfigError(f"prepare.qwen.device={self.device!r}: use cpu, cuda or cuda:N")
+    image_size: PosInt = 384  # frames resized to this, rounded to a multiple of 28 (384 -> 392 px: a 28 x 28 grid)
+    max_pixels: PosInt = 313600  # refuse a resized frame larger than this
+    # where the vision encoder runs (float32): "cpu", "cuda" or "cuda:N"
+    device: Annotated[str, Pattern(r"cpu|cuda(:\d+)?", "cpu, cuda or cuda:N")] = "cpu"

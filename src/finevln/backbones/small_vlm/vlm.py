@@ -130,10 +130,10 @@ def build_language_model(cfg: VLMConfig) -> nn.Module:
         hidden_size=cfg.hidden_size,
         num_hidden_layers=cfg.num_layers,
         num_attention_heads=cfg.num_heads,
-        num_key_value_heads=cfg.num_kv_heads or cfg.num_heads,
+        num_key_value_heads=cfg.num_heads,  # no grouped-query attention
         intermediate_size=cfg.ffn_size,
         max_position_embeddings=cfg.max_positions,
-        rope_theta=cfg.rope_theta,
+        rope_theta=10000.0,  # the standard RoPE base (transformers' default)
         initializer_range=cfg.init_std,
         attention_dropout=0.0,
         bos_token_id=None,
@@ -354,7 +354,7 @@ class SmallVLMBackbone(nn.Module):
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         """"lm": the small VLM (the part grounding pretraining trains: text projection, frame
         projector, type embeddings, head queries, language model); "head": the action head and
-        everything else the backbone owns (new at fine-tuning; ``train.lr_head``, 0 = lr_lm).
+        everything else the backbone owns (new at fine-tuning; at ``train.lr_lm`` too).
         The frozen vision tower is not part of the policy (its features are precomputed once
         per frame), so there is no "vision" group."""
         vlm = {id(p) for p in self.vlm.parameters()}

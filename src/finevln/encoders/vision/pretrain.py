@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from finevln.core.config import ConfigError, to_dict
+from finevln.core.config import NonNegFloat, NonNegInt, PosFloat, PosInt, to_dict
 from finevln.core.errors import IntegrityError
 from finevln.core.io import atomic_path, atomic_write_json, sha256_file
 from finevln.encoders.vision.tower import TOWER_META, TOWER_WEIGHTS, VisionTower, VisionTowerConfig, load_vision_tower
@@ -32,27 +32,18 @@ MAX_DEPTH_M = 20.0
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    num_views: int = 3000  # training views rendered at random poses in the training houses
-    val_views: int = 300  # held-out views (other poses, same houses) for the reported accuracy
-    epochs: int = 5
-    batch_size: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 0.05
-    warmup_steps: int = 20
-    depth_weight: float = 1.0  # loss = CE(semantic) + depth_weight * MSE(log depth)
+    num_views: PosInt = 3000  # training views rendered at random poses in the training houses
+    val_views: NonNegInt = 300  # held-out views (other poses, same houses) for the reported accuracy
+    epochs: PosInt = 5
+    batch_size: PosInt = 64
+    lr: PosFloat = 1e-3
+    weight_decay: NonNegFloat = 0.05
+    warmup_steps: NonNegInt = 20
+    depth_weight: NonNegFloat = 1.0  # loss = CE(semantic) + depth_weight * MSE(log depth)
     # Walls and floor cover most patches; weighting the cross-entropy by the inverse square root
     # of each class's patch frequency keeps the rare landmark categories from being ignored.
     class_balance: bool = True
     seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("num_views", "epochs", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"pretrain.{name} must be >= 1, got {getattr(self, name)}")
-        if self.val_views < 0 or self.warmup_steps < 0:
-            raise ConfigError("pretrain.val_views and pretrain.warmup_steps must be >= 0")
-        if not self.lr > 0 or self.weight_decay < 0 or self.depth_weight < 0:
-            raise ConfigError("pretrain.lr must be > 0; weight_decay and depth_weight >= 0")
 
 
 def patch_targets(semantic: np.ndarray, depth: np.ndarray, grid: int, num_classes: int) -> tuple[torch.Tensor, torch.Tensor]:

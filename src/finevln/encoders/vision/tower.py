@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import Annotated, ClassVar
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from finevln.core.config import ConfigError, from_dict, to_dict
+from finevln.core.config import PosFloat, PosInt, Range, Rule, from_dict, to_dict
 from finevln.core.errors import IntegrityError
 from finevln.core.io import file_mismatch
 
@@ -32,32 +33,21 @@ PIXEL_STD = 0.25
 
 @dataclass(frozen=True)
 class VisionTowerConfig:
-    image_size: int = 96  # square input side in pixels (frames are resized if they differ)
-    grid: int = 8  # patch grid side: Np = grid * grid
+    image_size: PosInt = 96  # square input side in pixels (frames are resized if they differ)
+    grid: PosInt = 8  # patch grid side: Np = grid * grid
     width: int = 128  # Df, transformer width = feature width
-    depth: int = 4  # transformer encoder layers
+    depth: PosInt = 4  # transformer encoder layers
     heads: int = 4
-    mlp_ratio: float = 2.0
-    stem_channels: tuple[int, ...] = (32, 64)  # two stride-2 convs before the patchifying conv
-    num_classes: int = 16  # semantic classes of the pretraining head (the env's class table)
+    mlp_ratio: PosFloat = 2.0
+    stem_channels: tuple[int, int] = (32, 64)  # two stride-2 convs before the patchifying conv
+    num_classes: Annotated[int, Range(ge=2)] = 16  # semantic classes of the pretraining head (the env's class table)
 
-    def __post_init__(self) -> None:
-        if self.grid < 1 or self.image_size < 1:
-            raise ConfigError(f"vision.grid and vision.image_size must be >= 1, got {self.grid}, {self.image_size}")
-        factor = self.image_size / (4 * self.grid)
-        if factor != int(factor) or factor < 1:
-            raise ConfigError(
-                f"vision.image_size={self.image_size} must be a multiple of 4 * grid = {4 * self.grid} "
-                "(two stride-2 stem convs, then one patchifying conv)"
-            )
-        if self.width % self.heads:
-            raise ConfigError(f"vision.width={self.width} is not divisible by vision.heads={self.heads}")
-        if len(self.stem_channels) != 2:
-            raise ConfigError(f"vision.stem_channels must list 2 widths, got {list(self.stem_channels)}")
-        if self.num_classes < 2:
-            raise ConfigError(f"vision.num_classes must be >= 2, got {self.num_classes}")
-        if self.depth < 1 or self.mlp_ratio <= 0:
-            raise ConfigError("vision.depth must be >= 1 and vision.mlp_ratio > 0")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("image_size", lambda c: c.image_size % (4 * c.grid) == 0,
+             lambda c: f"{c.image_size} must be a multiple of 4 * grid = {4 * c.grid} (two stride-2 stem convs, "
+                       "then one patchifying conv)"),
+        Rule("width", lambda c: c.width % c.heads == 0, "{width} is not divisible by vision.heads={heads}"),
+    )
 
     @property
     def num_patches(self) -> int:

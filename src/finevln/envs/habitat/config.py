@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import importlib
 import math
-from dataclasses import dataclass, fields, replace
-from typing import Any
+from dataclasses import dataclass
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 
 from finevln.core.actions import Action
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, NonNegFloat, OneOf, PosFloat, PosInt, Range, Rule, from_dict
 
 INSTALL_HINT = ("install habitat-sim 0.3.x from conda: `conda install habitat-sim=0.3 withbullet headless "
                 "-c conda-forge -c aihabitat` (PyPI has no Linux wheel), in the environment that runs finevln")
@@ -65,46 +65,35 @@ def habitat_sim_available() -> bool:
 
 @dataclass(frozen=True)
 class HabitatTaskConfig:
-    task: str = "r2r"  # "r2r" (R2R-CE) or "rxr" (RxR-CE)
-    width: int = 224
-    height: int = 224
-    hfov_deg: float = 90.0
+    task: Annotated[str, OneOf(TASKS, "tasks")] = "r2r"  # "r2r" (R2R-CE) or "rxr" (RxR-CE)
+    width: PosInt = 224
+    height: PosInt = 224
+    hfov_deg: Annotated[float, Range(gt=0, lt=180)] = 90.0
     sensor_height_m: float = 1.25
     agent_height_m: float = 1.5
     agent_radius_m: float = 0.1
-    forward_step_m: float = 0.25
-    turn_step_deg: float = 15.0
-    min_depth_m: float = 0.0
+    forward_step_m: PosFloat = 0.25
+    turn_step_deg: PosFloat = 15.0
+    min_depth_m: NonNegFloat = 0.0
     max_depth_m: float = 10.0
     allow_sliding: bool = True
     success_distance: float = 3.0
-    max_steps: int = 500
+    max_steps: PosInt = 500
     dataset_version: str = "R2R_VLNCE_v1-3"  # the directory name VLN-CE's episodes come in
     semantic: bool = True  # render the semantic sensor for landmark boxes
     # a category counts as visible when its largest instance covers at least this many pixels
     min_visible_pixels: int = 20
     # structural / unlabelled Matterport3D categories that are never landmarks
     ignore_categories: tuple[str, ...] = ("", "void", "unlabeled", "misc", "objects", "wall", "floor", "ceiling")
-    expert: str = "reference_path"  # collect: "reference_path" (waypoint by waypoint) or "shortest_path"
+    expert: Literal["reference_path", "shortest_path"] = "reference_path"  # collect: "reference_path" (waypoint by waypoint) or "shortest_path"
     expert_goal_radius_m: float = 0.5  # VLN-CE's oracle follower radius (GOAL_RADIUS, default 0.5)
     gpu_device_id: int = 0
     scene_dataset_config: str = ""  # optional mp3d.scene_dataset_config.json
 
-    def __post_init__(self) -> None:
-        if self.task not in TASKS:
-            raise ConfigError(f"habitat task {self.task!r} is unknown; known tasks: {', '.join(sorted(TASKS))}")
-        if self.width <= 0 or self.height <= 0:
-            raise ConfigError(f"habitat resolution must be > 0, got {self.width} x {self.height}")
-        if not 0 < self.hfov_deg < 180:
-            raise ConfigError(f"habitat hfov_deg must be in (0, 180), got {self.hfov_deg}")
-        if self.forward_step_m <= 0 or self.turn_step_deg <= 0:
-            raise ConfigError("habitat forward_step_m and turn_step_deg must be > 0")
-        if self.max_steps < 1:
-            raise ConfigError(f"habitat max_steps must be >= 1, got {self.max_steps}")
-        if not 0 <= self.min_depth_m < self.max_depth_m:
-            raise ConfigError(f"habitat depth range must satisfy 0 <= min < max, got {self.min_depth_m}..{self.max_depth_m}")
-        if self.expert not in ("reference_path", "shortest_path"):
-            raise ConfigError(f"habitat expert must be 'reference_path' or 'shortest_path', got {self.expert!r}")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("max_depth_m", lambda c: c.min_depth_m < c.max_depth_m,
+             "the depth range must satisfy min_depth_m < max_depth_m, got {min_depth_m}..{max_depth_m}"),
+    )
 
     @property
     def intrinsics(self) -> np.ndarray:
@@ -127,11 +116,7 @@ def task_config(task: str = "r2r", **overrides: Any) -> HabitatTaskConfig:
     """The preset of ``task`` with ``overrides`` (field names of ``HabitatTaskConfig``)."""
     if task not in TASKS:
         raise ConfigError(f"habitat task {task!r} is unknown; known tasks: {', '.join(sorted(TASKS))}")
-    known = {f.name for f in fields(HabitatTaskConfig)}
-    bad = sorted(set(overrides) - known)
-    if bad:
-        raise ConfigError(f"unknown habitat option(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
-    return replace(HabitatTaskConfig(task=task, **TASKS[task]), **overrides)
+    return from_dict(HabitatTaskConfig, {**TASKS[task], "task": task, **overrides}, "habitat")
 
 
 def intrinsics_from_hfov(width: int, height: int, hfov_deg: float) -> np.ndarray:

@@ -10,11 +10,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
-from finevln.core.config import ConfigError
+from finevln.core.config import PosFloat, PosInt, Range, from_dict
 from finevln.core.episodes import Episode
 from finevln.core.actions import FORWARD_STEP_M, TURN_STEP_DEG, Action, Observation
 from finevln.envs.base import EpisodeSteps
@@ -29,24 +29,14 @@ _STATIC_OWNER: list[Any] = [None]  # the world whose static scene is in display 
 
 @dataclass(frozen=True)
 class EnvConfig:
-    width: int = 96
-    height: int = 96
-    max_steps: int = 500  # VLN-CE's limit
-    forward_step_m: float = FORWARD_STEP_M
-    turn_step_deg: float = TURN_STEP_DEG
+    width: PosInt = 96
+    height: PosInt = 96
+    max_steps: PosInt = 500  # VLN-CE's limit
+    forward_step_m: PosFloat = FORWARD_STEP_M
+    turn_step_deg: PosFloat = TURN_STEP_DEG
     # an entity counts as visible when at least max(3, fraction * W * H) of its pixels survive
     # the depth test (5 pixels at 96 x 96)
-    min_visible_fraction: float = 5e-4
-
-    def __post_init__(self) -> None:
-        if self.width <= 0 or self.height <= 0:
-            raise ConfigError(f"env resolution must be > 0, got width={self.width}, height={self.height}")
-        if self.max_steps < 1:
-            raise ConfigError(f"env.max_steps must be >= 1, got {self.max_steps}")
-        if self.forward_step_m <= 0 or self.turn_step_deg <= 0:
-            raise ConfigError("env.forward_step_m and env.turn_step_deg must be > 0")
-        if not 0 <= self.min_visible_fraction < 1:
-            raise ConfigError(f"env.min_visible_fraction must be in [0, 1), got {self.min_visible_fraction}")
+    min_visible_fraction: Annotated[float, Range(ge=0, lt=1)] = 5e-4
 
     @property
     def min_visible_pixels(self) -> int:
@@ -184,7 +174,7 @@ class MiniWorldNavEnv(EpisodeSteps):
     def from_data_root(cls, data_root: str | Path | None = None, width: int = 96, height: int = 96,
                        **kwargs: Any) -> "MiniWorldNavEnv":
         """An env that loads scenes from ``<data_root>/scenes`` as episodes ask for them."""
-        return cls(EnvConfig(width=width, height=height, **kwargs), data_root=data_root)
+        return cls(from_dict(EnvConfig, {"width": width, "height": height, **kwargs}, "env"), data_root=data_root)
 
     def _gen_world(self, world: Any) -> None:
         spec = self._spec

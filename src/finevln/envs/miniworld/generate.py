@@ -18,11 +18,11 @@ from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 
-from finevln.core.config import ConfigError, config_hash, to_dict
+from finevln.core.config import ConfigError, NonNegInt, PosFloat, PosInt, Range, Rule, config_hash, from_dict, to_dict
 from finevln.envs.miniworld.houses import HouseConfig
 from finevln.envs.miniworld.instructions import InstructionConfig
 from finevln.envs.miniworld.routes import RouteConfig
@@ -40,58 +40,41 @@ class GenerateConfig:
     # average); sized so that a 30% budget is data-starved for the CPU-sized policies while
     # the whole chain still runs on 2 cores.
     seed: int = 0
-    train_houses: int = 60
-    train_episodes_per_house: int = 12
+    train_houses: NonNegInt = 60
+    train_episodes_per_house: NonNegInt = 12
     # new episodes in the train houses, spread round-robin (episode j: house j % train_houses,
     # its index j // train_houses there): 100, so one episode is 1 SR point, not 5 as with the
     # earlier 20. A root made with 20 grows to 100 in place (GROWABLE): the first 20 and every
     # train / val_unseen file stay byte-identical.
-    val_seen_episodes: int = 100
+    val_seen_episodes: NonNegInt = 100
     # 10 unseen houses x 10 = 100 val_unseen episodes (results/PROTOCOL.md: a 95% interval of
     # about +-8 SR points on one run's mean SR near 20%, against +-12 with the earlier 5 x 8 = 40)
-    val_unseen_houses: int = 10
-    val_unseen_episodes_per_house: int = 10
-    width: int = 96
-    height: int = 96
-    workers: int = 2  # worker processes; 0 runs in this process
-    success_distance: float = 1.5  # stored as the goal radius and in dataset.json
-    max_steps: int = 500
+    val_unseen_houses: NonNegInt = 10
+    val_unseen_episodes_per_house: NonNegInt = 10
+    width: PosInt = 96
+    height: PosInt = 96
+    workers: Annotated[int, Range(ge=0, hint="0 runs in this process")] = 2  # worker processes
+    success_distance: PosFloat = 1.5  # stored as the goal radius and in dataset.json
+    max_steps: Annotated[int, Range(ge=10)] = 500
     # "png" is lossless, so replayed observations equal the stored frames; InternData-N1 itself
     # stores JPEG ("jpg", jpeg_quality)
-    rgb_format: str = "png"
-    jpeg_quality: int = 95
-    max_route_tries: int = 40  # route draws per episode before it is given up (and counted)
+    rgb_format: Literal["jpg", "png"] = "png"
+    jpeg_quality: Annotated[int, Range(ge=1, le=100)] = 95
+    max_route_tries: PosInt = 40  # route draws per episode before it is given up (and counted)
     # Counterfactual instructions (a lever to make the policy read its instruction): n > 1 = the
     # training episodes of a house come in groups of n (0..n-1, n..2n-1, ...) that share their
     # start position and heading and go to n different goal landmarks, so from a group's first
     # view only the instruction tells where to go. 1 = every episode draws its own start (the
     # default; val splits are never grouped).
-    shared_start: int = 1
+    shared_start: Annotated[int, Range(ge=1, hint="episodes per start pose")] = 1
     house: HouseConfig = field(default_factory=lambda: HouseConfig(max_rooms=3))
     route: RouteConfig = field(default_factory=lambda: RouteConfig(max_landmarks=2, max_length=14.0))
     instructions: InstructionConfig = field(default_factory=InstructionConfig)
 
-    def __post_init__(self) -> None:
-        if self.width <= 0 or self.height <= 0:
-            raise ConfigError(f"generate.width and generate.height must be > 0, got {self.width} x {self.height}")
-        for name in ("train_houses", "train_episodes_per_house", "val_seen_episodes", "val_unseen_houses",
-                     "val_unseen_episodes_per_house", "workers"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"generate.{name} must be >= 0, got {getattr(self, name)}")
-        if self.val_seen_episodes and not self.train_houses:
-            raise ConfigError("generate.val_seen_episodes > 0 needs train_houses > 0 (val_seen reuses the train houses)")
-        if self.success_distance <= 0:
-            raise ConfigError(f"generate.success_distance must be > 0, got {self.success_distance}")
-        if self.max_steps < 10:
-            raise ConfigError(f"generate.max_steps must be >= 10, got {self.max_steps}")
-        if self.rgb_format not in ("jpg", "png"):
-            raise ConfigError(f"generate.rgb_format must be 'jpg' or 'png', got {self.rgb_format!r}")
-        if not 1 <= self.jpeg_quality <= 100:
-            raise ConfigError(f"generate.jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
-        if self.max_route_tries < 1:
-            raise ConfigError(f"generate.max_route_tries must be >= 1, got {self.max_route_tries}")
-        if self.shared_start < 1:
-            raise ConfigError(f"generate.shared_start must be >= 1 (episodes per start pose), got {self.shared_start}")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("val_seen_episodes", lambda c: not c.val_seen_episodes or c.train_houses > 0,
+             "> 0 needs train_houses > 0 (val_seen reuses the train houses)"),
+    )
 
     @classmethod
     def tiny(cls, **overrides: Any) -> "GenerateConfig":
@@ -100,8 +83,7 @@ class GenerateConfig:
                     val_unseen_episodes_per_house=2, width=64, height=64, workers=0,
                     house=HouseConfig(min_rooms=2, max_rooms=3, min_landmarks=4, max_landmarks=5, max_distractors=2),
                     route=RouteConfig(max_landmarks=3))
-        base.update(overrides)
-        return cls(**base)
+        return from_dict(cls, {**base, **overrides}, "generate")  # the presets are checked as a config file is
 
     @classmethod
     def one_room(cls, **overrides: Any) -> "GenerateConfig":
@@ -115,8 +97,7 @@ class GenerateConfig:
                                       max_entities_per_room=5, min_landmarks=3, max_landmarks=5,
                                       min_distractors=0, max_distractors=0, extra_door_prob=0.0),
                     route=RouteConfig(max_landmarks=1, min_length=2.5, max_length=8.0, other_room_prob=0.0))
-        base.update(overrides)
-        return cls(**base)
+        return from_dict(cls, {**base, **overrides}, "generate")  # the presets are checked as a config file is
 
     def identity(self) -> dict[str, Any]:
         """What determines the data (``workers`` does not)."""

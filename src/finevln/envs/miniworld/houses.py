@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated, ClassVar
 
 import numpy as np
 
-from finevln.core.config import ConfigError
+from finevln.core.config import NonNegInt, PosInt, Range, Rule
 from finevln.envs.miniworld.grid import OccupancyGrid, point_segment_distance, wall_segments
 from finevln.datasets.scenes import CATEGORIES, CEIL_TEXTURES, COLORS, DEFAULT_WALL_HEIGHT, FLOOR_TEXTURES, WALL_TEXTURES, DoorwaySpec, EntitySpec, RoomSpec, SceneSpec, category_geometry, entity_name
 
@@ -23,54 +24,46 @@ _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1))
 class HouseConfig:
     """How houses are drawn. Sizes in metres."""
 
-    min_rooms: int = 2
-    max_rooms: int = 5
-    room_size_min: float = 3.6
+    min_rooms: Annotated[int, Range(ge=1, hint="a house needs rooms")] = 2
+    max_rooms: Annotated[int, Range(le=9, hint="a 3x3 grid")] = 5
+    room_size_min: Annotated[float, Range(ge=2.5)] = 3.6
     room_size_max: float = 5.6
-    door_width_min: float = 1.2
+    door_width_min: Annotated[float, Range(ge=1.0, hint="agent radius 0.4 m")] = 1.2
     door_width_max: float = 1.6
     extra_door_prob: float = 0.25  # chance of each non-tree adjacency also getting a doorway
-    min_landmarks: int = 4  # named landmark objects per house (instruction candidates)
+    min_landmarks: PosInt = 4  # named landmark objects per house (instruction candidates)
     max_landmarks: int = 10
-    min_distractors: int = 1  # same-category objects of another colour
+    min_distractors: NonNegInt = 1  # same-category objects of another colour
     max_distractors: int = 3
-    max_entities_per_room: int = 4
-    wall_height: float = DEFAULT_WALL_HEIGHT
-    max_attempts: int = 50
+    max_entities_per_room: PosInt = 4
+    wall_height: Annotated[float, Range(ge=2.0, hint="camera at 1.5 m")] = DEFAULT_WALL_HEIGHT
+    max_attempts: PosInt = 50
 
-    def __post_init__(self) -> None:
-        if self.min_rooms < 1:
-            raise ConfigError(f"house.min_rooms must be >= 1 (a house needs rooms), got {self.min_rooms}")
-        if self.max_rooms < self.min_rooms:
-            raise ConfigError(f"house.max_rooms ({self.max_rooms}) must be >= min_rooms ({self.min_rooms})")
-        if self.max_rooms > 9:
-            raise ConfigError(f"house.max_rooms must be <= 9 (a 3x3 grid), got {self.max_rooms}")
-        if not 2.5 <= self.room_size_min <= self.room_size_max:
-            raise ConfigError(f"house.room_size_min must be >= 2.5 and <= room_size_max, got {self.room_size_min}, {self.room_size_max}")
-        if not 1.0 <= self.door_width_min <= self.door_width_max:
-            raise ConfigError(f"house.door_width_min must be >= 1.0 m (agent radius 0.4 m) and <= door_width_max, got {self.door_width_min}")
-        if self.door_width_max > self.room_size_min - 0.8:
-            raise ConfigError(f"house.door_width_max ({self.door_width_max}) must leave 0.4 m of wall each side of a room_size_min ({self.room_size_min}) wall")
-        if not 1 <= self.min_landmarks <= self.max_landmarks:
-            raise ConfigError(f"house.min_landmarks must be >= 1 and <= max_landmarks, got {self.min_landmarks}, {self.max_landmarks}")
-        if not 0 <= self.min_distractors <= self.max_distractors:
-            raise ConfigError(f"house.min_distractors must be >= 0 and <= max_distractors, got {self.min_distractors}, {self.max_distractors}")
-        if self.max_entities_per_room < 1:
-            raise ConfigError(f"house.max_entities_per_room must be >= 1, got {self.max_entities_per_room}")
-        fit = self.min_rooms * self.max_entities_per_room
-        if self.min_landmarks + self.min_distractors > fit:
-            raise ConfigError(
-                f"more landmarks than fit: house.min_landmarks + min_distractors = {self.min_landmarks + self.min_distractors} "
-                f"> min_rooms x max_entities_per_room = {fit}; lower the counts or raise min_rooms / max_entities_per_room"
-            )
-        colored = sum(1 for c in CATEGORIES.values() if c["colored"])
-        plain = len(CATEGORIES) - colored
-        if self.max_landmarks > plain + colored * len(COLORS):
-            raise ConfigError(f"house.max_landmarks ({self.max_landmarks}) exceeds the number of distinct names available")
-        if self.wall_height < 2.0:
-            raise ConfigError(f"house.wall_height must be >= 2.0 m (camera at 1.5 m), got {self.wall_height}")
-        if self.max_attempts < 1:
-            raise ConfigError(f"house.max_attempts must be >= 1, got {self.max_attempts}")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("max_rooms", lambda c: c.max_rooms >= c.min_rooms, "({max_rooms}) must be >= min_rooms ({min_rooms})"),
+        Rule("room_size_min", lambda c: c.room_size_min <= c.room_size_max,
+             "must be <= room_size_max, got {room_size_min}, {room_size_max}"),
+        Rule("door_width_min", lambda c: c.door_width_min <= c.door_width_max,
+             "must be <= door_width_max, got {door_width_min}, {door_width_max}"),
+        Rule("door_width_max", lambda c: c.door_width_max <= c.room_size_min - 0.8,
+             "({door_width_max}) must leave 0.4 m of wall each side of a room_size_min ({room_size_min}) wall"),
+        Rule("min_landmarks", lambda c: c.min_landmarks <= c.max_landmarks,
+             "must be <= max_landmarks, got {min_landmarks}, {max_landmarks}"),
+        Rule("min_distractors", lambda c: c.min_distractors <= c.max_distractors,
+             "must be <= max_distractors, got {min_distractors}, {max_distractors}"),
+        Rule("min_landmarks", lambda c: c.min_landmarks + c.min_distractors <= c.min_rooms * c.max_entities_per_room,
+             lambda c: f"more landmarks than fit: min_landmarks + min_distractors = {c.min_landmarks + c.min_distractors} "
+                       f"> min_rooms x max_entities_per_room = {c.min_rooms * c.max_entities_per_room}; lower the "
+                       "counts or raise min_rooms / max_entities_per_room"),
+        Rule("max_landmarks", lambda c: c.max_landmarks <= distinct_names(),
+             "({max_landmarks}) exceeds the number of distinct names available"),
+    )
+
+
+def distinct_names() -> int:
+    """Landmark names a house can tell apart: each plain category once, each coloured one per colour."""
+    colored = sum(1 for c in CATEGORIES.values() if c["colored"])
+    return len(CATEGORIES) - colored + colored * len(COLORS)
 
 
 def generate_house(scene_id: str, seed: int, cfg: HouseConfig = HouseConfig()) -> SceneSpec:

@@ -13,10 +13,11 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
-from finevln.core.config import ConfigError
+from finevln.core.config import Fraction
 from finevln.envs.miniworld.env import wrap_angle
 from finevln.envs.miniworld.routes import Route
 from finevln.datasets.scenes import EntitySpec, SceneSpec
@@ -64,18 +65,10 @@ LIST_END_ONE = (".", " and stop there.", " and wait there.")
 
 @dataclass(frozen=True)
 class InstructionConfig:
-    turn_prob: float = 0.6  # share of step-by-step instructions that mention turn directions
-    door_prob: float = 0.7  # ... that mention doorways
-    list_prob: float = 0.25  # share in the terse "Find the A, then the B." style
-    noun_synonyms: str = "safe"  # "safe" (head noun kept) or "rich"
-
-    def __post_init__(self) -> None:
-        for name in ("turn_prob", "door_prob", "list_prob"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ConfigError(f"instructions.{name} must be in [0, 1], got {v}")
-        if self.noun_synonyms not in ("safe", "rich"):
-            raise ConfigError(f"instructions.noun_synonyms must be 'safe' or 'rich', got {self.noun_synonyms!r}")
+    turn_prob: Fraction = 0.6  # share of step-by-step instructions that mention turn directions
+    door_prob: Fraction = 0.7  # ... that mention doorways
+    list_prob: Fraction = 0.25  # share in the terse "Find the A, then the B." style
+    noun_synonyms: Literal["safe", "rich"] = "safe"  # "safe" (head noun kept) or "rich"
 
 
 @dataclass(frozen=True)

@@ -11,43 +11,38 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated, ClassVar
 
 import numpy as np
 
-from finevln.core.config import ConfigError
+from finevln.core.config import Fraction, NonNegFloat, PosFloat, PosInt, Range, Rule
 from finevln.envs.miniworld.grid import DistanceField, OccupancyGrid, polyline_length, smooth_path
 from finevln.datasets.scenes import EntitySpec, SceneSpec
 
 
 @dataclass(frozen=True)
 class RouteConfig:
-    min_landmarks: int = 1
+    min_landmarks: PosInt = 1
     max_landmarks: int = 4
     # approach points lie approach_min..approach_max from the landmark's surface ("next to
     # it"); small landmarks are then below the 60-degree view, so they must have been seen
     # on the way (the generator checks that every landmark is visible in some frame)
-    approach_min: float = 0.45
+    approach_min: PosFloat = 0.45
     approach_max: float = 1.15
-    min_leg: float = 1.0  # each leg walks at least this far (no landmark "passed" at the start)
+    min_leg: NonNegFloat = 1.0  # each leg walks at least this far (no landmark "passed" at the start)
     near_path: float = 1.6  # an intermediate landmark "on the way" is this close to the path
-    max_detour: float = 1.8  # route length <= max_detour * direct start-goal geodesic + 3 m
-    min_length: float = 3.0  # geodesic start -> goal, metres
+    max_detour: Annotated[float, Range(ge=1)] = 1.8  # route length <= max_detour * direct start-goal geodesic + 3 m
+    min_length: NonNegFloat = 3.0  # geodesic start -> goal, metres
     max_length: float = 40.0
-    other_room_prob: float = 0.75  # start outside the goal landmark's room
+    other_room_prob: Fraction = 0.75  # start outside the goal landmark's room
 
-    def __post_init__(self) -> None:
-        if not 1 <= self.min_landmarks <= self.max_landmarks:
-            raise ConfigError(f"route.min_landmarks must be >= 1 and <= max_landmarks, got {self.min_landmarks}, {self.max_landmarks}")
-        if not 0 < self.approach_min < self.approach_max:
-            raise ConfigError(f"route.approach_min must be > 0 and < approach_max, got {self.approach_min}, {self.approach_max}")
-        if self.min_leg < 0:
-            raise ConfigError(f"route.min_leg must be >= 0, got {self.min_leg}")
-        if self.min_length < 0 or self.max_length <= self.min_length:
-            raise ConfigError(f"route.max_length must exceed min_length >= 0, got {self.min_length}, {self.max_length}")
-        if self.max_detour < 1.0:
-            raise ConfigError(f"route.max_detour must be >= 1, got {self.max_detour}")
-        if not 0 <= self.other_room_prob <= 1:
-            raise ConfigError(f"route.other_room_prob must be in [0, 1], got {self.other_room_prob}")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("min_landmarks", lambda c: c.min_landmarks <= c.max_landmarks,
+             "must be <= max_landmarks, got {min_landmarks}, {max_landmarks}"),
+        Rule("approach_min", lambda c: c.approach_min < c.approach_max,
+             "must be < approach_max, got {approach_min}, {approach_max}"),
+        Rule("max_length", lambda c: c.max_length > c.min_length, "must exceed min_length, got {min_length}, {max_length}"),
+    )
 
 
 @dataclass(frozen=True)

@@ -19,9 +19,9 @@ import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Annotated, ClassVar, Literal, Protocol, runtime_checkable
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, NonNegFloat, NonNegInt, OneOf, PosFloat, Rule
 from finevln.core.episodes import Episode
 from finevln.prepare.parsing.lexicon import head_noun, normalize_phrase
 from finevln.prepare.parsing.llm import LLMParser, LLMParserError
@@ -168,27 +168,22 @@ class CachedParser:
 
 @dataclass(frozen=True)
 class ParserConfig:
-    name: str = "rules"
+    name: Annotated[str, OneOf(PARSERS, "parsers")] = "rules"
     cache: str | None = None  # JSON-lines cache path; None = no cache
     url: str | None = None  # llm: OpenAI-compatible server, e.g. http://127.0.0.1:8000
     model: str | None = None  # llm: model name as the server knows it
-    timeout_s: float = 30.0  # llm
-    retries: int = 3  # llm
-    backoff_s: float = 1.0  # llm
-    on_failure: str = "raise"  # llm: raise | skip (counted in the parser's `skipped`)
+    timeout_s: PosFloat = 30.0  # llm
+    retries: NonNegInt = 3  # llm
+    backoff_s: NonNegFloat = 1.0  # llm
+    on_failure: Literal["raise", "skip"] = "raise"  # llm: raise | skip (counted in the parser's `skipped`)
     api_key_env: str | None = None  # llm: name of an environment variable holding a key
 
-    def __post_init__(self) -> None:
-        if self.name not in PARSERS:
-            raise ConfigError(f"parser.name={self.name!r} is unknown; known parsers: {', '.join(sorted(PARSERS))}")
-        if self.name == "llm" and (not self.url or not self.model):
-            raise ConfigError("parser.name=llm needs parser.url (the chat server) and parser.model")
-        if self.on_failure not in ("raise", "skip"):
-            raise ConfigError(f"parser.on_failure={self.on_failure!r}: use 'raise' or 'skip'")
-        if self.timeout_s <= 0 or self.retries < 0 or self.backoff_s < 0:
-            raise ConfigError("parser.timeout_s must be > 0, parser.retries and parser.backoff_s >= 0")
-        if self.name == "gt" and self.cache:
-            raise ConfigError("parser.name=gt reads the episode's landmark names: set parser.cache to null")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("name", lambda c: c.name != "llm" or bool(c.url and c.model),
+             "llm needs parser.url (the chat server) and parser.model"),
+        Rule("cache", lambda c: not (c.name == "gt" and c.cache),
+             "parser.name=gt reads the episode's landmark names: set parser.cache to null"),
+    )
 
 
 def _build_llm(cfg: ParserConfig) -> LLMParser:

@@ -1,5 +1,5 @@
-# The embedded default, discrete-action policy (NaVILA class): baseline = fine.enabled=false,
-# capacity-matched control = fine.aux_weights_zero=true, FINE = as written.
+# The embedded default, discrete-action policy (NaVILA class): baseline = fine.method=baseline,
+# capacity-matched control = fine.method=control, FINE = as written.
 name: base_discrete
 data:
   source: store            # the prepared store (finevln prepare); "demonstrations" builds targets in memory
@@ -23,7 +23,7 @@ backbone:
     chunk_size: 1
     rebalance: inverse_sqrt_frequency
 fine:
-  enabled: true
+  method: fine
   num_slots: 10
   sgad_width: 64           # SGAD stays lightweight next to the backbone, as in the paper
   sgad_depth: 1

@@ -12,7 +12,7 @@ backbone:
   continuous: {chunk: 4, width: 32, cond_dim: 32, heads: 4, layers: 1}
   fine_readout_heads: 4
 fine:
-  enabled: false
+  method: baseline
   num_slots: 2
   sgad_width: 32
   sgad_depth: 1

@@ -1,9 +1,9 @@
 """FINE's objective, Eq. (total): L_total = w_a L_action + w_e L_exp + w_i L_imp, with the
 two-phase weights of ``fine/schedule.py``, the gradient balance and per-group clipping.
 
-Every navigation run trains it: the baseline (``fine.enabled=false``) is "the same run with
+Every navigation run trains it: the baseline (``fine.method=baseline``) is "the same run with
 w_e = w_i = 0" and the same step budget (the action weight keeps its schedule), and so is the
-capacity-matched control (``fine.aux_weights_zero``). L_action, L_exp and L_imp are the policy's
+capacity-matched control (``fine.method=control``). L_action, L_exp and L_imp are the policy's
 (``PolicyOutput``: L_exp and L_imp are zeros without FINE); this module only weights them.
 
 Gradient balance (``train.grad_norm_every`` > 0, where FINE's terms have weight): every N steps,

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from finevln.core.config import ConfigError
+from finevln.core.config import ConfigError, from_dict
 from finevln.datasets.budgets import ensure_budgets, load_budget
 from finevln.core.episodes import Demonstration
 from finevln.core.actions import Action
@@ -106,16 +106,15 @@ def instruction_ids_of(cfg: Any, split: str, processor: Any) -> dict[str, torch.
 
 def store_sample_kwargs(cfg: Any) -> dict[str, Any]:
     """``PreparedDataset``'s sample settings for the run ``cfg`` (slots, history, chunk, FINE's targets)."""
-    with_fine = cfg.fine.enabled and cfg.fine.trains_aux
     return dict(num_slots=cfg.fine.num_slots, history=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
-                shuffled_future=cfg.fine.shuffled_future and with_fine, with_fine=with_fine, seed=cfg.train.seed)
+                shuffled_future=cfg.fine.method == "placebo", with_fine=cfg.fine.trains_aux, seed=cfg.train.seed)
 
 
 def build_store_datasets(cfg: Any):
     from finevln.train.sources.store import PreparedDataset
     from finevln.prepare.store import SplitStore
 
-    with_fine = cfg.fine.enabled and cfg.fine.trains_aux
+    with_fine = cfg.fine.trains_aux
     store = cfg.data.store_dir()
     ids = None
     if cfg.data.budget:
@@ -340,7 +339,7 @@ def build_demonstration_datasets(cfg: Any):
         processor = backbone.processor(cfg.backbone, tower=tower)
     else:  # its own f_enc (grid_hw and feature_dim from the model directory's config)
         tower = processor.semantic_encoder
-    with_fine = cfg.fine.enabled and cfg.fine.trains_aux
+    with_fine = cfg.fine.trains_aux
     kw = dict(num_slots=cfg.fine.num_slots, history_frames=cfg.backbone.vlm.history_frames, chunk=cfg.chunk,
               future_offset=cfg.data.future_offset, max_instruction_tokens=cfg.backbone.vlm.max_instruction_tokens,
               with_fine=with_fine, instruction=cfg.data.instruction)

@@ -21,32 +21,33 @@ Architecture (small enough to train on 2 CPU cores in minutes):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, ClassVar
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from finevln.core.config import ConfigError
+from finevln.core.config import NonEmpty, PosInt, Range, Rule
 
 
 @dataclass(frozen=True)
 class WorldModelNetConfig:
     image_hw: tuple[int, int] = (96, 96)  # the policy's frames (the embedded default)
-    num_actions: int = 4  # VLN-CE discrete: STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
-    context: int = 2  # frames of history, o_{t-c+1} .. o_t
-    work_scale: int = 4  # the U-Net runs at image_hw / work_scale (24 x 24 for 96 x 96 frames)
-    channels: tuple[int, ...] = (24, 48, 64)  # per U-Net level (level 0 at the working resolution)
+    num_actions: Annotated[int, Range(ge=2)] = 4  # VLN-CE discrete: STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
+    context: PosInt = 2  # frames of history, o_{t-c+1} .. o_t
+    work_scale: PosInt = 4  # the U-Net runs at image_hw / work_scale (24 x 24 for 96 x 96 frames)
+    channels: Annotated[tuple[int, ...], NonEmpty()] = (24, 48, 64)  # per U-Net level (level 0 at the working resolution)
     action_dim: int = 32
     max_flow: float = 0.5  # flow bound, a fraction of the image side (tanh)
 
-    def __post_init__(self) -> None:
-        h, w = self.image_hw
-        if self.num_actions < 2 or self.context < 1 or self.work_scale < 1 or not self.channels:
-            raise ConfigError("world_model: need num_actions >= 2, context >= 1, work_scale >= 1 and channels")
-        div = self.work_scale * 2 ** (len(self.channels) - 1)
-        if h % div or w % div:
-            raise ConfigError(f"world_model.image_hw={list(self.image_hw)} must be divisible by work_scale * "
-                              f"2^(levels - 1) = {div}")
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("image_hw", lambda c: not (c.image_hw[0] % _divisor(c) or c.image_hw[1] % _divisor(c)),
+             lambda c: f"{list(c.image_hw)} must be divisible by work_scale * 2^(levels - 1) = {_divisor(c)}"),
+    )
+
+
+def _divisor(cfg: WorldModelNetConfig) -> int:
+    return cfg.work_scale * 2 ** (len(cfg.channels) - 1)
 
 
 def _groups(c: int) -> int:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from finevln.core.config import ConfigError, config_hash, to_dict
+from finevln.core.config import NonNegInt, PosFloat, PosInt, config_hash, to_dict
 from finevln.core.io import sha256_file
 from finevln.worldmodels.learned.checkpoint import META, WEIGHTS, action_space, frames_to_tensor, read_meta, save_model, verified
 from finevln.worldmodels.learned.model import NextFrameNet, WorldModelNetConfig
@@ -39,24 +39,17 @@ STATE_META = "train_state.json"
 @dataclass(frozen=True)
 class WorldModelTrainConfig:
     budget: str = "D100"  # the demonstrations it is trained on (a budget of the train split)
-    epochs: int = 4
-    batch_size: int = 16
-    lr: float = 2e-3
+    epochs: PosInt = 4
+    batch_size: PosInt = 16
+    lr: PosFloat = 2e-3
     weight_decay: float = 0.0
-    unroll: int = 2  # steps the loss unrolls on the model's own predictions
+    unroll: PosInt = 2  # steps the loss unrolls on the model's own predictions
     # windows drawn (seeded, without replacement) per epoch; 0 = every window of the budget
-    samples_per_epoch: int = 0
+    samples_per_epoch: NonNegInt = 0
     seed: int = 0
-    save_every: int = 100  # optimizer steps between resumable checkpoints
-    max_episodes: int = 0  # 0 = every episode of the budget (a smaller number: quick runs)
+    save_every: PosInt = 100  # optimizer steps between resumable checkpoints
+    max_episodes: NonNegInt = 0  # 0 = every episode of the budget (a smaller number: quick runs)
     net: WorldModelNetConfig = field(default_factory=WorldModelNetConfig)
-
-    def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "unroll", "save_every"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"world_model.{name} must be >= 1, got {getattr(self, name)}")
-        if self.lr <= 0 or self.max_episodes < 0 or self.samples_per_epoch < 0:
-            raise ConfigError("world_model.lr must be > 0, max_episodes and samples_per_epoch >= 0")
 
 
 @dataclass

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: explicit}
 data: {budget: D100}
-fine: {enabled: true, implicit: false}
+fine: {method: fine, implicit: false}

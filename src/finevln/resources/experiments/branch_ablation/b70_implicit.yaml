@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: implicit}
 data: {budget: D70}
-fine: {enabled: true, explicit: false}
+fine: {method: fine, explicit: false}

@@ -4,4 +4,4 @@
 base: ../base_continuous.yaml
 row: {policy: continuous, budget: 100, method: control}
 data: {budget: D100}
-fine: {enabled: true, aux_weights_zero: true}
+fine: {method: control}

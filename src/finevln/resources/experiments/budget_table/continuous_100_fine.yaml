@@ -2,4 +2,4 @@
 base: ../base_continuous.yaml
 row: {policy: continuous, budget: 100, method: fine}
 data: {budget: D100}
-fine: {enabled: true}
+fine: {method: fine}

@@ -2,4 +2,4 @@
 base: ../base_continuous.yaml
 row: {policy: continuous, budget: 30, method: baseline}
 data: {budget: D30}
-fine: {enabled: false}
+fine: {method: baseline}

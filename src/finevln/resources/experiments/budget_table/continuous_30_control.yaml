@@ -4,4 +4,4 @@
 base: ../base_continuous.yaml
 row: {policy: continuous, budget: 30, method: control}
 data: {budget: D30}
-fine: {enabled: true, aux_weights_zero: true}
+fine: {method: control}

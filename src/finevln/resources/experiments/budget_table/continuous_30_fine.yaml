@@ -2,4 +2,4 @@
 base: ../base_continuous.yaml
 row: {policy: continuous, budget: 30, method: fine}
 data: {budget: D30}
-fine: {enabled: true}
+fine: {method: fine}

@@ -2,4 +2,4 @@
 base: ../base_continuous.yaml
 row: {policy: continuous, budget: 70, method: baseline}
 data: {budget: D70}
-fine: {enabled: false}
+fine: {method: baseline}

@@ -2,4 +2,4 @@
 base: ../base_continuous.yaml
 row: {policy: continuous, budget: 70, method: fine}
 data: {budget: D70}
-fine: {enabled: true}
+fine: {method: fine}

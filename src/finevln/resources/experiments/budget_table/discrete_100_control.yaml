@@ -4,4 +4,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: control}
 data: {budget: D100}
-fine: {enabled: true, aux_weights_zero: true}
+fine: {method: control}

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 30, method: baseline}
 data: {budget: D30}
-fine: {enabled: false}
+fine: {method: baseline}

@@ -4,4 +4,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 30, method: control}
 data: {budget: D30}
-fine: {enabled: true, aux_weights_zero: true}
+fine: {method: control}

@@ -2,4 +2,4 @@
 base: ../base_discrete_one_room.yaml
 row: {policy: discrete, budget: 30, method: baseline}
 data: {budget: D30}
-fine: {enabled: false}
+fine: {method: baseline}

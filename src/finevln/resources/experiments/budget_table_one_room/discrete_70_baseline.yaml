@@ -2,4 +2,4 @@
 base: ../base_discrete_one_room.yaml
 row: {policy: discrete, budget: 70, method: baseline}
 data: {budget: D70}
-fine: {enabled: false}
+fine: {method: baseline}

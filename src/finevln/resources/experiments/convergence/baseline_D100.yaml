@@ -3,4 +3,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: baseline, recipe: "grounding pretraining + co-training"}
 data: {budget: D100}
-fine: {enabled: false}
+fine: {method: baseline}

@@ -1,5 +1,5 @@
 # The convergence curve of the D100 baseline (docs/diagnosis.md): the default recipe
-# (base_discrete.yaml: grounding pretraining + co-training, fine.enabled=false) trained for 10x
+# (base_discrete.yaml: grounding pretraining + co-training, fine.method=baseline) trained for 10x
 # today's updates (one pass over D100 is 926 updates of 32 frames), with a checkpoint kept at
 # seven update counts (train.keep_steps). The diagnosis gives, at every kept checkpoint, the
 # expert action's teacher-forced NLL on train and val_seen frames against the action marginal's

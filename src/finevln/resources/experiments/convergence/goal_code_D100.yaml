@@ -4,4 +4,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: goal_code, recipe: "grounding pretraining + co-training"}
 data: {budget: D100, instruction: goal_code}
-fine: {enabled: false}
+fine: {method: baseline}

@@ -2,7 +2,7 @@
 base: ../base_continuous.yaml
 row: {policy: continuous, budget: 100, method: baseline, recipe: "dagger 3 rounds, beta 0.75, sampled learner actions"}
 data: {budget: D100}
-fine: {enabled: false}
+fine: {method: baseline}
 dagger:
   rounds: 3
   beta: 0.75              # round i acts with the expert with probability 0.75 ** i (VLN-CE)

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: geometric_only}
 data: {budget: D70}
-fine: {enabled: true, implicit: false, semantic_target: false}
+fine: {method: fine, implicit: false, semantic_target: false}

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: explicit_S18}
 data: {budget: D70}
-fine: {enabled: true, implicit: false, num_slots: 18}
+fine: {method: fine, implicit: false, num_slots: 18}

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: semantic_only}
 data: {budget: D70}
-fine: {enabled: true, implicit: false, geometric_target: false}
+fine: {method: fine, implicit: false, geometric_target: false}

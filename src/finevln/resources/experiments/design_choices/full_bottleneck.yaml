@@ -5,4 +5,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: bottleneck_32}
 data: {budget: D70}
-fine: {enabled: true, oae_width: 32, qpool_width: 32}
+fine: {method: fine, oae_width: 32, qpool_width: 32}

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: no_isolation_mask}
 data: {budget: D70}
-fine: {enabled: true, isolation_mask: false}
+fine: {method: fine, isolation_mask: false}

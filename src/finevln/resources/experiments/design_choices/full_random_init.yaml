@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: random_slot_init}
 data: {budget: D70}
-fine: {enabled: true, slot_init: random}
+fine: {method: fine, slot_init: random}

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: cross_episode_only}
 data: {budget: D70}
-fine: {enabled: true, explicit: false, world_model_negatives: false}
+fine: {method: fine, explicit: false, world_model_negatives: false}

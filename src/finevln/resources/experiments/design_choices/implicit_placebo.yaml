@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: placebo}
 data: {budget: D70}
-fine: {enabled: true, explicit: false, shuffled_future: true}
+fine: {method: placebo, explicit: false}

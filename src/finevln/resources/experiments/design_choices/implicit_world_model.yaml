@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: world_model}
 data: {budget: D70}
-fine: {enabled: true, explicit: false, world_model_negatives: true}
+fine: {method: fine, explicit: false, world_model_negatives: true}

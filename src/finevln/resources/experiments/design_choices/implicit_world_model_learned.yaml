@@ -8,4 +8,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: world_model_learned}
 data: {budget: D70, store: data/embedded/prepared_learned_D70}
-fine: {enabled: true, explicit: false, world_model_negatives: true}
+fine: {method: fine, explicit: false, world_model_negatives: true}

@@ -25,7 +25,7 @@ backbone:
     chunk_size: 1
     rebalance: inverse_sqrt_frequency
 fine:
-  enabled: false
+  method: baseline
   num_slots: 10
   sgad_width: 64           # SGAD stays lightweight next to the backbone, as in the paper
   sgad_depth: 1

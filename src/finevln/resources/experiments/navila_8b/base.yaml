@@ -52,7 +52,7 @@ backbone:
     unparsable: forward     # NaVILA's fallback: one forward step
   fine_readout_heads: 32
 fine:
-  enabled: true
+  method: fine
   num_slots: 10
   # OAE and QPool at a bottleneck width of 512 inside H = 4096, as the Qwen2.5-VL-7B configs
   # (the paper gives neither module's width); SGAD (training only) at width 1024, depth 2.

@@ -2,4 +2,4 @@
 base: text_fine.yaml
 name: navila_8b_text_baseline
 fine:
-  enabled: false
+  method: baseline

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: baseline}
 data: {budget: D100}
-fine: {enabled: false}
+fine: {method: baseline}

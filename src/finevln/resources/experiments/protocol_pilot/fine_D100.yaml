@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: fine}
 data: {budget: D100}
-fine: {enabled: true, temperature: 0.07}
+fine: {method: fine, temperature: 0.07}

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 70, method: fine_t02}
 data: {budget: D70}
-fine: {enabled: true, temperature: 0.2}
+fine: {method: fine, temperature: 0.2}

@@ -48,7 +48,7 @@ backbone:
     flow_steps: 10
   fine_readout_heads: 28
 fine:
-  enabled: true
+  method: fine
   num_slots: 10
   # OAE and QPool at a bottleneck width of 512 inside H = 3584 (input / output projections, the
   # residual stream at H; the paper gives neither module's width): FINE's inference parameters

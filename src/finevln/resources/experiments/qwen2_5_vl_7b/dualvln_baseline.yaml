@@ -2,4 +2,4 @@
 base: base.yaml
 name: qwen2_5_vl_7b_dualvln_baseline
 fine:
-  enabled: false
+  method: baseline

@@ -2,4 +2,4 @@
 base: text_fine.yaml
 name: qwen2_5_vl_7b_text_baseline
 fine:
-  enabled: false
+  method: baseline

@@ -2,6 +2,6 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: floor_e2, recipe: "no pretraining (the previous default)"}
 data: {budget: D100}
-fine: {enabled: false}
+fine: {method: baseline}
 grounding: {pretrain: false, cotrain_weight: 0.0}
 train: {epochs: 2}

@@ -2,4 +2,4 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: pre_co, recipe: "grounding pretraining + co-training (0.5 x QA, 32 questions a step)"}
 data: {budget: D100}
-fine: {enabled: false}
+fine: {method: baseline}

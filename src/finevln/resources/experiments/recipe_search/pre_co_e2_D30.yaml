@@ -2,5 +2,5 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 30, method: pre_co_e2, recipe: "grounding pretraining + co-training (0.5 x QA, 32 questions a step)"}
 data: {budget: D30}
-fine: {enabled: false}
+fine: {method: baseline}
 train: {epochs: 2}

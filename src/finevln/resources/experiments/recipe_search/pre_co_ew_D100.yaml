@@ -3,5 +3,5 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: pre_co_ew, recipe: "as pre_co, pretraining and co-training on exist + where only (its own pretraining)"}
 data: {budget: D100}
-fine: {enabled: false}
+fine: {method: baseline}
 grounding: {question_types: [exist, where]}

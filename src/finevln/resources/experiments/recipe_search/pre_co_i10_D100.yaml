@@ -3,5 +3,5 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: pre_co_i10, recipe: "as pre_co, the LM initialised with std 0.1 (pretraining and all)"}
 data: {budget: D100}
-fine: {enabled: false}
+fine: {method: baseline}
 backbone: {vlm: {init_std: 0.1}}

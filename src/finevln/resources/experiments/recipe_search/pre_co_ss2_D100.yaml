@@ -4,5 +4,5 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: pre_co_ss2, recipe: "as pre_co, the training episodes in counterfactual pairs (shared_start=2)"}
 data: {root: data/shared2, budget: D100}
-fine: {enabled: false}
+fine: {method: baseline}
 diagnose: {pairs: true}

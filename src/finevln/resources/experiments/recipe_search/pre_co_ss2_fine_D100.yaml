@@ -3,5 +3,5 @@
 base: ../base_discrete.yaml
 row: {policy: discrete, budget: 100, method: pre_co_ss2_fine, recipe: "**FINE** (not the baseline) on pre_co_ss2's recipe and data"}
 data: {root: data/shared2, budget: D100}
-fine: {enabled: true, temperature: 0.07}
+fine: {method: fine, temperature: 0.07}
 diagnose: {pairs: true}
