@@ -291,3 +291,30 @@ def test_a_box_outside_the_image_is_a_422_naming_it(start_server, detector_expor
     session = srv.service.sessions.get(sid)
     (boxes, valid), _source = srv.service._boxes({"boxes": [{"slot": 1, "box": [-10, 48, 32, 96]}]}, session, rgb)
     assert boxes[0, 1].tolist() == [0.0, 0.75, 0.5, 1.0] and valid[0].tolist() == [False, True]
+
+
+def test_a_goal_code_run_is_served_on_goal_codes(start_server, tmp_path):
+    """A run trained on goal codes (data.instruction=goal_code, the control of docs/diagnosis.md)
+    reads "Go to the <landmark>." from its robot: such an instruction opens and resets a session
+    and the agent reads exactly that text; any other instruction is a 422 naming the form, and
+    the server carries on. ``info`` says what the run reads, which ``finevln drive`` follows."""
+    from finevln.datasets.instructions import goal_code, parse_goal_code
+    from finevln.serve.export import export_policy
+    from serve_helpers import make_tiny_run
+
+    _root, run = make_tiny_run(tmp_path, fine=False, extra=("data.instruction=goal_code",))
+    c = PolicyClient(start_server(export=export_policy(run, tmp_path / "export")).url)
+    assert c.info()["instruction"] == "goal_code"
+    with pytest.raises(ServerError) as e:
+        c.create_session("Walk past the sofa and stop at the red chair.")
+    assert e.value.status == 422 and "Go to the <landmark>." in e.value.message
+    sid = c.create_session("Go to the red chair.")["session_id"]
+    reply = c.step(sid, frames(0, 1)[0])
+    assert reply["step"] == 1 and reply["action"]["name"]
+    with pytest.raises(ServerError) as e:
+        c.reset(sid, "Turn left.")
+    assert e.value.status == 422
+    c.reset(sid, "Go to the blue lamp.")
+    assert c.health()["status"] == "ok"
+    ep = SimpleNamespace(landmark_names=("sofa", "tall green plant"), episode_id="e")
+    assert parse_goal_code(goal_code(ep)) == "tall green plant" and parse_goal_code("Go to the .") is None

@@ -10,9 +10,11 @@ training and at test time alike:
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 INSTRUCTION_MODES = ("original", "goal_code")
+_GOAL_CODE = re.compile(r"Go to the (\S(?:.*\S)?)\.")
 
 
 def goal_code(episode: Any) -> str:
@@ -24,6 +26,14 @@ def goal_code(episode: Any) -> str:
                          "landmark's name (landmark_names), which this data set does not record (the embedded "
                          "benchmark of `finevln generate` does)")
     return f"Go to the {names[-1]}."
+
+
+def parse_goal_code(text: str) -> str | None:
+    """The goal landmark's name of a goal-code instruction ("Go to the <goal landmark>."), or
+    None when ``text`` is not one. ``goal_code(e) == f"Go to the {parse_goal_code(goal_code(e))}."``
+    for every episode: a served goal-code policy reads its robot's instruction through this."""
+    m = _GOAL_CODE.fullmatch(text.strip())
+    return m.group(1) if m else None
 
 
 def instruction_text(mode: str, episode: Any) -> str:

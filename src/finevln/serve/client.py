@@ -179,7 +179,11 @@ class RemoteAgent:
                 self.client.delete(self.session_id)
             except ServerError:
                 pass  # already expired
-        self.session_id = self.client.create_session(episode.instruction)["session_id"]
+        from finevln.datasets.instructions import instruction_text
+
+        # what the served run was trained to read (info's "instruction": original or goal_code)
+        mode = str(self.info.get("instruction") or "original")
+        self.session_id = self.client.create_session(instruction_text(mode, episode))["session_id"]
         self.landmark_ids = [int(i) for i in getattr(episode, "landmark_ids", ())][: int(self.info["num_slots"] or 0)]
 
     def _boxes(self, obs: Any) -> list[dict[str, Any]] | None:

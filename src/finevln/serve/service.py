@@ -190,6 +190,7 @@ class PolicyService:
                 "history_frames": s.get("history_frames"), "num_slots": s.get("num_slots"),
                 "parser": s["parser"], "location_token": s.get("location_token"),
                 "boxes_used": bool(self.agent.detect_boxes), "detector": (s.get("detector") or {}).get("name"),
+                "instruction": self.agent.cfg.data.instruction,
                 "idle_timeout_s": self.sessions.idle_timeout_s, "max_sessions": self.sessions.max_sessions,
                 "manifest_files": len(self.manifest["files"])}
 
@@ -209,6 +210,22 @@ class PolicyService:
         name = self.parser["name"] if self.parser["name"] == "rules" else "rules"
         return [str(p) for p in build_parser(ParserConfig(name=name)).parse(instruction)], (
             "rules" if name == self.parser["name"] else f"rules (fallback: {self.parser['name']} parse not cached)")
+
+    def _episode(self, instruction: str) -> SimpleNamespace:
+        """The episode a session's agent is reset with. A run trained on goal codes
+        (``data.instruction=goal_code``, the diagnostic control of docs/diagnosis.md) reads its
+        goal landmark from a robot's instruction of the same form, "Go to the <landmark>.", and
+        refuses any other text with a 422 naming the form (its training never read one)."""
+        episode = SimpleNamespace(instruction=instruction, landmark_ids=(), episode_id="served")
+        if self.agent.cfg.data.instruction == "goal_code":
+            from finevln.datasets.instructions import parse_goal_code
+
+            goal = parse_goal_code(instruction)
+            if goal is None:
+                raise ServeError(422, "bad_field", "field 'instruction': this policy was trained on goal codes "
+                                 "(data.instruction=goal_code); send 'Go to the <landmark>.'")
+            episode.landmark_names = (goal,)
+        return episode
 
     def create(self, body: Any) -> dict[str, Any]:
         instruction = _field(body, "instruction", (str,))
@@ -232,7 +249,7 @@ class PolicyService:
             if abs(fov - trained) > 0.1 * trained:
                 warnings.append(f"vertical field of view {fov:.1f} deg (from the intrinsics) differs from the training "
                                 f"camera's {trained:.1f} deg: expect a field-of-view gap")
-        episode = SimpleNamespace(instruction=instruction, landmark_ids=(), episode_id="served")
+        episode = self._episode(instruction)
 
         def make(sid: str) -> Session:
             agent = self.agent.fork()
@@ -255,8 +272,7 @@ class PolicyService:
                                  if instruction != session.instruction or "landmarks" in options
                                  else (session.landmarks, "unchanged"))
             with self.model_lock:
-                session.agent.reset(SimpleNamespace(instruction=instruction, landmark_ids=(), episode_id="served"),
-                                    landmark_phrases=landmarks)
+                session.agent.reset(self._episode(instruction), landmark_phrases=landmarks)
             session.instruction, session.landmarks, session.steps, session.stopped = instruction, landmarks, 0, False
         return {"session_id": sid, "landmarks": session.agent.phrases, "parse_source": source}
 
