@@ -8,6 +8,8 @@
 #   finevln reproduce convergence train.progress=false        # resumable; ~10x one D100 run
 # The points are checkpoints of ONE cosine schedule over 9,260 updates (a point's learning rate
 # has not decayed as a run of that length would): confirm the chosen count with a run of it.
+# baseline_5x_D100 / goal_code_5x_D100: the same at 5x (4,630 updates, checkpoints at 1x-5x), the
+# plain instruction and the goal code side by side (results/convergence/ holds the measured curves).
 # goal_code_D100: the goal-code control at the default update count (data.instruction=goal_code:
 # "Go to the <goal landmark>." at training and test time instead of the instruction).
 title: "Convergence of the D100 baseline and the goal-code control (val_seen, seed 0)"
