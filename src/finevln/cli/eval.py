@@ -42,6 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(fine.location_cue=none: the no-detector variant). "
                              "The default already follows the run's config, which by default (as the compiled "
                              "paper) detects at every observation; results go to RUN/eval_<split>_detector")
+    parser.add_argument("--stop-threshold", type=float, default=None, metavar="P",
+                        help="the embedded heads: STOP exactly where its probability exceeds P in (0, 1) (discrete: "
+                             "the softmax's, else the most likely other action; continuous: instead of "
+                             "backbone.continuous.stop_threshold); chosen on val_seen. Results go to "
+                             "RUN/eval_<split>_stop<P>")
     parser.add_argument("--wait", action="store_true",
                         help="if another process is evaluating into the same output directory, wait for it (default: refuse)")
     parser.add_argument("--env", default=None,
@@ -182,9 +187,13 @@ def run(args: argparse.Namespace) -> int:
             return 2
         ckpt, trained_root = checkpoint_data_root(args.checkpoint)
         data_root = Path(args.data or trained_root)
+        if args.stop_threshold is not None and not 0.0 < args.stop_threshold < 1.0:
+            print(f"finevln eval: --stop-threshold {args.stop_threshold}: a probability in (0, 1)", file=sys.stderr)
+            return 2
         spec = AgentSpec("checkpoint", str(ckpt), args.device, detector_at_inference=args.detector_at_inference,
-                         model_dir=args.model_dir or "")
-        suffix = "_detector" if args.detector_at_inference else ""
+                         stop_threshold=args.stop_threshold, model_dir=args.model_dir or "")
+        suffix = ("_detector" if args.detector_at_inference else "") + (
+            f"_stop{args.stop_threshold:g}" if args.stop_threshold is not None else "")
         from finevln.eval.exported import is_export
 
         prefix = f"eval_habitat_{args.task}_" if args.env == "habitat" else "eval_"

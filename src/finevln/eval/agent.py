@@ -163,6 +163,7 @@ class PolicyAgent:
     def __init__(self, policy: Any, cfg: ExperimentConfig, dims: DataDims, tower: Any = None, *,
                  processor: Any = None, tokenizer: Any = None, text_encoder: Any = None, landmark_parser: str = "gt",
                  device: str | torch.device = "cpu", detector_at_inference: bool = False,
+                 stop_threshold: float | None = None,
                  detector_settings: dict | None = None, source: str = "this policy") -> None:
         """``tower``: the embedded vision tower, for a backbone whose processor reads it (None for
         Qwen2.5-VL, whose processor brings its own f_enc); ``processor``: an already built
@@ -196,6 +197,15 @@ class PolicyAgent:
             from dataclasses import replace
 
             core.cfg = replace(core.cfg, location_cue="detector")
+        # the stop decision at test time: the head's own rule (None) or STOP above this probability
+        # (``finevln eval --stop-threshold``, chosen on val_seen; the embedded heads only)
+        if stop_threshold is not None:
+            if not 0.0 < float(stop_threshold) < 1.0:
+                raise ValueError(f"stop_threshold={stop_threshold}: a probability in (0, 1)")
+            if cfg.backbone.name not in ("discrete", "continuous"):
+                raise ValueError(f"stop_threshold: backbone.name={cfg.backbone.name} decides STOP in its text answer; "
+                                 "only the embedded heads (discrete, continuous) take a threshold")
+        self.stop_threshold = None if stop_threshold is None else float(stop_threshold)
         self._detector = None
         self.detector_settings = detector_settings  # an export's recorded detector (else the store's)
         self.entity_names: dict[int, str] = {}
@@ -376,7 +386,8 @@ class PolicyAgent:
 
     @torch.no_grad()
     def decide(self, batch: NavBatch) -> int | tuple[float, float, bool]:
-        return self.policy.backbone.to_command(self.policy.act(batch))
+        kw = {} if self.stop_threshold is None else {"stop_threshold": self.stop_threshold}
+        return self.policy.backbone.to_command(self.policy.act(batch, **kw))
 
     @torch.no_grad()
     def act(self, obs: Observation) -> int | tuple[float, float, bool]:

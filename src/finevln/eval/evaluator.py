@@ -64,6 +64,8 @@ class AgentSpec:
     # test time even where the run's config feeds the learned no-box token there (the no-detector
     # variant, an older run); the compiled paper's default detects at every observation anyway.
     detector_at_inference: bool = False
+    # STOP above this probability instead of the head's own rule (--stop-threshold; None = the head's)
+    stop_threshold: float | None = None
     # a Qwen2.5-VL policy's model directory on this machine ("" = the one its config records)
     model_dir: str = ""
 
@@ -72,7 +74,8 @@ class AgentSpec:
             from finevln.eval.agent import PolicyAgent
 
             return PolicyAgent.from_checkpoint(self.path, device=self.device, model_dir=self.model_dir or None,
-                                               detector_at_inference=self.detector_at_inference)
+                                               detector_at_inference=self.detector_at_inference,
+                                               stop_threshold=self.stop_threshold)
         if self.kind == "expert":
             return ExpertAgent(data_root, split)
         raise ValueError(f"unknown agent kind {self.kind!r}; known kinds: checkpoint, expert")
@@ -340,6 +343,7 @@ def _evaluate(data_root, split, out: Path, spec: AgentSpec, *, workers, settings
         agent=spec.kind,
         checkpoint=spec.path,
         detector_at_inference=spec.detector_at_inference,
+        stop_threshold=spec.stop_threshold,
         success_distance=threshold,
         max_steps=settings.max_steps,
         settings_from=settings_from,

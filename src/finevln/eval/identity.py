@@ -121,6 +121,8 @@ def evaluation_identity(data_root: str | os.PathLike, split: str, spec: Any, set
         identity["checkpoint_sha256"] = _sha256_files([ckpt / MODEL_FILE, ckpt / CONFIG_FILE])
     identity.update(detector_at_inference=spec.detector_at_inference, max_steps=settings.max_steps,
                     success_distance=success_distance, exact_dtw=settings.exact_dtw)
+    if getattr(spec, "stop_threshold", None) is not None:  # absent otherwise: earlier identities stay valid
+        identity["stop_threshold"] = float(spec.stop_threshold)
     identity.update(extra or {})
     return identity
 

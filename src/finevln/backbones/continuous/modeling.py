@@ -156,10 +156,16 @@ class ContinuousPolicy(SmallVLMBackbone):
         return x * self.trajectory_std + self.trajectory_mean
 
     @torch.no_grad()
-    def act(self, h_t, fine_tokens, generator: torch.Generator | None = None):
-        """(trajectory (B, C, 3) in metres / radians, stop probability (B,))."""
+    def act(self, h_t, fine_tokens, generator: torch.Generator | None = None, stop_threshold: float | None = None):
+        """(trajectory (B, C, 3) in metres / radians, stop probability (B,)). ``stop_threshold``
+        (an evaluation-time choice, made on val_seen: ``finevln eval --stop-threshold``) decides
+        stop here instead of ``to_command``'s ``backbone.continuous.stop_threshold``: the second
+        entry is then 1. where the probability exceeds it and 0. elsewhere."""
         cond = self.condition(h_t, fine_tokens)
-        return self.sample_trajectory(cond, generator), torch.sigmoid(self.head.stop_logit(cond).float())
+        stop_prob = torch.sigmoid(self.head.stop_logit(cond).float())
+        if stop_threshold is not None:
+            stop_prob = (stop_prob > stop_threshold).float()
+        return self.sample_trajectory(cond, generator), stop_prob
 
     @torch.no_grad()
     def sample(self, h_t, fine_tokens, generator: torch.Generator):

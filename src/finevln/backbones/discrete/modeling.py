@@ -10,7 +10,7 @@ from torch import nn
 from finevln.backbones.config import BackboneConfig
 from finevln.backbones.small_vlm.vlm import SmallVLM, SmallVLMBackbone, condition_on_fine
 from finevln.core.batch import NavBatch
-from finevln.core.actions import NUM_ACTIONS
+from finevln.core.actions import NUM_ACTIONS, Action
 
 IGNORE = -100
 
@@ -98,9 +98,18 @@ class DiscretePolicy(SmallVLMBackbone):
         return loss, {"action_ce": loss.detach(), "action_acc": accuracy.detach()}
 
     @torch.no_grad()
-    def act(self, h_t, fine_tokens):
-        """Greedy a_t: (B,) int64 action ids."""
-        return self.logits(h_t, fine_tokens)[:, 0].argmax(-1)
+    def act(self, h_t, fine_tokens, stop_threshold: float | None = None):
+        """Greedy a_t: (B,) int64 action ids. ``stop_threshold`` (an evaluation-time choice, made on
+        val_seen: ``finevln eval --stop-threshold``): STOP exactly where its softmax probability
+        exceeds the threshold, else the most likely of the other actions; None = the argmax."""
+        logits = self.logits(h_t, fine_tokens)[:, 0]
+        if stop_threshold is None:
+            return logits.argmax(-1)
+        p_stop = torch.softmax(logits.float(), -1)[:, Action.STOP]
+        move = logits.clone()
+        move[:, Action.STOP] = float("-inf")
+        return torch.where(p_stop > stop_threshold, torch.full(p_stop.shape, int(Action.STOP), dtype=torch.long, device=p_stop.device),
+                           move.argmax(-1))
 
     def sample(self, h_t, fine_tokens, generator: torch.Generator):
         """a_t drawn from the head's distribution with ``generator`` (a CPU one): (B,) int64 ids
