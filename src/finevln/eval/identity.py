@@ -104,9 +104,8 @@ def evaluation_identity(data_root: str | os.PathLike, split: str, spec: Any, set
     ``AgentSpec``) plays the split: the checkpoint's content (weights and
     config, not its path: a run given by a relative or an absolute path, or by its run or its
     checkpoint directory, is the same evaluation), the split's episode files, the step limit,
-    the success distance, the DTW variant, the detector setting and ``extra`` (the environment,
-    the language filter). Two evaluations with the
-    same identity give the same per-episode records, so one may resume the other."""
+    the success distance, the DTW variant, the detector setting, the stop threshold where one is
+    set and ``extra`` (the environment, the language filter). Two evaluations with the same identity give the same per-episode records, so one may resume the other."""
     from finevln.train.checkpoint import CONFIG_FILE, MODEL_FILE, resolve_checkpoint
 
     from finevln.datasets.vlnce import locate_split
@@ -121,7 +120,7 @@ def evaluation_identity(data_root: str | os.PathLike, split: str, spec: Any, set
         identity["checkpoint_sha256"] = _sha256_files([ckpt / MODEL_FILE, ckpt / CONFIG_FILE])
     identity.update(detector_at_inference=spec.detector_at_inference, max_steps=settings.max_steps,
                     success_distance=success_distance, exact_dtw=settings.exact_dtw)
-    if getattr(spec, "stop_threshold", None) is not None:  # absent otherwise: earlier identities stay valid
+    if spec.stop_threshold is not None:  # absent otherwise: earlier identities stay valid
         identity["stop_threshold"] = float(spec.stop_threshold)
     identity.update(extra or {})
     return identity
