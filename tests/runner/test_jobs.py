@@ -135,3 +135,23 @@ def test_progress_units_count_training_steps_then_evaluation_episodes(tmp_path, 
     (job.eval_dir / "episodes.rank0.jsonl").write_text('{"episode_id": "e1"}\n')
     (job.run_dir / "metrics.csv").write_text("step,L_action\n4,1.0\n10,0.5\n")
     assert progress_units([job]) == (12, 11)
+
+
+def test_a_spawned_job_s_error_is_logged_when_it_happens(tmp_path):
+    """With several processes a failed job's error waits for the others; it is logged at once,
+    naming the job, so a long run does not hide it for hours."""
+    from concurrent.futures import Future
+
+    from finevln.runner.jobs import _finished
+
+    failed, ok = Future(), Future()
+    failed.set_exception(ValueError("bad store"))
+    ok.set_result({"steps": 7})
+    errors, said, finished = [], [], []
+    job = _job(tmp_path, "a")
+    assert _finished(job, failed, errors, said.append, lambda j, out: finished.append(out), others=1) is None
+    assert [str(e) for e in errors] == ["bad store"] and finished == []
+    assert said == ["t: a seed 0: failed: ValueError: bad store; 1 other job(s) go on, "
+                    "the error is raised when they finish"]
+    assert _finished(job, ok, errors, said.append, lambda j, out: finished.append(out), others=0) == {"steps": 7}
+    assert finished == [{"steps": 7}] and len(said) == 1

@@ -182,7 +182,8 @@ def run_jobs(jobs: list[RunJob], processes: int = 1, progress: bool = True, log:
     or a finished row): one after the other here when ``processes`` is 1 or there is one job,
     else in ``min(processes, len(jobs))`` spawned processes with one thread each (the jobs' own
     progress bars off, one bar here over all of them). ``on_result(job, result)`` runs here as
-    each job finishes. An error in one job is raised once the others have finished."""
+    each job finishes. An error in one job is logged when it happens (naming the job) and raised
+    once the others have finished."""
     if processes <= 1 or len(jobs) < 2:
         results = []
         for job in jobs:
@@ -208,16 +209,27 @@ def run_jobs(jobs: list[RunJob], processes: int = 1, progress: bool = True, log:
             done, _ = wait(pending, timeout=2.0, return_when=FIRST_COMPLETED)
             for f in done:
                 k = pending.pop(f)
-                if f.exception() is not None:
-                    errors.append(f.exception())
-                    continue
-                results[k] = f.result()
-                if results[k] is not None and on_result:
-                    on_result(jobs[k], results[k])
+                results[k] = _finished(jobs[k], f, errors, log, on_result, others=len(pending))
         bar.close()
     if errors:
         raise errors[0]
     return results
+
+
+def _finished(job: RunJob, future: Any, errors: list[BaseException], log: Callable[[str], None],
+              on_result: Callable[[RunJob, dict[str, Any]], None] | None, others: int) -> dict[str, Any] | None:
+    """A spawned job's end: its result (``on_result`` called), or its error logged at once, naming
+    the job, and kept in ``errors`` to be raised when the ``others`` still running have finished."""
+    error = future.exception()
+    if error is not None:
+        errors.append(error)
+        tail = f"; {others} other job(s) go on, the error is raised when they finish" if others else ""
+        log(f"{job.label}: failed: {type(error).__name__}: {error}{tail}")
+        return None
+    result = future.result()
+    if result is not None and on_result:
+        on_result(job, result)
+    return result
 
 
 def _print(message: str) -> None:
