@@ -134,3 +134,25 @@ def test_the_instruction_swap_is_kept_frame_by_frame_and_reads_back(tmp_path):
     back = read_swaps(path)
     assert sum(len(v) for v in back.values()) == 48 and all(r["split"] == "val_seen" for v in back.values() for r in v)
     assert all([r["step"] for r in v] == sorted(r["step"] for r in v) for v in back.values())
+
+
+def test_stuck_episodes_are_told_apart_by_what_they_did_there():
+    """The closed-loop section's stuck count: an episode that never stopped and spent its last
+    >= STUCK_STEPS steps at one position, split into pressing FORWARD into a wall and turning."""
+    from finevln.eval.diagnose import STUCK_STEPS, stuck_episodes
+
+    n = STUCK_STEPS
+    moving = [[0.0, 0.1 * i] for i in range(5)]
+
+    def row(still, actions, stopped=False):
+        return {"called_stop": stopped, "trajectory": moving + [moving[-1]] * still, "actions": actions}
+
+    rows = [row(n, [1] * 4 + [1] * n),                      # pressed into a wall for its last n steps
+            row(n + 5, [1] * 4 + [2, 3] * ((n + 5) // 2) + [2] * ((n + 5) % 2)),  # turning in place
+            row(n - 1, [1] * (n + 3)),                      # one step short of stuck
+            row(n, [1] * 4 + [1] * (n - 1) + [0], stopped=True),  # stopped: not stuck
+            {"called_stop": False, "trajectory": moving + [moving[-1]] * n}]  # no actions recorded
+    assert stuck_episodes(rows) == {"episodes": 3, "forward_blocked": 1, "turning": 1, "unknown": 1,
+                                    "median_final_still_steps": n}
+    assert stuck_episodes([]) == {"episodes": 0, "forward_blocked": 0, "turning": 0, "unknown": 0,
+                                  "median_final_still_steps": 0}

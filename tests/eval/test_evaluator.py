@@ -29,6 +29,11 @@ def test_expert_scores_success(tiny_root, tmp_path):
     assert summary["max_steps"] == 150  # the embedded benchmark's limit
     rows = read_progress(tmp_path / "episodes.rank0.jsonl")
     assert all(len(r["trajectory"]) == r["steps"] for r in rows)  # STOP adds no position
+    # the actions taken, each episode the expert's own ending in its STOP (what diagnose's stuck count reads)
+    from finevln.datasets.reader import open_dataset
+
+    ds = open_dataset(tiny_root, "val_unseen")
+    assert all(r["actions"] == [int(a) for a in ds.demonstration(r["episode_id"]).actions] for r in rows)
     assert json.loads((tmp_path / "metrics.json").read_text())["episodes"] == 3
 
 

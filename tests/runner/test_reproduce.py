@@ -1,6 +1,7 @@
 """Experiment specs: every committed row loads (the paper's tables and the pilots that replaced
 the results/*/run.sh scripts), shared rows share one run, bad names are clear."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -11,7 +12,8 @@ from finevln.runner.reproduce import known_experiments, load_row, load_spec
 ROOT = Path(__file__).resolve().parents[2] / "experiments"
 # single-seed, val_seen-only experiments (lab notes in results/<name>/README.md); their methods
 # name recipes, not the paper's baseline / fine / control
-PILOTS = {"pilot_faithful_fine", "protocol_pilot", "recipe_search", "convergence", "dagger_pilot"}
+PILOTS = {"pilot_faithful_fine", "protocol_pilot", "recipe_search", "convergence", "dagger_pilot",
+          "dagger_recipe"}
 
 
 def test_every_committed_row_loads_with_its_method():
@@ -53,6 +55,11 @@ def test_pilots_are_experiments_evaluated_on_val_seen_and_diagnosed():
     assert {(row["policy"], row["method"]) for row, _ in dagger} == {(p, m) for p in ("discrete", "continuous")
                                                                      for m in ("baseline", "fine")}
     assert len({cfg.dagger for _, cfg in dagger}) == 1 and dagger[0][1].dagger.rounds == 3
+    # the DAgger recipe search changes the rollouts only: its round 0 is the pilot's discrete baseline's
+    (greedy_row, greedy), = [load_row(p, [], 0, Path("runs")) for p in load_spec("dagger_recipe", ROOT).rows]
+    (pilot,) = [cfg for row, cfg in dagger if (row["policy"], row["method"]) == ("discrete", "baseline")]
+    assert (greedy.dagger.beta, greedy.dagger.learner) == (0.0, "greedy") and greedy.dagger.rounds == 3
+    assert replace(greedy, dagger=pilot.dagger, output_dir=pilot.output_dir, name=pilot.name) == pilot
     # the protocol pilot's D100 baseline is the recipe search's pre_co_D100: one run
     a = load_row(ROOT / "protocol_pilot" / "base_D100.yaml", [], 0, Path("runs"))[1]
     b = load_row(ROOT / "recipe_search" / "pre_co_D100.yaml", [], 0, Path("runs"))[1]

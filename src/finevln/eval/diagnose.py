@@ -8,7 +8,9 @@ For a discrete policy:
 2. the false-STOP hazard: the share of FORWARD frames on which the policy says STOP, and the
    chance that an episode of the training set's mean length gets through without one;
 3. from the run's closed-loop evaluation (``finevln eval``): how many episodes called STOP,
-   their step counts, NE next to the NE of stopping at the start (the floor a policy must beat);
+   their step counts, NE next to the NE of stopping at the start (the floor a policy must beat),
+   and how many of the others are stuck (their last >= 20 steps at one position: pressing FORWARD
+   into a wall, or turning in place), the fixed point of a greedy policy whose inputs stop changing;
 4. the share of the training set's STOP frames in which the goal landmark (the last
    instruction landmark) has a detector box: a STOP the camera cannot see is hard to learn;
 5. input reliance: the same validation frames with one input taken from another frame (the
@@ -302,8 +304,48 @@ def _closed_loop_section(eval_dir: Path, data_root: Path, floor_split: str, out:
     emit(f"called STOP in {stopped}; steps {steps}")
     emit(f"NE {ne:.2f} m; stopping at the start would give {ne0:.2f} m; SR {100 * sum(r['SR'] for r in rows) / len(rows):.1f}, "
          f"OS {100 * sum(r['OS'] for r in rows) / len(rows):.1f}\n")
+    stuck = stuck_episodes(rows)
+    emit(f"stuck: {stuck['episodes']} of the {len(rows) - stopped} episodes that never called STOP end with "
+         f">= {STUCK_STEPS} steps without moving ({stuck['forward_blocked']} pressing FORWARD into a wall, "
+         f"{stuck['turning']} turning in place or mixed, {stuck['unknown']} without recorded actions); "
+         f"median still steps at the end {stuck['median_final_still_steps']}\n")
     out["closed_loop"] = {"episodes": len(rows), "called_stop": stopped, "NE": ne, "NE_stop_at_start": ne0,
-                          "steps": steps}
+                          "steps": steps, "stuck": stuck}
+
+
+# an episode that ends with at least this many steps at one position is stuck (the step cap's 150
+# steps leave a stuck greedy policy there for good: its view and history stop changing)
+STUCK_STEPS = 20
+
+
+def stuck_episodes(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The episodes that never called STOP and spent their last >= ``STUCK_STEPS`` steps at one
+    position (``trajectory``: one [x, z] per step), split by what they did there (``actions``, the
+    discrete action ids: all FORWARD = pressing into a wall head-on, where sliding cannot move it;
+    else turning in place, or turns mixed with blocked FORWARDs; a continuous policy's moves, or an
+    evaluation written before actions were recorded: unknown)."""
+    counts = {"episodes": 0, "forward_blocked": 0, "turning": 0, "unknown": 0}
+    still: list[int] = []
+    for r in rows:
+        if r["called_stop"]:
+            continue
+        t = r["trajectory"]
+        k = 0
+        while k + 1 < len(t) and t[-1 - k] == t[-2 - k]:
+            k += 1
+        if k < STUCK_STEPS:
+            continue
+        counts["episodes"] += 1
+        still.append(k)
+        last = r.get("actions", [])[-k:] if r.get("actions") else []
+        if not last or not all(isinstance(a, int) for a in last):
+            counts["unknown"] += 1
+        elif all(a == FORWARD for a in last):
+            counts["forward_blocked"] += 1
+        else:
+            counts["turning"] += 1
+    still.sort()
+    return {**counts, "median_final_still_steps": still[len(still) // 2] if still else 0}
 
 
 def _probe_section(cfg, policy, out: dict, emit: Callable[[str], None]) -> None:

@@ -204,6 +204,8 @@ def _worker_run(episode_id: str, settings: EvalSettings, default_threshold: floa
             "steps": result["steps"],
             "called_stop": result["called_stop"],
             "trajectory": [[round(p[0], 3), round(p[2], 3)] for p in result["positions"]],
+            # what it did at each step (discrete: the action ids; continuous: [forward_m, turn_rad] or "stop")
+            "actions": result["actions"],
             "seconds": round(time.perf_counter() - started, 3),
         }
         return {"ok": True, "record": record}
