@@ -9,7 +9,8 @@ radians, MiniWorld's ``agent.dir``, facing ``(cos yaw, 0, -sin yaw)``. Camera po
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from contextlib import contextmanager
+from typing import Any, Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -58,6 +59,23 @@ class EpisodeSteps:
     _step: int = 0
     _done: bool = False
     _stopped: bool = False
+    _observing: bool = True  # False inside unobserved(): actions move the agent, nothing is rendered
+
+    @contextmanager
+    def unobserved(self) -> Iterator["EpisodeSteps"]:
+        """Inside, ``reset``, ``set_pose``, ``restore`` and the actions move the agent (and count
+        steps) as always but render nothing and return None. The simulator world model replays
+        a counterfactual's prefix this way: those frames are never read, and rendering is most of
+        what a replayed step costs. Rendering has no effect on the state, so the frames observed
+        after leaving are the same bit for bit (tests/worldmodels/test_simulator.py)."""
+        before, self._observing = self._observing, False
+        try:
+            yield self
+        finally:
+            self._observing = before
+
+    def _observation(self) -> Observation | None:
+        return self.observe() if self._observing else None
 
     def _set_steps(self, step: int = 0, done: bool = False, stopped: bool = False) -> None:
         self._step, self._done, self._stopped = int(step), bool(done), bool(stopped)
@@ -75,7 +93,7 @@ class EpisodeSteps:
         """One action taken: count it, end the episode on STOP or at the step limit, observe."""
         self._step += 1
         self._done = self._stopped or self._step >= self.config.max_steps
-        return self.observe()
+        return self._observation()
 
     def observe(self) -> Observation:
         raise NotImplementedError

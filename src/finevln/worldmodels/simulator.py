@@ -3,6 +3,7 @@ a ``NavEnv`` replays the demonstrated prefix bit-identically, then steps the per
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from typing import Any, Callable
 
 import numpy as np
@@ -43,6 +44,12 @@ class SimulatorWorldModel:
     def identity(self) -> str:
         return self._identity
 
+    def _unobserved(self) -> Any:
+        """The env's ``unobserved()`` (``EpisodeSteps``: move without rendering), or nothing for
+        an env without it (a user's own ``NavEnv``): its frames are then rendered and dropped."""
+        unobserved = getattr(self.env, "unobserved", None)
+        return unobserved() if callable(unobserved) else nullcontext()
+
     def _state_after(self, episode: Episode, prefix: np.ndarray) -> Any:
         prefix = [int(a) for a in prefix]
         if self._episode_id != episode.episode_id or not self._states:
@@ -80,11 +87,12 @@ class SimulatorWorldModel:
                 raise ValueError("SimulatorWorldModel(env_factory=...) needs context frames to pick the resolution")
             self.env = self._factory(tuple(int(v) for v in context.context_frames.shape[1:3]))
             self._check(self.env)
-        if context.pose is None:
-            prefix = np.concatenate([np.asarray(context.past_actions, np.int64), actions[:keep_from]])
-            self.env.restore(self._state_after(context.episode, prefix))
-        else:
-            self._place(context, actions[:keep_from])
+        with self._unobserved():  # the frames up to the first kept one are never read
+            if context.pose is None:
+                prefix = np.concatenate([np.asarray(context.past_actions, np.int64), actions[:keep_from]])
+                self.env.restore(self._state_after(context.episode, prefix))
+            else:
+                self._place(context, actions[:keep_from])
         rgb, boxes, visible, ids = [], [], [], None
         for a in actions[keep_from:]:
             obs = self.env.step(int(a))

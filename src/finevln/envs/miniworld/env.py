@@ -242,7 +242,7 @@ class MiniWorldNavEnv(EpisodeSteps):
         self.world.agent.pos = np.array([position[0], 0.0, position[2]], dtype=np.float64)
         self.world.agent.dir = wrap_angle(float(yaw))
         self._set_steps(step)
-        return self.observe()
+        return self._observation()
 
     def _where(self) -> str:
         return str(self.episode.episode_id) if self.episode is not None else self._spec.scene_id
@@ -349,7 +349,7 @@ class MiniWorldNavEnv(EpisodeSteps):
         self.world.agent.pos = np.array(state.position, dtype=np.float64)
         self.world.agent.dir = state.yaw
         self._set_steps(state.step, state.done, state.stopped)
-        return self.observe()
+        return self._observation()
 
     # --- rendering ------------------------------------------------------------------------
     def _ensure_static(self) -> None:
