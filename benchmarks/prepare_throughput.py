@@ -5,7 +5,9 @@ depth geometry, positives, simulator counterfactuals, MiniLM, chunk writes), wit
 without the counterfactual world model, and where the time goes; (2) store bytes per
 episode and per frame; (3) the speed-up of running the frozen teachers once per frame
 (what ``prepare`` does) over recomputing them for every (step, slot) sample that needs a
-future frame (the naive per-sample way), on the same episodes.
+future frame (the naive per-sample way), on the same episodes; (4) the simulator world model's
+counterfactual rollouts with their way to the first kept frame rendered against unrendered
+(``EpisodeSteps.unobserved``), side by side, and that the frames are the same.
 
 Data: ``--data DIR`` (a ``finevln generate`` directory, read with ``finevln.datasets.reader``),
 else a few procedural houses from ``finevln.envs.miniworld.houses`` with scripted routes that scan
@@ -167,6 +169,44 @@ def per_sample_recompute(demos, store_dir: Path, split: str, semantic, geometry,
     return once, once_frames, per_sample, sample_frames
 
 
+def unobserved_prefix_speedup(env, demos) -> dict:
+    """The simulator world model's counterfactual rollouts with the way to the first kept frame
+    rendered (as before ``EpisodeSteps.unobserved``) and unrendered (now), interleaved episode by
+    episode, on this process's CPU clock; both ways to o_t: replaying the demonstration's actions
+    (a demonstration's anchors) and putting the agent at the recorded pose (a DAgger rollout's).
+    The frames must be equal (``identical``)."""
+    import contextlib
+
+    from finevln.envs.base import EpisodeSteps
+    from finevln.prepare.counterfactuals import CounterfactualConfig, counterfactual_actions
+    from finevln.worldmodels.base import RolloutContext
+    from finevln.worldmodels.simulator import SimulatorWorldModel
+
+    unobserved = EpisodeSteps.unobserved
+    seconds = {(way, mode): 0.0 for way in ("replay", "pose") for mode in ("rendered", "unobserved")}
+    identical = True
+    try:
+        for demo in demos:
+            for way in ("replay", "pose"):
+                frames = {}
+                for mode in ("rendered", "unobserved"):
+                    EpisodeSteps.unobserved = unobserved if mode == "unobserved" else (lambda self: contextlib.nullcontext())
+                    model = SimulatorWorldModel(env)
+                    t0, out = time.process_time(), []
+                    for t in range(demo.num_frames - 1):
+                        actions, keep = counterfactual_actions(demo.actions, t, CounterfactualConfig())
+                        pose = (demo.positions[t], float(demo.yaws[t])) if way == "pose" else None
+                        out.append(model.rollout(RolloutContext(demo.episode, t, demo.actions[:t], pose=pose), actions, keep).rgb)
+                    seconds[(way, mode)] += time.process_time() - t0
+                    frames[mode] = out
+                identical &= all(np.array_equal(a, b) for a, b in zip(frames["rendered"], frames["unobserved"]))
+    finally:
+        EpisodeSteps.unobserved = unobserved
+    return {"identical": bool(identical),
+            **{f"{way}_cpu_s": {m: round(seconds[(way, m)], 3) for m in ("rendered", "unobserved")} for way in ("replay", "pose")},
+            **{f"{way}_speedup": seconds[(way, "rendered")] / max(seconds[(way, "unobserved")], 1e-9) for way in ("replay", "pose")}}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="finevln generate directory (default: scripted routes in procedural houses)")
@@ -231,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
             collate([ds[int(j)] for j in order[i : i + 32]])
         rates.append(len(ds) / (time.perf_counter() - t0))
     loader_rate = max(rates[1:])
+    prefix = unobserved_prefix_speedup(env, demos)
     print(f"## finevln prepare throughput ({source}; {frames} frames; torch threads {args.threads})\n")
     print("| pipeline | frames/s | seconds | time by stage (s) |\n| --- | --- | --- | --- |")
     for r in rows:
@@ -241,6 +282,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| once per frame (prepare) | {once_frames} | {once:.2f} |\n| per sample (naive) | {sample_frames} | {per_sample:.2f} |")
     print(f"| speed-up | {sample_frames / max(once_frames, 1):.1f}x fewer | {per_sample / once:.1f}x |\n")
     print(f"Loader: {loader_rate:,.0f} samples/s (S = 10, 8 history frames, batches of 32, shuffled, one process, after a warm-up pass).\n")
+    print("| world model counterfactuals, way to the first kept frame | rendered CPU s | unrendered CPU s | speed-up |\n| --- | --- | --- | --- |")
+    for way, what in (("replay", "replaying the demonstration (its anchors)"), ("pose", "at the recorded pose (DAgger's)")):
+        c = prefix[f"{way}_cpu_s"]
+        print(f"| {what} | {c['rendered']:.2f} | {c['unobserved']:.2f} | {prefix[f'{way}_speedup']:.2f}x |")
+    print(f"\nframes identical either way: {prefix['identical']}\n")
     print(json.dumps({
         "source": source, "episodes": len(demos), "frames": frames, "threads": args.threads, "setup_s": setup_s,
         "frames_per_s_with_world_model": results["with_world_model"]["frames_per_s"],
@@ -250,6 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         "teacher_comparison_episodes": len(naive), "teacher_once_per_frame_s": once, "teacher_per_sample_s": per_sample, "teacher_cache_speedup": per_sample / once,
         "teacher_frame_encodings": {"once_per_frame": once_frames, "per_sample": sample_frames},
         "counterfactual_negatives": results["with_world_model"]["negatives"], "loader_samples_per_s": loader_rate,
+        "world_model_unobserved_prefix": prefix,
     }))
     return 0
 
