@@ -156,3 +156,14 @@ def test_stuck_episodes_are_told_apart_by_what_they_did_there():
                                     "median_final_still_steps": n}
     assert stuck_episodes([]) == {"episodes": 0, "forward_blocked": 0, "turning": 0, "unknown": 0,
                                   "median_final_still_steps": 0}
+
+
+def test_the_headline_keeps_the_stuck_share_of_the_closed_loop():
+    from finevln.eval.diagnose import headline
+
+    rel = {"as given": {"accuracy": 0.6, "nll": 0.9, "agreement": 1.0},
+           "instruction swapped": {"accuracy": 0.5, "nll": 1.0, "agreement": 0.75}}
+    stuck = {"episodes": 11, "forward_blocked": 9, "turning": 2, "unknown": 0, "median_final_still_steps": 130}
+    h = headline({"input_reliance": rel, "closed_loop": {"episodes": 20, "stuck": stuck}})
+    assert h["stuck"] == 0.55 and abs(h["changed_under_swap"] - 0.25) < 1e-12
+    assert "stuck" not in headline({"input_reliance": rel})  # no closed loop read: no share

@@ -163,14 +163,14 @@ def test_diagnosed_rows_get_the_diagnosis_table_the_recipe_search_had(tmp_path):
              "train_seconds": 600.0,
              "diagnosis": {"changed_under_swap": 0.25, "nll_rise": 0.1, "teacher_forced_accuracy": 0.7,
                            "changed_under_view_swap": 0.5, "changed_under_history_swap": 0.125, "train_nll": 0.7,
-                           "val_nll": 0.8, "marginal_nll": 1.02, "instruction": "goal_code",
+                           "val_nll": 0.8, "marginal_nll": 1.02, "instruction": "goal_code", "stuck": 0.44,
                            "convergence": [{"step": 100, "train_nll": 0.9, "val_nll": 0.95, "val_marginal_nll": 1.02,
                                             "val_accuracy": 0.6, "SR": 0.1, "OS": 0.2, "episodes": 100}]}}]
     table = diagnosis_table(rows)
-    # a row diagnosed before the view / history and NLL columns existed shows "-" there
-    assert table.splitlines()[2] == ("| pre_co_D100 | pretraining + co-training | D100 | 926 | 15.0 | 1.00 | 15.0 | 6.2% | "
+    # a row diagnosed before the view / history, NLL and stuck columns existed shows "-" there
+    assert table.splitlines()[2] == ("| pre_co_D100 | pretraining + co-training | D100 | 926 | 15.0 | 1.00 | 15.0 | - | 6.2% | "
                                      "-0.0057 | - / - | - | 0.75 / - / 0.41 | - | 22 |")
-    assert table.splitlines()[3] == ("| goal_code_D100 | floor (goal code) | D100 | 926 | 30.0 | 1.00 | 30.0 | 25.0% | "
+    assert table.splitlines()[3] == ("| goal_code_D100 | floor (goal code) | D100 | 926 | 30.0 | 1.00 | 30.0 | 44.0% | 25.0% | "
                                      "+0.1000 | 50.0% / 12.5% | 0.700 / 0.800 (1.020) | - / - / - | - | 10 |")
     assert len(table.splitlines()) == 4
     report = write_report(rows, tmp_path, "recipes").read_text()

@@ -372,7 +372,8 @@ def headline(out: dict[str, Any]) -> dict[str, Any]:
     actions changed by an instruction, a view and a history swap, the expert NLL's rise under
     the instruction swap, teacher-forced accuracy, the train / val expert NLL and the action
     marginal's, what the policy read (``instruction``), the grounding probe per question type,
-    the share of shared-start pairs told apart, and the convergence curve where there is one."""
+    the share of shared-start pairs told apart, the share of evaluated episodes that ended stuck
+    (``stuck``, where the closed loop was read), and the convergence curve where there is one."""
     rel = out.get("input_reliance")
     if not rel:
         return {}
@@ -389,6 +390,9 @@ def headline(out: dict[str, Any]) -> dict[str, Any]:
         "instruction": out.get("instruction", "original"),
         **{f"probe_{q}": probe.get(q, {}).get("probe_accuracy") for q in ("exist", "where", "direction")},
         "pairs_told_apart": out.get("shared_start_divergence", {}).get("groups_policy_differs")}
+    closed = out.get("closed_loop", {})
+    if closed.get("stuck") is not None and closed.get("episodes"):
+        h["stuck"] = closed["stuck"]["episodes"] / closed["episodes"]
     if out.get("convergence"):
         h["convergence"] = out["convergence"]
     return h
@@ -398,7 +402,7 @@ def diagnosis_table(rows: list[dict[str, Any]]) -> str:
     """One line per diagnosed run (rows with a ``diagnosis``, ``finevln.eval.diagnose.headline``),
     in row order: its recipe (the row record's ``recipe``, else its method; "goal code" where it
     read the goal-code control instead of the instruction), budget, updates, the evaluation's
-    SR / NE / OS, the share of actions an instruction swap changes and the expert NLL's rise
+    SR / NE / OS, the share of its episodes that ended stuck, the share of actions an instruction swap changes and the expert NLL's rise
     under it, the shares a view and a history swap change, the train / val expert NLL against the
     action marginal's, the grounding probe, the shared-start pairs told apart, training time."""
     def share(v: float | None, digits: int = 2) -> str:
@@ -407,10 +411,10 @@ def diagnosis_table(rows: list[dict[str, Any]]) -> str:
     def pct(v: float | None) -> str:
         return "-" if v is None else f"{100 * v:.1f}%"
 
-    lines = ["| run | recipe | budget | updates | SR | NE | OS | actions changed by an instruction swap | NLL rise | "
-             "... by a view / history swap | train / val NLL (marginal) | probe exist / where / direction | "
+    lines = ["| run | recipe | budget | updates | SR | NE | OS | stuck | actions changed by an instruction swap | "
+             "NLL rise | ... by a view / history swap | train / val NLL (marginal) | probe exist / where / direction | "
              "pairs told apart | train min |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     seeds = len({int(r["seed"]) for r in rows}) > 1
     for r in rows:
         d = r.get("diagnosis")
@@ -424,6 +428,7 @@ def diagnosis_table(rows: list[dict[str, Any]]) -> str:
         nll = (f"{share(d.get('train_nll'), 3)} / {share(d.get('val_nll'), 3)} ({share(d.get('marginal_nll'), 3)})"
                if d.get("train_nll") is not None else "-")
         lines.append(f"| {name} | {recipe} | D{r['budget']} | {r.get('train_steps', '-')} | "
-                     f"{100 * r['SR']:.1f} | {r['NE']:.2f} | {100 * r['OS']:.1f} | {100 * d['changed_under_swap']:.1f}% | "
+                     f"{100 * r['SR']:.1f} | {r['NE']:.2f} | {100 * r['OS']:.1f} | {pct(d.get('stuck'))} | "
+                     f"{100 * d['changed_under_swap']:.1f}% | "
                      f"{d['nll_rise']:+.4f} | {swaps} | {nll} | {probe} | {pairs} | {r.get('train_seconds', 0) / 60:.0f} |")
     return "\n".join(lines)

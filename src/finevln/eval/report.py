@@ -357,6 +357,7 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, title: str,
         from finevln.eval.convergence import convergence_table
 
         parts += ["## Diagnosis", "", "Per run (`finevln diagnose` against the run's own evaluation; docs/diagnosis.md): "
+                  "the share of evaluated episodes that ended stuck (never stopped, last >= 20 steps at one position), "
                   "actions changed and the expert action's NLL rise when the instruction comes from another frame, "
                   "actions changed by a view and by a history swap, the teacher-forced expert NLL on train / val "
                   "frames against the action marginal's, the linear grounding probe on held-out houses, shared-start "
