@@ -2,9 +2,9 @@
 
 ``B - A`` for SR, OS (and any other per-episode metric named with ``--metrics``) over the episodes both
 evaluated, with a 95% bootstrap interval over episodes (10,000 resamples, seeded: the same numbers on
-every run); plus, from each episode's recorded positions, how many episodes of each ended stuck
+every run; ``finevln report``'s two-stage bootstrap with one seed); plus, from each episode's recorded positions, how many episodes of each ended stuck
 (``finevln.eval.diagnose.stuck_episodes``). The tables' readings use the two-stage (seed, episode)
-bootstrap of ``finevln report`` instead; this is for one-seed pilots.
+bootstrap of ``finevln report`` over several seeds; this is for one-seed pilots.
 
     python scripts/paired_evals.py RUN_A/eval_val_seen RUN_B/eval_val_seen
     python scripts/paired_evals.py A B --json          # one JSON line
@@ -23,21 +23,20 @@ def compare(a_dir: str, b_dir: str, metrics: tuple[str, ...] = ("SR", "OS"), res
             seed: int = 0) -> dict:
     from finevln.eval.diagnose import stuck_episodes
     from finevln.eval.evaluator import load_results
+    from finevln.eval.report import _bootstrap_draws, _two_stage_interval
 
     a = {r["episode_id"]: r for r in load_results(a_dir)}
     b = {r["episode_id"]: r for r in load_results(b_dir)}
     ids = sorted(set(a) & set(b))
     if not ids:
         raise SystemExit(f"paired_evals: {a_dir} and {b_dir} share no episode")
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, len(ids), size=(resamples, len(ids)))
+    draws = _bootstrap_draws(np.random.default_rng(seed), 1, len(ids), resamples)  # one seed: episodes resampled
     out = {"episodes": len(ids), "A": a_dir, "B": b_dir}
     for m in metrics:
         va = np.array([float(a[i][m]) for i in ids])
         vb = np.array([float(b[i][m]) for i in ids])
         d = vb - va
-        boots = d[draws].mean(axis=1)
-        lo, hi = np.percentile(boots, [2.5, 97.5])
+        lo, hi = _two_stage_interval(d[None, :], draws)
         scale = 100.0 if m in ("SR", "OS", "SPL", "nDTW", "sDTW") else 1.0
         out[m] = {"A": scale * va.mean(), "B": scale * vb.mean(), "B_minus_A": scale * d.mean(),
                   "interval": [scale * lo, scale * hi]}

@@ -337,7 +337,7 @@ def stuck_episodes(rows: list[dict[str, Any]]) -> dict[str, Any]:
             continue
         counts["episodes"] += 1
         still.append(k)
-        last = r.get("actions", [])[-k:] if r.get("actions") else []
+        last = (r.get("actions") or [])[-k:]
         if not last or not all(isinstance(a, int) for a in last):
             counts["unknown"] += 1
         elif all(a == FORWARD for a in last):
@@ -402,8 +402,8 @@ def diagnosis_table(rows: list[dict[str, Any]]) -> str:
     """One line per diagnosed run (rows with a ``diagnosis``, ``finevln.eval.diagnose.headline``),
     in row order: its recipe (the row record's ``recipe``, else its method; "goal code" where it
     read the goal-code control instead of the instruction), budget, updates, the evaluation's
-    SR / NE / OS, the share of its episodes that ended stuck, the share of actions an instruction swap changes and the expert NLL's rise
-    under it, the shares a view and a history swap change, the train / val expert NLL against the
+    SR / NE / OS, the share of its episodes that ended stuck, the share of actions an instruction
+    swap changes and the expert NLL's rise under it, the shares a view and a history swap change, the train / val expert NLL against the
     action marginal's, the grounding probe, the shared-start pairs told apart, training time."""
     def share(v: float | None, digits: int = 2) -> str:
         return "-" if v is None else f"{v:.{digits}f}"

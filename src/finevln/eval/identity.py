@@ -105,7 +105,8 @@ def evaluation_identity(data_root: str | os.PathLike, split: str, spec: Any, set
     config, not its path: a run given by a relative or an absolute path, or by its run or its
     checkpoint directory, is the same evaluation), the split's episode files, the step limit,
     the success distance, the DTW variant, the detector setting, the stop threshold where one is
-    set and ``extra`` (the environment, the language filter). Two evaluations with the same identity give the same per-episode records, so one may resume the other."""
+    set and ``extra`` (the environment, the language filter). Two evaluations with the same
+    identity give the same per-episode records, so one may resume the other."""
     from finevln.train.checkpoint import CONFIG_FILE, MODEL_FILE, resolve_checkpoint
 
     from finevln.datasets.vlnce import locate_split

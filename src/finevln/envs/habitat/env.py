@@ -160,7 +160,7 @@ class HabitatNavEnv(EpisodeSteps):
         self._set_agent(episode.start_position, geometry.yaw_to_quaternion(episode.start_yaw))
         self._set_steps()
         self._obs = self._sim.get_sensor_observations()
-        return self.observe()
+        return self._observation()
 
     def _check_running(self) -> None:
         if self._sim is None or self.episode is None:
@@ -257,7 +257,7 @@ class HabitatNavEnv(EpisodeSteps):
             self._cursor.index = state.waypoint_index
         self._follower = None
         self._obs = self._sim.get_sensor_observations()
-        return self.observe()
+        return self._observation()
 
     # --- observations ---------------------------------------------------------------------------
     def observe(self) -> Observation:
