@@ -172,7 +172,9 @@ def per_sample_recompute(demos, store_dir: Path, split: str, semantic, geometry,
 def unobserved_prefix_speedup(env, demos) -> dict:
     """The simulator world model's counterfactual rollouts with the way to the first kept frame
     rendered (as before ``EpisodeSteps.unobserved``) and unrendered (now), interleaved episode by
-    episode, on this process's CPU clock; both ways to o_t: replaying the demonstration's actions
+    episode, on this process's CPU clock. The times and their ratio are of whole rollouts (the kept
+    frames, rendered either way, included): what preparation pays per counterfactual, not the way
+    alone. Both ways to o_t: replaying the demonstration's actions
     (a demonstration's anchors) and putting the agent at the recorded pose (a DAgger rollout's).
     The frames must be equal (``identical``)."""
     import contextlib
@@ -203,8 +205,10 @@ def unobserved_prefix_speedup(env, demos) -> dict:
     finally:
         EpisodeSteps.unobserved = unobserved
     return {"identical": bool(identical),
-            **{f"{way}_cpu_s": {m: round(seconds[(way, m)], 3) for m in ("rendered", "unobserved")} for way in ("replay", "pose")},
-            **{f"{way}_speedup": seconds[(way, "rendered")] / max(seconds[(way, "unobserved")], 1e-9) for way in ("replay", "pose")}}
+            **{f"{way}_rollouts_cpu_s": {m: round(seconds[(way, m)], 3) for m in ("rendered", "unobserved")}
+               for way in ("replay", "pose")},
+            **{f"{way}_rollouts_speedup": seconds[(way, "rendered")] / max(seconds[(way, "unobserved")], 1e-9)
+               for way in ("replay", "pose")}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -282,10 +286,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| once per frame (prepare) | {once_frames} | {once:.2f} |\n| per sample (naive) | {sample_frames} | {per_sample:.2f} |")
     print(f"| speed-up | {sample_frames / max(once_frames, 1):.1f}x fewer | {per_sample / once:.1f}x |\n")
     print(f"Loader: {loader_rate:,.0f} samples/s (S = 10, 8 history frames, batches of 32, shuffled, one process, after a warm-up pass).\n")
-    print("| world model counterfactuals, way to the first kept frame | rendered CPU s | unrendered CPU s | speed-up |\n| --- | --- | --- | --- |")
+    print("| world model counterfactual rollouts, the way to their first kept frame | rendered: CPU s | unrendered: CPU s | rollouts' speed-up |\n| --- | --- | --- | --- |")
     for way, what in (("replay", "replaying the demonstration (its anchors)"), ("pose", "at the recorded pose (DAgger's)")):
-        c = prefix[f"{way}_cpu_s"]
-        print(f"| {what} | {c['rendered']:.2f} | {c['unobserved']:.2f} | {prefix[f'{way}_speedup']:.2f}x |")
+        c = prefix[f"{way}_rollouts_cpu_s"]
+        print(f"| {what} | {c['rendered']:.2f} | {c['unobserved']:.2f} | {prefix[f'{way}_rollouts_speedup']:.2f}x |")
     print(f"\nframes identical either way: {prefix['identical']}\n")
     print(json.dumps({
         "source": source, "episodes": len(demos), "frames": frames, "threads": args.threads, "setup_s": setup_s,

@@ -16,4 +16,4 @@ def test_runs_on_one_scripted_episode(capsys):
     assert result["episodes"] == 1 and result["frames"] > 0
     assert result["frames_per_s_with_world_model"] > 0 and result["loader_samples_per_s"] > 0
     prefix = result["world_model_unobserved_prefix"]
-    assert prefix["identical"] and prefix["replay_speedup"] > 0 and prefix["pose_speedup"] > 0
+    assert prefix["identical"] and prefix["replay_rollouts_speedup"] > 0 and prefix["pose_rollouts_speedup"] > 0
